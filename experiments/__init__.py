@@ -1,0 +1,1 @@
+"""Experiments: the composition root (data generation, training, evaluation, reports)."""

@@ -1,0 +1,74 @@
+"""The ``fump`` command line: one entry point, one subcommand per experiment."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+
+def _add_config_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", type=Path, default=None, help="TOML config file")
+    p.add_argument("--set", dest="overrides", action="append", default=[],
+                   metavar="KEY=VALUE", help="override a config field, e.g. map.family=uturn")
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from experiments.config import load_config
+    from experiments.demo import DemoConfig, run_demo
+
+    overrides = list(args.overrides)
+    if args.family:
+        overrides.append(f"map.family={args.family!r}".replace("'", '"'))
+    if args.vehicles is not None:
+        overrides.append(f"vehicles={args.vehicles}")
+    if args.seed is not None:
+        overrides.append(f"seed={args.seed}")
+    cfg = load_config(DemoConfig, args.config, overrides)
+    out = args.out or Path("runs") / f"demo-{cfg.map.family}-seed{cfg.seed}"
+    summary = run_demo(cfg, out, progress=not args.quiet)
+    print(f"wrote {out}/topdown.png, summary.json, config.toml, states.npy")
+    print(f"{len(summary['vehicles'])} vehicles, {cfg.duration:.0f} s simulated at "
+          f"{summary['real_time_factor']}x real time; contact pairs: "
+          f"{summary['contact_pairs']}; off-road vehicles: {summary['offroad_vehicles']}")
+    return 0
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    from experiments import bench
+
+    return bench.main(args.target, args.seconds)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="fump", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("demo", help="drive a dozen vehicles on a procedural map, headless")
+    _add_config_args(p)
+    p.add_argument("--family", default=None, help="map family (straight, curve, intersection, "
+                                                  "roundabout, merge, uturn)")
+    p.add_argument("--vehicles", type=int, default=None)
+    p.add_argument("--seed", type=int, default=None)
+    p.add_argument("--out", type=Path, default=None, help="run folder")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_demo)
+
+    p = sub.add_parser("bench", help="benchmarks that print ratios to a same-run reference")
+    p.add_argument("target", choices=["sim"], help="what to benchmark")
+    p.add_argument("--seconds", type=float, default=2.0, help="wall time per measurement")
+    p.set_defaults(func=cmd_bench)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except ValueError as e:
+        print(f"fump {args.command}: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

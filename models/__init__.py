@@ -1,0 +1,1 @@
+"""Learned models: FUMP and its baselines (PyTorch)."""

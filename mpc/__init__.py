@@ -1,0 +1,1 @@
+"""Tracking MPC (CasADi + OSQP): the vehicle model, the tracker and its baselines."""

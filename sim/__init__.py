@@ -1,0 +1,1 @@
+"""MuJoCo scenes of wheeled vehicles on procedural road maps (no learning code here)."""

@@ -1,0 +1,85 @@
+"""Planar geometry shared by the simulator, the perception code and the metrics (numpy)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def wrap_angle(a: np.ndarray | float) -> np.ndarray:
+    """Wrap angles to (-pi, pi]."""
+    return np.pi - np.mod(np.pi - np.asarray(a, dtype=float), 2 * np.pi)
+
+
+def rot2(yaw: np.ndarray) -> np.ndarray:
+    """(..., 2, 2) rotation matrices for yaw angles (...)."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)
+
+
+def to_frame(points: np.ndarray, origin: np.ndarray, yaw: float | np.ndarray) -> np.ndarray:
+    """Express world points (..., 2) in the frame at ``origin`` (2,) with heading ``yaw``."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    d = np.asarray(points, dtype=float) - origin
+    return np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], -1)
+
+
+def from_frame(points: np.ndarray, origin: np.ndarray, yaw: float | np.ndarray) -> np.ndarray:
+    """Inverse of :func:`to_frame`."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    p = np.asarray(points, dtype=float)
+    return np.stack([c * p[..., 0] - s * p[..., 1], s * p[..., 0] + c * p[..., 1]], -1) + origin
+
+
+def box_corners(xy: np.ndarray, yaw: np.ndarray, length: np.ndarray,
+                width: np.ndarray) -> np.ndarray:
+    """(..., 4, 2) corners of oriented boxes, counter-clockwise from front-left.
+
+    Args:
+        xy: (..., 2) centres; yaw: (...); length, width: broadcastable to (...).
+    """
+    yaw = np.asarray(yaw, dtype=float)
+    hl = np.broadcast_to(np.asarray(length, dtype=float) / 2, yaw.shape)
+    hw = np.broadcast_to(np.asarray(width, dtype=float) / 2, yaw.shape)
+    local = np.stack([np.stack([hl, hw], -1), np.stack([-hl, hw], -1),
+                      np.stack([-hl, -hw], -1), np.stack([hl, -hw], -1)], -2)  # (..., 4, 2)
+    c, s = np.cos(yaw)[..., None], np.sin(yaw)[..., None]
+    x = c * local[..., 0] - s * local[..., 1]
+    y = s * local[..., 0] + c * local[..., 1]
+    return np.stack([x, y], -1) + np.asarray(xy, dtype=float)[..., None, :]
+
+
+def boxes_overlap(corners_a: np.ndarray, corners_b: np.ndarray) -> np.ndarray:
+    """Separating-axis test for convex quadrilaterals, broadcast over leading dims.
+
+    Args:
+        corners_a, corners_b: (..., 4, 2) corners in order (as from :func:`box_corners`).
+
+    Returns:
+        (...) bool, True where the two boxes overlap (touching counts as no overlap).
+    """
+    a, b = np.broadcast_arrays(corners_a, corners_b)
+    edges = np.concatenate([np.roll(a, -1, -2) - a, np.roll(b, -1, -2) - b], -2)  # (..., 8, 2)
+    axes = np.stack([-edges[..., 1], edges[..., 0]], -1)  # (..., 8, 2) edge normals
+    pa = np.einsum("...kd,...cd->...kc", axes, a)  # (..., 8, 4)
+    pb = np.einsum("...kd,...cd->...kc", axes, b)
+    separated = (pa.max(-1) <= pb.min(-1)) | (pb.max(-1) <= pa.min(-1))
+    return ~np.any(separated, axis=-1)
+
+
+def polyline_arclength(points: np.ndarray) -> np.ndarray:
+    """(P,) cumulative arclength of a (P, 2) polyline, starting at 0."""
+    seg = np.linalg.norm(np.diff(points, axis=0), axis=1)
+    return np.concatenate([[0.0], np.cumsum(seg)])
+
+
+def resample_polyline(points: np.ndarray, spacing: float) -> np.ndarray:
+    """Resample a polyline uniformly by arclength, keeping both end points exactly.
+
+    The spacing is the largest value <= ``spacing`` that divides the length evenly.
+    """
+    s = polyline_arclength(points)
+    n = max(int(np.ceil(s[-1] / spacing)), 1)
+    targets = np.linspace(0.0, s[-1], n + 1)
+    out = np.stack([np.interp(targets, s, points[:, 0]), np.interp(targets, s, points[:, 1])], 1)
+    out[0], out[-1] = points[0], points[-1]
+    return out
