@@ -40,6 +40,17 @@ def cmd_bench(args: argparse.Namespace) -> int:
     return bench.main(args.target, args.seconds)
 
 
+def cmd_sysid(args: argparse.Namespace) -> int:
+    import json
+
+    from experiments import sysid
+
+    result = sysid.main(args.vehicle, args.out)
+    print(json.dumps(result["fit"], indent=2))
+    print(f"wrote {args.out or 'mpc/params/' + args.vehicle + '.json'}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="fump", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -54,8 +65,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_demo)
 
+    p = sub.add_parser("sysid", help="identify the MPC model's parameters from MuJoCo runs")
+    p.add_argument("--vehicle", default="car", help="vehicle class")
+    p.add_argument("--out", type=Path, default=None, help="output JSON (default mpc/params/)")
+    p.set_defaults(func=cmd_sysid)
+
     p = sub.add_parser("bench", help="benchmarks that print ratios to a same-run reference")
-    p.add_argument("target", choices=["sim"], help="what to benchmark")
+    p.add_argument("target", choices=["sim", "mpc"], help="what to benchmark")
     p.add_argument("--seconds", type=float, default=2.0, help="wall time per measurement")
     p.set_defaults(func=cmd_bench)
     return parser

@@ -247,7 +247,16 @@ class World:
     def reset(self, spawns: list[Spawn]) -> VehicleStates:
         """Put every vehicle at its spawn, moving straight at its speed; time = 0."""
         xy, yaw = self.poses_of(spawns)  # validates before anything is touched
-        speed = np.array([sp.speed for sp in spawns], dtype=float)
+        return self.reset_to(xy, yaw, np.array([sp.speed for sp in spawns], dtype=float))
+
+    def reset_to(self, xy: np.ndarray, yaw: np.ndarray, speed: np.ndarray) -> VehicleStates:
+        """Put the vehicles at world poses (N, 2), (N,) moving straight at speeds (N,)."""
+        xy, yaw, speed = (np.asarray(a, dtype=float) for a in (xy, yaw, speed))
+        if xy.shape != (self.n, 2) or yaw.shape != (self.n,) or speed.shape != (self.n,):
+            raise ValueError(f"reset_to needs xy ({self.n}, 2), yaw and speed ({self.n},)")
+        if not (np.all(np.isfinite(xy)) and np.all(np.isfinite(yaw))
+                and np.all(np.isfinite(speed))):
+            raise ValueError("reset_to: poses and speeds must be finite")
         m, d = self.model, self.data
         mujoco.mj_resetData(m, d)
         q = self._qpos[:, None] + np.arange(7)[None]

@@ -1,0 +1,162 @@
+"""The vehicle model of the MPC, written once in CasADi.
+
+Kinematic bicycle about the footprint centre (the point planners and samples use), with the
+steering angle and the realised acceleration as states:
+
+    state  x = [px, py, yaw, v, delta, a]      (m, m, rad, m/s, rad, m/s^2)
+    input  u = [a_cmd, delta_rate]             (m/s^2, rad/s)
+
+    beta = atan(l_r / L * tan(delta))          slip angle at the reference point
+    px' = v cos(yaw + beta),  py' = v sin(yaw + beta),  yaw' = v cos(beta) tan(delta) / L
+    v' = a,  delta' = delta_rate,  a' = (a_cmd - a) / tau_a
+
+``dynamic`` swaps in a dynamic bicycle with linear tyres (states px, py, yaw, vx, vy, r,
+delta, a); it matches the kinematic one at low lateral acceleration and is an option for
+studies at the handling limit. Both are discretised with RK4 and exported with their
+Jacobians as CasADi Functions mapped over the horizon.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+
+PARAMS_DIR = Path(__file__).parent / "params"
+
+
+@dataclass(frozen=True)
+class BicycleParams:
+    """Parameters of the MPC's vehicle model (identified from MuJoCo: see ``fump sysid``)."""
+
+    wheelbase: float = 2.8
+    """Effective wheelbase L [m]."""
+    rear_to_ref: float = 1.4
+    """Distance from the rear axle to the reference point (footprint centre) [m]."""
+    accel_lag: float = 0.1
+    """First-order time constant from commanded to realised acceleration [s]."""
+    max_steer: float = 0.6
+    """Steering angle limit [rad]."""
+    max_steer_rate: float = 0.7
+    """Steering rate limit [rad/s]."""
+    max_accel: float = 3.0
+    """Acceleration command limit [m/s^2]."""
+    min_accel: float = -8.0
+    """Deceleration command limit [m/s^2] (negative)."""
+    max_jerk: float = 8.0
+    """Soft limit on the change of the acceleration command [m/s^3]."""
+    mass: float = 1500.0
+    """Mass [kg] (dynamic model)."""
+    yaw_inertia: float = 2900.0
+    """Yaw inertia [kg m^2] (dynamic model)."""
+    cornering_front: float = 8.0e4
+    """Front axle cornering stiffness [N/rad] (dynamic model)."""
+    cornering_rear: float = 8.0e4
+    """Rear axle cornering stiffness [N/rad] (dynamic model)."""
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise ValueError(f"BicycleParams.{f.name} must be a finite number, got {v!r}")
+            if f.name != "min_accel" and v <= 0:
+                raise ValueError(f"BicycleParams.{f.name} must be > 0, got {v}")
+        if self.min_accel >= 0:
+            raise ValueError(f"BicycleParams.min_accel must be < 0, got {self.min_accel}")
+        if self.rear_to_ref >= self.wheelbase:
+            raise ValueError("BicycleParams.rear_to_ref must be shorter than the wheelbase")
+
+    @classmethod
+    def load(cls, name: str = "car") -> "BicycleParams":
+        """The identified parameters stored in ``mpc/params/{name}.json``."""
+        path = PARAMS_DIR / f"{name}.json"
+        if not path.is_file():
+            raise ValueError(f"no identified parameters at {path}; run `fump sysid`")
+        data = json.loads(path.read_text())
+        known = {f.name for f in fields(cls)}
+        return cls(**{k: v for k, v in data["params"].items() if k in known})
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+KINEMATIC_STATES = ("px", "py", "yaw", "v", "delta", "a")
+INPUTS = ("a_cmd", "delta_rate")
+
+
+def kinematic_ode(p: BicycleParams) -> ca.Function:
+    x, u = ca.SX.sym("x", 6), ca.SX.sym("u", 2)
+    yaw, v, delta, a = x[2], x[3], x[4], x[5]
+    beta = ca.atan(p.rear_to_ref / p.wheelbase * ca.tan(delta))
+    xdot = ca.vertcat(v * ca.cos(yaw + beta), v * ca.sin(yaw + beta),
+                      v * ca.cos(beta) * ca.tan(delta) / p.wheelbase, a, u[1],
+                      (u[0] - a) / p.accel_lag)
+    return ca.Function("kinematic_ode", [x, u], [xdot], ["x", "u"], ["xdot"])
+
+
+def dynamic_ode(p: BicycleParams) -> ca.Function:
+    """Dynamic bicycle, linear tyres; states px, py, yaw, vx, vy, r, delta, a."""
+    x, u = ca.SX.sym("x", 8), ca.SX.sym("u", 2)
+    yaw, vx, vy, r, delta, a = x[2], x[3], x[4], x[5], x[6], x[7]
+    lr = p.rear_to_ref
+    lf = p.wheelbase - lr
+    vx_s = ca.sqrt(vx * vx + 1.0)  # keeps the slip angles finite at standstill
+    alpha_f = delta - ca.atan2(vy + lf * r, vx_s)
+    alpha_r = -ca.atan2(vy - lr * r, vx_s)
+    fyf, fyr = p.cornering_front * alpha_f, p.cornering_rear * alpha_r
+    xdot = ca.vertcat(vx * ca.cos(yaw) - vy * ca.sin(yaw), vx * ca.sin(yaw) + vy * ca.cos(yaw),
+                      r, a + r * vy,
+                      (fyf * ca.cos(delta) + fyr) / p.mass - r * vx,
+                      (lf * fyf * ca.cos(delta) - lr * fyr) / p.yaw_inertia,
+                      u[1], (u[0] - a) / p.accel_lag)
+    return ca.Function("dynamic_ode", [x, u], [xdot], ["x", "u"], ["xdot"])
+
+
+def rk4(ode: ca.Function, nx: int, nu: int, dt: float) -> ca.Function:
+    """One RK4 step of length dt: F(x, u) -> x_next."""
+    x, u = ca.SX.sym("x", nx), ca.SX.sym("u", nu)
+    k1 = ode(x, u)
+    k2 = ode(x + dt / 2 * k1, u)
+    k3 = ode(x + dt / 2 * k2, u)
+    k4 = ode(x + dt * k3, u)
+    return ca.Function("F", [x, u], [x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)], ["x", "u"],
+                       ["x_next"])
+
+
+@dataclass
+class DiscreteModel:
+    """A discretised model: its step F, and F with its Jacobians mapped over N steps."""
+
+    nx: int
+    nu: int
+    dt: float
+    step: ca.Function
+    """F(x, u) -> x_next."""
+    linearised: ca.Function
+    """Mapped over the horizon: (X (nx, N), U (nu, N)) -> (F, A (nx, nx*N), B (nx, nu*N))."""
+
+    def simulate(self, x0: np.ndarray, us: np.ndarray) -> np.ndarray:
+        """(N+1, nx) states from x0 under inputs (N, nu)."""
+        xs = [np.asarray(x0, float)]
+        for u in us:
+            xs.append(np.asarray(self.step(xs[-1], u)).ravel())
+        return np.array(xs)
+
+
+def discretise(params: BicycleParams, dt: float, horizon: int,
+               kind: str = "kinematic") -> DiscreteModel:
+    if kind == "kinematic":
+        ode, nx = kinematic_ode(params), 6
+    elif kind == "dynamic":
+        ode, nx = dynamic_ode(params), 8
+    else:
+        raise ValueError(f"model kind must be 'kinematic' or 'dynamic', got {kind!r}")
+    F = rk4(ode, nx, 2, dt)
+    x, u = ca.SX.sym("x", nx), ca.SX.sym("u", 2)
+    fx = F(x, u)
+    lin = ca.Function("lin", [x, u], [fx, ca.jacobian(fx, x), ca.jacobian(fx, u)])
+    return DiscreteModel(nx=nx, nu=2, dt=dt, step=F, linearised=lin.map(horizon))

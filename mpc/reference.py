@@ -1,0 +1,76 @@
+"""Reference trajectories for the trackers: planner poses at 0.5 s, resampled finely.
+
+A planner returns T x 3 poses (x, y, yaw) at a coarse step; the MPC needs states every
+0.1 s with a speed. Positions are interpolated with a cubic spline in time (C2, so the
+curvature the tracker sees is continuous); the speed is the spline's derivative and the
+yaw its direction, falling back to the interpolated pose yaw where the reference is
+nearly stopped. Past the last pose the reference continues at constant velocity.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.interpolate import CubicSpline
+
+
+class Reference:
+    """A time-stamped pose sequence in the world frame.
+
+    Args:
+        times: (T,) strictly increasing [s]; poses: (T, 3) x, y, yaw [m, m, rad].
+    """
+
+    def __init__(self, times: np.ndarray, poses: np.ndarray, stop_speed: float = 0.3) -> None:
+        times, poses = np.asarray(times, float), np.asarray(poses, float)
+        if poses.ndim != 2 or poses.shape[1] != 3:
+            raise ValueError(f"reference poses must be (T, 3), got {poses.shape}")
+        if times.shape != (len(poses),):
+            raise ValueError(f"reference times must be ({len(poses)},), got {times.shape}")
+        if len(poses) < 2:
+            raise ValueError(f"reference too short: {len(poses)} pose(s), need at least 2")
+        if not (np.all(np.isfinite(poses)) and np.all(np.isfinite(times))):
+            raise ValueError("reference contains NaN or Inf")
+        if np.any(np.diff(times) <= 0):
+            raise ValueError("reference times must be strictly increasing")
+        self.times, self.poses, self.stop_speed = times, poses, stop_speed
+        self.yaw = np.unwrap(poses[:, 2])
+        bc = "natural" if len(poses) > 2 else "not-a-knot"
+        self._spline = CubicSpline(times, poses[:, :2], bc_type=bc)
+        self._vel_end = self._spline(times[-1], 1)
+        self._yaw_rate_end = (self.yaw[-1] - self.yaw[-2]) / (times[-1] - times[-2])
+
+    @classmethod
+    def from_plan(cls, plan: np.ndarray, dt_plan: float, origin: np.ndarray, origin_yaw: float,
+                  t0: float) -> "Reference":
+        """A planner's (T, 3) ego-frame poses at ``dt_plan`` steps after ``t0``, in the world
+        frame of the ego pose (origin, origin_yaw), with the current pose prepended."""
+        plan = np.asarray(plan, float)
+        if plan.ndim != 2 or plan.shape[1] != 3:
+            raise ValueError(f"plan must be (T, 3), got {plan.shape}")
+        c, s = np.cos(origin_yaw), np.sin(origin_yaw)
+        xy = np.stack([c * plan[:, 0] - s * plan[:, 1], s * plan[:, 0] + c * plan[:, 1]], 1)
+        poses = np.concatenate([[[origin[0], origin[1], origin_yaw]],
+                                np.c_[xy + origin, plan[:, 2] + origin_yaw]])
+        times = t0 + dt_plan * np.arange(len(poses))
+        return cls(times, poses)
+
+    def sample(self, t: np.ndarray) -> np.ndarray:
+        """(len(t), 4) x, y, yaw, v at times t (yaw unwrapped along the reference)."""
+        t = np.asarray(t, float)
+        tc = np.clip(t, self.times[0], self.times[-1])
+        pos = self._spline(tc)
+        vel = self._spline(tc, 1)
+        beyond = t > self.times[-1]
+        pos[beyond] += (t[beyond] - self.times[-1])[:, None] * self._vel_end
+        vel[beyond] = self._vel_end
+        speed = np.hypot(vel[:, 0], vel[:, 1])
+        # The poses' own yaw (the body heading, which differs from the path tangent by the
+        # slip angle at the reference point), linear in time between poses.
+        yaw = np.interp(tc, self.times, self.yaw) + np.where(
+            beyond, (t - self.times[-1]) * self._yaw_rate_end, 0.0)
+        # Motion against the heading means the reference is reversing: not supported, the
+        # speed is taken as zero there.
+        tangent = np.arctan2(vel[:, 1], vel[:, 0])
+        backwards = (speed > self.stop_speed) & (np.cos(tangent - yaw) < 0)
+        speed = np.where(backwards, 0.0, speed)
+        return np.c_[pos, yaw, speed]

@@ -1,0 +1,179 @@
+"""The tracking MPC: QP against IPOPT, RTI against the NMPC, closed loop on MuJoCo, failures."""
+
+import math
+
+import numpy as np
+import pytest
+
+from experiments.tracking_suite import manoeuvres, run_suite, suite_world
+from mpc.model import BicycleParams, discretise
+from mpc.reference import Reference
+from mpc.tracking import (
+    FALLBACK_SHIFTED,
+    FALLBACK_STOP,
+    OK,
+    MPCConfig,
+    MPCTracker,
+    NMPCTracker,
+    PurePursuitTracker,
+    StanleyTracker,
+    TrackerState,
+    full_p,
+)
+
+
+@pytest.fixture(scope="module")
+def params():
+    return BicycleParams.load()
+
+
+def _random_reference(rng, t0=0.0):
+    """A feasible reference: a gentle arc at a moderate speed, poses at 0.5 s."""
+    v = rng.uniform(3.0, 15.0)
+    kappa = rng.uniform(-0.05, 0.05)
+    t = t0 + 0.5 * np.arange(8)
+    s = v * (t - t0)
+    yaw = kappa * s
+    if abs(kappa) > 1e-6:
+        x, y = np.sin(yaw) / kappa, (1 - np.cos(yaw)) / kappa
+    else:
+        x, y = s, 0 * s
+    return Reference(t, np.c_[x, y, yaw]), v
+
+
+def test_osqp_matches_ipopt_on_the_same_qp(params, rng):
+    import casadi as ca
+
+    mpc = MPCTracker(params, MPCConfig(eps=1e-7, max_iter=20000))
+    for _ in range(3):
+        ref, v = _random_reference(rng)
+        state = TrackerState(x=rng.normal(0, 0.3), y=rng.normal(0, 0.3), yaw=rng.normal(0, 0.05),
+                             v=v + rng.normal(0, 0.5), steer=rng.normal(0, 0.02))
+        mpc.reset()
+        qp = mpc.build(state, ref, 0.0)
+        mpc.solver.update(q=qp["q"], l=qp["l"], u=qp["u"], Ax=qp["Ax"])
+        z = mpc.solver.solve(raise_error=False).x
+        A = mpc.qp.A.copy()
+        A.data = qp["Ax"]
+        P = full_p(mpc.qp.P)
+        x = ca.SX.sym("x", mpc.qp.nz)
+        nlp = {"x": x, "f": 0.5 * ca.mtimes([x.T, ca.DM(P), x]) + ca.dot(ca.DM(qp["q"]), x),
+               "g": ca.mtimes(ca.DM(A), x)}
+        solver = ca.nlpsol("qp", "ipopt", nlp, {"ipopt.print_level": 0, "print_time": 0,
+                                                "ipopt.sb": "yes", "ipopt.tol": 1e-10})
+        lbg, ubg = np.maximum(qp["l"], -1e20), np.minimum(qp["u"], 1e20)
+        sol = solver(x0=z, lbg=lbg, ubg=ubg)
+        f_ipopt, f_osqp = float(sol["f"]), mpc.qp.cost(z, qp["q"])
+        # The objective carries a large constant-free offset; compare on |f| scale.
+        assert abs(f_osqp - f_ipopt) / max(abs(f_ipopt), 1.0) < 1e-3
+
+
+def test_rti_first_command_is_close_to_the_nmpc(params, rng):
+    cfg = MPCConfig()
+    for _ in range(4):
+        ref, v = _random_reference(rng)
+        state = TrackerState(x=rng.normal(0, 0.2), y=rng.normal(0, 0.2),
+                             yaw=rng.normal(0, 0.03), v=v, steer=0.0)
+        mpc, nmpc = MPCTracker(params, cfg), NMPCTracker(params, cfg)
+        for k in range(3):  # a few RTI iterations at the same instant converge to the NLP
+            mpc.prev_t = 0.0 if k else -np.inf  # relinearise along the last solution
+            mpc.last_steer, mpc.u_applied = None, np.zeros(2)  # the same problem each time
+            c_rti, s_rti = mpc.command(state, ref, 0.0)
+        c_nl, s_nl = nmpc.command(state, ref, 0.0)
+        assert s_rti.ok and s_nl.ok
+        assert abs(c_rti.steer - c_nl.steer) < 0.01
+        assert abs(c_rti.accel - c_nl.accel) < 0.1
+
+
+def test_dynamic_model_tends_to_kinematic_with_stiff_tyres(params):
+    # Neutral steer (l_f = l_r, equal stiffness) and stiff tyres: the slip angles vanish and
+    # the dynamic bicycle follows the kinematic one.
+    from dataclasses import replace
+
+    stiff = replace(params, cornering_front=1e6, cornering_rear=1e6)
+    kin, dyn = discretise(stiff, 0.05, 5, "kinematic"), discretise(stiff, 0.002, 5, "dynamic")
+    us = np.tile([0.5, 0.02], (60, 1))
+    xk = kin.simulate(np.array([0, 0, 0, 8.0, 0.0, 0.0]), us)
+    xd = dyn.simulate(np.array([0, 0, 0, 8.0, 0.0, 0.0, 0.0, 0.0]), np.repeat(us, 25, 0))[::25]
+    assert np.max(np.abs(xk[:, :2] - xd[:, :2])) < 0.1
+
+
+@pytest.fixture(scope="module")
+def suite_results(params):
+    world = suite_world()
+    return {name: run_suite(tracker, world) for name, tracker in [
+        ("mpc", MPCTracker(params)), ("pure_pursuit", PurePursuitTracker(params)),
+        ("stanley", StanleyTracker(params))]}
+
+
+def test_mpc_tracks_the_suite_on_mujoco(suite_results, params):
+    assert [r.name for r in suite_results["mpc"]] == [m.name for m in manoeuvres()]
+    for r in suite_results["mpc"]:
+        assert r.rms_lateral <= 0.15, r
+        assert r.rms_heading <= 0.05, r
+        assert r.rms_speed <= 0.3, r
+        assert r.fallbacks == 0
+        assert r.max_steer <= params.max_steer + 1e-3
+        assert r.max_steer_rate <= params.max_steer_rate * 1.15
+        assert params.min_accel - 1e-6 <= r.min_accel and r.max_accel <= params.max_accel + 1e-6
+
+
+def test_mpc_beats_both_baselines_on_lateral_error(suite_results):
+    lateral = {k: np.mean([r.rms_lateral for r in v]) for k, v in suite_results.items()}
+    assert lateral["mpc"] < lateral["pure_pursuit"]
+    assert lateral["mpc"] < lateral["stanley"]
+
+
+def _state(**kw):
+    base = dict(x=0.0, y=0.0, yaw=0.0, v=8.0, steer=0.01, accel=0.0)
+    base.update(kw)
+    return TrackerState(**base)
+
+
+def test_failures_fall_back_with_a_status_and_finite_commands(params, rng):
+    mpc = MPCTracker(params)
+    ref, _ = _random_reference(rng)
+    cmd, st = mpc.command(_state(), ref, 0.0)
+    assert st.kind == OK
+    # Reference unusable (None stands for one that failed validation): shifted solution.
+    cmd, st = mpc.command(_state(), None, 0.05)
+    assert st.kind == FALLBACK_SHIFTED and math.isfinite(cmd.steer) and math.isfinite(cmd.accel)
+    # Non-finite state: a comfortable stop, never NaN.
+    cmd, st = mpc.command(_state(x=float("nan")), ref, 0.1)
+    assert st.kind == FALLBACK_STOP and cmd.accel < 0 and math.isfinite(cmd.steer)
+    cmd, st = mpc.command(_state(steer=float("inf")), ref, 0.15)
+    assert st.kind == FALLBACK_STOP and math.isfinite(cmd.steer)
+    # Long after the last solution, the shifted one is used up: stop.
+    cmd, st = mpc.command(_state(), None, 10.0)
+    assert st.kind == FALLBACK_STOP and cmd.accel < 0
+
+
+def test_solver_failure_falls_back_and_cold_starts(params, rng):
+    mpc = MPCTracker(params, MPCConfig(max_iter=1))  # OSQP cannot finish in one iteration
+    ref, _ = _random_reference(rng)
+    cmd, st = mpc.command(_state(), ref, 0.0)
+    assert st.kind == FALLBACK_STOP and "OSQP" in st.reason and mpc._cold
+    assert math.isfinite(cmd.steer) and math.isfinite(cmd.accel)
+    good = MPCTracker(params)
+    good.command(_state(), ref, 0.0)
+    good.solver.update_settings(max_iter=1)
+    cmd, st = good.command(_state(), ref, 0.05)
+    assert st.kind == FALLBACK_SHIFTED and "max" in st.reason.lower()
+
+
+@pytest.mark.parametrize("poses,times,match", [
+    (np.zeros((1, 3)), np.zeros(1), "too short"),
+    (np.array([[0, 0, 0], [np.nan, 0, 0]]), np.array([0.0, 0.5]), "NaN"),
+    (np.zeros((3, 2)), np.arange(3.0), r"\(T, 3\)"),
+    (np.zeros((3, 3)), np.array([0.0, 0.0, 1.0]), "increasing")])
+def test_bad_references_are_rejected(poses, times, match):
+    with pytest.raises(ValueError, match=match):
+        Reference(times, poses)
+
+
+def test_reference_from_plan_is_in_the_world_frame():
+    plan = np.c_[5.0 * np.arange(1, 7), np.zeros(6), np.zeros(6)]  # 10 m/s straight ahead
+    ref = Reference.from_plan(plan, 0.5, np.array([10.0, 5.0]), np.pi / 2, t0=2.0)
+    s = ref.sample(np.array([2.0, 3.0, 6.0]))
+    assert np.allclose(s[:, :2], [[10, 5], [10, 15], [10, 45]], atol=1e-6)
+    assert np.allclose(s[:, 3], 10.0, atol=1e-6) and np.allclose(s[:, 2], np.pi / 2)
