@@ -62,6 +62,53 @@ def bench_sim(seconds: float = 2.0, counts: tuple[int, ...] = (1, 8, 16, 32)) ->
     return [_bench_world(graph, WorldConfig(), n, seconds) for n in counts]
 
 
+def bench_mpc() -> None:
+    """Per-step cost of the RTI MPC (N = 30) against IPOPT's warm-started NMPC, both driving
+    the tracking suite in closed loop on MuJoCo, and the suite's errors of every tracker."""
+    from experiments.tracking_suite import manoeuvres, run_manoeuvre, suite_world
+    from mpc.model import BicycleParams
+    from mpc.tracking import MPCConfig, MPCTracker, NMPCTracker, PurePursuitTracker, StanleyTracker
+
+    params, cfg = BicycleParams.load(), MPCConfig(horizon=30)
+    world = suite_world()
+    trackers = {"MPC (OSQP, RTI)": MPCTracker(params, cfg),
+                "NMPC (IPOPT)": NMPCTracker(params, cfg),
+                "pure pursuit + PID": PurePursuitTracker(params),
+                "Stanley + PID": StanleyTracker(params)}
+    results, timings = {}, {}
+    for name, tr in trackers.items():
+        results[name], timings[name] = [], []
+        for man in manoeuvres():
+            results[name].append(run_manoeuvre(world, tr, man))
+            timings[name] += [s for _, s in tr.log]  # the log is cleared at each reset
+    print(f"Per control step at horizon {cfg.horizon} x {cfg.dt} s over the tracking suite "
+          "(closed loop on MuJoCo, one thread):")
+    print("| tracker | steps | median [ms] | p99 [ms] | solver alone median [ms] | iterations "
+          "median |")
+    print("|---|---|---|---|---|---|")
+    med = {}
+    for name in ("MPC (OSQP, RTI)", "NMPC (IPOPT)"):
+        st = timings[name]
+        t = np.array([s.solve_time for s in st]) * 1e3
+        sv = np.array([s.solver_time for s in st]) * 1e3
+        it = np.array([s.iterations for s in st])
+        med[name] = np.median(t)
+        print(f"| {name} | {len(t)} | {np.median(t):.3f} | {np.percentile(t, 99):.3f} | "
+              f"{np.median(sv):.3f} | {np.median(it):.0f} |")
+    print(f"ratio IPOPT / RTI-MPC (median): {med['NMPC (IPOPT)'] / med['MPC (OSQP, RTI)']:.1f}x")
+    print("targets: median <= 0.6 ms, p99 <= 2 ms, >= 8x faster than IPOPT\n")
+    print("Tracking suite, RMS lateral [m] / heading [rad] / speed [m/s]:")
+    names = [r.name for r in results["MPC (OSQP, RTI)"]]
+    print("| manoeuvre | " + " | ".join(trackers) + " |")
+    print("|---|" + "---|" * len(trackers))
+    for i, man in enumerate(names):
+        cells = [f"{results[t][i].rms_lateral:.3f} / {results[t][i].rms_heading:.3f} / "
+                 f"{results[t][i].rms_speed:.2f}" for t in trackers]
+        print(f"| {man} | " + " | ".join(cells) + " |")
+    means = [f"{np.mean([r.rms_lateral for r in results[t]]):.3f}" for t in trackers]
+    print("| mean lateral | " + " | ".join(means) + " |")
+
+
 def main(target: str, seconds: float = 2.0) -> int:
     if target == "sim":
         cfg = WorldConfig()
@@ -74,5 +121,8 @@ def main(target: str, seconds: float = 2.0) -> int:
             print(f"| {r['vehicles']} | {r['vehicle_steps_per_s']:,.0f} | {r['steps_per_s']:,.0f} |"
                   f" {r['rtf']:.1f} | {r['raw_rtf']:.1f} | {r['overhead'] * 100:+.1f} % |")
         print("targets: 16 vehicles >= 20x real time; overhead <= 25 %")
+        return 0
+    if target == "mpc":
+        bench_mpc()
         return 0
     raise ValueError(f"unknown benchmark {target!r}")

@@ -58,7 +58,7 @@ def body_yaw(pts: np.ndarray, tangent: np.ndarray) -> np.ndarray:
 
 def _ramp(points: list[tuple[float, float]]):
     """Piecewise-linear speed profile through (t, v) points."""
-    ts, vs = zip(*points)
+    ts, vs = zip(*points, strict=True)
     return lambda t: float(np.interp(t, ts, vs))
 
 

@@ -137,7 +137,8 @@ class DiscreteModel:
     step: ca.Function
     """F(x, u) -> x_next."""
     linearised: ca.Function
-    """Mapped over the horizon: (X (nx, N), U (nu, N)) -> (F, A (nx, nx*N), B (nx, nu*N))."""
+    """Mapped over the horizon: (X (nx, N), U (nu, N)) -> (A, B, c), each column one step:
+    A (nx*nx, N) and B (nx*nu, N) row-major, c (nx, N) = F - A x - B u."""
 
     def simulate(self, x0: np.ndarray, us: np.ndarray) -> np.ndarray:
         """(N+1, nx) states from x0 under inputs (N, nu)."""
@@ -158,5 +159,8 @@ def discretise(params: BicycleParams, dt: float, horizon: int,
     F = rk4(ode, nx, 2, dt)
     x, u = ca.SX.sym("x", nx), ca.SX.sym("u", 2)
     fx = F(x, u)
-    lin = ca.Function("lin", [x, u], [fx, ca.jacobian(fx, x), ca.jacobian(fx, u)])
+    A, B = ca.jacobian(fx, x), ca.jacobian(fx, u)
+    c = fx - ca.mtimes(A, x) - ca.mtimes(B, u)  # affine term of the linearisation
+    # Row-major flattening so that a (N, nx, nx) reshape on the numpy side is a view.
+    lin = ca.Function("lin", [x, u], [ca.reshape(A.T, -1, 1), ca.reshape(B.T, -1, 1), c])
     return DiscreteModel(nx=nx, nu=2, dt=dt, step=F, linearised=lin.map(horizon))

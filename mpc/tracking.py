@@ -58,7 +58,10 @@ class Status:
     kind: str
     reason: str = ""
     solve_time: float = 0.0
+    """Wall time of the whole control step: linearisation, update and solve [s]."""
     iterations: int = 0
+    solver_time: float = 0.0
+    """The solver's own time [s] (OSQP's run time, IPOPT's wall time)."""
 
     @property
     def ok(self) -> bool:
@@ -208,8 +211,7 @@ class TrackingQP:
     def q_vector(self, xref: np.ndarray, u_prev: np.ndarray) -> np.ndarray:
         """Linear cost for references (N+1, nx) (cost on x_1..x_N) and the last applied input."""
         q = np.zeros(self.nz)
-        for k in range(1, self.N + 1):
-            q[self.ix(k):self.ix(k) + self.nx] = -2.0 * self.w_state * xref[k]
+        q[self.ix(1):self.ix(self.N + 1)] = (-2.0 * self.w_state * xref[1:]).reshape(-1)
         # Rate cost of u_0 against the previous input: rd (u_0 - u_prev)^2.
         i0 = self.iu(0)
         q[i0:i0 + self.nu] += -2.0 * self.rd * u_prev
@@ -390,11 +392,12 @@ class MPCTracker(Tracker):
         N = self.N
         if self.prev_x is not None and 0 <= t - self.prev_t < self.cfg.dt * (N - 2):
             shift = (t - self.prev_t) / self.cfg.dt
-            grid = np.arange(N + 1) + shift
-            xs = np.stack([np.interp(grid, np.arange(N + 1), self.prev_x[:, i])
-                           for i in range(self.nx)], 1)
-            us = np.stack([np.interp(grid[:N], np.arange(N), self.prev_u[:, i])
-                           for i in range(self.nu)], 1)
+            i0 = int(shift)
+            w = shift - i0  # linear interpolation between neighbouring knots, end held
+            ix = np.minimum(np.arange(N + 1) + i0, N)
+            xs = (1 - w) * self.prev_x[ix] + w * self.prev_x[np.minimum(ix + 1, N)]
+            iu = np.minimum(np.arange(N) + i0, N - 1)
+            us = (1 - w) * self.prev_u[iu] + w * self.prev_u[np.minimum(iu + 1, N - 1)]
             xs[0] = x0
             return xs, us
         xs = xref.copy()
@@ -414,11 +417,10 @@ class MPCTracker(Tracker):
             x0[2] += 2 * np.pi * np.round((self.prev_x[0, 2] - x0[2]) / (2 * np.pi))
         xref = reference_states(reference, t, x0[2], self.N, self.cfg.dt, self.nx)
         xs, us = self._guess(x0, xref, t)
-        F, A, B = self.model.linearised(xs[:-1].T, us.T)
-        F = np.asarray(F).T  # (N, nx)
-        A = np.asarray(A).reshape(self.nx, self.N, self.nx).transpose(1, 0, 2)  # (N, nx, nx)
-        B = np.asarray(B).reshape(self.nx, self.N, self.nu).transpose(1, 0, 2)  # (N, nx, nu)
-        c = F - np.einsum("kij,kj->ki", A, xs[:-1]) - np.einsum("kij,kj->ki", B, us)
+        A, B, c = self.model.linearised(xs[:-1].T, us.T)
+        A = A.full().T.reshape(self.N, self.nx, self.nx)  # (N, nx, nx)
+        B = B.full().T.reshape(self.N, self.nx, self.nu)  # (N, nx, nu)
+        c = c.full().T  # (N, nx)
         q = self.qp.q_vector(xref, self.u_applied)
         lo, hi = self.qp.bounds(x0, c, self.u_applied, self.cfg.dt)
         return dict(x0=x0, xref=xref, guess=(xs, us), Ax=self.qp.matrix_data(A, B), q=q,
@@ -447,8 +449,8 @@ class MPCTracker(Tracker):
         self.prev_x, self.prev_u, self.prev_t = xs, us, t
         self.last_solution = dict(x=xs, u=us, z=z, xref=prob["xref"])
         self.u_applied = us[0].copy()
-        return self._to_command(xs[0, self.qp.i_delta], us[0]), Status(OK, "", elapsed,
-                                                                        res.info.iter)
+        return self._to_command(xs[0, self.qp.i_delta], us[0]), Status(
+            OK, "", elapsed, res.info.iter, res.info.run_time)
 
     def _to_command(self, steer0: float, u0: np.ndarray) -> Command:
         """The steering angle reached after one control period, and the accel command."""
@@ -558,7 +560,7 @@ class NMPCTracker(Tracker):
             self.lam_g0 = None
             cmd, st = self._stop(state, f"IPOPT: {res['status']}")
             return cmd, Status(st.kind, st.reason, res["time"], res["iterations"])
-        qp, N, nx, nu = self.qp, self.cfg.horizon, self.model.nx, 2
+        N, nx, nu = self.cfg.horizon, self.model.nx, 2
         z = res["z"]
         us = z[(N + 1) * nx:(N + 1) * nx + N * nu].reshape(N, nu)
         # Warm start: the solution itself (the next call is one control period later).
@@ -568,7 +570,8 @@ class NMPCTracker(Tracker):
         p = self.params
         steer = float(np.clip(np.clip(state.steer, -p.max_steer, p.max_steer)
                               + us[0, 1] * self.cfg.dt_ctrl, -p.max_steer, p.max_steer))
-        return Command(steer, float(us[0, 0])), Status(OK, "", res["time"], res["iterations"])
+        return Command(steer, float(us[0, 0])), Status(OK, "", res["time"], res["iterations"],
+                                                       res["time"])
 
 
 # --- baselines -------------------------------------------------------------------------------
