@@ -119,7 +119,7 @@ def run_manoeuvre(world: World, tracker: Tracker, man: Manoeuvre, plan_dt: float
     x0 = man.poses[0]
     world.reset_to(x0[None, :2], np.array([x0[2]]), np.array([man.speeds[0]]))
     tracker.reset()
-    steps = int((man.times[-1] - plan_horizon * 0.0) / cfg.dt_ctrl) - 1
+    steps = int(man.times[-1] / cfg.dt_ctrl) - 1
     ref = None
     lat, head, spd, steers, accels, cmds = [], [], [], [], [], []
     n_fallback = 0

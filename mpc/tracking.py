@@ -100,6 +100,11 @@ class Tracker:
     def _fallback(self, state: TrackerState, t: float, reason: str) -> tuple[Command, Status]:
         return self._stop(state, reason)
 
+    def _clipped(self, steer: float, accel: float) -> Command:
+        p = self.params
+        return Command(float(np.clip(steer, -p.max_steer, p.max_steer)),
+                       float(np.clip(accel, p.min_accel, p.max_accel)))
+
     def _stop(self, state: TrackerState, reason: str) -> tuple[Command, Status]:
         """A comfortable stop: hold the steering (if finite), brake at ``stop_decel``."""
         steer = state.steer if math.isfinite(state.steer) else 0.0
@@ -593,6 +598,13 @@ class _SpeedPID:
     def __init__(self, cfg: PIDConfig) -> None:
         self.cfg, self.integral, self.prev_err, self.prev_t = cfg, 0.0, 0.0, None
 
+    def track(self, reference: Reference, v: float, t: float) -> float:
+        """Acceleration command for the reference speed ``preview`` seconds ahead, with the
+        reference's own acceleration as feed-forward."""
+        lead = t + self.cfg.preview
+        ref = reference.sample(np.array([lead, lead + 0.1]))
+        return self(ref[0, 3], (ref[1, 3] - ref[0, 3]) / 0.1, v, t)
+
     def __call__(self, v_ref: float, a_ref: float, v: float, t: float) -> float:
         err = v_ref - v
         dt = 0.05 if self.prev_t is None else max(t - self.prev_t, 1e-3)
@@ -632,20 +644,16 @@ class PurePursuitTracker(Tracker):
         path = reference.sample(ts)
         # Rear-axle path of the reference: the centre path shifted back along its yaw.
         path_rear = path[:, :2] - p.rear_to_ref * np.c_[np.cos(path[:, 2]), np.sin(path[:, 2])]
-        i0 = int(np.argmin(np.linalg.norm(path_rear - rear, axis=1)))
-        look = max(c.min_lookahead, c.lookahead_time * max(state.v, 0.0))
         d = np.linalg.norm(path_rear - rear, axis=1)
+        i0 = int(np.argmin(d))
+        look = max(c.min_lookahead, c.lookahead_time * max(state.v, 0.0))
         ahead = np.flatnonzero((np.arange(len(d)) >= i0) & (d >= look))
         j = ahead[0] if len(ahead) else len(d) - 1
         dx, dy = path_rear[j] - rear
         alpha = math.atan2(dy, dx) - state.yaw
         dist = max(math.hypot(dx, dy), 1e-3)
         steer = math.atan(2 * p.wheelbase * math.sin(alpha) / dist)
-        ref_now = reference.sample(np.array([t + c.pid.preview, t + c.pid.preview + 0.1]))
-        a_ref = (ref_now[1, 3] - ref_now[0, 3]) / 0.1
-        accel = self.pid(ref_now[0, 3], a_ref, state.v, t)
-        return Command(float(np.clip(steer, -p.max_steer, p.max_steer)),
-                       float(np.clip(accel, p.min_accel, p.max_accel))), Status(OK)
+        return self._clipped(steer, self.pid.track(reference, state.v, t)), Status(OK)
 
 
 @dataclass(frozen=True)
@@ -682,8 +690,4 @@ class StanleyTracker(Tracker):
         cross = -math.sin(yaw_path) * e[0] + math.cos(yaw_path) * e[1]  # left positive
         heading_err = math.atan2(math.sin(yaw_path - state.yaw), math.cos(yaw_path - state.yaw))
         steer = heading_err + math.atan2(-c.k * cross, c.k_soft + max(state.v, 0.0))
-        ref_now = reference.sample(np.array([t + c.pid.preview, t + c.pid.preview + 0.1]))
-        a_ref = (ref_now[1, 3] - ref_now[0, 3]) / 0.1
-        accel = self.pid(ref_now[0, 3], a_ref, state.v, t)
-        return Command(float(np.clip(steer, -p.max_steer, p.max_steer)),
-                       float(np.clip(accel, p.min_accel, p.max_accel))), Status(OK)
+        return self._clipped(steer, self.pid.track(reference, state.v, t)), Status(OK)

@@ -210,7 +210,6 @@ class World:
         self._i_vel = self._qvel[:, None] + np.arange(2)[None]
         self._i_omega = self._qvel[:, None] + np.arange(3, 6)[None]
         self._acc_world = np.zeros((self.n, 2))
-        self.reset_count = 0
 
     @property
     def time(self) -> float:
@@ -273,7 +272,6 @@ class World:
         mujoco.mj_forward(m, d)
         self.controller.reset(speed)
         self._acc_world = np.zeros((self.n, 2))
-        self.reset_count += 1
         return self.state()
 
     # --- stepping -------------------------------------------------------------------------
