@@ -87,6 +87,14 @@ class Lane:
         return float(self.s[-1])
 
     @property
+    def box(self) -> np.ndarray:
+        """(2, 2) min and max corner of the lane strip's bounding box."""
+        if not hasattr(self, "_box"):
+            c = self.centerline
+            self._box = np.array([c.min(0) - self.width, c.max(0) + self.width])
+        return self._box
+
+    @property
     def headings(self) -> np.ndarray:
         """(P,) heading of the vertex tangents [rad]."""
         return np.arctan2(self.normals[:, 0] * -1.0, self.normals[:, 1])
@@ -292,23 +300,37 @@ class LaneGraph:
         smallest |d| among those whose span contains them.
         """
         pts = np.atleast_2d(np.asarray(points, dtype=float))
+        hs = None if headings is None else np.broadcast_to(np.asarray(headings, float),
+                                                           (len(pts),))
         cand = range(len(self.lanes)) if lanes is None else lanes
         best = np.full(len(pts), -1)
         best_s, best_d = np.zeros(len(pts)), np.zeros(len(pts))
         best_score = np.full(len(pts), np.inf)
-        for lid in cand:
-            lane = self.lanes[lid]
-            s, d = lane.project(pts)
-            beyond = np.maximum(np.maximum(-s, s - lane.length), 0.0)
-            score = np.hypot(d, beyond)
-            if headings is not None:
-                lane_h = lane.heading_at(np.clip(s, 0, lane.length))
-                err = np.abs(np.angle(np.exp(1j * (lane_h - headings))))
-                score = np.where(err <= max_heading_error, score, np.inf)
-            better = score < best_score
-            best = np.where(better, lid, best)
-            best_s, best_d = np.where(better, s, best_s), np.where(better, d, best_d)
-            best_score = np.minimum(score, best_score)
+        # Lanes are first tried on the points near their bounding box only; points that no
+        # lane's box holds are then tried on every lane.
+        for margin in (20.0, np.inf):
+            todo = ~np.isfinite(best_score)
+            if not np.any(todo):
+                break
+            for lid in cand:
+                lane = self.lanes[lid]
+                lo, hi = lane.box
+                near = todo & np.all((pts >= lo - margin) & (pts <= hi + margin), axis=1)
+                if not np.any(near):
+                    continue
+                k = np.flatnonzero(near)
+                s, d = lane.project(pts[k])
+                beyond = np.maximum(np.maximum(-s, s - lane.length), 0.0)
+                score = np.hypot(d, beyond)
+                if hs is not None:
+                    lane_h = lane.heading_at(np.clip(s, 0, lane.length))
+                    err = np.abs(np.angle(np.exp(1j * (lane_h - hs[k]))))
+                    score = np.where(err <= max_heading_error, score, np.inf)
+                better = score < best_score[k]
+                best[k] = np.where(better, lid, best[k])
+                best_s[k] = np.where(better, s, best_s[k])
+                best_d[k] = np.where(better, d, best_d[k])
+                best_score[k] = np.minimum(score, best_score[k])
         return best, best_s, best_d
 
     def to_xy(self, lane: int, s: np.ndarray, d: np.ndarray | float = 0.0) -> np.ndarray:

@@ -1,0 +1,211 @@
+"""``fump generate``: simulate scenes with experts driving every vehicle and write the
+demonstration dataset (shards + manifest), with a worker pool and resume.
+
+Scene ``i`` of a dataset with seed ``s`` is a pure function of (config, s, i), so shards
+computed by any worker, in any order, in any run, are byte-identical. A shard is done when
+its file and its sidecar (checksum, counts) are there and agree; a rerun with the same
+config and folder skips done shards and computes the others.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from experiments.config import to_dict
+from sim.dataset import (
+    FAMILY_NAMES,
+    FORMAT_VERSION,
+    SPLITS,
+    DatasetError,
+    episode_samples,
+    pack_scenes,
+    scene_record,
+    scene_split,
+    sha256_file,
+    write_arrays,
+    write_json_atomic,
+)
+from sim.episode import run_episode
+from sim.perception import SampleConfig
+from sim.scenarios import MANOEUVRES, ScenarioConfig, sample_scenario, scene_seed
+
+
+@dataclass(frozen=True)
+class GenerateConfig:
+    """Arguments of ``fump generate``."""
+
+    scenes: int = 200
+    """Number of scenes (episodes)."""
+    scenes_per_shard: int = 10
+    """Scenes per shard file (the unit of work and of resume)."""
+    seed: int = 0
+    """Root seed: scene i uses scene_seed(seed, i)."""
+    split: tuple[float, float, float] = (0.8, 0.1, 0.1)
+    """Train / validation / test fractions, drawn per scene."""
+    sample_hz: float = 2.0
+    """Planning samples per second of episode."""
+    scenario: ScenarioConfig = field(default_factory=ScenarioConfig)
+    sample: SampleConfig = field(default_factory=SampleConfig)
+
+    def __post_init__(self) -> None:
+        if self.scenes < 1:
+            raise ValueError(f"GenerateConfig.scenes must be >= 1, got {self.scenes}")
+        if self.scenes_per_shard < 1:
+            raise ValueError("GenerateConfig.scenes_per_shard must be >= 1, got "
+                             f"{self.scenes_per_shard}")
+        if len(self.split) != 3 or min(self.split) < 0 or sum(self.split) <= 0:
+            raise ValueError(f"GenerateConfig.split must be three fractions >= 0, got "
+                             f"{self.split}")
+        if self.sample_hz <= 0 or self.sample_hz > self.scenario.log_hz:
+            raise ValueError("GenerateConfig.sample_hz must be in (0, scenario.log_hz]")
+        span = self.sample.history * self.sample.step + self.sample.future * self.sample.step
+        if span >= self.scenario.duration:
+            raise ValueError(f"GenerateConfig: scenario.duration ({self.scenario.duration} s) "
+                             f"must exceed the sample window ({span} s)")
+
+    @property
+    def n_shards(self) -> int:
+        return -(-self.scenes // self.scenes_per_shard)
+
+    def shard_scenes(self, k: int) -> range:
+        return range(k * self.scenes_per_shard, min((k + 1) * self.scenes_per_shard,
+                                                    self.scenes))
+
+
+def shard_name(k: int) -> str:
+    return f"shard-{k:05d}"
+
+
+def build_shard(cfg: GenerateConfig, k: int, out: Path) -> dict:
+    """Simulate the scenes of shard k and write it; returns its sidecar record."""
+    samples, scenes, index = [], [], []
+    sim_time = 0.0
+    t0 = time.perf_counter()
+    for i in cfg.shard_scenes(k):
+        scn = sample_scenario(cfg.scenario, scene_seed(cfg.seed, i))
+        log = run_episode(scn, cfg.scenario)
+        sim_time += float(log.time[-1])
+        samples.append(episode_samples(log, cfg.sample, i, cfg.sample_hz))
+        scenes.append(scene_record(log))
+        index.append(i)
+    arrays = {key: np.concatenate([s[key] for s in samples]) for key in samples[0]}
+    arrays.update(pack_scenes(scenes, index))
+    arrays["format_version"] = np.array(FORMAT_VERSION)
+    path = out / f"{shard_name(k)}.npz"
+    digest = write_arrays(path, arrays)
+    full = arrays["agent_fut_valid"].all(axis=2) & arrays["agent_mask"]
+    rec = {"file": path.name, "scenes": [index[0], index[-1] + 1],
+           "samples": int(len(arrays["scene"])), "sha256": digest,
+           "bytes": path.stat().st_size, "d_ego": int(full[:, 0].sum()),
+           "d_agent": int(full[:, 1:].sum()), "sim_seconds": sim_time,
+           "wall_seconds": time.perf_counter() - t0}
+    write_json_atomic(out / f"{shard_name(k)}.json", rec)
+    return rec
+
+
+def _worker(args: tuple[GenerateConfig, int, str]) -> dict:
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    cfg, k, out = args
+    return build_shard(cfg, k, Path(out))
+
+
+def _done(out: Path, k: int) -> dict | None:
+    """The sidecar of shard k if the shard is complete and its checksum matches."""
+    side, path = out / f"{shard_name(k)}.json", out / f"{shard_name(k)}.npz"
+    if not (side.is_file() and path.is_file()):
+        return None
+    try:
+        rec = json.loads(side.read_text())
+    except json.JSONDecodeError:
+        return None
+    return rec if rec.get("sha256") == sha256_file(path) else None
+
+
+def generate(cfg: GenerateConfig, out: Path, workers: int = 1, progress: bool = True,
+             stop_after: int | None = None) -> dict:
+    """Generate (or resume) the dataset in ``out``; returns the manifest.
+
+    ``stop_after`` stops after that many new shards without writing the manifest (what a
+    killed run leaves behind; used by the resume tests).
+    """
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    resolved = to_dict(cfg)
+    cfg_path = out / "config.json"
+    if cfg_path.is_file():
+        old = json.loads(cfg_path.read_text())
+        if old != resolved:
+            diff = sorted(k for k in set(old) | set(resolved) if old.get(k) != resolved.get(k))
+            raise ValueError(f"{out} holds a dataset generated with another config (fields "
+                             f"{diff} differ); use another --out or delete it")
+    else:
+        write_json_atomic(cfg_path, resolved)
+    for stale in out.glob("*.tmp"):  # temp files of an interrupted write
+        stale.unlink()
+    records: dict[int, dict] = {}
+    todo = []
+    for k in range(cfg.n_shards):
+        rec = _done(out, k)
+        if rec is None:
+            todo.append(k)
+        else:
+            records[k] = rec
+    if stop_after is not None:
+        todo = todo[:stop_after]
+    bar = tqdm(total=cfg.scenes, initial=sum(len(cfg.shard_scenes(k)) for k in records),
+               unit="scene", desc="generate", disable=not progress)
+    if workers <= 1:
+        for k in todo:
+            records[k] = build_shard(cfg, k, out)
+            bar.update(len(cfg.shard_scenes(k)))
+    else:
+        import multiprocessing as mp
+
+        with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
+            for k, rec in zip(todo, pool.map(_worker, [(cfg, k, str(out)) for k in todo]),
+                              strict=True):
+                records[k] = rec
+                bar.update(len(cfg.shard_scenes(k)))
+    bar.close()
+    if len(records) < cfg.n_shards:
+        return {}
+    return write_manifest(cfg, out, [records[k] for k in range(cfg.n_shards)])
+
+
+def write_manifest(cfg: GenerateConfig, out: Path, shards: list[dict]) -> dict:
+    splits = {s: [] for s in SPLITS}
+    for i in range(cfg.scenes):
+        splits[scene_split(cfg.seed, i, cfg.split)].append(i)
+    manifest = {
+        "format_version": FORMAT_VERSION,
+        "generator": to_dict(cfg),
+        "seed": cfg.seed,
+        "scene_seeds": [scene_seed(cfg.seed, i) for i in range(cfg.scenes)],
+        "counts": {"scenes": cfg.scenes, "shards": len(shards),
+                   "samples": sum(s["samples"] for s in shards),
+                   "d_ego": sum(s["d_ego"] for s in shards),
+                   "d_agent": sum(s["d_agent"] for s in shards),
+                   "sim_seconds": sum(s["sim_seconds"] for s in shards)},
+        "families": list(FAMILY_NAMES),
+        "manoeuvres": list(MANOEUVRES),
+        "ego_mix": cfg.scenario.ego_mix,
+        "splits": splits,
+        "shards": [{k: s[k] for k in ("file", "scenes", "samples", "sha256", "bytes", "d_ego",
+                                      "d_agent")} for s in shards],
+    }
+    write_json_atomic(out / "manifest.json", manifest)
+    return manifest
+
+
+def check_complete(out: Path) -> None:
+    if not (Path(out) / "manifest.json").is_file():
+        raise DatasetError(f"{out}: generation did not finish (no manifest.json); run "
+                           f"`fump generate` again with the same arguments to resume")

@@ -1,0 +1,260 @@
+"""Run a scenario with expert drivers on the MuJoCo world and log it at 10 Hz; classify what
+each vehicle actually did from the logged geometry; check comfort.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from sim.experts import Experts
+from sim.roads import LaneGraph
+from sim.scenarios import MANOEUVRES, Scenario, ScenarioConfig, graph_for
+from sim.vehicle import CLASS_IDS
+from sim.world import World
+
+LOG_FIELDS = ("x", "y", "yaw", "vx", "vy", "speed", "accel_long", "accel_lat", "yaw_rate",
+              "steer")
+"""Columns of :attr:`EpisodeLog.states` (world velocity vx, vy; body-frame accelerations)."""
+COL = {name: i for i, name in enumerate(LOG_FIELDS)}
+
+
+@dataclass
+class EpisodeLog:
+    """What happened in one episode, at the log rate.
+
+    states: (F, N, len(LOG_FIELDS)) float64; time: (F,); size: (N, 2); cls: (N,) class ids;
+    valid: (F, N) bool; offroad: (F, N) bool; contacts: (K, 3) int rows (frame, i, j) of
+    vehicle-vehicle contacts seen at any control step (attributed to the next frame);
+    lanes: (F, N) lane id each vehicle's expert was following; routes: lane ids per vehicle;
+    lane_changes: (N, 2) executed left / right lane changes (what the experts did).
+    """
+
+    scenario: Scenario
+    time: np.ndarray
+    states: np.ndarray
+    size: np.ndarray
+    cls: np.ndarray
+    valid: np.ndarray
+    offroad: np.ndarray
+    contacts: np.ndarray
+    lanes: np.ndarray
+    routes: list[list[int]]
+    lane_changes: np.ndarray
+
+    @property
+    def n(self) -> int:
+        return self.states.shape[1]
+
+    def col(self, name: str) -> np.ndarray:
+        return self.states[..., COL[name]]
+
+
+def make_experts(scn: Scenario, world: World, cfg: ScenarioConfig,
+                 rng: np.random.Generator) -> Experts:
+    drivers = cfg.drivers.sample(world.n, rng)
+    for i, ov in scn.overrides.items():
+        for k, v in ov.items():
+            if not hasattr(drivers, k):
+                raise ValueError(f"scenario override for vehicle {i}: unknown driver field {k!r}")
+            getattr(drivers, k)[i] = v
+    events = [dataclasses.replace(e) for e in scn.events]
+    return Experts(world.graph, scn.routes, world.size,
+                   np.array([p.wheelbase for p in world.params]), drivers,
+                   world.config.dt_ctrl, cfg.experts, events,
+                   route_pad=cfg.duration * 20.0)
+
+
+def run_episode(scn: Scenario, cfg: ScenarioConfig) -> EpisodeLog:
+    """Simulate ``scn`` for ``cfg.duration`` seconds with experts driving every vehicle."""
+    graph = graph_for(scn.map)
+    world = World(graph, scn.classes, cfg.world)
+    st = world.reset(scn.spawns)
+    rng = np.random.default_rng([scn.seed, 1])
+    experts = make_experts(scn, world, cfg, rng)
+    every = int(round(1.0 / (cfg.log_hz * cfg.world.dt_ctrl)))
+    n_steps = int(round(cfg.duration / cfg.world.dt_ctrl))
+    frames = n_steps // every + 1
+    states = np.zeros((frames, world.n, len(LOG_FIELDS)))
+    offroad = np.zeros((frames, world.n), dtype=bool)
+    lanes = np.zeros((frames, world.n), dtype=int)
+    contacts: list[tuple[int, int, int]] = []
+    for step in range(n_steps + 1):
+        if step % every == 0:
+            f = step // every
+            states[f] = _row(st)
+            offroad[f] = world.offroad(st)
+            lanes[f] = experts.paths.current_lane()
+        if step == n_steps:
+            break
+        world.step(experts.commands(st))
+        pairs = world.vehicle_contacts()
+        for i, j in pairs:
+            contacts.append(((step + 1 + every - 1) // every, int(i), int(j)))
+        st = world.state()
+    return EpisodeLog(
+        scenario=scn, time=np.arange(frames) * every * cfg.world.dt_ctrl, states=states,
+        size=world.size.copy(), cls=np.array([CLASS_IDS[c] for c in scn.classes]),
+        valid=np.ones((frames, world.n), dtype=bool), offroad=offroad,
+        contacts=np.array(contacts, dtype=int).reshape(-1, 3), lanes=lanes,
+        routes=[list(r) for r in experts.paths.routes], lane_changes=experts.lane_changes.copy())
+
+
+def _row(st) -> np.ndarray:
+    return np.concatenate([st.xy, st.yaw[:, None], st.vel, st.speed[:, None], st.accel_body,
+                           st.yaw_rate[:, None], st.steer[:, None]], axis=1)
+
+
+# --- what each vehicle did -------------------------------------------------------------------
+
+
+def geometric_lanes(graph: LaneGraph, xy: np.ndarray, yaw: np.ndarray,
+                    candidates: list[int]) -> np.ndarray:
+    """(F,) lane each pose lies on, by projection onto ``candidates`` with heading agreement
+    (-1 where none fits)."""
+    lane, s, d = graph.project(xy, yaw, max_heading_error=math.radians(60), lanes=candidates)
+    widths = np.array([graph.lanes[max(i, 0)].width for i in lane])
+    lengths = np.array([graph.lanes[max(i, 0)].length for i in lane])
+    on = (np.abs(d) <= widths / 2 + 0.3) & (s >= -1.0) & (s <= lengths + 1.0)
+    return np.where(on & (lane >= 0), lane, -1)
+
+
+def classify(graph: LaneGraph, xy: np.ndarray, yaw: np.ndarray, speed: np.ndarray,
+             lanes: np.ndarray, turn_threshold: float = math.radians(60)) -> str:
+    """The manoeuvre of one vehicle over a stretch of log, from its geometry.
+
+    Args:
+        xy (F, 2), yaw (F,), speed (F,): logged poses and speeds.
+        lanes (F,): the lane it was geometrically on at each pose (-1 none), see
+            :func:`geometric_lanes`.
+        turn_threshold: net heading change that makes a turn.
+    """
+    path = float(np.sum(np.linalg.norm(np.diff(xy, axis=0), axis=1)))
+    if path < 2.0:
+        return "stationary"
+    dpsi = float(np.unwrap(yaw)[-1] - np.unwrap(yaw)[0])
+    on = lanes[lanes >= 0]
+    kinds = {graph.lanes[i].kind for i in on}
+    turns = {graph.lanes[i].turn for i in on}
+    if "ring" in kinds:
+        return "roundabout"
+    if "uturn" in turns or abs(dpsi) > math.radians(150):
+        return "uturn"
+    if dpsi > turn_threshold:
+        return "turn_left"
+    if dpsi < -turn_threshold:
+        return "turn_right"
+    if "ramp" in kinds or "merge" in turns:
+        return "merge"
+    sides = []
+    seq = [int(i) for i in on]
+    for a, b in zip(seq[:-1], seq[1:], strict=False):
+        if b == graph.lanes[a].left:
+            sides.append(1)
+        elif b == graph.lanes[a].right:
+            sides.append(-1)
+    if 1 in sides and -1 in sides and sides.index(1) < len(sides) - 1 - sides[::-1].index(-1):
+        return "overtake"
+    if sides:
+        return "lane_change"
+    if speed.max() - speed.min() > 3.0 and speed.min() < 0.35 * speed.max():
+        return "stop_and_go"
+    return "cruise"
+
+
+def candidate_lanes(graph: LaneGraph, route: list[int]) -> list[int]:
+    """A route's lanes with their neighbours and the neighbours' successors (where a vehicle
+    could be after lane changes)."""
+    out = set(route)
+    for lid in route:
+        for nb in (graph.lanes[lid].left, graph.lanes[lid].right):
+            if nb >= 0:
+                out.add(nb)
+                out.update(graph.lanes[nb].successors)
+    return sorted(out)
+
+
+def vehicle_lanes(log: EpisodeLog, every: int = 5) -> tuple[np.ndarray, np.ndarray]:
+    """Geometric lane of every vehicle at every ``every``-th frame: (frames idx, (F', N))."""
+    graph = graph_for(log.scenario.map)
+    idx = np.arange(0, len(log.time), every)
+    out = np.full((len(idx), log.n), -1)
+    for i in range(log.n):
+        cand = candidate_lanes(graph, log.scenario.routes[i] + log.routes[i])
+        out[:, i] = geometric_lanes(graph, log.states[idx, i, :2], log.states[idx, i, 2], cand)
+    return idx, out
+
+
+def episode_labels(log: EpisodeLog) -> list[str]:
+    """Each vehicle's manoeuvre over the whole episode."""
+    graph = graph_for(log.scenario.map)
+    idx, lanes = vehicle_lanes(log)
+    return [classify(graph, log.states[idx, i, :2], log.states[idx, i, 2],
+                     log.states[idx, i, COL["speed"]], lanes[:, i]) for i in range(log.n)]
+
+
+def label_id(name: str) -> int:
+    return MANOEUVRES.index(name)
+
+
+# --- comfort (METRICS.md bounds) ---------------------------------------------------------------
+
+COMFORT_BOUNDS = {"accel_long": (-4.05, 2.40), "accel_lat": 4.89, "jerk": 8.37,
+                  "jerk_long": 4.13, "yaw_rate": 0.95, "yaw_accel": 1.93}
+
+
+def comfort_flags(time: np.ndarray, xy: np.ndarray, yaw: np.ndarray,
+                  window: float = 0.7) -> dict[str, np.ndarray]:
+    """Per-frame comfort checks of one trajectory (F,), from its poses.
+
+    Derivatives by a Savitzky-Golay filter (window ``window`` s, order 2), as nuPlan
+    smooths ego states before its comfort metrics. Returns {metric: (F,) bool within bounds}
+    and "all".
+    """
+    from scipy.signal import savgol_filter
+
+    dt = float(np.median(np.diff(time)))
+    n = len(time)
+    w = int(round(window / dt)) | 1
+    if n < w + 2:
+        ok = np.ones(n, dtype=bool)
+        return {k: ok for k in (*COMFORT_BOUNDS, "all")}
+
+    def deriv(x: np.ndarray, order: int) -> np.ndarray:
+        return savgol_filter(x, w, 3 if order > 1 else 2, deriv=order, delta=dt, mode="interp")
+
+    h = np.unwrap(yaw)
+    ax, ay = deriv(xy[:, 0], 2), deriv(xy[:, 1], 2)
+    c, s = np.cos(h), np.sin(h)
+    a_lon, a_lat = c * ax + s * ay, -s * ax + c * ay
+    jerk_lon = np.gradient(a_lon, dt)
+    jerk = np.hypot(np.gradient(ax, dt), np.gradient(ay, dt))
+    r = deriv(h, 1)
+    r_dot = deriv(h, 2)
+    lo, hi = COMFORT_BOUNDS["accel_long"]
+    flags = {
+        "accel_long": (a_lon > lo) & (a_lon < hi),
+        "accel_lat": np.abs(a_lat) < COMFORT_BOUNDS["accel_lat"],
+        "jerk": jerk < COMFORT_BOUNDS["jerk"],
+        "jerk_long": np.abs(jerk_lon) < COMFORT_BOUNDS["jerk_long"],
+        "yaw_rate": np.abs(r) < COMFORT_BOUNDS["yaw_rate"],
+        "yaw_accel": np.abs(r_dot) < COMFORT_BOUNDS["yaw_accel"],
+    }
+    flags["all"] = np.all(np.stack(list(flags.values())), axis=0)
+    return flags
+
+
+def episode_quality(log: EpisodeLog) -> dict:
+    """Collisions, off-road and comfort of every vehicle of an episode."""
+    comfort = np.stack([comfort_flags(log.time, log.states[:, i, :2], log.states[:, i, 2])["all"]
+                        for i in range(log.n)], 1)
+    return {
+        "collision": bool(len(log.contacts) > 0),
+        "collision_pairs": sorted({(int(i), int(j)) for _, i, j in log.contacts}),
+        "offroad_vehicles": [int(i) for i in np.flatnonzero(log.offroad.any(axis=0))],
+        "comfort_fraction": float(comfort.mean()),
+        "comfort_fraction_ego": float(comfort[:, 0].mean()),
+    }

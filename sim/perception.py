@@ -1,0 +1,308 @@
+"""World state -> the observation a model sees (DESIGN.md, "The sample"), with noise models.
+
+:func:`build_sample` reads a state history at the log rate (10 Hz) and writes one sample in
+the ego frame at ``frame``. The dataset builder calls it on logged episodes and the
+closed-loop runner on its running history, so training and closed-loop inputs are made by
+the same code. Noise (Gaussian, uniform, scale, shear, motion blur, dropped detections,
+latency) acts on what the ego perceives of the *other* agents, never on the targets.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+
+import numpy as np
+
+from sim.geometry import polyline_arclength, to_frame, wrap_angle
+from sim.roads import LaneGraph, MapType
+
+COMMANDS = ("left", "straight", "right")
+"""Navigation commands (the sample's ``command`` is an index into this)."""
+EGO_STATE = ("speed", "accel_long", "yaw_rate", "steer")
+"""The ``ego_state`` / ``agent_state`` entries, in order."""
+
+
+@dataclass(frozen=True)
+class SampleConfig:
+    """Padding limits and ranges of a sample."""
+
+    max_agents: int = 16
+    """A: agents per sample, the ego included."""
+    max_polylines: int = 64
+    """M: map polylines per sample."""
+    points_per_polyline: int = 11
+    """P: points per map polyline."""
+    polyline_spacing: float = 1.5
+    """Spacing of the map polyline points [m] (a polyline spans (P - 1) * spacing)."""
+    agent_radius: float = 60.0
+    """Agents farther than this from the ego at the sample time are left out [m]."""
+    map_radius: float = 60.0
+    """Map polylines with no point this close to the ego are left out [m]."""
+    history: int = 4
+    """Past steps; H = history + 1 with the current one."""
+    future: int = 6
+    """T: future steps."""
+    step: float = 0.5
+    """Trajectory step [s]."""
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"SampleConfig.{f.name} must be positive, got {v!r}")
+        if self.max_agents < 2 or self.points_per_polyline < 2:
+            raise ValueError("SampleConfig: max_agents and points_per_polyline must be >= 2")
+
+    @property
+    def H(self) -> int:
+        return self.history + 1
+
+
+@dataclass(frozen=True)
+class NoiseConfig:
+    """Perception noise on the other agents (all zero: clean). Severities in SI units."""
+
+    gaussian: float = 0.0
+    """Standard deviation of position noise [m] (headings get gaussian / 5 rad)."""
+    uniform: float = 0.0
+    """Half width of uniform position noise [m]."""
+    scale: float = 0.0
+    """Relative scale error of positions and velocities in the ego frame."""
+    shear: float = 0.0
+    """Shear x += shear * y of positions in the ego frame."""
+    blur: float = 0.0
+    """Motion blur: weight of the previous observation mixed into each history step [0, 1)."""
+    drop: float = 0.0
+    """Probability that a detection (one agent at one history step) is missing."""
+    latency: int = 0
+    """Observations of the other agents are this many log frames old."""
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"NoiseConfig.{f.name} must be >= 0, got {v!r}")
+        if self.blur >= 1.0 or self.drop > 1.0:
+            raise ValueError("NoiseConfig: blur must be < 1 and drop <= 1")
+
+    @property
+    def clean(self) -> bool:
+        return all(getattr(self, f.name) == 0 for f in fields(self))
+
+
+# --- the map ---------------------------------------------------------------------------------
+
+
+@dataclass
+class MapPieces:
+    """A map's polylines cut into pieces of P points (world frame)."""
+
+    points: np.ndarray  # (Q, P, 2)
+    mask: np.ndarray  # (Q, P)
+    types: np.ndarray  # (Q,)
+
+
+def map_pieces(graph: LaneGraph, cfg: SampleConfig) -> MapPieces:
+    """Centerlines and marked boundaries of ``graph`` resampled at the polyline spacing and cut
+    into pieces of P points (cached on the graph per spacing and P)."""
+    key = (cfg.points_per_polyline, cfg.polyline_spacing)
+    cache = getattr(graph, "_pieces", None)
+    if cache is None:
+        cache = graph._pieces = {}  # type: ignore[attr-defined]
+    if key in cache:
+        return cache[key]
+    P, sp = cfg.points_per_polyline, cfg.polyline_spacing
+    pts, masks, types = [], [], []
+    for line, kind in graph.polylines():
+        s = polyline_arclength(line)
+        n = max(int(math.ceil(s[-1] / sp)), 1)
+        t = np.linspace(0.0, s[-1], n + 1)
+        res = np.stack([np.interp(t, s, line[:, 0]), np.interp(t, s, line[:, 1])], 1)
+        for k in range(0, len(res) - 1, P - 1):
+            piece = res[k:k + P]
+            m = np.zeros(P, dtype=bool)
+            m[:len(piece)] = True
+            full = np.zeros((P, 2))
+            full[:len(piece)] = piece
+            full[len(piece):] = piece[-1]
+            pts.append(full)
+            masks.append(m)
+            types.append(int(kind))
+    out = MapPieces(np.array(pts), np.array(masks), np.array(types, dtype=np.int8))
+    cache[key] = out
+    return out
+
+
+# --- navigation command ------------------------------------------------------------------------
+
+
+def navigation_command(route_xy: np.ndarray, xy: np.ndarray, yaw: float,
+                       ahead: float = 40.0) -> int:
+    """left / straight / right (index into :data:`COMMANDS`) from the route ahead: the
+    heading of the route ``ahead`` metres on, relative to the vehicle's heading."""
+    d2 = np.sum((route_xy - xy) ** 2, axis=1)
+    k = int(np.argmin(d2))
+    s = polyline_arclength(route_xy[k:])
+    j = k + int(np.searchsorted(s, ahead))
+    j = min(j, len(route_xy) - 1)
+    if j - k < 2:
+        return COMMANDS.index("straight")
+    seg = route_xy[j] - route_xy[j - 1]
+    dh = float(wrap_angle(math.atan2(seg[1], seg[0]) - yaw))
+    if dh > math.radians(30):
+        return COMMANDS.index("left")
+    if dh < -math.radians(30):
+        return COMMANDS.index("right")
+    return COMMANDS.index("straight")
+
+
+def route_polyline(graph: LaneGraph, route: list[int]) -> np.ndarray:
+    """(P, 2) the centerlines of a lane sequence joined."""
+    return np.concatenate([graph.lanes[k].centerline if i == 0 else graph.lanes[k].centerline[1:]
+                           for i, k in enumerate(route)])
+
+
+# --- the sample ----------------------------------------------------------------------------
+
+
+@dataclass
+class History:
+    """States of N vehicles at the log rate; a logged episode or a closed loop's running
+    buffer. states: (F, N, C) with the columns of sim.episode.LOG_FIELDS; valid: (F, N)."""
+
+    states: np.ndarray
+    valid: np.ndarray
+    size: np.ndarray
+    cls: np.ndarray
+    dt: float
+
+
+_X, _Y, _YAW, _VX, _VY, _SPEED, _ALON, _ALAT, _YR, _STEER = range(10)
+
+
+def build_sample(hist: History, frame: int, ego: int, graph: LaneGraph, cfg: SampleConfig,
+                 route_xy: np.ndarray | None = None, noise: NoiseConfig | None = None,
+                 rng: np.random.Generator | None = None) -> dict[str, np.ndarray]:
+    """One sample in the ego frame at ``frame``; futures are filled where the history has
+    them (a logged episode) and marked invalid where not (closed loop)."""
+    F, N = hist.valid.shape
+    every = int(round(cfg.step / hist.dt))
+    if abs(every * hist.dt - cfg.step) > 1e-9:
+        raise ValueError(f"SampleConfig.step ({cfg.step}) must be a multiple of the log step "
+                         f"({hist.dt})")
+    if not (0 <= frame < F) or not hist.valid[frame, ego]:
+        raise ValueError(f"build_sample: frame {frame} / ego {ego} not valid in the history")
+    A, H, T = cfg.max_agents, cfg.H, cfg.future
+    st = hist.states
+    origin, yaw0 = st[frame, ego, :2], float(st[frame, ego, _YAW])
+
+    # Agents: the ego, then the others by distance at the sample time.
+    dist = np.linalg.norm(st[frame, :, :2] - origin, axis=1)
+    others = np.flatnonzero(hist.valid[frame] & (dist <= cfg.agent_radius)
+                            & (np.arange(N) != ego))
+    others = others[np.argsort(dist[others], kind="stable")][:A - 1]
+    ids = np.concatenate([[ego], others]).astype(int)
+    n = len(ids)
+
+    lag = np.zeros(n, dtype=int)
+    if noise is not None and noise.latency:
+        lag[1:] = noise.latency
+    hf = frame - every * np.arange(H - 1, -1, -1)  # (H,) past ... current
+    frames_h = hf[None, :] - lag[:, None]  # (n, H)
+    ok_h = frames_h >= 0
+    fh = np.clip(frames_h, 0, F - 1)
+    sh = st[fh, ids[:, None]]  # (n, H, C)
+    ok_h &= hist.valid[fh, ids[:, None]]
+    ff = frame + every * np.arange(1, T + 1)
+    ok_f = (ff < F)[None, :] & hist.valid[np.clip(ff, 0, F - 1)][:, ids].T
+    sf = st[np.clip(ff, 0, F - 1)][:, ids].transpose(1, 0, 2)  # (n, T, C)
+
+    pos_h = to_frame(sh[..., :2], origin, yaw0)
+    yaw_h = wrap_angle(sh[..., _YAW] - yaw0)
+    c, s = math.cos(yaw0), math.sin(yaw0)
+    vel_h = np.stack([c * sh[..., _VX] + s * sh[..., _VY], -s * sh[..., _VX] + c * sh[..., _VY]],
+                     -1)
+    if noise is not None and not noise.clean:
+        rng = rng if rng is not None else np.random.default_rng(0)
+        pos_h, yaw_h, vel_h, ok_h = _perturb(pos_h, yaw_h, vel_h, ok_h, noise, rng)
+
+    out = {
+        "agent_hist": np.zeros((A, H, 7), np.float32),
+        "agent_size": np.zeros((A, 2), np.float32),
+        "agent_class": np.zeros(A, np.int8),
+        "agent_fut": np.zeros((A, T, 3), np.float32),
+        "agent_fut_valid": np.zeros((A, T), bool),
+        "agent_mask": np.zeros(A, bool),
+        "agent_state": np.zeros((A, len(EGO_STATE)), np.float32),
+        "agent_id": np.full(A, -1, np.int16),
+    }
+    ah = np.concatenate([pos_h, np.cos(yaw_h)[..., None], np.sin(yaw_h)[..., None], vel_h,
+                         ok_h[..., None].astype(float)], -1)
+    out["agent_hist"][:n] = np.where(ok_h[..., None], ah, 0.0)
+    out["agent_size"][:n] = hist.size[ids]
+    out["agent_class"][:n] = hist.cls[ids]
+    fut = np.concatenate([to_frame(sf[..., :2], origin, yaw0),
+                          wrap_angle(sf[..., _YAW] - yaw0)[..., None]], -1)
+    out["agent_fut"][:n] = np.where(ok_f[..., None], fut, 0.0)
+    out["agent_fut_valid"][:n] = ok_f
+    out["agent_mask"][:n] = True
+    now = st[frame, ids]
+    out["agent_state"][:n] = now[:, [_SPEED, _ALON, _YR, _STEER]]
+    out["agent_id"][:n] = ids
+    out["ego_state"] = out["agent_state"][0].copy()
+
+    # Map polylines near the ego.
+    pieces = map_pieces(graph, cfg)
+    d = np.linalg.norm(pieces.points - origin, axis=2)
+    dmin = np.where(pieces.mask, d, np.inf).min(axis=1)
+    sel = np.flatnonzero(dmin <= cfg.map_radius)
+    sel = sel[np.argsort(dmin[sel], kind="stable")][:cfg.max_polylines]
+    M, P = cfg.max_polylines, cfg.points_per_polyline
+    mp = np.zeros((M, P, 4), np.float32)
+    local = to_frame(pieces.points[sel], origin, yaw0)  # (m, P, 2)
+    seg = np.diff(local, axis=1)
+    seg = np.concatenate([seg, seg[:, -1:]], axis=1)
+    # Padded points repeat the last one (zero segments): they get the last real direction.
+    norm = np.linalg.norm(seg, axis=2, keepdims=True)
+    direction = seg / np.maximum(norm, 1e-9)
+    mask = pieces.mask[sel]
+    for k in range(1, P):  # carry the last real direction forward
+        bad = norm[:, k, 0] < 1e-9
+        direction[bad, k] = direction[bad, k - 1]
+    mp[:len(sel), :, :2] = local
+    mp[:len(sel), :, 2:] = direction
+    out["map_polylines"] = np.where(np.concatenate([mask, np.zeros((M - len(sel), P), bool)]
+                                                   )[..., None], mp, 0.0).astype(np.float32)
+    out["map_type"] = np.full(M, int(MapType.NONE), np.int8)
+    out["map_type"][:len(sel)] = pieces.types[sel]
+    out["map_mask"] = np.zeros((M, P), bool)
+    out["map_mask"][:len(sel)] = mask
+    cmd = COMMANDS.index("straight") if route_xy is None else navigation_command(
+        route_xy, origin, yaw0)
+    out["command"] = np.array(cmd, np.int8)
+    return out
+
+
+def _perturb(pos, yaw, vel, ok, noise: NoiseConfig, rng: np.random.Generator):
+    """Apply perception noise to the other agents (row 0, the ego, is left alone)."""
+    pos, yaw, vel, ok = pos.copy(), yaw.copy(), vel.copy(), ok.copy()
+    o = slice(1, None)
+    shape = pos[o].shape
+    if noise.gaussian:
+        pos[o] += rng.normal(0.0, noise.gaussian, shape)
+        yaw[o] += rng.normal(0.0, noise.gaussian / 5.0, yaw[o].shape)
+    if noise.uniform:
+        pos[o] += rng.uniform(-noise.uniform, noise.uniform, shape)
+    if noise.scale:
+        pos[o] *= 1.0 + noise.scale
+        vel[o] *= 1.0 + noise.scale
+    if noise.shear:
+        pos[o, :, 0] += noise.shear * pos[o, :, 1]
+    if noise.blur:
+        for k in range(1, pos.shape[1]):
+            pos[o, k] = (1 - noise.blur) * pos[o, k] + noise.blur * pos[o, k - 1]
+            vel[o, k] = (1 - noise.blur) * vel[o, k] + noise.blur * vel[o, k - 1]
+    if noise.drop:
+        ok[o] &= rng.uniform(size=ok[o].shape) >= noise.drop
+    return pos, wrap_angle(yaw), vel, ok

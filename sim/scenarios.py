@@ -1,0 +1,631 @@
+"""The scenario catalogue: registered families, each one function from (rng, config) to a
+:class:`Scenario` (map, vehicles, spawns, routes, driver overrides, scripted events), and a
+seeded sampler over them whose *ego* mix is long-tailed.
+
+Vehicle 0 is always the ego. Its family decides the map and the ego's intended manoeuvre;
+the other vehicles get random routes over the whole map, so at intersections, roundabouts,
+merges and U-turns they turn, merge and U-turn whatever the ego does. Rare ego manoeuvres
+are therefore common among the other vehicles, which is what FUMP learns from.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, fields
+from typing import Callable
+
+import numpy as np
+
+from sim.experts import DriverDistribution, Event, ExpertConfig
+from sim.roads import LaneGraph, MapConfig, build_map
+from sim.vehicle import VEHICLE_CLASSES
+from sim.world import Spawn, WorldConfig
+
+MANOEUVRES = ("stationary", "cruise", "stop_and_go", "lane_change", "overtake", "merge",
+              "turn_left", "turn_right", "uturn", "roundabout")
+"""Manoeuvre labels, as classified from logged geometry (see sim.episode.classify)."""
+RARE_MANOEUVRES = ("overtake", "merge", "turn_left", "turn_right", "uturn", "roundabout")
+
+DEFAULT_EGO_MIX = {
+    "cruise": 0.29, "follow": 0.20, "lane_change": 0.10, "intersection_straight": 0.08,
+    "hard_brake": 0.05, "cut_in": 0.05, "blind_spot": 0.04, "overtake": 0.04,
+    "intersection_right": 0.035, "intersection_left": 0.035, "merge": 0.03,
+    "roundabout": 0.03, "uturn": 0.02,
+}
+"""The default weights of the ego's scenario family: long-tailed."""
+
+
+def _default_mix() -> dict[str, float]:
+    return dict(DEFAULT_EGO_MIX)
+
+
+@dataclass(frozen=True)
+class ScenarioConfig:
+    """How scenes are sampled and run."""
+
+    duration: float = 20.0
+    """Episode length [s]."""
+    log_hz: float = 10.0
+    """Logging rate [Hz]; a divisor of the control rate."""
+    vehicles: tuple[int, int] = (11, 15)
+    """Range of the number of vehicles in a scene, ego included."""
+    van_fraction: float = 0.15
+    """Share of vans among the other vehicles."""
+    truck_fraction: float = 0.1
+    """Share of trucks among the other vehicles (roundabout and U-turn maps, whose curves are
+    too tight for vans and trucks, get cars only)."""
+    ego_mix: dict[str, float] = field(default_factory=_default_mix)
+    """Weight of each family for the ego (normalised); families left out are never drawn."""
+    drivers: DriverDistribution = DriverDistribution()
+    experts: ExpertConfig = ExpertConfig()
+    world: WorldConfig = WorldConfig(markings=False)
+
+    def __post_init__(self) -> None:
+        if not (5.0 <= self.duration <= 600.0):
+            raise ValueError(f"ScenarioConfig.duration must be in [5, 600] s, got "
+                             f"{self.duration}")
+        ratio = 1.0 / (self.log_hz * self.world.dt_ctrl)
+        if self.log_hz <= 0 or abs(ratio - round(ratio)) > 1e-9:
+            raise ValueError(f"ScenarioConfig.log_hz ({self.log_hz}) must divide the control "
+                             f"rate ({1 / self.world.dt_ctrl:g} Hz)")
+        lo, hi = self.vehicles
+        if not (2 <= lo <= hi <= 40):
+            raise ValueError(f"ScenarioConfig.vehicles must be 2 <= low <= high <= 40, got "
+                             f"{self.vehicles}")
+        for name in ("van_fraction", "truck_fraction"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"ScenarioConfig.{name} must be in [0, 1]")
+        if self.van_fraction + self.truck_fraction > 1.0:
+            raise ValueError("ScenarioConfig: van_fraction + truck_fraction must be <= 1")
+        if not isinstance(self.ego_mix, dict) or not self.ego_mix:
+            raise ValueError("ScenarioConfig.ego_mix must be a non-empty table family = weight")
+        for k, w in self.ego_mix.items():
+            if k not in FAMILIES:
+                raise ValueError(f"ScenarioConfig.ego_mix: unknown family {k!r}; known: "
+                                 f"{sorted(FAMILIES)}")
+            if not (isinstance(w, (int, float)) and math.isfinite(w) and w >= 0):
+                raise ValueError(f"ScenarioConfig.ego_mix.{k} must be a weight >= 0, got {w!r}")
+        if sum(self.ego_mix.values()) <= 0:
+            raise ValueError("ScenarioConfig.ego_mix: the weights sum to zero")
+
+    def __hash__(self) -> int:  # the mix dict would make the generated hash fail
+        return hash(tuple((f.name, str(getattr(self, f.name))) for f in fields(self)))
+
+    def mix(self) -> tuple[list[str], np.ndarray]:
+        names = sorted(self.ego_mix)
+        w = np.array([float(self.ego_mix[k]) for k in names])
+        return names, w / w.sum()
+
+
+@dataclass
+class Scenario:
+    """One scene to simulate; vehicle 0 is the ego."""
+
+    family: str
+    intent: str
+    """The ego manoeuvre the family is built to produce (a :data:`MANOEUVRES` label)."""
+    map: MapConfig
+    classes: list[str]
+    spawns: list[Spawn]
+    routes: list[list[int]]
+    events: list[Event] = field(default_factory=list)
+    overrides: dict[int, dict[str, float]] = field(default_factory=dict)
+    """Driver parameters fixed for some vehicles: {vehicle: {field: value}}."""
+    arms: tuple[int, int] = (-1, -1)
+    """Entry and exit arm of the ego (intersections and roundabouts), else -1."""
+    seed: int = 0
+
+    def to_dict(self) -> dict:
+        return {
+            "family": self.family, "intent": self.intent, "seed": self.seed,
+            "map": {f.name: getattr(self.map, f.name) for f in fields(self.map)},
+            "classes": list(self.classes),
+            "spawns": [[sp.lane, sp.s, sp.speed, sp.d] for sp in self.spawns],
+            "routes": [list(map(int, r)) for r in self.routes],
+            "events": [{f.name: getattr(e, f.name) for f in fields(e)
+                        if f.name not in ("done", "fired_at")} for e in self.events],
+            "overrides": {str(k): v for k, v in self.overrides.items()},
+            "arms": list(self.arms),
+        }
+
+
+_GRAPHS: dict[MapConfig, LaneGraph] = {}
+
+
+def graph_for(cfg: MapConfig) -> LaneGraph:
+    """The lane graph of ``cfg``, built once per process (maps are pure functions of cfg)."""
+    g = _GRAPHS.get(cfg)
+    if g is None:
+        if len(_GRAPHS) > 64:
+            _GRAPHS.clear()
+        g = _GRAPHS[cfg] = build_map(cfg)
+    return g
+
+
+# --- building scenes -----------------------------------------------------------------------
+
+
+class _Scene:
+    """Accumulates vehicles, keeping footprints (plus a gap) apart."""
+
+    def __init__(self, family: str, intent: str, mcfg: MapConfig, rng: np.random.Generator,
+                 cfg: ScenarioConfig) -> None:
+        self.family, self.intent, self.mcfg, self.rng, self.cfg = family, intent, mcfg, rng, cfg
+        self.graph = graph_for(mcfg)
+        self.classes: list[str] = []
+        self.spawns: list[Spawn] = []
+        self.routes: list[list[int]] = []
+        self.events: list[Event] = []
+        self.overrides: dict[int, dict[str, float]] = {}
+        self.arms = (-1, -1)
+        self._placed: list[tuple[np.ndarray, float, float, float]] = []
+        self.n_target = int(rng.integers(cfg.vehicles[0], cfg.vehicles[1] + 1))
+
+    def _free(self, xy: np.ndarray, yaw: float, half: float, half_w: float) -> bool:
+        for pxy, pyaw, ph, pw in self._placed:
+            c, s = math.cos(pyaw), math.sin(pyaw)
+            d = xy - pxy
+            along, side = c * d[0] + s * d[1], -s * d[0] + c * d[1]
+            if abs(along) < half + ph and abs(side) < half_w + pw:
+                return False
+        return True
+
+    def put(self, lane: int, s: float, cls: str = "car", speed: float | None = None,
+            route: list[int] | None = None, gap: float = 6.0) -> int | None:
+        """Add a vehicle at (lane, s) if it is free; returns its index or None."""
+        ln = self.graph.lanes[lane]
+        p = VEHICLE_CLASSES[cls]
+        if not (p.length / 2 <= s <= ln.length - p.length / 2):
+            return None
+        xy = ln.to_xy(np.array(s))
+        yaw = float(ln.heading_at(np.array(s)))
+        half, half_w = p.length / 2 + gap / 2, p.width / 2 + 0.3
+        if not self._free(xy, yaw, half, half_w):
+            return None
+        self._placed.append((xy, yaw, half, half_w))
+        if speed is None:
+            speed = float(self.rng.uniform(0.6, 0.9) * ln.speed_limit)
+        if route is None:
+            route = self.random_route(lane, s)
+            left = sum(self.graph.lanes[k].length for k in route) - s
+            if left < speed ** 2 / 3.0 + 30.0:  # it could not stop comfortably before the end
+                self._placed.pop()
+                return None
+        self.classes.append(cls)
+        self.spawns.append(Spawn(lane=lane, s=float(s), speed=float(speed)))
+        self.routes.append(route)
+        return len(self.classes) - 1
+
+    def random_route(self, lane: int, s: float) -> list[int]:
+        """Random successors from ``lane`` until the route outlasts the episode."""
+        need = self.cfg.duration * 16.0 + 40.0
+        route, length = [lane], self.graph.lanes[lane].length - s
+        while length < need:
+            succ = self.graph.lanes[route[-1]].successors
+            if not succ:
+                break
+            nxt = int(succ[self.rng.integers(len(succ))])
+            route.append(nxt)
+            length += self.graph.lanes[nxt].length
+        return route
+
+    def other_class(self) -> str:
+        u = self.rng.uniform()
+        if self.mcfg.family in ("roundabout", "uturn"):
+            return "car"
+        if u < self.cfg.truck_fraction:
+            return "truck"
+        if u < self.cfg.truck_fraction + self.cfg.van_fraction:
+            return "van"
+        return "car"
+
+    def fill(self, lanes: list[int], margin_end: float = 25.0, margin_start: float = 5.0,
+             keep_clear: Callable[[int, float], bool] | None = None,
+             near: float = 70.0) -> None:
+        """Add random other vehicles on ``lanes`` until the scene has its vehicle count,
+        within ``near`` metres of the ego's start (so that they appear in its samples)."""
+        ego = self.graph.lanes[self.spawns[0].lane].to_xy(np.array(self.spawns[0].s))
+        # Only the stretches of the lanes near the ego: sample s on them.
+        spans = []
+        for i in lanes:
+            ln = self.graph.lanes[i]
+            close = np.flatnonzero(np.linalg.norm(ln.centerline - ego, axis=1) < near)
+            lo = max(ln.s[close[0]] if len(close) else np.inf, margin_start + 3.0)
+            hi = min(ln.s[close[-1]] if len(close) else -np.inf, ln.length - margin_end)
+            if hi > lo:
+                spans.append((i, lo, hi))
+        if not spans:
+            return
+        weights = np.array([hi - lo for _, lo, hi in spans])
+        tries = 0
+        while len(self.classes) < self.n_target and tries < 400:
+            tries += 1
+            lane, lo, hi = spans[int(self.rng.choice(len(spans), p=weights / weights.sum()))]
+            s = float(self.rng.uniform(lo, hi))
+            if keep_clear is not None and keep_clear(lane, s):
+                continue
+            self.put(lane, s, self.other_class())
+
+    def no_lane_change(self, i: int) -> None:
+        self.overrides.setdefault(i, {})["lane_change_threshold"] = 99.0
+
+    def build(self, seed: int) -> Scenario:
+        return Scenario(self.family, self.intent, self.mcfg, self.classes, self.spawns,
+                        self.routes, self.events, self.overrides, self.arms, seed)
+
+
+def _road_lanes(g: LaneGraph, kinds: tuple[str, ...] = ("road",)) -> list[int]:
+    return [ln.id for ln in g.lanes if ln.kind in kinds]
+
+
+def _forward(g: LaneGraph) -> list[int]:
+    """Lanes heading +x at their start (the forward direction of straight-ish maps)."""
+    return [ln.id for ln in g.lanes if ln.kind == "road" and math.cos(ln.headings[0]) > 0.5]
+
+
+def _highway(rng: np.random.Generator, lanes: tuple[int, int] = (2, 3),
+             curve: bool | None = None) -> MapConfig:
+    # Parameters come from short lists so that a worker meets the same maps again (a map is
+    # built once per process).
+    n = int(rng.integers(lanes[0], lanes[1] + 1))
+    limit = float(rng.choice([12.0, 13.0, 14.0, 15.0, 16.0]))
+    if curve is None:
+        curve = bool(rng.uniform() < 0.4)
+    if curve:
+        return MapConfig(family="curve", lanes_per_direction=n, length=600.0,
+                         radius=float(rng.choice([80.0, 110.0, 140.0])),
+                         angle=float(rng.choice([-1, 1]) * rng.choice([0.4, 0.6, 0.8])),
+                         speed_limit=limit)
+    return MapConfig(family="straight", lanes_per_direction=n, length=500.0,
+                     speed_limit=limit)
+
+
+def _ego_on(scene: _Scene, lane: int, s: float, speed_frac: float = 0.85,
+            route: list[int] | None = None) -> int:
+    ln = scene.graph.lanes[lane]
+    i = scene.put(lane, s, "car", speed=speed_frac * ln.speed_limit, route=route)
+    assert i == 0, "the ego is placed first"
+    return i
+
+
+FAMILIES: dict[str, Callable[[np.random.Generator, ScenarioConfig], _Scene]] = {}
+ADVERSARIAL = ("cut_in", "hard_brake", "blind_spot")
+
+
+def register(name: str) -> Callable:
+    def deco(fn: Callable[[np.random.Generator, ScenarioConfig], _Scene]) -> Callable:
+        FAMILIES[name] = fn
+        return fn
+    return deco
+
+
+# --- families --------------------------------------------------------------------------------
+
+
+@register("cruise")
+def cruise(rng: np.random.Generator, cfg: ScenarioConfig) -> _Scene:
+    """The ego drives on along its lane; the map may be a highway, an intersection (ego
+    straight through), a merge (ego on the main road) or a U-turn road (ego leaving it)."""
+    kind = rng.choice(["highway", "highway", "intersection", "merge", "uturn"])
+    if kind == "highway":
+        scene = _Scene("cruise", "cruise", _highway(rng), rng, cfg)
+        g = scene.graph
+        lane = int(rng.choice(_forward(g)))
+        _ego_on(scene, lane, float(rng.uniform(20, 80)))
+        ego_lane = lane
+
+        def clear(ln: int, s: float) -> bool:  # nobody just ahead in the ego's lane
+            return ln == ego_lane and 0 < s - scene.spawns[0].s < 50
+        scene.fill(_road_lanes(g), keep_clear=clear)
+    elif kind == "intersection":
+        scene = _intersection_scene("cruise", "cruise", "straight", rng, cfg)
+    elif kind == "merge":
+        scene = _Scene("cruise", "cruise", MapConfig(family="merge", length=500.0,
+                                                     lanes_per_direction=2), rng, cfg)
+        g = scene.graph
+        main = [ln.id for ln in g.lanes if ln.kind == "road" and ln.centerline[0, 0] < 1.0
+                and math.cos(ln.headings[0]) > 0.5]
+        _ego_on(scene, int(rng.choice(main)), float(rng.uniform(30, 100)))
+        _merge_others(scene)
+    else:
+        scene = _Scene("cruise", "cruise", MapConfig(family="uturn", length=250.0,
+                                                     lanes_per_direction=2), rng, cfg)
+        g = scene.graph
+        back = [ln.id for ln in g.lanes if ln.kind == "road" and math.cos(ln.headings[0]) < -0.5]
+        _ego_on(scene, int(rng.choice(back)), float(rng.uniform(10, 40)))
+        _uturn_others(scene)
+    scene.no_lane_change(0)
+    return scene
+
+
+@register("follow")
+def follow(rng: np.random.Generator, cfg: ScenarioConfig) -> _Scene:
+    """Car following in stop-and-go traffic: the leader stops and goes on twice."""
+    scene = _Scene("follow", "stop_and_go", _highway(rng, curve=False), rng, cfg)
+    g = scene.graph
+    lane = int(rng.choice(_forward(g)))
+    s0 = float(rng.uniform(20, 60))
+    _ego_on(scene, lane, s0, speed_frac=0.6)
+    lead = scene.put(lane, s0 + float(rng.uniform(18, 28)), "car",
+                     speed=0.6 * g.lanes[lane].speed_limit)
+    assert lead is not None
+    t1 = float(rng.uniform(1.0, 3.0))
+    t2 = t1 + float(rng.uniform(6.0, 8.0))
+    t3 = t2 + float(rng.uniform(4.0, 5.0))
+    scene.events += [Event(time=t1, vehicle=lead, kind="speed", speed=0.0),
+                     Event(time=t2, vehicle=lead, kind="speed", speed=g.lanes[lane].speed_limit),
+                     Event(time=t3, vehicle=lead, kind="speed", speed=float(rng.uniform(0, 2)))]
+    scene.no_lane_change(0)
+    scene.no_lane_change(lead)
+    scene.fill(_road_lanes(g), keep_clear=lambda ln, s: ln == lane)
+    return scene
+
+
+@register("lane_change")
+def lane_change(rng: np.random.Generator, cfg: ScenarioConfig) -> _Scene:
+    """The ego changes to a neighbour lane when the gap allows (a navigation demand)."""
+    scene = _Scene("lane_change", "lane_change", _highway(rng), rng, cfg)
+    g = scene.graph
+    lane = int(rng.choice(_forward(g)))
+    ln = g.lanes[lane]
+    sides = [s for s, nb in ((1, ln.left), (-1, ln.right)) if nb >= 0]
+    side = int(rng.choice(sides))
+    _ego_on(scene, lane, float(rng.uniform(20, 80)))
+    scene.no_lane_change(0)
+    scene.events.append(Event(time=float(rng.uniform(3.0, 7.0)), vehicle=0, kind="lane_change",
+                              side=side))
+    target = ln.left if side > 0 else ln.right
+    scene.fill(_road_lanes(g), keep_clear=lambda la, s: la == target and abs(
+        s - scene.spawns[0].s) < 35)
+    return scene
+
+
+@register("overtake")
+def overtake(rng: np.random.Generator, cfg: ScenarioConfig) -> _Scene:
+    """A slow vehicle ahead in the ego's lane; the left lane is free: the ego passes it."""
+    mcfg = MapConfig(family="straight", lanes_per_direction=2, length=600.0,
+                     speed_limit=float(rng.choice([14.0, 15.0, 16.0])))
+    scene = _Scene("overtake", "overtake", mcfg, rng, cfg)
+    g = scene.graph
+    fwd = _forward(g)
+    right = next(i for i in fwd if g.lanes[i].right < 0)
+    left = g.lanes[right].left
+    s0 = float(rng.uniform(20, 40))
+    _ego_on(scene, right, s0, speed_frac=0.9)
+    scene.overrides[0] = {"lane_change_threshold": 0.05, "politeness": 0.1,
+                          "speed_factor": 1.0, "lane_change_duration": 3.5}
+    slow = scene.put(right, s0 + float(rng.uniform(30, 40)), str(rng.choice(["truck", "van"])),
+                     speed=0.45 * mcfg.speed_limit)
+    assert slow is not None
+    scene.events.append(Event(time=0.0, vehicle=slow, kind="speed",
+                              speed=float(rng.uniform(0.35, 0.5)) * mcfg.speed_limit))
+    scene.no_lane_change(slow)
+    scene.fill(_road_lanes(g), keep_clear=lambda la, s: la in (left, right) and
+               -40 < s - s0 < 260)
+    return scene
+
+
+def _merge_others(scene: _Scene) -> None:
+    g = scene.graph
+    ramp = [ln.id for ln in g.lanes if ln.kind == "ramp"]
+    for _ in range(int(scene.rng.integers(1, 3))):
+        scene.put(ramp[0], float(scene.rng.uniform(5, 60)), "car")
+    scene.fill(_road_lanes(g))
+
+
+@register("merge")
+def merge(rng: np.random.Generator, cfg: ScenarioConfig) -> _Scene:
+    """The ego joins the main road from the on-ramp."""
+    scene = _Scene("merge", "merge", MapConfig(family="merge", length=500.0,
+                                               lanes_per_direction=int(rng.integers(1, 3))),
+                   rng, cfg)
+    g = scene.graph
+    ramp = next(ln.id for ln in g.lanes if ln.kind == "ramp")
+    _ego_on(scene, ramp, float(rng.uniform(10, 50)), speed_frac=0.7)
+    scene.no_lane_change(0)
+    scene.fill(_road_lanes(g))
+    return scene
+
+
+def _arm_lanes(g: LaneGraph, arm: int, incoming: bool) -> list[int]:
+    out = []
+    for ln in g.lanes:
+        if ln.kind != "road" or ln.arm != arm:
+            continue
+        into = any(g.lanes[s].kind == "connector" and g.lanes[s].turn != "exit"
+                   for s in ln.successors)
+        if into == incoming:
+            out.append(ln.id)
+    return out
+
+
+def _intersection_scene(family: str, intent: str, turn: str, rng: np.random.Generator,
+                        cfg: ScenarioConfig) -> _Scene:
+    mcfg = MapConfig(family="intersection", lanes_per_direction=int(rng.integers(1, 3)),
+                     length=200.0, speed_limit=float(rng.choice([10.0, 11.0, 12.0, 13.0])))
+    scene = _Scene(family, intent, mcfg, rng, cfg)
+    g = scene.graph
+    arm = int(rng.integers(4))
+    cands = []
+    for lid in _arm_lanes(g, arm, incoming=True):
+        for c in g.lanes[lid].successors:
+            if g.lanes[c].turn == turn:
+                cands.append((lid, c))
+    lid, conn = cands[int(rng.integers(len(cands)))]
+    route = [lid, conn] + scene.random_route(g.lanes[conn].successors[0], 0.0)
+    ln = g.lanes[lid]
+    v0 = 0.8 * ln.speed_limit
+    dist = v0 * float(rng.uniform(4.0, 8.0))
+    _ego_on(scene, lid, max(ln.length - dist, 5.0), speed_frac=0.8, route=route)
+    scene.arms = (arm, g.lanes[conn].arm)
+    scene.no_lane_change(0)
+    incoming = [i for k in range(4) for i in _arm_lanes(g, k, True)]
+    outgoing = [i for k in range(4) for i in _arm_lanes(g, k, False)]
+    scene.fill(incoming + outgoing, margin_end=20.0, margin_start=15.0)
+    return scene
+
+
+@register("intersection_left")
+def intersection_left(rng: np.random.Generator, cfg: ScenarioConfig) -> _Scene:
+    """The ego turns left at an uncontrolled four-way intersection, giving way."""
+    return _intersection_scene("intersection_left", "turn_left", "left", rng, cfg)
+
+
+@register("intersection_right")
+def intersection_right(rng: np.random.Generator, cfg: ScenarioConfig) -> _Scene:
+    """The ego turns right at an uncontrolled four-way intersection."""
+    return _intersection_scene("intersection_right", "turn_right", "right", rng, cfg)
+
+
+@register("intersection_straight")
+def intersection_straight(rng: np.random.Generator, cfg: ScenarioConfig) -> _Scene:
+    """The ego crosses an uncontrolled four-way intersection straight on."""
+    return _intersection_scene("intersection_straight", "cruise", "straight", rng, cfg)
+
+
+@register("roundabout")
+def roundabout(rng: np.random.Generator, cfg: ScenarioConfig) -> _Scene:
+    """The ego enters a roundabout, gives way to the ring, and leaves at another arm."""
+    mcfg = MapConfig(family="roundabout", length=160.0,
+                     speed_limit=float(rng.choice([10.0, 11.0, 12.0])))
+    scene = _Scene("roundabout", "roundabout", mcfg, rng, cfg)
+    g = scene.graph
+    arm = int(rng.integers(4))
+    exit_arm = (arm + int(rng.integers(1, 4))) % 4
+    start = _arm_lanes(g, arm, incoming=True)[0]
+    goal = _arm_lanes(g, exit_arm, incoming=False)[0]
+    route = g.route(start, goal)
+    assert route is not None
+    ln = g.lanes[start]
+    dist = 0.8 * ln.speed_limit * float(rng.uniform(3.0, 6.0))
+    _ego_on(scene, start, max(ln.length - dist, 5.0), speed_frac=0.8, route=route)
+    scene.arms = (arm, exit_arm)
+    scene.no_lane_change(0)
+    ring = [ln.id for ln in g.lanes if ln.kind == "ring"]
+    for _ in range(int(rng.integers(1, 4))):
+        lane = int(rng.choice(ring))
+        scene.put(lane, float(rng.uniform(3, g.lanes[lane].length - 3)), "car")
+    lanes = [i for k in range(4) for i in _arm_lanes(g, k, True) + _arm_lanes(g, k, False)]
+    scene.fill(lanes, margin_end=20.0, margin_start=15.0)
+    return scene
+
+
+def _uturn_others(scene: _Scene) -> None:
+    g = scene.graph
+    inner = next(ln.id for ln in g.lanes if ln.successors and any(
+        g.lanes[s].turn == "uturn" for s in ln.successors))
+    for _ in range(int(scene.rng.integers(2, 4))):
+        L = g.lanes[inner].length
+        scene.put(inner, float(scene.rng.uniform(L - 150, L - 20)), "car")
+    scene.fill(_road_lanes(g), margin_end=60.0)
+
+
+@register("uturn")
+def uturn(rng: np.random.Generator, cfg: ScenarioConfig) -> _Scene:
+    """The ego turns back at the road's end through the U-turn bulb."""
+    mcfg = MapConfig(family="uturn", length=250.0, lanes_per_direction=2)
+    scene = _Scene("uturn", "uturn", mcfg, rng, cfg)
+    g = scene.graph
+    inner = next(ln.id for ln in g.lanes if ln.successors and any(
+        g.lanes[s].turn == "uturn" for s in ln.successors))
+    ln = g.lanes[inner]
+    dist = 0.7 * ln.speed_limit * float(rng.uniform(3.0, 6.0))
+    _ego_on(scene, inner, ln.length - dist - 10.0, speed_frac=0.7)
+    scene.no_lane_change(0)
+    _uturn_others(scene)
+    return scene
+
+
+def _adjacent(g: LaneGraph, lane: int) -> list[tuple[int, int]]:
+    ln = g.lanes[lane]
+    return [(side, nb) for side, nb in ((1, ln.left), (-1, ln.right)) if nb >= 0]
+
+
+@register("cut_in")
+def cut_in(rng: np.random.Generator, cfg: ScenarioConfig) -> _Scene:
+    """A vehicle in the next lane, slightly ahead, cuts in front of the ego (short gap, fast
+    lane change); the ego must brake."""
+    scene = _Scene("cut_in", "cruise", _highway(rng), rng, cfg)
+    g = scene.graph
+    lane = int(rng.choice(_forward(g)))
+    s0 = float(rng.uniform(20, 50))
+    _ego_on(scene, lane, s0, speed_frac=0.85)
+    side, nb = _adjacent(g, lane)[int(rng.integers(len(_adjacent(g, lane))))]
+    cutter = scene.put(nb, s0 + float(rng.uniform(5, 15)), "car",
+                       speed=0.75 * g.lanes[nb].speed_limit)
+    assert cutter is not None
+    scene.overrides[cutter] = {"speed_factor": 0.8}
+    scene.events.append(Event(time=float(rng.uniform(1.5, 4.0)), vehicle=cutter,
+                              kind="lane_change", side=-side, force=True,
+                              duration=float(rng.uniform(2.0, 2.8)), min_gap_to=0,
+                              min_gap=float(rng.uniform(6.0, 10.0))))
+    scene.no_lane_change(0)
+    scene.fill(_road_lanes(g), keep_clear=lambda la, s: la in (lane, nb) and -30 < s - s0 < 70)
+    return scene
+
+
+@register("hard_brake")
+def hard_brake(rng: np.random.Generator, cfg: ScenarioConfig) -> _Scene:
+    """The vehicle ahead of the ego brakes hard, to a stop or to a crawl."""
+    scene = _Scene("hard_brake", "stop_and_go", _highway(rng, curve=False), rng, cfg)
+    g = scene.graph
+    lane = int(rng.choice(_forward(g)))
+    s0 = float(rng.uniform(20, 60))
+    v = 0.8 * g.lanes[lane].speed_limit
+    _ego_on(scene, lane, s0, speed_frac=0.8)
+    lead = scene.put(lane, s0 + max(v * float(rng.uniform(1.6, 2.2)), 15.0), "car", speed=v)
+    assert lead is not None
+    scene.events.append(Event(time=float(rng.uniform(3.0, 8.0)), vehicle=lead, kind="brake",
+                              decel=float(rng.uniform(4.5, 6.0)),
+                              speed=float(rng.choice([0.0, 2.0]))))
+    scene.no_lane_change(0)
+    scene.no_lane_change(lead)
+    scene.fill(_road_lanes(g), keep_clear=lambda la, s: la == lane and -30 < s - s0 < 100)
+    return scene
+
+
+@register("blind_spot")
+def blind_spot(rng: np.random.Generator, cfg: ScenarioConfig) -> _Scene:
+    """A faster vehicle comes from the ego's blind spot in the next lane and squeezes in just
+    ahead of it."""
+    scene = _Scene("blind_spot", "cruise", _highway(rng), rng, cfg)
+    g = scene.graph
+    lane = int(rng.choice(_forward(g)))
+    s0 = float(rng.uniform(40, 70))
+    _ego_on(scene, lane, s0, speed_frac=0.75)
+    side, nb = _adjacent(g, lane)[int(rng.integers(len(_adjacent(g, lane))))]
+    intruder = scene.put(nb, s0 - float(rng.uniform(8, 14)), "car",
+                         speed=0.95 * g.lanes[nb].speed_limit)
+    assert intruder is not None
+    scene.overrides[intruder] = {"speed_factor": 1.1}
+    scene.overrides[0] = {"speed_factor": 0.8}
+    scene.events.append(Event(time=0.5, vehicle=intruder, kind="lane_change", side=-side,
+                              force=True, duration=float(rng.uniform(2.5, 3.0)), min_gap_to=0,
+                              min_gap=float(rng.uniform(5.0, 8.0))))
+    scene.no_lane_change(0)
+    scene.fill(_road_lanes(g), keep_clear=lambda la, s: la in (lane, nb) and -40 < s - s0 < 70)
+    return scene
+
+
+# --- the sampler -------------------------------------------------------------------------------
+
+
+def scene_seed(root: int, index: int) -> int:
+    """The seed of scene ``index`` of a dataset with root seed ``root`` (order-free)."""
+    return int(np.random.SeedSequence([int(root), int(index)]).generate_state(1, np.uint64)[0])
+
+
+def sample_scenario(cfg: ScenarioConfig, seed: int, family: str | None = None) -> Scenario:
+    """Draw one scene: its family from the ego mix (unless given), then the family's scene."""
+    rng = np.random.default_rng(seed)
+    if family is None:
+        names, w = cfg.mix()
+        family = names[int(rng.choice(len(names), p=w))]
+    if family not in FAMILIES:
+        raise ValueError(f"unknown scenario family {family!r}; known: {sorted(FAMILIES)}")
+    for _ in range(20):  # a draw that cannot hold its key vehicles is redrawn
+        try:
+            return FAMILIES[family](rng, cfg).build(seed)
+        except (AssertionError, StopIteration):
+            continue
+    raise RuntimeError(f"family {family}: could not build a scene for seed {seed}")
