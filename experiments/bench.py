@@ -3,6 +3,10 @@
 ``fump bench sim``: vehicle-steps per second and real-time factor of the World (control
 update + state read-out + physics) for 1, 8, 16 and 32 vehicles, against bare ``mj_step``
 calls on the same model from the same state with no project code in between.
+
+``fump bench generate``: dataset generation (experts + physics + logging + labels + sample
+building + shard writing) in simulated seconds per wall second, with 1 worker and with 2,
+and the scaling ratio; against the bare physics of the same scenes (``mj_step`` alone).
 """
 
 from __future__ import annotations
@@ -125,4 +129,55 @@ def main(target: str, seconds: float = 2.0) -> int:
     if target == "mpc":
         bench_mpc()
         return 0
+    if target == "generate":
+        bench_generate(scenes=max(int(seconds * 4), 8))
+        return 0
     raise ValueError(f"unknown benchmark {target!r}")
+
+
+def bench_generate(scenes: int = 8) -> dict:
+    """Generation throughput with 1 and 2 workers, and bare physics of the same scenes."""
+    import os
+    import tempfile
+    from pathlib import Path
+
+    from experiments.generate import GenerateConfig, generate
+    from sim.episode import make_experts
+    from sim.scenarios import graph_for, sample_scenario, scene_seed
+
+    cfg = GenerateConfig(scenes=scenes, scenes_per_shard=1, seed=12345)
+    out: dict = {"scenes": scenes, "cores": os.cpu_count()}
+    sim_s = scenes * cfg.scenario.duration
+    # Reference: the same scenes, physics only (world.step with the first commands held).
+    t_raw = 0.0
+    for i in range(scenes):
+        scn = sample_scenario(cfg.scenario, scene_seed(cfg.seed, i))
+        world = World(graph_for(scn.map), scn.classes, cfg.scenario.world)
+        st = world.reset(scn.spawns)
+        cmd = make_experts(scn, world, cfg.scenario, np.random.default_rng(0)).commands(st)
+        m, d = world.model, world.data
+        t0 = time.perf_counter()
+        for _ in range(int(round(cfg.scenario.duration / cfg.scenario.world.dt_ctrl))):
+            mujoco.mj_step(m, d, nstep=cfg.scenario.world.substeps)
+        t_raw += time.perf_counter() - t0
+        _ = cmd
+    out["raw_physics_rtf"] = sim_s / t_raw
+    for workers in (1, 2):
+        with tempfile.TemporaryDirectory() as tmp:
+            t0 = time.perf_counter()
+            generate(cfg, Path(tmp), workers=workers, progress=False)
+            wall = time.perf_counter() - t0
+        out[f"rtf_{workers}"] = sim_s / wall
+    out["rtf_per_worker_2"] = out["rtf_2"] / 2
+    out["scaling"] = out["rtf_2"] / out["rtf_1"]
+    print(f"Generation benchmark: {scenes} scenes x {cfg.scenario.duration:.0f} s, "
+          f"{os.cpu_count()} cores")
+    print("| run | simulated s per wall s | per worker |")
+    print("|---|---|---|")
+    print(f"| bare physics (mj_step only, same scenes) | {out['raw_physics_rtf']:.1f} | - |")
+    print(f"| generate, 1 worker | {out['rtf_1']:.1f} | {out['rtf_1']:.1f} |")
+    print(f"| generate, 2 workers | {out['rtf_2']:.1f} | {out['rtf_per_worker_2']:.1f} |")
+    print(f"scaling 2 workers / 1 worker: {out['scaling']:.2f}x; "
+          f"generation / bare physics: {out['rtf_1'] / out['raw_physics_rtf']:.2f}")
+    print("target: >= 15x real time per worker")
+    return out

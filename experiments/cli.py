@@ -51,6 +51,50 @@ def cmd_sysid(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_generate(args: argparse.Namespace) -> int:
+    from experiments.config import load_config
+    from experiments.generate import GenerateConfig, generate
+
+    overrides = list(args.overrides)
+    if args.scenes is not None:
+        overrides.append(f"scenes={args.scenes}")
+    if args.seed is not None:
+        overrides.append(f"seed={args.seed}")
+    cfg = load_config(GenerateConfig, args.config, overrides)
+    out = args.out or Path("data") / f"demos-seed{cfg.seed}-n{cfg.scenes}"
+    man = generate(cfg, out, workers=args.workers, progress=not args.quiet)
+    c = man["counts"]
+    print(f"wrote {out}: {c['scenes']} scenes, {c['samples']} samples, D_ego {c['d_ego']}, "
+          f"D_agent {c['d_agent']} ({c['d_agent'] / max(c['d_ego'], 1):.1f} : 1)")
+    return 0
+
+
+def cmd_data(args: argparse.Namespace) -> int:
+    if args.action == "stats":
+        from experiments.data_tools import run_stats, stats_markdown
+
+        if args.dataset is None:
+            raise ValueError("fump data stats needs a dataset folder")
+        st = run_stats(args.dataset, args.out)
+        print(stats_markdown(st))
+        print(f"wrote {args.out or args.dataset / 'stats'}/stats.json, stats.md, gallery.png, "
+              f"ego_futures.png, manoeuvres.png")
+        return 0
+    from experiments.config import load_config
+    from experiments.data_tools import QualityConfig, quality_table, run_quality
+
+    overrides = list(args.overrides)
+    if args.episodes is not None:
+        overrides.append(f"episodes={args.episodes}")
+    cfg = load_config(QualityConfig, args.config, overrides)
+    out = args.out or Path("runs") / f"quality-{cfg.episodes}"
+    res = run_quality(cfg, out, progress=not args.quiet)
+    print(quality_table(res))
+    print({k: round(v, 4) if isinstance(v, float) else v for k, v in res["summary"].items()})
+    print(f"wrote {out}/quality.json, quality.md, config.toml")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="fump", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -70,8 +114,28 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, default=None, help="output JSON (default mpc/params/)")
     p.set_defaults(func=cmd_sysid)
 
+    p = sub.add_parser("generate", help="simulate expert scenes and write the demonstration "
+                                        "dataset (resumable)")
+    _add_config_args(p)
+    p.add_argument("--scenes", type=int, default=None, help="number of scenes")
+    p.add_argument("--seed", type=int, default=None, help="root seed")
+    p.add_argument("--workers", type=int, default=1, help="worker processes")
+    p.add_argument("--out", type=Path, default=None, help="dataset folder (rerun to resume)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_generate)
+
+    p = sub.add_parser("data", help="dataset statistics and plots (stats), expert quality "
+                                    "over seeded episodes of every family (quality)")
+    p.add_argument("action", choices=["stats", "quality"])
+    p.add_argument("dataset", type=Path, nargs="?", default=None, help="dataset folder (stats)")
+    _add_config_args(p)
+    p.add_argument("--episodes", type=int, default=None, help="episodes per family (quality)")
+    p.add_argument("--out", type=Path, default=None, help="output folder")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_data)
+
     p = sub.add_parser("bench", help="benchmarks that print ratios to a same-run reference")
-    p.add_argument("target", choices=["sim", "mpc"], help="what to benchmark")
+    p.add_argument("target", choices=["sim", "mpc", "generate"], help="what to benchmark")
     p.add_argument("--seconds", type=float, default=2.0, help="wall time per measurement")
     p.set_defaults(func=cmd_bench)
     return parser

@@ -14,7 +14,7 @@ import numpy as np
 from tqdm import tqdm
 
 from experiments.config import save_toml, to_dict, write_json
-from sim.lanekeeping import LaneKeeper, RoutePaths, random_route
+from sim.experts import DriverDistribution, Experts, random_route
 from sim.roads import MapConfig, build_map
 from sim.world import World, WorldConfig, sample_spawns
 
@@ -53,8 +53,8 @@ def run_demo(cfg: DemoConfig, out: Path, progress: bool = True) -> dict:
     build_s = time.perf_counter() - t0
     spawns = sample_spawns(graph, classes, rng)
     routes = [random_route(graph, sp.lane, rng, min_length=cfg.duration * 25) for sp in spawns]
-    paths = RoutePaths(graph, routes)
-    keeper = LaneKeeper(paths, np.array([p.wheelbase for p in world.params]), world.size[:, 0])
+    keeper = Experts(graph, routes, world.size, np.array([p.wheelbase for p in world.params]),
+                     DriverDistribution().sample(world.n, rng), cfg.world.dt_ctrl)
     st = world.reset(spawns)
     steps = int(round(cfg.duration / cfg.world.dt_ctrl))
     log_every = max(int(round(1.0 / (cfg.log_hz * cfg.world.dt_ctrl))), 1)

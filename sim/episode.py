@@ -147,8 +147,10 @@ def classify(graph: LaneGraph, xy: np.ndarray, yaw: np.ndarray, speed: np.ndarra
         return "turn_left"
     if dpsi < -turn_threshold:
         return "turn_right"
-    if "ramp" in kinds or "merge" in turns:
-        return "merge"
+    merging = [int(i) for i in on if _merge_lane(graph, int(i))]
+    if merging and any(not _merge_lane(graph, int(i)) for i in on[on != -1]
+                       if graph.lanes[int(i)].kind == "road"):
+        return "merge"  # from the ramp side onto the main road within this stretch
     sides = []
     seq = [int(i) for i in on]
     for a, b in zip(seq[:-1], seq[1:], strict=False):
@@ -163,6 +165,13 @@ def classify(graph: LaneGraph, xy: np.ndarray, yaw: np.ndarray, speed: np.ndarra
     if speed.max() - speed.min() > 3.0 and speed.min() < 0.35 * speed.max():
         return "stop_and_go"
     return "cruise"
+
+
+def _merge_lane(graph: LaneGraph, lane: int) -> bool:
+    """An on-ramp, its acceleration lane or its taper."""
+    ln = graph.lanes[lane]
+    return ln.kind == "ramp" or ln.turn == "merge" or any(
+        graph.lanes[p].kind == "ramp" for p in ln.predecessors)
 
 
 def candidate_lanes(graph: LaneGraph, route: list[int]) -> list[int]:
@@ -258,3 +267,53 @@ def episode_quality(log: EpisodeLog) -> dict:
         "comfort_fraction": float(comfort.mean()),
         "comfort_fraction_ego": float(comfort[:, 0].mean()),
     }
+
+
+# --- did the family produce its manoeuvre? ---------------------------------------------------
+
+
+def check_intent(log: EpisodeLog) -> dict:
+    """Whether the ego did what its family is built for, measured from the logged geometry.
+
+    Returns {"ok": bool, "label": episode label, "heading_change": rad, ...} with the
+    quantity each family is judged by: turns about +-90 deg, U-turns about 180 deg, a lane
+    change about one lane width across, a roundabout entered and left on the intended arms.
+    """
+    scn = log.scenario
+    graph = graph_for(scn.map)
+    idx, lanes = vehicle_lanes(log)
+    xy, yaw = log.states[idx, 0, :2], log.states[idx, 0, COL["yaw"]]
+    label = classify(graph, xy, yaw, log.states[idx, 0, COL["speed"]], lanes[:, 0])
+    dpsi = float(np.unwrap(yaw)[-1] - np.unwrap(yaw)[0])
+    out: dict = {"family": scn.family, "label": label, "heading_change": dpsi}
+    fam = scn.family
+    if fam == "intersection_left":
+        out["ok"] = label == "turn_left" and abs(dpsi - math.pi / 2) < math.radians(20)
+    elif fam == "intersection_right":
+        out["ok"] = label == "turn_right" and abs(dpsi + math.pi / 2) < math.radians(20)
+    elif fam == "intersection_straight":
+        out["ok"] = abs(dpsi) < math.radians(15) and label in ("cruise", "stop_and_go")
+    elif fam == "uturn":
+        out["ok"] = label == "uturn" and abs(abs(dpsi) - math.pi) < math.radians(25)
+    elif fam == "lane_change":
+        lane0 = graph.lanes[scn.spawns[0].lane]
+        _, d = lane0.project(xy[[0, -1]])
+        out["lateral_shift"] = float(d[-1] - d[0])
+        out["ok"] = label == "lane_change" and abs(abs(d[-1] - d[0]) - lane0.width) < 0.5
+    elif fam == "roundabout":
+        on = [int(k) for k in lanes[:, 0] if k >= 0 and graph.lanes[int(k)].kind == "road"]
+        arms = (graph.lanes[on[0]].arm, graph.lanes[on[-1]].arm) if on else (-1, -1)
+        out["arms"], out["intended_arms"] = list(arms), list(scn.arms)
+        out["ok"] = label == "roundabout" and tuple(arms) == tuple(scn.arms)
+    elif fam == "merge":
+        out["ok"] = label == "merge"
+    elif fam == "overtake":
+        out["ok"] = label == "overtake"
+    elif fam == "follow":
+        out["ok"] = label == "stop_and_go"
+    elif fam == "cruise":
+        out["ok"] = label == "cruise"
+    else:  # adversarial families are judged by collisions, not by a manoeuvre
+        out["ok"] = True
+    out["ok"] = bool(out["ok"])
+    return out

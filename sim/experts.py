@@ -231,6 +231,22 @@ def conflict_table(graph: LaneGraph, threshold: float = 2.6) -> ConflictTable:
 # --- routes --------------------------------------------------------------------------------
 
 
+def random_route(graph: LaneGraph, start: int, rng: np.random.Generator,
+                 min_length: float = 400.0, turn_weight: float = 1.0) -> list[int]:
+    """A lane sequence from ``start`` choosing random successors until ``min_length``;
+    turning successors are ``turn_weight`` times as likely as straight ones."""
+    route, length = [start], graph.lanes[start].length
+    while length < min_length:
+        succ = graph.lanes[route[-1]].successors
+        if not succ:
+            break
+        w = np.array([1.0 if graph.lanes[k].turn in ("", "straight") else turn_weight
+                      for k in succ])
+        route.append(int(succ[rng.choice(len(succ), p=w / w.sum())]))
+        length += graph.lanes[route[-1]].length
+    return route
+
+
 def parallel_route(graph: LaneGraph, start: int, rest: list[int]) -> list[int] | None:
     """The route that continues from lane ``start`` alongside ``rest`` (the old route's
     remaining lanes after the current one), taking at each branch the successor with the
@@ -330,6 +346,13 @@ class RoutePaths:
         k = int(np.searchsorted(self.s[i], self.end[i]))  # search the route, not the padding
         d2 = np.sum((self.points[i, :k + 1] - xy) ** 2, axis=1)
         self.index[i] = int(np.argmin(d2))
+
+    def locate_global(self, xy: np.ndarray) -> np.ndarray:
+        """Put each vehicle's progress index at its nearest point on the whole route."""
+        d2 = np.sum((self.points - xy[:, None]) ** 2, axis=2)
+        d2[self.s > self.end[:, None] + 1e-9] = np.inf  # not on the padding
+        self.index = np.argmin(d2, axis=1)
+        return self.index
 
     def locate(self, xy: np.ndarray, window: int = 40) -> np.ndarray:
         """Advance each vehicle's progress index to its nearest point near the last one."""
@@ -436,6 +459,8 @@ class Experts:
     def commands(self, st: VehicleStates) -> np.ndarray:
         """(N, 2) steer [rad] and accel [m/s^2] commands for the current states."""
         self.time = st.time
+        if self.steps == 0:
+            self.paths.locate_global(st.xy)
         self.paths.locate(st.xy)
         rel = self.relations(st)
         self._fire_events(st, rel)
@@ -508,6 +533,9 @@ class Experts:
         d, c = self.d, self.cfg
         v = np.maximum(st.speed, 0.0)
         v0 = np.maximum(self.desired_speed(st), 0.0)
+        for i, ev in self.forced_lc.items():  # waiting for a gap: drop back to make one
+            if self.time - ev.time > 1.5:
+                v0[i] *= 0.75
         free = np.where(v <= v0, d.max_accel * (1 - (v / np.maximum(v0, 0.1)) ** 4),
                         np.maximum(-d.comfort_decel, 1.0 * (v0 - v)))
         gap, dv = self._leader(rel, v)
@@ -651,8 +679,11 @@ class Experts:
         # Distance to the end of the current lane along the route.
         lane_end = np.array([self.paths.lane_start[i][self.paths.routes[i].index(lane_now[i])]
                              for i in range(self.n)]) + remaining - self.paths.progress()
+        changing = self.time < self.lc_t0 + self.lc_T + 0.5
+        near = (np.abs(ahead) < 25.0) & (np.abs(rel.lat) < 1.5 * w) & rel.in_window & ~self._eye
+        busy = np.any(near & changing[None, :], axis=1)  # a neighbour is changing lanes
         free = ~self._in_lane_change() & (lane_end > v * d.lane_change_duration + 15.0)
-        free &= ~self.yielding
+        free &= ~self.yielding & ~busy & (v > 5.0)
         if not np.any(free):
             return
         same = (np.abs(rel.lat) < w / 2) & rel.same_dir & rel.in_window & ~self._eye
@@ -705,7 +736,12 @@ class Experts:
             for i, ev in self.forced_lc.items():
                 if ev.side == side and (ev.force or safe[i]) and not self._in_lane_change()[i]:
                     best_side[i], best_gain[i] = side, np.inf
-        for i in np.flatnonzero(best_side):
+        # One change at a time in a neighbourhood: the largest gains go first, and each
+        # accepted change blocks the vehicles near it for this evaluation.
+        blocked = np.zeros(self.n, dtype=bool)
+        for i in sorted(np.flatnonzero(best_side), key=lambda k: -best_gain[k]):
+            if blocked[i]:
+                continue
             side = int(best_side[i])
             ev = self.forced_lc.get(int(i))
             route = self._lane_change_target(int(i), side)
@@ -713,7 +749,9 @@ class Experts:
                 continue
             dur = ev.duration if ev is not None and ev.duration > 0 else float(
                 d.lane_change_duration[i])
+            dur = max(dur, 25.0 / max(float(v[i]), 1.0))  # at least 25 m long
             self._start_lane_change(int(i), side, route, st, dur)
+            blocked |= near[i] | near[:, i]
             if ev is not None and ev.side == side:
                 ev.done, ev.fired_at = True, self.time
                 del self.forced_lc[int(i)]

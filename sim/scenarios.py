@@ -16,7 +16,7 @@ from typing import Callable
 
 import numpy as np
 
-from sim.experts import DriverDistribution, Event, ExpertConfig
+from sim.experts import DriverDistribution, Event, ExpertConfig, random_route
 from sim.roads import LaneGraph, MapConfig, build_map
 from sim.vehicle import VEHICLE_CLASSES
 from sim.world import Spawn, WorldConfig
@@ -52,8 +52,8 @@ class ScenarioConfig:
     van_fraction: float = 0.15
     """Share of vans among the other vehicles."""
     truck_fraction: float = 0.1
-    """Share of trucks among the other vehicles (roundabout and U-turn maps, whose curves are
-    too tight for vans and trucks, get cars only)."""
+    """Share of trucks among the other vehicles (intersection, roundabout and U-turn maps,
+    whose turns are too tight for vans and trucks, get cars only)."""
     ego_mix: dict[str, float] = field(default_factory=_default_mix)
     """Weight of each family for the ego (normalised); families left out are never drawn."""
     drivers: DriverDistribution = DriverDistribution()
@@ -198,20 +198,14 @@ class _Scene:
 
     def random_route(self, lane: int, s: float) -> list[int]:
         """Random successors from ``lane`` until the route outlasts the episode."""
-        need = self.cfg.duration * 16.0 + 40.0
-        route, length = [lane], self.graph.lanes[lane].length - s
-        while length < need:
-            succ = self.graph.lanes[route[-1]].successors
-            if not succ:
-                break
-            nxt = int(succ[self.rng.integers(len(succ))])
-            route.append(nxt)
-            length += self.graph.lanes[nxt].length
-        return route
+        # Turns are twice as likely as going straight on: the other vehicles' manoeuvres
+        # should be diverse.
+        return random_route(self.graph, lane, self.rng, self.cfg.duration * 16.0 + 40.0 + s,
+                            turn_weight=2.0)
 
     def other_class(self) -> str:
         u = self.rng.uniform()
-        if self.mcfg.family in ("roundabout", "uturn"):
+        if self.mcfg.family in ("roundabout", "uturn", "intersection"):
             return "car"
         if u < self.cfg.truck_fraction:
             return "truck"
@@ -407,9 +401,9 @@ def overtake(rng: np.random.Generator, cfg: ScenarioConfig) -> _Scene:
 
 def _merge_others(scene: _Scene) -> None:
     g = scene.graph
-    ramp = [ln.id for ln in g.lanes if ln.kind == "ramp"]
-    for _ in range(int(scene.rng.integers(1, 3))):
-        scene.put(ramp[0], float(scene.rng.uniform(5, 60)), "car")
+    ramp = next(ln.id for ln in g.lanes if ln.kind == "ramp")
+    for _ in range(int(scene.rng.integers(2, 5))):
+        scene.put(ramp, float(scene.rng.uniform(5, g.lanes[ramp].length - 5)), "car")
     scene.fill(_road_lanes(g))
 
 
@@ -421,9 +415,12 @@ def merge(rng: np.random.Generator, cfg: ScenarioConfig) -> _Scene:
                    rng, cfg)
     g = scene.graph
     ramp = next(ln.id for ln in g.lanes if ln.kind == "ramp")
-    _ego_on(scene, ramp, float(rng.uniform(10, 50)), speed_frac=0.7)
+    _ego_on(scene, ramp, g.lanes[ramp].length - float(rng.uniform(10, 35)), speed_frac=0.8)
     scene.no_lane_change(0)
-    scene.fill(_road_lanes(g))
+    # Onto the main road as soon as a gap allows; else along the taper at the lane's end.
+    scene.events.append(Event(time=float(rng.uniform(2.5, 4.0)), vehicle=0, kind="lane_change",
+                              side=1))
+    _merge_others(scene)
     return scene
 
 
@@ -461,7 +458,11 @@ def _intersection_scene(family: str, intent: str, turn: str, rng: np.random.Gene
     scene.no_lane_change(0)
     incoming = [i for k in range(4) for i in _arm_lanes(g, k, True)]
     outgoing = [i for k in range(4) for i in _arm_lanes(g, k, False)]
-    scene.fill(incoming + outgoing, margin_end=20.0, margin_start=15.0)
+    n_in = len(scene.classes) + int(0.75 * (scene.n_target - len(scene.classes)))
+    target, scene.n_target = scene.n_target, n_in  # most others come towards the junction
+    scene.fill(incoming, margin_end=20.0, margin_start=15.0)
+    scene.n_target = target
+    scene.fill(outgoing, margin_end=20.0, margin_start=15.0)
     return scene
 
 
@@ -491,13 +492,13 @@ def roundabout(rng: np.random.Generator, cfg: ScenarioConfig) -> _Scene:
     scene = _Scene("roundabout", "roundabout", mcfg, rng, cfg)
     g = scene.graph
     arm = int(rng.integers(4))
-    exit_arm = (arm + int(rng.integers(1, 4))) % 4
+    exit_arm = (arm + int(rng.choice([1, 2, 3], p=[0.45, 0.45, 0.1]))) % 4  # 3: 3/4 round
     start = _arm_lanes(g, arm, incoming=True)[0]
     goal = _arm_lanes(g, exit_arm, incoming=False)[0]
     route = g.route(start, goal)
     assert route is not None
     ln = g.lanes[start]
-    dist = 0.8 * ln.speed_limit * float(rng.uniform(3.0, 6.0))
+    dist = 0.8 * ln.speed_limit * float(rng.uniform(1.5, 3.0))
     _ego_on(scene, start, max(ln.length - dist, 5.0), speed_frac=0.8, route=route)
     scene.arms = (arm, exit_arm)
     scene.no_lane_change(0)
@@ -529,8 +530,8 @@ def uturn(rng: np.random.Generator, cfg: ScenarioConfig) -> _Scene:
     inner = next(ln.id for ln in g.lanes if ln.successors and any(
         g.lanes[s].turn == "uturn" for s in ln.successors))
     ln = g.lanes[inner]
-    dist = 0.7 * ln.speed_limit * float(rng.uniform(3.0, 6.0))
-    _ego_on(scene, inner, ln.length - dist - 10.0, speed_frac=0.7)
+    # The bulb is ~55 m long at ~4 m/s: the ego starts just before it, slowly.
+    _ego_on(scene, inner, ln.length - float(rng.uniform(12.0, 25.0)), speed_frac=0.4)
     scene.no_lane_change(0)
     _uturn_others(scene)
     return scene

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from sim.lanekeeping import LaneKeeper, RoutePaths, random_route
+from sim.experts import DriverDistribution, Experts, random_route
 from sim.roads import MapConfig, build_map
 from sim.world import Spawn, World, WorldConfig, sample_spawns
 
@@ -14,8 +14,9 @@ def _run(seed: int) -> bytes:
     rng = np.random.default_rng(seed)
     world = World(graph, classes)
     spawns = sample_spawns(graph, classes, rng)
-    paths = RoutePaths(graph, [random_route(graph, s.lane, rng) for s in spawns])
-    keeper = LaneKeeper(paths, np.array([p.wheelbase for p in world.params]), world.size[:, 0])
+    routes = [random_route(graph, s.lane, rng) for s in spawns]
+    keeper = Experts(graph, routes, world.size, np.array([p.wheelbase for p in world.params]),
+                     DriverDistribution().sample(world.n, rng), world.config.dt_ctrl)
     st = world.reset(spawns)
     log = [st.as_array()]
     for _ in range(60):
