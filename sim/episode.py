@@ -30,7 +30,8 @@ class EpisodeLog:
     valid: (F, N) bool; offroad: (F, N) bool; contacts: (K, 3) int rows (frame, i, j) of
     vehicle-vehicle contacts seen at any control step (attributed to the next frame);
     lanes: (F, N) lane id each vehicle's expert was following; routes: lane ids per vehicle;
-    lane_changes: (N, 2) executed left / right lane changes (what the experts did).
+    lane_changes: (N, 2) executed left / right lane changes (what the experts did);
+    events: the scripted events as (vehicle, kind, time fired or NaN).
     """
 
     scenario: Scenario
@@ -44,6 +45,7 @@ class EpisodeLog:
     lanes: np.ndarray
     routes: list[list[int]]
     lane_changes: np.ndarray
+    events: list[tuple[int, str, float]] = dataclasses.field(default_factory=list)
 
     @property
     def n(self) -> int:
@@ -100,7 +102,8 @@ def run_episode(scn: Scenario, cfg: ScenarioConfig) -> EpisodeLog:
         size=world.size.copy(), cls=np.array([CLASS_IDS[c] for c in scn.classes]),
         valid=np.ones((frames, world.n), dtype=bool), offroad=offroad,
         contacts=np.array(contacts, dtype=int).reshape(-1, 3), lanes=lanes,
-        routes=[list(r) for r in experts.paths.routes], lane_changes=experts.lane_changes.copy())
+        routes=[list(r) for r in experts.paths.routes], lane_changes=experts.lane_changes.copy(),
+        events=[(e.vehicle, e.kind, e.fired_at) for e in experts.events])
 
 
 def _row(st) -> np.ndarray:

@@ -552,10 +552,11 @@ def cut_in(rng: np.random.Generator, cfg: ScenarioConfig) -> _Scene:
     s0 = float(rng.uniform(20, 50))
     _ego_on(scene, lane, s0, speed_frac=0.85)
     side, nb = _adjacent(g, lane)[int(rng.integers(len(_adjacent(g, lane))))]
-    cutter = scene.put(nb, s0 + float(rng.uniform(5, 15)), "car",
-                       speed=0.75 * g.lanes[nb].speed_limit)
+    cutter = scene.put(nb, s0 + float(rng.uniform(10, 16)), "car",
+                       speed=0.85 * g.lanes[nb].speed_limit)
     assert cutter is not None
-    scene.overrides[cutter] = {"speed_factor": 0.8}
+    scene.overrides[cutter] = {"speed_factor": 0.9}  # a little faster: it pulls ahead
+    scene.overrides[0] = {"speed_factor": 0.85}
     scene.events.append(Event(time=float(rng.uniform(1.5, 4.0)), vehicle=cutter,
                               kind="lane_change", side=-side, force=True,
                               duration=float(rng.uniform(2.0, 2.8)), min_gap_to=0,
@@ -616,12 +617,17 @@ def scene_seed(root: int, index: int) -> int:
     return int(np.random.SeedSequence([int(root), int(index)]).generate_state(1, np.uint64)[0])
 
 
+def sample_family(cfg: ScenarioConfig, rng: np.random.Generator) -> str:
+    """The ego's family, drawn from the mix."""
+    names, w = cfg.mix()
+    return names[int(rng.choice(len(names), p=w))]
+
+
 def sample_scenario(cfg: ScenarioConfig, seed: int, family: str | None = None) -> Scenario:
     """Draw one scene: its family from the ego mix (unless given), then the family's scene."""
     rng = np.random.default_rng(seed)
     if family is None:
-        names, w = cfg.mix()
-        family = names[int(rng.choice(len(names), p=w))]
+        family = sample_family(cfg, rng)
     if family not in FAMILIES:
         raise ValueError(f"unknown scenario family {family!r}; known: {sorted(FAMILIES)}")
     for _ in range(20):  # a draw that cannot hold its key vehicles is redrawn

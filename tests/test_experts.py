@@ -8,8 +8,8 @@ import pytest
 from sim.experts import (
     DriverDistribution,
     Event,
-    Experts,
     ExpertConfig,
+    Experts,
     conflict_table,
     idm_interaction,
     parallel_route,

@@ -1,0 +1,175 @@
+"""Samples, shards, manifest, reader, torch Dataset: format, determinism, resume, bad files."""
+
+import json
+import math
+import shutil
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from experiments.generate import GenerateConfig, generate
+from models.data import DemoDataset, collate
+from sim.dataset import FORMAT_VERSION, DatasetError, DatasetReader, demonstration_counts
+from sim.episode import run_episode
+from sim.perception import History, NoiseConfig, SampleConfig, build_sample
+from sim.scenarios import ScenarioConfig, graph_for, sample_scenario
+
+SHORT = GenerateConfig(scenes=3, scenes_per_shard=1, seed=5,
+                       scenario=ScenarioConfig(duration=8.0))
+
+
+@pytest.fixture(scope="module")
+def small(tmp_path_factory):
+    out = tmp_path_factory.mktemp("ds") / "short"
+    generate(SHORT, out, progress=False)
+    return out
+
+
+@pytest.fixture(scope="module")
+def default_mix(tmp_path_factory):
+    """Six full-length scenes of the default mix."""
+    out = tmp_path_factory.mktemp("ds") / "mix"
+    generate(GenerateConfig(scenes=6, scenes_per_shard=3, seed=0), out, progress=False)
+    return out
+
+
+def _checksums(root):
+    return [s["sha256"] for s in json.loads((root / "manifest.json").read_text())["shards"]]
+
+
+def test_samples_are_in_the_ego_frame(default_mix):
+    r = DatasetReader(default_mix)
+    cfg = SampleConfig()
+    for i in range(0, len(r), 7):
+        s = r[i]
+        ego_now = s["agent_hist"][0, -1]
+        assert np.allclose(ego_now[:4], [0, 0, 1, 0], atol=1e-5) and ego_now[6] == 1
+        assert s["agent_mask"][0] and s["agent_id"][0] == 0
+        n = s["agent_mask"].sum()
+        assert not s["agent_mask"][n:].any() and (s["agent_id"][n:] == -1).all()
+        assert np.allclose(np.hypot(*s["agent_hist"][:n, -1, 2:4].T), 1, atol=1e-5)
+        assert np.all(np.hypot(*s["agent_hist"][:n, -1, :2].T) <= cfg.agent_radius + 1e-3)
+        pts = s["map_polylines"][s["map_mask"]]
+        assert len(pts) and np.allclose(np.hypot(pts[:, 2], pts[:, 3]), 1, atol=1e-4)
+        assert s["ego_state"][0] == pytest.approx(s["agent_state"][0, 0])
+        assert s["command"] in (0, 1, 2)
+        assert s["agent_fut_valid"][:n].all()
+        # The ego's first future point is about 0.5 s of driving ahead.
+        v = float(s["ego_state"][0])
+        assert abs(s["agent_fut"][0, 0, 0] - 0.5 * v) < 0.5 * 4.0 * 0.5 + 0.2
+
+
+def test_other_vehicle_demonstrations_outnumber_ego_ones(default_mix):
+    c = demonstration_counts(DatasetReader(default_mix))
+    assert c["d_ego"] == c["samples"] > 0
+    assert c["d_agent"] >= 5 * c["d_ego"], c
+
+
+def test_same_seed_same_bytes_with_one_and_two_workers(small, tmp_path):
+    generate(SHORT, tmp_path / "two", workers=2, progress=False)
+    assert _checksums(tmp_path / "two") == _checksums(small)
+
+
+def test_interrupted_generation_resumes_to_the_same_dataset(small, tmp_path):
+    out = tmp_path / "resumed"
+    assert generate(SHORT, out, progress=False, stop_after=1) == {}  # "killed" after 1 shard
+    assert not (out / "manifest.json").exists()
+    (out / "shard-00001.npz.x1.tmp").write_bytes(b"torn")  # a write cut short
+    with pytest.raises(DatasetError, match="did not finish|no manifest"):
+        DatasetReader(out)
+    generate(SHORT, out, progress=False)
+    assert _checksums(out) == _checksums(small)
+    assert not list(out.glob("*.tmp"))
+    assert json.loads((out / "manifest.json").read_text())["counts"] == json.loads(
+        (small / "manifest.json").read_text())["counts"]
+
+
+def test_resume_with_another_config_is_refused(small, tmp_path):
+    out = tmp_path / "other"
+    shutil.copytree(small, out)
+    with pytest.raises(ValueError, match="seed"):
+        generate(replace(SHORT, seed=6), out, progress=False)
+
+
+def test_corrupted_truncated_and_foreign_files_name_the_file(small, tmp_path):
+    bad = tmp_path / "bad"
+    shutil.copytree(small, bad)
+    shard = bad / "shard-00001.npz"
+    data = shard.read_bytes()
+    shard.write_bytes(data[: len(data) // 2])  # truncated
+    with pytest.raises(DatasetError, match="shard-00001.npz.*checksum"):
+        DatasetReader(bad)
+    with pytest.raises(DatasetError, match="shard-00001.npz.*not a readable shard"):
+        reader = DatasetReader(bad, verify=False)
+        reader[reader.shards[0].samples]  # the first sample of shard 1
+    flipped = bytearray(data)
+    flipped[len(data) // 2] ^= 0xFF  # corrupted, same length
+    shard.write_bytes(bytes(flipped))
+    with pytest.raises(DatasetError, match="shard-00001.npz.*checksum"):
+        DatasetReader(bad)
+    shard.write_bytes(data)
+    man = json.loads((bad / "manifest.json").read_text())
+    man["format_version"] = FORMAT_VERSION + 1
+    (bad / "manifest.json").write_text(json.dumps(man))
+    with pytest.raises(DatasetError, match="manifest.json.*format version"):
+        DatasetReader(bad)
+    (bad / "manifest.json").write_text("{not json")
+    with pytest.raises(DatasetError, match="manifest.json"):
+        DatasetReader(bad)
+
+
+def test_splits_are_by_scene(default_mix):
+    man = json.loads((default_mix / "manifest.json").read_text())
+    scenes = [set(DatasetReader(default_mix, s).arrays(("scene",))["scene"].tolist())
+              for s in ("train", "val", "test")]
+    assert sum(len(x) for x in scenes) == len(set().union(*scenes))  # disjoint
+    for name, s in zip(("train", "val", "test"), scenes, strict=True):
+        assert s <= set(man["splits"][name])
+    with pytest.raises(ValueError, match="split"):
+        DatasetReader(default_mix, "holdout")
+
+
+def test_torch_dataset_and_collate(small):
+    ds = DemoDataset(small, split=None)
+    batch = collate([ds[i] for i in range(4)])
+    cfg = SampleConfig()
+    assert batch["agent_hist"].shape == (4, cfg.max_agents, cfg.H, 7)
+    assert batch["agent_hist"].dtype == torch.float32
+    assert batch["map_polylines"].shape == (4, cfg.max_polylines, cfg.points_per_polyline, 4)
+    assert batch["agent_mask"].dtype == torch.bool and batch["command"].dtype == torch.int64
+    loader = torch.utils.data.DataLoader(ds, batch_size=8, collate_fn=collate)
+    assert sum(b["scene"].shape[0] for b in loader) == len(ds)
+
+
+def test_noise_touches_only_the_other_agents():
+    cfg = ScenarioConfig(duration=8.0)
+    log = run_episode(sample_scenario(cfg, 3, "cruise"), cfg)
+    hist = History(log.states, log.valid, log.size, log.cls, 0.1)
+    g = graph_for(log.scenario.map)
+    scfg = SampleConfig()
+    clean = build_sample(hist, 40, 0, g, scfg)
+    assert clean["agent_mask"].sum() >= 2
+    for noise in (NoiseConfig(gaussian=0.5), NoiseConfig(scale=0.1), NoiseConfig(shear=0.1),
+                  NoiseConfig(blur=0.5), NoiseConfig(latency=3)):
+        noisy = build_sample(hist, 40, 0, g, scfg, noise=noise, rng=np.random.default_rng(0))
+        assert np.array_equal(noisy["agent_hist"][0], clean["agent_hist"][0])
+        assert np.array_equal(noisy["agent_fut"], clean["agent_fut"])  # targets untouched
+        assert not np.allclose(noisy["agent_hist"][1:], clean["agent_hist"][1:])
+    dropped = build_sample(hist, 40, 0, g, scfg, noise=NoiseConfig(drop=1.0))
+    n = clean["agent_mask"].sum()
+    assert dropped["agent_hist"][0, :, 6].all() and not dropped["agent_hist"][1:n, :, 6].any()
+    with pytest.raises(ValueError, match="blur"):
+        NoiseConfig(blur=1.0)
+    with pytest.raises(ValueError, match="gaussian"):
+        NoiseConfig(gaussian=-1.0)
+    assert math.isfinite(float(clean["agent_fut"][0, -1, 0]))
+
+
+@pytest.mark.parametrize("bad, field", [(dict(scenes=0), "scenes"),
+                                        (dict(split=(0.5, -0.1, 0.6)), "split"),
+                                        (dict(scenes_per_shard=0), "scenes_per_shard")])
+def test_invalid_generate_config_names_the_field(bad, field):
+    with pytest.raises(ValueError, match=field):
+        GenerateConfig(**bad)

@@ -1,0 +1,98 @@
+"""Scenario catalogue and expert quality gates on seeded episodes (small enough for CI; the
+full figures come from `fump data quality`)."""
+
+import numpy as np
+import pytest
+
+from sim.episode import check_intent, classify, comfort_flags, episode_quality, run_episode
+from sim.roads import MapConfig, build_map
+from sim.scenarios import (
+    ADVERSARIAL,
+    FAMILIES,
+    ScenarioConfig,
+    graph_for,
+    sample_family,
+    sample_scenario,
+)
+
+CFG = ScenarioConfig()
+NORMAL = sorted(set(FAMILIES) - set(ADVERSARIAL))
+
+
+@pytest.mark.parametrize("family", sorted(FAMILIES))
+def test_every_family_builds_a_valid_scene(family):
+    scn = sample_scenario(CFG, 7, family)
+    assert scn.family == family and scn.classes[0] == "car"
+    assert CFG.vehicles[0] - 3 <= len(scn.classes) <= CFG.vehicles[1]
+    g = graph_for(scn.map)
+    for route in scn.routes:
+        for a, b in zip(route[:-1], route[1:], strict=False):
+            assert b in g.lanes[a].successors
+    assert sample_scenario(CFG, 7, family).to_dict() == scn.to_dict()  # seeded
+
+
+@pytest.mark.parametrize("family", NORMAL)
+def test_family_episode_meets_the_quality_gates(family):
+    log = run_episode(sample_scenario(CFG, 1000, family), CFG)
+    q = episode_quality(log)
+    assert not q["collision"], q["collision_pairs"]
+    assert q["offroad_vehicles"] == []
+    assert q["comfort_fraction"] >= 0.95
+    intent = check_intent(log)
+    assert intent["ok"], intent
+
+
+@pytest.mark.parametrize("family", ["cut_in", "hard_brake"])
+def test_adversarial_events_happen_and_are_avoidable(family):
+    log = run_episode(sample_scenario(CFG, 1000, family), CFG)
+    assert not any(0 in (i, j) for _, i, j in log.contacts)  # the ego avoided it
+    (who, kind, fired), = [e for e in log.events if e[0] != 0]
+    assert np.isfinite(fired), "the adversarial event never fired"
+    after = (log.time > fired) & (log.time < fired + 4.0)
+    assert log.col("accel_long")[after, 0].min() < -1.0  # the ego had to brake for it
+
+
+def test_default_ego_mix_is_long_tailed():
+    fams = [sample_family(CFG, np.random.default_rng(s)) for s in range(3000)]
+    share = {f: fams.count(f) / len(fams) for f in FAMILIES}
+    assert share["cruise"] + share["follow"] > 0.4
+    for rare in ("uturn", "roundabout", "merge", "overtake", "intersection_left"):
+        assert share[rare] < 0.06
+
+
+@pytest.mark.parametrize("bad, field", [
+    (dict(ego_mix={"teleport": 1.0}), "ego_mix"), (dict(vehicles=(5, 2)), "vehicles"),
+    (dict(duration=1.0), "duration"), (dict(truck_fraction=1.5), "truck_fraction"),
+    (dict(log_hz=7.0), "log_hz"), (dict(ego_mix={"cruise": -1.0}), "ego_mix")])
+def test_invalid_scenario_config_names_the_field(bad, field):
+    with pytest.raises(ValueError, match=field):
+        ScenarioConfig(**bad)
+
+
+def test_classify_from_geometry():
+    g = build_map(MapConfig(family="straight", length=300.0))
+    t = np.linspace(0, 10, 21)
+    xy = np.stack([10 * t, np.full_like(t, -1.75)], 1)
+    lanes = np.full(len(t), g.lanes[0].id)
+    assert classify(g, xy, np.zeros_like(t), np.full_like(t, 10.0), lanes) == "cruise"
+    assert classify(g, xy[:1].repeat(21, 0), np.zeros_like(t), np.zeros_like(t),
+                    lanes) == "stationary"
+    yaw = np.linspace(0, np.pi / 2, 21)
+    assert classify(g, xy, yaw, np.full_like(t, 5.0), lanes) == "turn_left"
+    assert classify(g, xy, -yaw, np.full_like(t, 5.0), lanes) == "turn_right"
+    lc = lanes.copy()
+    lc[10:] = g.lanes[0].right
+    assert classify(g, xy, np.zeros_like(t), np.full_like(t, 10.0), lc) == "lane_change"
+
+
+def test_comfort_flags_on_closed_form_trajectories():
+    t = np.arange(0, 10, 0.1)
+    cruise = np.stack([10 * t, np.zeros_like(t)], 1)
+    assert comfort_flags(t, cruise, np.zeros_like(t))["all"].all()
+    brake = np.stack([10 * t - 3.0 * t ** 2, np.zeros_like(t)], 1)  # -6 m/s^2
+    f = comfort_flags(t, brake, np.zeros_like(t))
+    assert not f["accel_long"][10:-10].any() and f["yaw_rate"].all()
+    r = 10.0  # 10 m/s on a 10 m circle: 10 m/s^2 lateral, 1 rad/s yaw rate
+    circle = np.stack([r * np.sin(t), r - r * np.cos(t)], 1)
+    f = comfort_flags(t, circle, t.copy())
+    assert not f["accel_lat"][10:-10].any() and not f["yaw_rate"][10:-10].any()
