@@ -749,7 +749,8 @@ class Experts:
                 continue
             dur = ev.duration if ev is not None and ev.duration > 0 else float(
                 d.lane_change_duration[i])
-            dur = max(dur, 25.0 / max(float(v[i]), 1.0))  # at least 25 m long
+            # At least 25 m long, longer for long vehicles (a truck's rear swings out).
+            dur = max(dur, max(25.0, 4.0 * self.length[i]) / max(float(v[i]), 1.0))
             self._start_lane_change(int(i), side, route, st, dur)
             blocked |= near[i] | near[:, i]
             if ev is not None and ev.side == side:

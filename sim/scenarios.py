@@ -503,11 +503,17 @@ def roundabout(rng: np.random.Generator, cfg: ScenarioConfig) -> _Scene:
     scene.arms = (arm, exit_arm)
     scene.no_lane_change(0)
     ring = [ln.id for ln in g.lanes if ln.kind == "ring"]
-    for _ in range(int(rng.integers(1, 4))):
+    for _ in range(int(rng.integers(2, 5))):
         lane = int(rng.choice(ring))
         scene.put(lane, float(rng.uniform(3, g.lanes[lane].length - 3)), "car")
-    lanes = [i for k in range(4) for i in _arm_lanes(g, k, True) + _arm_lanes(g, k, False)]
-    scene.fill(lanes, margin_end=20.0, margin_start=15.0)
+    # Most others come towards the ring, close to it: they drive through it too.
+    incoming = [i for k in range(4) for i in _arm_lanes(g, k, True)]
+    outgoing = [i for k in range(4) for i in _arm_lanes(g, k, False)]
+    target, scene.n_target = scene.n_target, len(scene.classes) + int(
+        0.8 * (scene.n_target - len(scene.classes)))
+    scene.fill(incoming, margin_end=10.0, margin_start=15.0, near=60.0)
+    scene.n_target = target
+    scene.fill(outgoing, margin_end=20.0, margin_start=15.0, near=60.0)
     return scene
 
 
@@ -515,9 +521,12 @@ def _uturn_others(scene: _Scene) -> None:
     g = scene.graph
     inner = next(ln.id for ln in g.lanes if ln.successors and any(
         g.lanes[s].turn == "uturn" for s in ln.successors))
-    for _ in range(int(scene.rng.integers(2, 4))):
-        L = g.lanes[inner].length
-        scene.put(inner, float(scene.rng.uniform(L - 150, L - 20)), "car")
+    L = g.lanes[inner].length
+    for _ in range(int(scene.rng.integers(4, 7))):  # these U-turn at the bulb
+        s = float(scene.rng.uniform(L - 120, L - 10))
+        # No faster than comfortable braking (1.5 m/s^2) down to the bulb's 4 m/s allows.
+        v = min(0.8 * g.lanes[inner].speed_limit, math.sqrt(16.0 + 3.0 * max(L - s - 5, 0)))
+        scene.put(inner, s, "car", speed=v)
     scene.fill(_road_lanes(g), margin_end=60.0)
 
 
