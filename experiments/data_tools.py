@@ -172,7 +172,8 @@ _COLORS = {"stationary": "#7f7f7f", "cruise": "#1f77b4", "stop_and_go": "#17becf
 
 
 def plot_gallery(root: Path, path: Path, n: int = 12) -> None:
-    """Top-down views of the first ``n`` scenes: every vehicle's logged path, ego in red."""
+    """Top-down views of the first ``n`` scenes, 110 m wide around the ego at mid-episode:
+    every vehicle's logged path and final pose, ego in red."""
     import matplotlib.pyplot as plt
 
     from sim.dataset import DatasetReader
@@ -202,9 +203,8 @@ def plot_gallery(root: Path, path: Path, n: int = 12) -> None:
                     lw=1.6 if i == 0 else 0.7, zorder=4)
         draw_vehicles(ax, st[-1, :nv, :2], st[-1, :nv, 2], sc["scene_size"][k, :nv],
                       colors=["red"] + ["#1f3a93"] * (nv - 1))
-        xy0 = st[:, 0, :2]
-        c = (xy0.min(0) + xy0.max(0)) / 2
-        half = max(np.ptp(xy0, axis=0).max() / 2 + 25, 45)
+        c = st[len(st) // 2, 0, :2]  # around the ego at mid-episode
+        half = 55.0
         ax.set_xlim(c[0] - half, c[0] + half)
         ax.set_ylim(c[1] - half, c[1] + half)
         ego_label = MANOEUVRES[int(sc["scene_labels"][k, 0])]
