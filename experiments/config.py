@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
-import tempfile
 import tomllib
 import typing
 from pathlib import Path
 from typing import Any, TypeVar
+
+from sim.files import write_atomic  # noqa: F401  (the project's one atomic write)
 
 T = TypeVar("T")
 CONFIG_DIR = Path(__file__).parent / "configs"
@@ -105,23 +105,6 @@ def load_config(cls: type[T], path: str | Path | None = None,
             raise ValueError(f"config file {path}: {e}") from e
     data = apply_overrides(data, overrides or [])
     return from_dict(cls, data)
-
-
-def write_atomic(path: str | Path, text: str | bytes) -> None:
-    """Write a file through a temporary file and a rename: never a torn file."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(text.encode() if isinstance(text, str) else text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def write_json(path: str | Path, obj: Any) -> None:

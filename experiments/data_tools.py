@@ -225,7 +225,7 @@ def plot_ego_futures(root: Path, path: Path, max_per_label: int = 300) -> None:
     from sim.scenarios import MANOEUVRES
 
     reader = DatasetReader(root, verify=False)
-    a = reader.arrays(("agent_fut", "agent_label", "agent_fut_valid"))
+    a = reader.arrays(("agent_fut", "agent_label", "agent_fut_valid", "agent_hist"))
     fig, axes = plt.subplots(1, 2, figsize=(12, 5.5))
     for ax, who, title in ((axes[0], "ego", "ego futures"),
                            (axes[1], "others", "other vehicles' futures (own frame)")):
@@ -238,7 +238,7 @@ def plot_ego_futures(root: Path, path: Path, max_per_label: int = 300) -> None:
                 s_i, a_i = np.nonzero((a["agent_label"][:, 1:] == k)
                                       & a["agent_fut_valid"][:, 1:].all(2))
                 s_i, a_i = s_i[:max_per_label], a_i[:max_per_label] + 1
-                trajs = _own_frame(reader, s_i, a_i)
+                trajs = _own_frame(a["agent_fut"][s_i, a_i, :, :2], a["agent_hist"][s_i, a_i, -1])
             for t in trajs:
                 ax.plot(np.r_[0, t[:, 0]], np.r_[0, t[:, 1]], color=_COLORS[m], lw=0.6,
                         alpha=0.5)
@@ -255,17 +255,12 @@ def plot_ego_futures(root: Path, path: Path, max_per_label: int = 300) -> None:
     plt.close(fig)
 
 
-def _own_frame(reader, s_i: np.ndarray, a_i: np.ndarray) -> np.ndarray:
-    """Futures of agents (sample s_i, agent a_i) in each agent's own current frame."""
+def _own_frame(fut: np.ndarray, hist: np.ndarray) -> np.ndarray:
+    """Futures (n, T, 2) in the frame of each agent's current pose (hist (n, 7) rows)."""
     from sim.geometry import to_frame
 
-    a = reader.arrays(("agent_fut", "agent_hist"))
-    out = []
-    for s, k in zip(s_i, a_i, strict=True):
-        h = a["agent_hist"][s, k, -1]
-        yaw = math.atan2(h[3], h[2])
-        out.append(to_frame(a["agent_fut"][s, k, :, :2], h[:2], yaw))
-    return np.array(out).reshape(-1, a["agent_fut"].shape[2], 2)
+    yaw = np.arctan2(hist[:, 3], hist[:, 2])
+    return to_frame(fut, hist[:, None, :2], yaw[:, None])
 
 
 def plot_manoeuvres(st: dict, path: Path) -> None:

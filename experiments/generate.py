@@ -24,16 +24,14 @@ from sim.dataset import (
     FAMILY_NAMES,
     FORMAT_VERSION,
     SPLITS,
-    DatasetError,
     episode_samples,
     pack_scenes,
     scene_record,
     scene_split,
-    sha256_file,
     write_arrays,
-    write_json_atomic,
 )
 from sim.episode import run_episode
+from sim.files import sha256_file, write_json_atomic
 from sim.perception import SampleConfig
 from sim.scenarios import MANOEUVRES, ScenarioConfig, sample_scenario, scene_seed
 
@@ -104,6 +102,7 @@ def build_shard(cfg: GenerateConfig, k: int, out: Path) -> dict:
     full = arrays["agent_fut_valid"].all(axis=2) & arrays["agent_mask"]
     rec = {"file": path.name, "scenes": [index[0], index[-1] + 1],
            "samples": int(len(arrays["scene"])), "sha256": digest,
+           "scene_samples": [int(len(s["scene"])) for s in samples],
            "bytes": path.stat().st_size, "d_ego": int(full[:, 0].sum()),
            "d_agent": int(full[:, 1:].sum()), "sim_seconds": sim_time,
            "wall_seconds": time.perf_counter() - t0}
@@ -198,14 +197,9 @@ def write_manifest(cfg: GenerateConfig, out: Path, shards: list[dict]) -> dict:
         "manoeuvres": list(MANOEUVRES),
         "ego_mix": cfg.scenario.ego_mix,
         "splits": splits,
-        "shards": [{k: s[k] for k in ("file", "scenes", "samples", "sha256", "bytes", "d_ego",
-                                      "d_agent")} for s in shards],
+        "shards": [{k: s[k] for k in ("file", "scenes", "samples", "scene_samples", "sha256",
+                                      "bytes", "d_ego", "d_agent")} for s in shards],
     }
     write_json_atomic(out / "manifest.json", manifest)
     return manifest
 
-
-def check_complete(out: Path) -> None:
-    if not (Path(out) / "manifest.json").is_file():
-        raise DatasetError(f"{out}: generation did not finish (no manifest.json); run "
-                           f"`fump generate` again with the same arguments to resume")

@@ -18,8 +18,6 @@ from __future__ import annotations
 import hashlib
 import io
 import json
-import os
-import tempfile
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from sim.episode import COL, EpisodeLog, classify, episode_labels, episode_quality, vehicle_lanes
+from sim.files import sha256_file, write_atomic
 from sim.perception import History, SampleConfig, build_sample, route_polyline
 from sim.scenarios import FAMILIES, MANOEUVRES, graph_for
 
@@ -146,36 +145,8 @@ def write_arrays(path: Path, arrays: dict[str, np.ndarray]) -> str:
             np.lib.format.write_array(member, a, allow_pickle=False)
             zf.writestr(info, member.getvalue(), compresslevel=6)
     data = buf.getvalue()
-    write_bytes_atomic(Path(path), data)
+    write_atomic(path, data)
     return hashlib.sha256(data).hexdigest()
-
-
-def write_bytes_atomic(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
-def write_json_atomic(path: Path, obj: object) -> None:
-    write_bytes_atomic(Path(path), (json.dumps(obj, indent=1, sort_keys=True) + "\n").encode())
-
-
-def sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def read_arrays(path: Path) -> dict[str, np.ndarray]:
@@ -210,6 +181,8 @@ class ShardInfo:
     file: str
     scenes: tuple[int, int]
     samples: int
+    scene_samples: list[int]
+    """Samples of each scene of the shard, stored scene after scene."""
     sha256: str
 
 
@@ -233,8 +206,12 @@ class DatasetReader:
                                f"{FORMAT_VERSION}; regenerate the dataset")
         if split is not None and split not in SPLITS:
             raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
-        self.shards = [ShardInfo(s["file"], tuple(s["scenes"]), s["samples"], s["sha256"])
-                       for s in self.manifest["shards"]]
+        try:
+            self.shards = [ShardInfo(s["file"], tuple(s["scenes"]), s["samples"],
+                                     list(s["scene_samples"]), s["sha256"])
+                           for s in self.manifest["shards"]]
+        except (KeyError, TypeError) as e:
+            raise DatasetError(f"{man}: shard entry without {e}") from e
         if verify:
             for s in self.shards:
                 path = self.root / s.file
@@ -249,11 +226,12 @@ class DatasetReader:
         keep = None if split is None else set(splits[split])
         self._index: list[tuple[int, int]] = []  # (shard, row)
         self._cache: dict[int, dict[str, np.ndarray]] = {}
-        for k, s in enumerate(self.shards):
-            scenes = self._load(k)["scene"] if keep is not None else None
-            for r in range(s.samples):
-                if keep is None or int(scenes[r]) in keep:
-                    self._index.append((k, r))
+        for k, s in enumerate(self.shards):  # from the manifest: no shard is read here
+            row = 0
+            for scene, count in zip(range(*s.scenes), s.scene_samples, strict=True):
+                if keep is None or scene in keep:
+                    self._index.extend((k, r) for r in range(row, row + count))
+                row += count
 
     def _load(self, k: int) -> dict[str, np.ndarray]:
         if k not in self._cache:

@@ -12,7 +12,7 @@ import numpy as np
 
 from sim.experts import Experts
 from sim.roads import LaneGraph
-from sim.scenarios import MANOEUVRES, Scenario, ScenarioConfig, graph_for
+from sim.scenarios import Scenario, ScenarioConfig, graph_for
 from sim.vehicle import CLASS_IDS
 from sim.world import World
 
@@ -46,6 +46,9 @@ class EpisodeLog:
     routes: list[list[int]]
     lane_changes: np.ndarray
     events: list[tuple[int, str, float]] = dataclasses.field(default_factory=list)
+    lanes_geo: dict[int, tuple[np.ndarray, np.ndarray]] = dataclasses.field(
+        default_factory=dict, repr=False)
+    """Cache of :func:`vehicle_lanes` per frame stride."""
 
     @property
     def n(self) -> int:
@@ -190,13 +193,19 @@ def candidate_lanes(graph: LaneGraph, route: list[int]) -> list[int]:
 
 
 def vehicle_lanes(log: EpisodeLog, every: int = 5) -> tuple[np.ndarray, np.ndarray]:
-    """Geometric lane of every vehicle at every ``every``-th frame: (frames idx, (F', N))."""
+    """Geometric lane of every vehicle at every ``every``-th frame: (frames idx, (F', N)).
+
+    Computed once per log and rate (labels, intent checks and samples all read it).
+    """
+    if every in log.lanes_geo:
+        return log.lanes_geo[every]
     graph = graph_for(log.scenario.map)
     idx = np.arange(0, len(log.time), every)
     out = np.full((len(idx), log.n), -1)
     for i in range(log.n):
         cand = candidate_lanes(graph, log.scenario.routes[i] + log.routes[i])
         out[:, i] = geometric_lanes(graph, log.states[idx, i, :2], log.states[idx, i, 2], cand)
+    log.lanes_geo[every] = (idx, out)
     return idx, out
 
 
@@ -206,10 +215,6 @@ def episode_labels(log: EpisodeLog) -> list[str]:
     idx, lanes = vehicle_lanes(log)
     return [classify(graph, log.states[idx, i, :2], log.states[idx, i, 2],
                      log.states[idx, i, COL["speed"]], lanes[:, i]) for i in range(log.n)]
-
-
-def label_id(name: str) -> int:
-    return MANOEUVRES.index(name)
 
 
 # --- comfort (METRICS.md bounds) ---------------------------------------------------------------

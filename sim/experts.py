@@ -292,7 +292,11 @@ class RoutePaths:
         self.end = np.zeros(self.n)
         self.index = np.zeros(self.n, dtype=int)
         self.routes: list[list[int]] = [[] for _ in routes]
-        self.lane_start: list[np.ndarray] = [np.zeros(0)] * self.n
+        # The route's lanes as padded rows: id (-1 pad), start and end arclength (inf pad).
+        r = max(len(x) for x in routes)
+        self.lanes = np.full((self.n, r), -1)
+        self.lane_s0 = np.full((self.n, r), np.inf)
+        self.lane_s1 = np.full((self.n, r), np.inf)
         self._rows = np.arange(self.n)
         for i, (r, row) in enumerate(zip(routes, rows, strict=True)):
             self._fill(i, r, row)
@@ -338,7 +342,16 @@ class RoutePaths:
         self.kappa[i] = np.abs(dh)
         self.end[i] = s[-1]
         self.routes[i] = list(route)
-        self.lane_start[i] = starts
+        if len(route) > self.lanes.shape[1]:
+            grow = ((0, 0), (0, len(route) - self.lanes.shape[1]))
+            self.lanes = np.pad(self.lanes, grow, constant_values=-1)
+            self.lane_s0 = np.pad(self.lane_s0, grow, constant_values=np.inf)
+            self.lane_s1 = np.pad(self.lane_s1, grow, constant_values=np.inf)
+        m = len(route)
+        self.lanes[i], self.lane_s0[i], self.lane_s1[i] = -1, np.inf, np.inf
+        self.lanes[i, :m] = route
+        self.lane_s0[i, :m] = starts
+        self.lane_s1[i, :m] = starts + np.array([self.graph.lanes[k].length for k in route])
 
     def set_route(self, i: int, route: list[int], xy: np.ndarray) -> None:
         """Replace vehicle i's route and put its progress at the point nearest ``xy``."""
@@ -588,18 +601,16 @@ class Experts:
     def _conflict_lanes(self, k: int = 3) -> tuple[np.ndarray, np.ndarray]:
         """(N, k) the next conflict-capable lanes on each route (-1 padded), and the
         arclength of their starts on the route."""
-        lanes = np.full((self.n, k), -1)
-        starts = np.zeros((self.n, k))
-        prog = self.paths.progress()
-        for i in range(self.n):  # routes are short lists: a few lanes each
-            r, st = self.paths.routes[i], self.paths.lane_start[i]
-            m = 0
-            for lid, s0 in zip(r, st, strict=True):
-                if m == k:
-                    break
-                if self.conf.capable[lid] and s0 + self.graph.lanes[lid].length > prog[i]:
-                    lanes[i, m], starts[i, m] = lid, s0
-                    m += 1
+        p = self.paths
+        ahead = (p.lanes >= 0) & (p.lane_s1 > p.progress()[:, None])
+        keep = ahead & self.conf.capable[np.maximum(p.lanes, 0)]
+        order = np.argsort(~keep, axis=1, kind="stable")[:, :k]  # first k kept, route order
+        rows = self._rows[:, None]
+        pad = max(k - order.shape[1], 0)
+        lanes = np.pad(np.where(keep[rows, order], p.lanes[rows, order], -1), ((0, 0), (0, pad)),
+                       constant_values=-1)
+        starts = np.pad(np.where(keep[rows, order], p.lane_s0[rows, order], 0.0),
+                        ((0, 0), (0, pad)))
         return lanes, starts
 
     def _yield_gap(self, st: VehicleStates, v: np.ndarray) -> np.ndarray:
@@ -675,10 +686,10 @@ class Experts:
         gaps = ahead - (self.length[:, None] + self.length[None, :]) / 2  # >0 j ahead of i
         back_gaps = -ahead - (self.length[:, None] + self.length[None, :]) / 2
         lane_now = self.paths.current_lane()
-        remaining = np.array([self.graph.lanes[lid].length for lid in lane_now])
-        # Distance to the end of the current lane along the route.
-        lane_end = np.array([self.paths.lane_start[i][self.paths.routes[i].index(lane_now[i])]
-                             for i in range(self.n)]) + remaining - self.paths.progress()
+        # Distance to the end of the current lane: the first route lane ending ahead.
+        prog = self.paths.progress()
+        lane_end = np.min(np.where(self.paths.lane_s1 > prog[:, None], self.paths.lane_s1,
+                                   np.inf), axis=1) - prog
         changing = self.time < self.lc_t0 + self.lc_T + 0.5
         near = (np.abs(ahead) < 25.0) & (np.abs(rel.lat) < 1.5 * w) & rel.in_window & ~self._eye
         busy = np.any(near & changing[None, :], axis=1)  # a neighbour is changing lanes

@@ -215,9 +215,11 @@ class _Scene:
 
     def fill(self, lanes: list[int], margin_end: float = 25.0, margin_start: float = 5.0,
              keep_clear: Callable[[int, float], bool] | None = None,
-             near: float = 70.0) -> None:
-        """Add random other vehicles on ``lanes`` until the scene has its vehicle count,
-        within ``near`` metres of the ego's start (so that they appear in its samples)."""
+             near: float = 70.0, share: float = 1.0) -> None:
+        """Add random other vehicles on ``lanes`` within ``near`` metres of the ego's start
+        (so that they appear in its samples): ``share`` of the places still open in the
+        scene's vehicle count."""
+        upto = len(self.classes) + int(share * (self.n_target - len(self.classes)))
         ego = self.graph.lanes[self.spawns[0].lane].to_xy(np.array(self.spawns[0].s))
         # Only the stretches of the lanes near the ego: sample s on them.
         spans = []
@@ -232,7 +234,7 @@ class _Scene:
             return
         weights = np.array([hi - lo for _, lo, hi in spans])
         tries = 0
-        while len(self.classes) < self.n_target and tries < 400:
+        while len(self.classes) < upto and tries < 400:
             tries += 1
             lane, lo, hi = spans[int(self.rng.choice(len(spans), p=weights / weights.sum()))]
             s = float(self.rng.uniform(lo, hi))
@@ -458,10 +460,8 @@ def _intersection_scene(family: str, intent: str, turn: str, rng: np.random.Gene
     scene.no_lane_change(0)
     incoming = [i for k in range(4) for i in _arm_lanes(g, k, True)]
     outgoing = [i for k in range(4) for i in _arm_lanes(g, k, False)]
-    n_in = len(scene.classes) + int(0.75 * (scene.n_target - len(scene.classes)))
-    target, scene.n_target = scene.n_target, n_in  # most others come towards the junction
-    scene.fill(incoming, margin_end=20.0, margin_start=15.0)
-    scene.n_target = target
+    # Most others come towards the junction.
+    scene.fill(incoming, margin_end=20.0, margin_start=15.0, share=0.75)
     scene.fill(outgoing, margin_end=20.0, margin_start=15.0)
     return scene
 
@@ -509,10 +509,7 @@ def roundabout(rng: np.random.Generator, cfg: ScenarioConfig) -> _Scene:
     # Most others come towards the ring, close to it: they drive through it too.
     incoming = [i for k in range(4) for i in _arm_lanes(g, k, True)]
     outgoing = [i for k in range(4) for i in _arm_lanes(g, k, False)]
-    target, scene.n_target = scene.n_target, len(scene.classes) + int(
-        0.8 * (scene.n_target - len(scene.classes)))
-    scene.fill(incoming, margin_end=10.0, margin_start=15.0, near=60.0)
-    scene.n_target = target
+    scene.fill(incoming, margin_end=10.0, margin_start=15.0, near=60.0, share=0.8)
     scene.fill(outgoing, margin_end=20.0, margin_start=15.0, near=60.0)
     return scene
 
@@ -560,7 +557,8 @@ def cut_in(rng: np.random.Generator, cfg: ScenarioConfig) -> _Scene:
     lane = int(rng.choice(_forward(g)))
     s0 = float(rng.uniform(20, 50))
     _ego_on(scene, lane, s0, speed_frac=0.85)
-    side, nb = _adjacent(g, lane)[int(rng.integers(len(_adjacent(g, lane))))]
+    adjacent = _adjacent(g, lane)
+    side, nb = adjacent[int(rng.integers(len(adjacent)))]
     cutter = scene.put(nb, s0 + float(rng.uniform(10, 16)), "car",
                        speed=0.85 * g.lanes[nb].speed_limit)
     assert cutter is not None
@@ -604,7 +602,8 @@ def blind_spot(rng: np.random.Generator, cfg: ScenarioConfig) -> _Scene:
     lane = int(rng.choice(_forward(g)))
     s0 = float(rng.uniform(40, 70))
     _ego_on(scene, lane, s0, speed_frac=0.75)
-    side, nb = _adjacent(g, lane)[int(rng.integers(len(_adjacent(g, lane))))]
+    adjacent = _adjacent(g, lane)
+    side, nb = adjacent[int(rng.integers(len(adjacent)))]
     intruder = scene.put(nb, s0 - float(rng.uniform(8, 14)), "car",
                          speed=0.95 * g.lanes[nb].speed_limit)
     assert intruder is not None
