@@ -301,8 +301,9 @@ def register(name: str) -> Callable:
 @register("cruise")
 def cruise(rng: np.random.Generator, cfg: ScenarioConfig) -> _Scene:
     """The ego drives on along its lane; the map may be a highway, an intersection (ego
-    straight through), a merge (ego on the main road) or a U-turn road (ego leaving it)."""
-    kind = rng.choice(["highway", "highway", "intersection", "merge", "uturn"])
+    straight through), a merge (ego on the main road), or a U-turn road or a roundabout that
+    the ego leaves slowly behind a slow leader while the others turn round behind it."""
+    kind = rng.choice(["highway", "highway", "intersection", "merge", "uturn", "roundabout"])
     if kind == "highway":
         scene = _Scene("cruise", "cruise", _highway(rng), rng, cfg)
         g = scene.graph
@@ -323,15 +324,32 @@ def cruise(rng: np.random.Generator, cfg: ScenarioConfig) -> _Scene:
                 and math.cos(ln.headings[0]) > 0.5]
         _ego_on(scene, int(rng.choice(main)), float(rng.uniform(30, 100)))
         _merge_others(scene)
-    else:
+    elif kind == "uturn":
         scene = _Scene("cruise", "cruise", MapConfig(family="uturn", length=250.0,
                                                      lanes_per_direction=2), rng, cfg)
         g = scene.graph
         back = [ln.id for ln in g.lanes if ln.kind == "road" and math.cos(ln.headings[0]) < -0.5]
-        _ego_on(scene, int(rng.choice(back)), float(rng.uniform(10, 40)))
+        lane = int(rng.choice(back))
+        _slow_leader(scene, lane, float(rng.uniform(5, 15)))
         _uturn_others(scene)
+    else:
+        scene = _Scene("cruise", "cruise", MapConfig(family="roundabout", length=160.0,
+                                                     speed_limit=11.0), rng, cfg)
+        lane = _arm_lanes(scene.graph, int(rng.integers(4)), incoming=False)[0]
+        _slow_leader(scene, lane, float(rng.uniform(5, 15)))
+        _roundabout_others(scene)
     scene.no_lane_change(0)
     return scene
+
+
+def _slow_leader(scene: _Scene, lane: int, s0: float) -> None:
+    """The ego at (lane, s0) behind a leader that keeps to a third of the speed limit."""
+    v = float(scene.rng.uniform(0.3, 0.4)) * scene.graph.lanes[lane].speed_limit
+    _ego_on(scene, lane, s0, speed_frac=v / scene.graph.lanes[lane].speed_limit)
+    lead = scene.put(lane, s0 + float(scene.rng.uniform(15, 25)), "car", speed=v)
+    assert lead is not None
+    scene.events.append(Event(time=0.0, vehicle=lead, kind="speed", speed=v))
+    scene.no_lane_change(lead)
 
 
 @register("follow")
@@ -502,6 +520,12 @@ def roundabout(rng: np.random.Generator, cfg: ScenarioConfig) -> _Scene:
     _ego_on(scene, start, max(ln.length - dist, 5.0), speed_frac=0.8, route=route)
     scene.arms = (arm, exit_arm)
     scene.no_lane_change(0)
+    _roundabout_others(scene)
+    return scene
+
+
+def _roundabout_others(scene: _Scene) -> None:
+    g, rng = scene.graph, scene.rng
     ring = [ln.id for ln in g.lanes if ln.kind == "ring"]
     for _ in range(int(rng.integers(2, 5))):
         lane = int(rng.choice(ring))
@@ -511,7 +535,6 @@ def roundabout(rng: np.random.Generator, cfg: ScenarioConfig) -> _Scene:
     outgoing = [i for k in range(4) for i in _arm_lanes(g, k, False)]
     scene.fill(incoming, margin_end=10.0, margin_start=15.0, near=60.0, share=0.8)
     scene.fill(outgoing, margin_end=20.0, margin_start=15.0, near=60.0)
-    return scene
 
 
 def _uturn_others(scene: _Scene) -> None:
@@ -524,6 +547,10 @@ def _uturn_others(scene: _Scene) -> None:
         # No faster than comfortable braking (1.5 m/s^2) down to the bulb's 4 m/s allows.
         v = min(0.8 * g.lanes[inner].speed_limit, math.sqrt(16.0 + 3.0 * max(L - s - 5, 0)))
         scene.put(inner, s, "car", speed=v)
+    bulb = g.lanes[next(k for k in g.lanes[inner].successors if g.lanes[k].turn == "uturn")]
+    for _ in range(int(scene.rng.integers(1, 3))):  # already turning round
+        scene.put(bulb.id, float(scene.rng.uniform(3.0, bulb.length - 8.0)), "car",
+                  speed=min(3.5, bulb.speed_limit))
     scene.fill(_road_lanes(g), margin_end=60.0)
 
 
