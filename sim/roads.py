@@ -264,8 +264,15 @@ class LaneGraph:
         shape = np.ceil((hi - lo) / res).astype(int)
         grid = np.zeros((shape[0], shape[1]), dtype=bool)
         polys = []
-        for ln in self.lanes:  # lane strips in short pieces, so each bounding box stays small
-            left, right = ln.boundary(1), ln.boundary(-1)
+        # Lane strips in short pieces, so each bounding box stays small. Each strip is 1 mm
+        # larger on every side: neighbouring and successive strips then overlap instead of
+        # sharing an edge, on which contains_points may count a cell centre for neither (a
+        # seam of "off-road" cells along lane boundaries and joins).
+        eps = 1e-3
+        for ln in self.lanes:
+            s = ln.s.copy()
+            s[0], s[-1] = -eps, ln.length + eps
+            left, right = ln.to_xy(s, ln.width / 2 + eps), ln.to_xy(s, -ln.width / 2 - eps)
             for i in range(0, len(left) - 1, 16):
                 j = min(i + 16, len(left) - 1) + 1
                 polys.append(np.concatenate([left[i:j], right[i:j][::-1]]))

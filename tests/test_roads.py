@@ -131,3 +131,13 @@ def test_bad_map_config_names_the_field():
         MapConfig(lane_width=0.5)
     with pytest.raises(ValueError, match="lanes_per_direction"):
         MapConfig(lanes_per_direction=0)
+
+
+@pytest.mark.parametrize("family", sorted(MAP_FAMILIES))
+def test_drivable_raster_has_no_seams_between_lanes(family):
+    """Centerlines and the boundaries shared by neighbour lanes are drivable all along."""
+    g = build_map(MapConfig(family=family, lanes_per_direction=3))
+    for ln in g.lanes:
+        s = ln.s[1:-1]  # the ends of the map's outer lanes sit on the raster's edge
+        for d in [0.0] + ([ln.width / 2] if ln.left >= 0 else []):
+            assert g.is_drivable(ln.to_xy(s, d)).all(), (ln.id, d)
