@@ -95,6 +95,28 @@ def cmd_data(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_train(args: argparse.Namespace) -> int:
+    from experiments.config import load_config
+    from experiments.train import TrainConfig, train
+
+    overrides = list(args.overrides)
+    for key, val in (("model.variant", args.variant), ("data", args.data),
+                     ("steps", args.steps), ("seed", args.seed)):
+        if val is not None:
+            overrides.append(f"{key}={val}" if not isinstance(val, (str, Path))
+                             else f'{key}="{val}"')
+    cfg = load_config(TrainConfig, args.config, overrides)
+    out = args.out or Path("runs") / f"train-{cfg.model.variant}-seed{cfg.seed}"
+    s = train(cfg, out, progress=not args.quiet)
+    f = s["final"]
+    print(f"{cfg.model.variant}: {s['parameters']:,} parameters, step {s['steps_done']}, "
+          f"val/l2_avg {f.get('val/l2_avg', float('nan')):.3f} m, val/min_ade "
+          f"{f.get('val/min_ade', float('nan')):.3f} m, "
+          f"{s['samples_per_s_this_call']:.0f} samples/s")
+    print(f"wrote {out}/last.pt, best.pt, metrics.csv, loss_curve.png, summary.json, config.toml")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="fump", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -133,6 +155,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, default=None, help="output folder")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_data)
+
+    p = sub.add_parser("train", help="train a model variant on a generated dataset "
+                                     "(resumable: rerun with the same --out)")
+    _add_config_args(p)
+    p.add_argument("--variant", default=None,
+                   help="ad_mlp, ego_only, ump, ump_ecsa or fump (default fump)")
+    p.add_argument("--data", type=Path, default=None, help="dataset folder")
+    p.add_argument("--steps", type=int, default=None, help="optimiser steps")
+    p.add_argument("--seed", type=int, default=None)
+    p.add_argument("--out", type=Path, default=None, help="run folder")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_train)
 
     p = sub.add_parser("bench", help="benchmarks that print ratios to a same-run reference")
     p.add_argument("target", choices=["sim", "mpc", "generate"], help="what to benchmark")

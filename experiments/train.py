@@ -1,0 +1,290 @@
+"""``fump train``: train one model variant on a generated dataset, resumably.
+
+AdamW with linear warm-up and a cosine schedule, gradient clipping, seeded and
+deterministic on CPU. Every random draw of step k (batch order, ego-state masking, memory
+refresh) is a function of (seed, k), and a checkpoint holds the model (memory queue
+included), the optimiser and the log, so a resumed run continues exactly: the same loss
+curve as an uninterrupted one. Outputs in the run folder:
+
+* ``config.toml`` -- the resolved TrainConfig (model config inside);
+* ``last.pt`` (every ``ckpt_every`` steps and at the end), ``best.pt`` (lowest val/l2_avg);
+* ``metrics.csv`` -- fixed column names (``train/loss_plan``, ``val/l2_avg``, ...);
+* ``loss_curve.png``, ``summary.json``.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from experiments.config import save_toml, to_dict, write_atomic, write_json
+from experiments.metrics import motion_metrics, plan_l2
+from models.data import to_tensors
+from models.fump import FUMP, ModelConfig, best_plan
+from sim.dataset import SAMPLE_KEYS, DatasetReader
+
+TRAIN_KEYS = ("loss", "loss_plan", "loss_cls", "loss_motion", "loss_refine", "loss_dist",
+              "loss_state")
+VAL_KEYS = ("l2_1s", "l2_2s", "l2_3s", "l2_avg", "l2_at_3s", "min_ade", "min_fde",
+            "miss_rate", "state_mae_speed")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Everything a training run depends on (saved with it)."""
+
+    data: str = "data/demos-seed0-n120"
+    """Dataset folder (fump generate)."""
+    steps: int = 2000
+    """Optimiser steps."""
+    batch_size: int = 32
+    """Samples per step."""
+    lr: float = 1e-3
+    """Peak learning rate."""
+    weight_decay: float = 0.01
+    """AdamW weight decay."""
+    warmup: int = 100
+    """Linear warm-up steps."""
+    clip: float = 5.0
+    """Gradient-norm clip."""
+    seed: int = 0
+    """Seed of initialisation, batch order and training-time randomness."""
+    log_every: int = 25
+    """Steps per train row of metrics.csv."""
+    val_every: int = 250
+    """Steps between validations (and checkpoints)."""
+    val_batches: int = 0
+    """Validation batches (0: the whole validation split)."""
+    threads: int = 1
+    """torch threads (small models run fastest on one)."""
+    model: ModelConfig = field(default_factory=ModelConfig)
+    """Architecture and loss weights; ``model.variant`` picks the variant."""
+
+    def __post_init__(self) -> None:
+        for name in ("steps", "batch_size", "log_every", "val_every", "threads"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"TrainConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.val_every % self.log_every:
+            raise ValueError(f"TrainConfig.val_every ({self.val_every}) must be a multiple of "
+                             f"log_every ({self.log_every})")
+        if not (self.lr > 0 and math.isfinite(self.lr)):
+            raise ValueError(f"TrainConfig.lr must be > 0, got {self.lr}")
+
+
+def lr_at(cfg: TrainConfig, step: int) -> float:
+    """Linear warm-up to ``lr``, then cosine decay to 0 at ``steps``."""
+    if step < cfg.warmup:
+        return cfg.lr * (step + 1) / cfg.warmup
+    t = (step - cfg.warmup) / max(cfg.steps - cfg.warmup, 1)
+    return cfg.lr * 0.5 * (1.0 + math.cos(math.pi * min(t, 1.0)))
+
+
+def step_generator(seed: int, step: int) -> torch.Generator:
+    return torch.Generator().manual_seed(seed * 1_000_003 + step)
+
+
+class Split:
+    """One dataset split held in memory as tensors."""
+
+    def __init__(self, root: str | Path, split: str):
+        reader = DatasetReader(root, split)
+        if len(reader) == 0:
+            raise ValueError(f"{root}: the {split} split has no samples")
+        arrays = reader.arrays(SAMPLE_KEYS + ("family", "agent_label"))
+        self.tensors = to_tensors(arrays)
+        self.n = len(reader)
+
+    def batch(self, idx: torch.Tensor) -> dict[str, torch.Tensor]:
+        return {k: v[idx] for k, v in self.tensors.items()}
+
+
+def batch_indices(n: int, batch_size: int, seed: int, step: int) -> torch.Tensor:
+    """Sample indices of training step ``step``: consecutive slices of per-epoch random
+    permutations, each seeded by (seed, epoch) -- no state to save, exact on resume."""
+    start = step * batch_size
+    out = []
+    while len(out) < batch_size:
+        epoch, pos = divmod(start + len(out), n)
+        perm = torch.randperm(n, generator=torch.Generator().manual_seed(seed * 7919 + epoch))
+        out.extend(perm[pos: pos + batch_size - len(out)].tolist())
+    return torch.tensor(out)
+
+
+@torch.no_grad()
+def evaluate(model: FUMP, split: Split, batch_size: int = 64, max_batches: int = 0
+             ) -> dict[str, float]:
+    """Open-loop validation metrics (experiments.metrics) of the highest-scored plan."""
+    model.eval()
+    plans, gts, valids, motions, mgts, mvalids, speed_err = [], [], [], [], [], [], []
+    n = split.n
+    for b, i in enumerate(range(0, n, batch_size)):
+        if max_batches and b >= max_batches:
+            break
+        batch = split.batch(torch.arange(i, min(i + batch_size, n)))
+        out = model(batch)
+        plans.append(best_plan(out).numpy())
+        gts.append(batch["agent_fut"][:, 0].numpy())
+        valids.append(batch["agent_fut_valid"][:, 0].numpy())
+        others = batch["agent_mask"].clone()
+        others[:, 0] = False
+        motions.append(out["motion"][others].numpy())
+        mgts.append(batch["agent_fut"][others].numpy())
+        mvalids.append(batch["agent_fut_valid"][others].numpy())
+        speed_err.append((out["state"][:, 0] - batch["ego_state"][:, 0]).abs().numpy())
+    res = plan_l2(np.concatenate(plans), np.concatenate(gts), np.concatenate(valids))
+    res.update(motion_metrics(np.concatenate(motions), np.concatenate(mgts),
+                              np.concatenate(mvalids)))
+    res["state_mae_speed"] = float(np.concatenate(speed_err).mean())
+    return res
+
+
+def save_checkpoint(path: Path, model: FUMP, opt: torch.optim.Optimizer, cfg: TrainConfig,
+                    step: int, rows: list[dict], best: float) -> None:
+    """Atomic: the previous checkpoint stays whole until the new one is complete."""
+    buf = io.BytesIO()
+    torch.save({"model_config": model.cfg.to_dict(), "train_config": to_dict(cfg),
+                "model": model.state_dict(), "optimizer": opt.state_dict(), "step": step,
+                "rows": rows, "best": best}, buf)
+    write_atomic(path, buf.getvalue())
+
+
+def write_csv(path: Path, rows: list[dict]) -> None:
+    cols = ["step", "lr"] + [f"train/{k}" for k in TRAIN_KEYS] + [f"val/{k}" for k in VAL_KEYS]
+    s = io.StringIO()
+    w = csv.DictWriter(s, fieldnames=cols, extrasaction="ignore")
+    w.writeheader()
+    for r in rows:
+        w.writerow({c: r.get(c, "") for c in cols})
+    write_atomic(path, s.getvalue())
+
+
+def plot_curves(path: Path, rows: list[dict], title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4))
+    tr = [r for r in rows if "train/loss" in r]
+    for k in ("loss", "loss_plan", "loss_motion", "loss_refine"):
+        pts = [(r["step"], r[f"train/{k}"]) for r in tr if f"train/{k}" in r]
+        if pts:
+            a.plot(*zip(*pts, strict=True), label=f"train/{k}")
+    a.set_yscale("log")
+    a.set_xlabel("step")
+    a.set_title("training losses")
+    a.legend(fontsize=8)
+    va = [r for r in rows if "val/l2_avg" in r]
+    for k in ("l2_avg", "l2_3s", "min_ade"):
+        pts = [(r["step"], r[f"val/{k}"]) for r in va if f"val/{k}" in r]
+        if pts:
+            b.plot(*zip(*pts, strict=True), marker="o", label=f"val/{k} [m]")
+    b.set_xlabel("step")
+    b.set_title("validation")
+    b.legend(fontsize=8)
+    fig.suptitle(title)
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
+    plt.close(fig)
+    write_atomic(path, buf.getvalue())
+
+
+def train(cfg: TrainConfig, out: Path, progress: bool = True, stop_after: int | None = None
+          ) -> dict:
+    """Train (or resume from ``out/last.pt``); ``stop_after`` stops early after that many
+    steps of this call, as an interruption would (for tests)."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    torch.set_num_threads(cfg.threads)
+    torch.use_deterministic_algorithms(True)
+    train_split, val_split = Split(cfg.data, "train"), Split(cfg.data, "val")
+    torch.manual_seed(cfg.seed)
+    model = FUMP(cfg.model)
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    rows: list[dict] = []
+    start, best = 0, math.inf
+    last = out / "last.pt"
+    if last.exists():
+        ck = torch.load(last, map_location="cpu", weights_only=True)
+        saved = ck.get("train_config", {})
+        if saved != to_dict(cfg):
+            diff = sorted(k for k in set(saved) | set(to_dict(cfg))
+                          if saved.get(k) != to_dict(cfg).get(k))
+            raise ValueError(f"{last}: was trained with another config (differs in {diff}); "
+                             f"use another --out or the same config")
+        model.load_state_dict(ck["model"])
+        opt.load_state_dict(ck["optimizer"])
+        start, rows, best = int(ck["step"]), list(ck["rows"]), float(ck["best"])
+    save_toml(out / "config.toml", cfg)
+    n_params = sum(p.numel() for p in model.parameters())
+
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=cfg.steps, initial=start, desc=f"train {cfg.model.variant}",
+                   unit="step", dynamic_ncols=True)
+    acc: dict[str, list[float]] = {}
+    t0, done = time.perf_counter(), 0
+    for step in range(start, cfg.steps):
+        if stop_after is not None and done >= stop_after:
+            break
+        model.train()
+        for g in opt.param_groups:
+            g["lr"] = lr_at(cfg, step)
+        gen = step_generator(cfg.seed, step)
+        batch = train_split.batch(batch_indices(train_split.n, cfg.batch_size, cfg.seed, step))
+        result = model(batch, gen)
+        loss, parts = model.loss(batch, result, gen)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.clip)
+        opt.step()
+        done += 1
+        for k, v in parts.items():
+            acc.setdefault(k, []).append(v)
+        s = step + 1
+        if s % cfg.log_every == 0 or s == cfg.steps:
+            row = {"step": s, "lr": lr_at(cfg, step)}
+            row.update({f"train/{k}": float(np.mean(v)) for k, v in acc.items()})
+            acc = {}
+            if s % cfg.val_every == 0 or s == cfg.steps:
+                val = evaluate(model, val_split, max_batches=cfg.val_batches)
+                row.update({f"val/{k}": v for k, v in val.items() if k in VAL_KEYS})
+                rows.append(row)
+                if val.get("l2_avg", math.inf) < best:
+                    best = val["l2_avg"]
+                    save_checkpoint(out / "best.pt", model, opt, cfg, s, rows, best)
+                save_checkpoint(last, model, opt, cfg, s, rows, best)
+                write_csv(out / "metrics.csv", rows)
+            else:
+                rows.append(row)
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(loss=f"{parts['loss']:.3f}", plan=f"{parts['loss_plan']:.3f}")
+    if bar is not None:
+        bar.close()
+    wall = time.perf_counter() - t0
+    finished = bool(rows) and rows[-1]["step"] == cfg.steps
+    write_csv(out / "metrics.csv", rows)
+    plot_curves(out / "loss_curve.png", rows, f"{cfg.model.variant} on {cfg.data}")
+    summary = {"variant": cfg.model.variant, "steps_done": rows[-1]["step"] if rows else 0,
+               "finished": finished, "parameters": n_params, "best_val_l2_avg": best,
+               "samples_per_s_this_call": done * cfg.batch_size / max(wall, 1e-9),
+               "train_samples": train_split.n, "val_samples": val_split.n,
+               "final": {k: v for k, v in (rows[-1] if rows else {}).items()},
+               "threads": cfg.threads}
+    write_json(out / "summary.json", summary)
+    return summary
+
+
+def with_variant(cfg: TrainConfig, variant: str) -> TrainConfig:
+    return replace(cfg, model=replace(cfg.model, variant=variant))

@@ -1,0 +1,365 @@
+"""FUMP and its baselines: invariance, permutation, memory queue, gradients, bad input,
+overfitting. Small widths keep it fast; the properties do not depend on the width."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from models.fump import FUMP, VARIANTS, ModelConfig, build, ego_l2, load_model
+from models.losses import candidate_endpoints, wta_loss
+from models.memory import MemoryQueue
+from models.synthetic import synthetic_batch, transform_batch
+
+SMALL = dict(d_model=32, heads=4)
+
+
+def small(variant, **kw):
+    torch.manual_seed(0)
+    return FUMP(ModelConfig(variant=variant, **SMALL, **kw))
+
+
+def move(x, angle, shift):
+    """Points (..., 2) rotated by angle then shifted."""
+    c, s = math.cos(angle), math.sin(angle)
+    R = torch.tensor([[c, -s], [s, c]])
+    return x @ R.T + torch.tensor(shift)
+
+
+@pytest.fixture(scope="module")
+def batch():
+    return synthetic_batch(3, 12, 24, seed=3)
+
+
+# -- invariance --------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("variant", ["ump_ecsa", "fump"])
+def test_ecsa_invariant_to_rigid_motion_and_outputs_move_with_scene(variant, batch):
+    model = small(variant).eval()
+    angle, shift = 2.1, (37.0, -12.5)
+    moved = transform_batch(batch, angle, shift)
+    with torch.no_grad():
+        a, b = model(batch), model(moved)
+    node = torch.cat((batch["agent_mask"], batch["map_mask"].any(-1)), 1)
+    assert torch.allclose(a["ecsa_h"][node], b["ecsa_h"][node], atol=1e-4)
+    assert torch.equal(a["zone"], b["zone"])
+    # EGNN coordinates are equivariant: they move with the scene.
+    assert torch.allclose(move(a["ecsa_coords"][node], angle, shift), b["ecsa_coords"][node],
+                          atol=1e-3)
+    am = batch["agent_mask"]
+    assert torch.allclose(move(a["motion"][am], angle, shift), b["motion"][am], atol=1e-3)
+    assert torch.allclose(move(a["plan"][..., :2], angle, shift), b["plan"][..., :2], atol=1e-3)
+    assert torch.allclose(a["plan_scores"], b["plan_scores"], atol=1e-4)
+    dyaw = torch.remainder(b["plan"][..., 2] - a["plan"][..., 2] - angle + math.pi, 2 * math.pi)
+    assert torch.allclose(dyaw, torch.full_like(dyaw, math.pi), atol=1e-3)
+
+
+@pytest.mark.parametrize("variant", ["ump_ecsa", "fump"])
+def test_mirror_image_is_a_different_scene(variant, batch):
+    model = small(variant).eval()
+    with torch.no_grad():
+        a, b = model(batch), model(transform_batch(batch, 0.0, (0.0, 0.0), mirror=True))
+    node = torch.cat((batch["agent_mask"], batch["map_mask"].any(-1)), 1)
+    assert (a["ecsa_h"][node] - b["ecsa_h"][node]).abs().max() > 1e-2
+    # Left and right zones swap, so the mirror is not an invariance of the zones either.
+    left = (a["zone"] == 1).sum()
+    assert torch.equal((b["zone"] == 2).sum(), left)
+
+
+def test_ego_frame_baseline_is_not_invariant(batch):
+    """The UMP baseline reads ego-frame coordinates: moving the scene changes its output
+    (the ECSA test above is therefore not vacuous)."""
+    model = small("ump").eval()
+    with torch.no_grad():
+        a, b = model(batch), model(transform_batch(batch, 2.1, (37.0, -12.5)))
+    assert (move(a["plan"][..., :2], 2.1, (37.0, -12.5)) - b["plan"][..., :2]).abs().max() > 1e-2
+
+
+# -- permutation -------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_permuting_agents_and_polylines(variant, batch):
+    model = small(variant).eval()
+    A, M = batch["agent_mask"].shape[1], batch["map_mask"].shape[1]
+    g = torch.Generator().manual_seed(5)
+    pa = torch.cat((torch.zeros(1, dtype=torch.long), 1 + torch.randperm(A - 1, generator=g)))
+    pm = torch.randperm(M, generator=g)
+    perm = dict(batch)
+    for k in ("agent_hist", "agent_size", "agent_class", "agent_fut", "agent_fut_valid",
+              "agent_mask", "agent_state"):
+        perm[k] = batch[k][:, pa]
+    for k in ("map_polylines", "map_type", "map_mask"):
+        perm[k] = batch[k][:, pm]
+    with torch.no_grad():
+        a, b = model(batch), model(perm)
+    am = perm["agent_mask"]
+    assert torch.allclose(a["motion"][:, pa][am], b["motion"][am], atol=1e-4)
+    assert torch.allclose(a["motion_scores"][:, pa][am], b["motion_scores"][am], atol=1e-4)
+    assert torch.allclose(a["plan"], b["plan"], atol=1e-4)
+    assert torch.allclose(a["plan_scores"], b["plan_scores"], atol=1e-4)
+
+
+# -- memory queue ------------------------------------------------------------------------------
+
+
+def traj_of(values, T=6):
+    return torch.as_tensor(values, dtype=torch.float32)[:, None, None].expand(-1, T, 3).clone()
+
+
+def test_memory_threshold_is_an_ema_and_admits_above_it():
+    q = MemoryQueue(capacity=10, T=6, gamma=0.2)
+    loss = torch.tensor([1.0, 2.0, 3.0, 6.0])
+    assert q.admit(traj_of(loss), loss) == 2  # eps_1 = 0.8 * 3.0 = 2.4
+    assert float(q.threshold) == pytest.approx(2.4)
+    assert sorted(q.loss[: len(q)].tolist()) == [3.0, 6.0]
+    loss2 = torch.tensor([2.5, 2.6])  # eps_2 = 0.2 * 2.4 + 0.8 * 2.55 = 2.52
+    assert q.admit(traj_of(loss2), loss2) == 1
+    assert float(q.threshold) == pytest.approx(2.52)
+    assert len(q) == 3 and sorted(q.loss[:3].tolist()) == pytest.approx([2.6, 3.0, 6.0])
+    # Entries carry their trajectories.
+    assert torch.equal(q.traj[: len(q), 0, 0], q.loss[: len(q)])
+
+
+def test_memory_when_full_replaces_the_lowest_loss_entry():
+    q = MemoryQueue(capacity=3, T=6, gamma=0.2)
+    q.admit(traj_of([5.0, 6.0, 7.0]), torch.tensor([5.0, 6.0, 7.0]))  # eps = 4.8: all enter
+    assert len(q) == 3
+    q.threshold.fill_(0.0)
+    loss = torch.tensor([9.0, 8.0, 0.5, 0.5])  # eps = 0.8 * 4.5 = 3.6: 9 then 8 enter
+    assert q.admit(traj_of(loss), loss) == 2
+    assert sorted(q.loss.tolist()) == [7.0, 8.0, 9.0]  # 9 replaced 5, then 8 replaced 6
+    # In batch order: an admitted sample below every entry still replaces the lowest one.
+    q.threshold.fill_(0.0)
+    loss = torch.tensor([6.5, 0.1, 0.1, 0.1, 0.1, 0.1])  # eps = 0.8 * 1.167 = 0.933
+    q.admit(traj_of(loss), loss)
+    assert sorted(q.loss.tolist()) == [6.5, 8.0, 9.0]
+
+
+def test_memory_refresh_replaces_exactly_one_entry_with_a_batch_sample():
+    q = MemoryQueue(capacity=5, T=6, gamma=0.2)
+    q.admit(traj_of([10.0, 11.0, 12.0]), torch.tensor([10.0, 11.0, 12.0]))
+    before = q.loss.clone()
+    g = torch.Generator().manual_seed(0)
+    q.refresh(traj_of([100.0, 200.0]), torch.tensor([100.0, 200.0]), g)
+    changed = (q.loss != before).nonzero().flatten().tolist()
+    assert len(changed) == 1 and changed[0] < 3 and len(q) == 3
+    assert q.loss[changed[0]].item() in (100.0, 200.0)
+    assert q.traj[changed[0], 0, 0] == q.loss[changed[0]]
+
+
+def test_memory_never_exceeds_capacity_and_rejects_bad_shapes():
+    q = MemoryQueue(capacity=7, T=6, gamma=0.2)
+    g = torch.Generator().manual_seed(1)
+    for i in range(20):
+        loss = torch.rand(9, generator=g) * (i + 1)
+        q.update(traj_of(loss), loss, g)
+        assert len(q) <= 7
+    assert len(q) == 7
+    with pytest.raises(ValueError, match="do not match"):
+        q.update(torch.zeros(3, 5, 3), torch.zeros(3))
+    with pytest.raises(ValueError, match="capacity"):
+        MemoryQueue(0, 6, 0.2)
+
+
+def test_memory_fills_in_training_is_frozen_in_eval_and_saved(batch, tmp_path):
+    model = small("fump", memory_capacity=20).train()
+    out = model(batch, torch.Generator().manual_seed(0))
+    model.loss(batch, out, torch.Generator().manual_seed(0))
+    n = len(model.memory)
+    assert n > 0
+    model.eval()
+    saved = model.memory.traj.clone()
+    with torch.no_grad():
+        out = model(batch)
+        model.loss(batch, out)
+    assert len(model.memory) == n and torch.equal(model.memory.traj, saved)
+    torch.save({"model_config": model.cfg.to_dict(), "model": model.state_dict()},
+               tmp_path / "m.pt")
+    again = load_model(tmp_path / "m.pt")
+    assert len(again.memory) == n and torch.equal(again.memory.traj, saved)
+    with torch.no_grad():
+        assert torch.equal(again(batch)["plan"], model(batch)["plan"])
+
+
+# -- gradients: who learns from whom -----------------------------------------------------------
+
+
+def _grads_from_other_agents(model, batch):
+    model.train()
+    model.zero_grad()
+    out = model(batch, torch.Generator().manual_seed(0))
+    others = batch["agent_mask"].clone()
+    others[:, 0] = False
+    valid = batch["agent_fut_valid"] & batch["agent_mask"][..., None]
+    m = wta_loss(out["motion_full"], out["motion_scores"], batch["agent_fut"], valid,
+                 others.float())
+    (m["reg"] + m["cls"]).backward()
+
+
+def _grad_norm(module):
+    return sum(float(p.grad.abs().sum()) for p in module.parameters() if p.grad is not None)
+
+
+def test_ego_only_plan_decoder_gets_no_gradient_from_other_vehicles(batch):
+    model = small("ego_only")
+    _grads_from_other_agents(model, batch)
+    assert _grad_norm(model.planner) == 0.0
+    assert _grad_norm(model.motion) > 0.0  # the motion decoder does learn from them
+
+
+@pytest.mark.parametrize("variant", ["ump", "fump"])
+def test_shared_plan_decoder_learns_from_other_vehicles(variant, batch):
+    model = small(variant)
+    _grads_from_other_agents(model, batch)
+    # The ego's (stage-1) plan comes out of this decoder.
+    assert _grad_norm(model.motion.head) > 0.0
+
+
+# -- state predictor and bad input -------------------------------------------------------------
+
+
+def test_nan_ego_state_is_not_read_at_evaluation_with_stp(batch):
+    model = small("fump").eval()
+    bad = dict(batch)
+    bad["ego_state"] = torch.full_like(batch["ego_state"], torch.nan)
+    with torch.no_grad():
+        a, b = model(batch), model(bad)
+    assert torch.equal(a["plan"], b["plan"]) and torch.isfinite(b["plan"]).all()
+    true_state = FUMP(ModelConfig(variant="fump", stp_at_eval=False, **SMALL)).eval()
+    with pytest.raises(ValueError, match="ego_state"):
+        true_state(bad)
+
+
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_non_finite_coordinates_raise_a_clear_error(variant, batch):
+    model = small(variant).eval()
+    for key, val in (("agent_hist", torch.nan), ("map_polylines", torch.inf)):
+        if variant == "ad_mlp" and key == "map_polylines":
+            continue  # AD-MLP does not read the map
+        bad = dict(batch)
+        bad[key] = batch[key].clone()
+        bad[key][1, 2, 3, 0] = val
+        with pytest.raises(ValueError, match=rf"{key}.*index \(1, 2, 3, 0\)"):
+            model(bad)
+
+
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_degenerate_scenes_run(variant, batch):
+    model = small(variant).eval()
+    ego_alone = dict(batch)
+    ego_alone["agent_mask"] = torch.zeros_like(batch["agent_mask"])
+    ego_alone["agent_mask"][:, 0] = True
+    ego_alone["map_mask"] = torch.zeros_like(batch["map_mask"])
+    # Every other agent straight ahead: left, right and rear zones are empty.
+    ahead = dict(batch)
+    hist = batch["agent_hist"].clone()
+    hist[:, 1:, :, 0] = hist[:, 1:, :, 0].abs() + 60.0
+    hist[:, 1:, :, 1] = 0.3 * torch.arange(1, hist.shape[1])[None, :, None]
+    ahead["agent_hist"] = hist
+    ahead["map_mask"] = torch.zeros_like(batch["map_mask"])
+    # One other agent only (single-node zones).
+    single = dict(ego_alone)
+    single["agent_mask"] = ego_alone["agent_mask"].clone()
+    single["agent_mask"][:, 1] = True
+    for b in (ego_alone, ahead, single):
+        with torch.no_grad():
+            out = model(b)
+        for k in ("plan", "plan_scores", "motion", "state"):
+            assert torch.isfinite(out[k]).all(), k
+        if variant in ("ump_ecsa", "fump") and b is ahead:
+            zone = out["zone"][:, : b["agent_mask"].shape[1]]
+            assert (zone[b["agent_mask"]] == 0).all()
+
+
+def test_coincident_elements_give_finite_gradients(batch):
+    model = small("fump").train()
+    b = dict(batch)
+    hist = batch["agent_hist"].clone()
+    hist[:, 1] = hist[:, 0]  # agent 1 exactly on the ego
+    b["agent_hist"] = hist
+    out = model(b, torch.Generator().manual_seed(0))
+    loss, _ = model.loss(b, out, update_memory=False)
+    loss.backward()
+    assert all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)
+
+
+def test_config_is_validated():
+    with pytest.raises(ValueError, match="variant"):
+        ModelConfig(variant="fmup")
+    with pytest.raises(ValueError, match="heads"):
+        ModelConfig(d_model=30, heads=4)
+    with pytest.raises(ValueError, match="unknown fields"):
+        build({"variant": "fump", "widht": 3})
+
+
+# -- losses on hand-built cases ----------------------------------------------------------------
+
+
+def test_wta_picks_the_nearest_mode():
+    gt = torch.zeros(1, 6, 3)
+    gt[..., 0] = torch.arange(1, 7.0)
+    pred = torch.zeros(1, 3, 6, 3)
+    pred[0, 0, :, 0] = 10.0
+    pred[0, 1] = gt[0]
+    pred[0, 1, :, 0] += 0.1
+    pred[0, 2, :, 1] = 5.0
+    out = wta_loss(pred, torch.zeros(1, 3), gt, torch.ones(1, 6, dtype=torch.bool),
+                   torch.ones(1))
+    assert out["best"].item() == 1
+    assert out["ade"].item() == pytest.approx(0.1, abs=1e-4)
+    assert out["cls"].item() == pytest.approx(math.log(3), abs=1e-5)
+
+
+def test_candidate_endpoints_on_a_straight_lane():
+    """A lane along +x through the ego: the semicircle of radius 15 m meets it at (15, 0)
+    only (the point behind is not ahead, and the oncoming copy runs towards the ego)."""
+    P = 11
+    x = torch.linspace(-5.0, 25.0, P)
+    lane = torch.stack((x, torch.zeros(P), torch.ones(P), torch.zeros(P)), -1)
+    oncoming = torch.stack((x.flip(0), torch.full((P,), 3.5), -torch.ones(P), torch.zeros(P)), -1)
+    pts = torch.stack((lane, oncoming))[None]
+    cand, ok = candidate_endpoints(pts, torch.zeros(1, 2, dtype=torch.long),
+                                   torch.ones(1, 2, P, dtype=torch.bool), torch.zeros(1, 2),
+                                   torch.tensor([[1.0, 0.0]]), torch.tensor([15.0]))
+    assert ok.sum() == 1
+    assert torch.allclose(cand[ok], torch.tensor([[15.0, 0.0]]), atol=1e-4)
+
+
+# -- learning ----------------------------------------------------------------------------------
+
+
+OVERFIT_STEPS = 800
+
+
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_each_variant_overfits_32_samples(variant):
+    """Training ego L2 (highest-scored plan, mean over the 6 steps, eval mode -- FUMP with its
+    state predictor) below 0.2 m. Warm-up + cosine schedule as in fump train."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # small tensors: one thread is fastest
+    try:
+        torch.manual_seed(0)
+        data = synthetic_batch(32, 4, 8, seed=11)
+        model = FUMP(ModelConfig(variant=variant, **SMALL, state_mask_p=0.0))
+        opt = torch.optim.AdamW(model.parameters(), lr=5e-3, weight_decay=0.0)
+        g = torch.Generator().manual_seed(0)
+        for i in range(OVERFIT_STEPS):
+            for pg in opt.param_groups:
+                pg["lr"] = 5e-3 * min(1.0, (i + 1) / 20) * 0.5 * (
+                    1 + math.cos(math.pi * i / OVERFIT_STEPS))
+            model.train()
+            out = model(data, g)
+            loss, _ = model.loss(data, out, g)
+            opt.zero_grad()
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
+            opt.step()
+        model.eval()
+        with torch.no_grad():
+            l2 = float(np.nanmean(ego_l2(model(data), data).numpy()))
+    finally:
+        torch.set_num_threads(threads)
+    assert l2 < 0.2, f"{variant}: training ego L2 {l2:.3f} m after {OVERFIT_STEPS} steps"

@@ -1,0 +1,143 @@
+"""fump train: on generated data, deterministic, exactly resumable, safe checkpoints; the
+open-loop metrics on hand-built cases."""
+
+import csv
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from experiments.cli import main
+from experiments.generate import GenerateConfig, generate
+from experiments.metrics import motion_metrics, plan_l2
+from experiments.train import TrainConfig, batch_indices, lr_at, train
+from models.fump import ModelConfig, load_model
+from sim.scenarios import ScenarioConfig
+
+
+@pytest.fixture(scope="module")
+def tiny_data(tmp_path_factory):
+    """Four short scenes, half train and half validation."""
+    out = tmp_path_factory.mktemp("train") / "data"
+    generate(GenerateConfig(scenes=4, scenes_per_shard=2, seed=2, split=(0.5, 0.5, 0.0),
+                            scenario=ScenarioConfig(duration=7.0)), out, progress=False)
+    return out
+
+
+def tiny_cfg(data, **kw):
+    model = ModelConfig(variant=kw.pop("variant", "fump"), d_model=16, heads=2,
+                        memory_capacity=50)
+    return TrainConfig(data=str(data), steps=8, batch_size=4, warmup=2, log_every=2,
+                       val_every=4, model=model, **kw)
+
+
+def read_csv(path):
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
+def test_resume_continues_exactly(tiny_data, tmp_path):
+    cfg = tiny_cfg(tiny_data)
+    full = train(cfg, tmp_path / "full", progress=False)
+    assert full["finished"]
+    part = tmp_path / "part"
+    first = train(cfg, part, progress=False, stop_after=6)  # interrupted after step 6
+    assert not first["finished"]
+    second = train(cfg, part, progress=False)  # resumes from the step-4 checkpoint
+    assert second["finished"]
+    assert read_csv(tmp_path / "full" / "metrics.csv") == read_csv(part / "metrics.csv")
+    a = torch.load(tmp_path / "full" / "last.pt", weights_only=True)
+    b = torch.load(part / "last.pt", weights_only=True)
+    for k, v in a["model"].items():
+        assert torch.equal(v, b["model"][k]), k
+    assert int(a["model"]["memory.size"]) > 0  # the memory queue is in the checkpoint
+    rows = read_csv(part / "metrics.csv")
+    assert [int(r["step"]) for r in rows] == [2, 4, 6, 8]
+    assert all(r["val/l2_avg"] for r in rows if int(r["step"]) % 4 == 0)
+    for name in ("config.toml", "loss_curve.png", "summary.json", "best.pt"):
+        assert (part / name).is_file(), name
+
+
+def test_checkpoint_rebuilds_the_model(tiny_data, tmp_path):
+    cfg = tiny_cfg(tiny_data, variant="ump")
+    train(cfg, tmp_path / "run", progress=False)
+    model = load_model(tmp_path / "run" / "last.pt")
+    assert model.cfg.variant == "ump" and model.cfg.d_model == 16
+    assert not model.training
+
+
+def test_resume_with_another_config_is_refused(tiny_data, tmp_path):
+    train(tiny_cfg(tiny_data), tmp_path / "run", progress=False, stop_after=4)
+    with pytest.raises(ValueError, match="another config"):
+        train(replace(tiny_cfg(tiny_data), lr=0.5), tmp_path / "run", progress=False)
+
+
+def test_training_reduces_the_loss(tiny_data, tmp_path):
+    cfg = replace(tiny_cfg(tiny_data, variant="ego_only"), steps=40, val_every=20, lr=3e-3)
+    train(cfg, tmp_path / "run", progress=False)
+    rows = read_csv(tmp_path / "run" / "metrics.csv")
+    assert float(rows[-1]["train/loss"]) < 0.5 * float(rows[0]["train/loss"])
+
+
+def test_batches_cover_each_epoch_once():
+    idx = torch.cat([batch_indices(10, 4, 0, s) for s in range(5)])  # 20 draws = 2 epochs
+    assert sorted(idx[:10].tolist()) == list(range(10))
+    assert sorted(idx[10:].tolist()) == list(range(10))
+    assert torch.equal(batch_indices(10, 4, 0, 3), batch_indices(10, 4, 0, 3))
+
+
+def test_schedule_warms_up_then_decays_to_zero():
+    cfg = TrainConfig(steps=100, warmup=10, lr=1e-3)
+    assert lr_at(cfg, 0) == pytest.approx(1e-4)
+    assert lr_at(cfg, 9) == pytest.approx(1e-3)
+    assert lr_at(cfg, 55) == pytest.approx(5e-4)
+    assert lr_at(cfg, 100) == pytest.approx(0.0, abs=1e-12)
+
+
+def test_config_errors_name_the_field():
+    with pytest.raises(ValueError, match="val_every"):
+        TrainConfig(val_every=30, log_every=25)
+    with pytest.raises(ValueError, match="steps"):
+        TrainConfig(steps=0)
+
+
+def test_cli_train_smoke(tiny_data, tmp_path, capsys):
+    rc = main(["train", "--variant", "ad_mlp", "--data", str(tiny_data), "--steps", "4",
+               "--set", "log_every=2", "--set", "val_every=4", "--set", "batch_size=4",
+               "--out", str(tmp_path / "cli"), "--quiet"])
+    assert rc == 0
+    assert "ad_mlp" in capsys.readouterr().out
+    assert main(["train", "--variant", "nope", "--data", str(tiny_data), "--quiet",
+                 "--out", str(tmp_path / "bad")]) == 2
+
+
+# -- open-loop metrics on hand-built cases -----------------------------------------------------
+
+
+def test_plan_l2_is_the_mean_of_steps_up_to_t():
+    gt = np.zeros((2, 6, 2))
+    plan = np.zeros((2, 6, 2))
+    plan[:, :, 1] = np.arange(1, 7)  # error k at step k
+    valid = np.ones((2, 6), bool)
+    valid[1, 5] = False  # incomplete future: skipped
+    r = plan_l2(plan, gt, valid)
+    assert r["n"] == 1 and r["skipped"] == 1
+    assert r["l2_1s"] == pytest.approx(1.5)
+    assert r["l2_2s"] == pytest.approx(2.5)
+    assert r["l2_3s"] == pytest.approx(3.5)
+    assert r["l2_avg"] == pytest.approx(2.5)
+    assert r["l2_at_3s"] == pytest.approx(6.0)
+
+
+def test_motion_metrics_on_hand_built_modes():
+    gt = np.zeros((1, 6, 2))
+    modes = np.zeros((1, 2, 6, 2))
+    modes[0, 0, :, 0] = 1.0  # 1 m off everywhere
+    modes[0, 1, :, 0] = np.linspace(0, 3, 6)  # 0 .. 3 m off, FDE 3
+    r = motion_metrics(modes, gt, np.ones((1, 6), bool))
+    assert r["min_ade"] == pytest.approx(1.0)
+    assert r["min_fde"] == pytest.approx(1.0)
+    assert r["miss_rate"] == 0.0
+    assert math.isclose(motion_metrics(modes[:, 1:], gt, np.ones((1, 6), bool))["miss_rate"], 1.0)
