@@ -35,6 +35,11 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
+    if args.target == "model":
+        from experiments import bench_models
+
+        bench_models.main(calls=max(int(args.seconds * 100), 200))
+        return 0
     from experiments import bench
 
     return bench.main(args.target, args.seconds)
@@ -117,6 +122,23 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_eval_open(args: argparse.Namespace) -> int:
+    from experiments.config import load_config
+    from experiments.eval_open import EvalOpenConfig, markdown, run_eval_open
+
+    overrides = list(args.overrides)
+    if args.data is not None:
+        overrides.append(f'data="{args.data}"')
+    if args.checkpoints:
+        overrides.append("checkpoints=[" + ", ".join(f'"{c}"' for c in args.checkpoints) + "]")
+    cfg = load_config(EvalOpenConfig, args.config, overrides)
+    out = args.out or Path("runs") / f"eval-open-{Path(cfg.data).name}-{cfg.split}"
+    res = run_eval_open(cfg, out, progress=not args.quiet)
+    print(markdown(res))
+    print(f"wrote {out}/eval_open.json, eval_open.md, config.toml")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="fump", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -168,8 +190,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_train)
 
+    p = sub.add_parser("eval-open", help="open-loop tables (L2, collisions, motion, LT split, "
+                                         "CEGR) of checkpoints and rule-based planners")
+    _add_config_args(p)
+    p.add_argument("checkpoints", nargs="*", type=Path, help="model checkpoints")
+    p.add_argument("--data", type=Path, default=None, help="dataset folder")
+    p.add_argument("--out", type=Path, default=None, help="output folder")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_eval_open)
+
     p = sub.add_parser("bench", help="benchmarks that print ratios to a same-run reference")
-    p.add_argument("target", choices=["sim", "mpc", "generate"], help="what to benchmark")
+    p.add_argument("target", choices=["sim", "mpc", "generate", "model"],
+                   help="what to benchmark")
     p.add_argument("--seconds", type=float, default=2.0, help="wall time per measurement")
     p.set_defaults(func=cmd_bench)
     return parser

@@ -54,3 +54,78 @@ def motion_metrics(motion: np.ndarray, gt: np.ndarray, valid: np.ndarray) -> dic
         out["min_fde"] = float(fde.mean())
         out["miss_rate"] = float((fde > MISS_THRESHOLD).mean())
     return out
+
+
+def box_corners(x: np.ndarray, y: np.ndarray, yaw: np.ndarray, length: np.ndarray,
+                width: np.ndarray) -> np.ndarray:
+    """Corners (..., 4, 2) of oriented boxes centred at (x, y)."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    hl, hw = length / 2.0, width / 2.0
+    local = np.stack([np.stack(v, -1) for v in ((hl, hw), (-hl, hw), (-hl, -hw), (hl, -hw))], -2)
+    rx = c[..., None] * local[..., 0] - s[..., None] * local[..., 1]
+    ry = s[..., None] * local[..., 0] + c[..., None] * local[..., 1]
+    return np.stack((rx + x[..., None], ry + y[..., None]), -1)
+
+
+def boxes_overlap(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Polygon overlap of oriented rectangles by the separating-axis test, broadcast:
+    a, b (..., 4, 2) corners -> (...) bool (touching counts as overlap)."""
+    out = None
+    for box in (a, b):
+        edges = np.roll(box, -1, axis=-2)[..., :2, :] - box[..., :2, :]  # two axes per box
+        axes = np.stack((-edges[..., 1], edges[..., 0]), -1)  # (..., 2, 2) normals
+        pa = (a[..., None, :, :] * axes[..., :, None, :]).sum(-1)  # (..., 2 axes, 4)
+        pb = (b[..., None, :, :] * axes[..., :, None, :]).sum(-1)
+        sep = (pa.max(-1) < pb.min(-1)) | (pb.max(-1) < pa.min(-1))  # (..., 2)
+        s = sep.any(-1)
+        out = s if out is None else out | s
+    return ~out
+
+
+def plan_collisions(plan: np.ndarray, gt_ego: np.ndarray, ego_size: np.ndarray,
+                    agents_fut: np.ndarray, agents_valid: np.ndarray, agents_size: np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """Per-step collisions of the planned ego box with the other agents' ground-truth boxes.
+
+    plan, gt_ego (N, T, 3); ego_size (N, 2); agents_fut (N, A, T, 3), agents_valid (N, A, T),
+    agents_size (N, A, 2) -- the other agents only. Returns (collide (N, T), counted (N, T)):
+    a step counts only where the expert's own box does not collide there (METRICS.md)."""
+    L, W = ego_size[:, None, None, 0], ego_size[:, None, None, 1]
+    al, aw = agents_size[:, :, None, 0], agents_size[:, :, None, 1]
+    theirs = box_corners(agents_fut[..., 0], agents_fut[..., 1], agents_fut[..., 2], al, aw)
+
+    def hits(traj):
+        mine = box_corners(traj[:, None, :, 0], traj[:, None, :, 1], traj[:, None, :, 2], L, W)
+        return (boxes_overlap(mine, theirs) & agents_valid).any(1)  # (N, T)
+
+    return hits(plan), ~hits(gt_ego)
+
+
+def collision_rates(collide: np.ndarray, counted: np.ndarray, valid: np.ndarray,
+                    step: float = 0.5) -> dict[str, float]:
+    """Collision rate [%] at 1, 2, 3 s: cumulative average of the per-step rates up to t
+    (``col_{t}s``, avg ``col_avg``) and the rate exactly at t (``col_at_{t}s``), over
+    samples with a complete ground-truth future."""
+    full = np.asarray(valid, bool).all(-1)
+    c, k = collide[full], counted[full]
+    per_step = (c & k).sum(0) / np.maximum(k.sum(0), 1)  # (T,)
+    out: dict[str, float] = {}
+    if not full.any():
+        return out
+    for t in HORIZONS:
+        n = int(round(t / step))
+        if n > per_step.shape[0]:
+            continue
+        out[f"col_{t:g}s"] = float(per_step[:n].mean() * 100)
+        out[f"col_at_{t:g}s"] = float(per_step[n - 1] * 100)
+    keys = [f"col_{t:g}s" for t in HORIZONS if f"col_{t:g}s" in out]
+    out["col_avg"] = float(np.mean([out[k] for k in keys]))
+    return out
+
+
+def cegr(acc: float, acc_base: float, d_ego: int, d_agent: int) -> float:
+    """CEGR [%] for a lower-is-better metric (L2, collision): the relative *reduction* from
+    the ego-only baseline, weighted by the share of other-vehicle demonstrations."""
+    if acc_base <= 0:
+        raise ValueError(f"CEGR needs a positive baseline metric, got {acc_base}")
+    return (acc_base - acc) / acc_base * (1.0 - d_ego / (d_ego + d_agent)) * 100.0

@@ -27,7 +27,7 @@ import torch
 from experiments.config import save_toml, to_dict, write_atomic, write_json
 from experiments.metrics import motion_metrics, plan_l2
 from models.data import to_tensors
-from models.fump import FUMP, ModelConfig, best_plan
+from models.fump import CHECKPOINT_FORMAT, FUMP, ModelConfig, best_plan
 from sim.dataset import SAMPLE_KEYS, DatasetReader
 
 TRAIN_KEYS = ("loss", "loss_plan", "loss_cls", "loss_motion", "loss_refine", "loss_dist",
@@ -149,9 +149,9 @@ def save_checkpoint(path: Path, model: FUMP, opt: torch.optim.Optimizer, cfg: Tr
                     step: int, rows: list[dict], best: float) -> None:
     """Atomic: the previous checkpoint stays whole until the new one is complete."""
     buf = io.BytesIO()
-    torch.save({"model_config": model.cfg.to_dict(), "train_config": to_dict(cfg),
-                "model": model.state_dict(), "optimizer": opt.state_dict(), "step": step,
-                "rows": rows, "best": best}, buf)
+    torch.save({"format": CHECKPOINT_FORMAT, "model_config": model.cfg.to_dict(),
+                "train_config": to_dict(cfg), "model": model.state_dict(),
+                "optimizer": opt.state_dict(), "step": step, "rows": rows, "best": best}, buf)
     write_atomic(path, buf.getvalue())
 
 
@@ -197,6 +197,15 @@ def plot_curves(path: Path, rows: list[dict], title: str) -> None:
     write_atomic(path, buf.getvalue())
 
 
+def _tensorboard(out: Path):
+    """A TensorBoard writer under ``out/tb`` when tensorboard is installed, else None."""
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError:
+        return None
+    return SummaryWriter(str(out / "tb"))
+
+
 def train(cfg: TrainConfig, out: Path, progress: bool = True, stop_after: int | None = None
           ) -> dict:
     """Train (or resume from ``out/last.pt``); ``stop_after`` stops early after that many
@@ -232,6 +241,7 @@ def train(cfg: TrainConfig, out: Path, progress: bool = True, stop_after: int | 
 
         bar = tqdm(total=cfg.steps, initial=start, desc=f"train {cfg.model.variant}",
                    unit="step", dynamic_ncols=True)
+    tb = _tensorboard(out)
     acc: dict[str, list[float]] = {}
     t0, done = time.perf_counter(), 0
     for step in range(start, cfg.steps):
@@ -267,11 +277,17 @@ def train(cfg: TrainConfig, out: Path, progress: bool = True, stop_after: int | 
                 write_csv(out / "metrics.csv", rows)
             else:
                 rows.append(row)
+            if tb is not None:
+                for k, v in row.items():
+                    if k != "step":
+                        tb.add_scalar(k, v, s)
         if bar is not None:
             bar.update(1)
             bar.set_postfix(loss=f"{parts['loss']:.3f}", plan=f"{parts['loss_plan']:.3f}")
     if bar is not None:
         bar.close()
+    if tb is not None:
+        tb.close()
     wall = time.perf_counter() - t0
     finished = bool(rows) and rows[-1]["step"] == cfg.steps
     write_csv(out / "metrics.csv", rows)

@@ -52,6 +52,8 @@ VARIANTS = ("ad_mlp", "ego_only", "ump", "ump_ecsa", "fump")
 SAMPLE_INPUTS = ("agent_hist", "agent_size", "agent_class", "agent_mask", "map_polylines",
                  "map_type", "map_mask", "ego_state", "command")
 N_COMMANDS = 3
+CHECKPOINT_FORMAT = 1
+"""Version of the checkpoint layout (experiments.train.save_checkpoint)."""
 STATE_DIM = 4
 
 
@@ -414,9 +416,15 @@ def load_model(path, map_location: str = "cpu", **overrides: Any) -> FUMP:
     """Rebuild a model from a checkpoint (``torch.load(weights_only=True)``), in eval mode.
     ``overrides`` change config fields that do not alter parameters (e.g. stp_at_eval)."""
     ck = torch.load(path, map_location=map_location, weights_only=True)
-    if "model_config" not in ck or "model" not in ck:
+    if not isinstance(ck, dict) or "model_config" not in ck or "model" not in ck:
         raise ValueError(f"{path}: not a FUMP checkpoint (needs model_config and model)")
-    cfg = replace(ModelConfig(**ck["model_config"]), **overrides)
-    model = FUMP(cfg)
-    model.load_state_dict(ck["model"])
+    if ck.get("format", CHECKPOINT_FORMAT) != CHECKPOINT_FORMAT:
+        raise ValueError(f"{path}: checkpoint format {ck.get('format')}, this code reads "
+                         f"{CHECKPOINT_FORMAT}")
+    model = build(replace(build(ck["model_config"]).cfg, **overrides))
+    try:
+        model.load_state_dict(ck["model"])
+    except RuntimeError as e:
+        raise ValueError(f"{path}: weights do not fit its {model.cfg.variant} config: "
+                         f"{str(e).splitlines()[0]}") from e
     return model.eval()

@@ -8,7 +8,7 @@ import torch.nn.functional as F
 
 from models.geometry import to_local, unrotate
 
-CLS_TAU = 0.5
+CLS_TAU = 0.2
 """Temperature [m] of the soft mode-classification targets softmax(-error / tau)."""
 CENTERLINE = 0
 """``map_type`` of lane centrelines (sim.roads.MapType.CENTERLINE)."""

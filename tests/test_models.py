@@ -363,3 +363,12 @@ def test_each_variant_overfits_32_samples(variant):
     finally:
         torch.set_num_threads(threads)
     assert l2 < 0.2, f"{variant}: training ego L2 {l2:.3f} m after {OVERFIT_STEPS} steps"
+
+
+def test_model_benchmark_runs():
+    from experiments.bench_models import bench_models
+
+    res = bench_models(calls=2, train_steps=1, variants=("ad_mlp", "fump"),
+                       cfg=ModelConfig(**SMALL))
+    assert [r["variant"] for r in res["rows"]] == ["ad_mlp", "fump"]
+    assert all(r["latency_ms"] > 0 and r["parameters"] > 0 for r in res["rows"])

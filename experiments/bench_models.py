@@ -1,0 +1,97 @@
+"""``fump bench model``: inference latency and training throughput of every variant.
+
+Latency: batch 1, A = 32 agents, M = 64 polylines (synthetic scenes), one torch thread,
+median and p90 over ``calls`` calls after a warm-up, in eval mode under
+``torch.inference_mode``. Training: samples per second of forward + loss + backward +
+AdamW step at batch 32 with the dataset's A = 16, M = 64, one thread. The reference,
+timed in the same run the same way, is one ``nn.TransformerEncoderLayer`` (width 64,
+4 heads) over the same 96 tokens: the ratio says how many such layers a variant costs,
+which is comparable across machines where milliseconds are not.
+"""
+
+from __future__ import annotations
+
+import statistics
+import time
+
+import torch
+from torch import nn
+
+from models.fump import FUMP, VARIANTS, ModelConfig
+from models.synthetic import synthetic_batch
+
+TARGET_MS = 15.0
+"""Issue target: FUMP <= 15 ms per scene at batch 1 on one core."""
+
+
+def _latency(fn, calls: int) -> tuple[float, float]:
+    for _ in range(20):
+        fn()
+    ts = []
+    for _ in range(calls):
+        t0 = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t0)
+    ts.sort()
+    return statistics.median(ts) * 1e3, ts[int(0.9 * (len(ts) - 1))] * 1e3
+
+
+def bench_models(calls: int = 200, train_steps: int = 10, variants=VARIANTS,
+                 cfg: ModelConfig | None = None) -> dict:
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        cfg = cfg or ModelConfig()
+        scene = synthetic_batch(1, 32, 64, seed=0, min_agents=32)
+        ref = nn.TransformerEncoderLayer(cfg.d_model, cfg.heads, 2 * cfg.d_model,
+                                         batch_first=True).eval()
+        tokens = torch.randn(1, 32 + 64, cfg.d_model)
+        with torch.inference_mode():
+            ref_ms, _ = _latency(lambda: ref(tokens), calls)
+        batch = synthetic_batch(32, 16, 64, seed=1)
+        rows = []
+        for v in variants:
+            torch.manual_seed(0)
+            model = FUMP(ModelConfig(**{**cfg.to_dict(), "variant": v})).eval()
+            with torch.inference_mode():
+                med, p90 = _latency(lambda m=model: m(scene), calls)
+            model.train()
+            opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
+            g = torch.Generator().manual_seed(0)
+
+            def step(m=model, o=opt, g=g):
+                out = m(batch, g)
+                loss, _ = m.loss(batch, out, g)
+                o.zero_grad()
+                loss.backward()
+                o.step()
+
+            step()
+            t0 = time.perf_counter()
+            for _ in range(train_steps):
+                step()
+            sps = train_steps * 32 / (time.perf_counter() - t0)
+            rows.append({"variant": v, "parameters": sum(p.numel() for p in model.parameters()),
+                         "latency_ms": med, "latency_p90_ms": p90, "ratio_to_ref": med / ref_ms,
+                         "train_samples_per_s": sps})
+        return {"reference_ms": ref_ms, "rows": rows, "calls": calls}
+    finally:
+        torch.set_num_threads(threads)
+
+
+def main(calls: int = 200) -> dict:
+    res = bench_models(calls=calls)
+    print(f"Model benchmark: batch 1, A = 32, M = 64, one thread, median of {res['calls']} "
+          f"calls; reference TransformerEncoderLayer(64, 4) on 96 tokens: "
+          f"{res['reference_ms']:.3f} ms")
+    print("| variant | parameters | latency [ms] | p90 [ms] | x reference layer | "
+          "train samples/s (B 32, A 16) |")
+    print("|---|---|---|---|---|---|")
+    for r in res["rows"]:
+        print(f"| {r['variant']} | {r['parameters']:,} | {r['latency_ms']:.2f} | "
+              f"{r['latency_p90_ms']:.2f} | {r['ratio_to_ref']:.1f} | "
+              f"{r['train_samples_per_s']:.0f} |")
+    fump = next(r for r in res["rows"] if r["variant"] == "fump")
+    print(f"target: fump <= {TARGET_MS:.0f} ms -> {fump['latency_ms']:.2f} ms "
+          f"({'met' if fump['latency_ms'] <= TARGET_MS else 'NOT met'})")
+    return res

@@ -1,0 +1,220 @@
+"""``fump eval-open``: open-loop tables of planners on a dataset split (METRICS.md).
+
+Every planner is scored by the same code (experiments.metrics): planning L2 and collision
+rate at 1 / 2 / 3 s and their average, in both conventions (mean up to t, value at t);
+motion minADE / minFDE / miss rate of the other agents (learned models); a breakdown by the
+ego's manoeuvre label; the long-tail (LT) split -- OPTICS on the split's expert ego futures,
+the k smallest clusters -- with its size and manoeuvre mix; CEGR of every model against the
+ego-only baseline. Writes ``eval_open.json``, ``eval_open.md`` and ``config.toml``.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from experiments.config import save_toml, write_atomic, write_json
+from experiments.metrics import cegr, collision_rates, motion_metrics, plan_collisions, plan_l2
+from planners.base import ConstantVelocity, Planner
+from planners.learned import LearnedPlanner, select_mode
+from sim.dataset import SAMPLE_KEYS, DatasetReader
+from sim.scenarios import MANOEUVRES, RARE_MANOEUVRES
+
+
+@dataclass(frozen=True)
+class EvalOpenConfig:
+    """What is evaluated and how the LT split is built."""
+
+    data: str = "data/demos-seed0-n120"
+    """Dataset folder."""
+    split: str = "val"
+    """Split to score (the LT split is built on it)."""
+    checkpoints: tuple[str, ...] = ()
+    """Model checkpoints (fump train's best.pt / last.pt)."""
+    baseline: str = "ego_only"
+    """Variant whose metrics are the CEGR baseline."""
+    use_command: bool = True
+    """Learned planners pick the best-scored mode that agrees with the navigation command."""
+    lt_clusters: int = 3
+    """k: the LT split is the samples of the k smallest OPTICS clusters."""
+    optics_min_samples: int = 5
+    """OPTICS min_samples."""
+    optics_eps: float = 4.0
+    """Clusters are extracted from the OPTICS ordering DBSCAN-style at this reachability
+    [m, distance between flattened futures]; 0 uses OPTICS' xi method instead (which splits
+    the dense cruise mass into many small leaf clusters)."""
+    batch_size: int = 64
+    """Samples per forward pass."""
+
+    def __post_init__(self) -> None:
+        if self.lt_clusters < 1 or self.optics_min_samples < 2 or self.batch_size < 1:
+            raise ValueError("EvalOpenConfig: lt_clusters >= 1, optics_min_samples >= 2 and "
+                             "batch_size >= 1 are required")
+
+
+def long_tail_split(fut: np.ndarray, valid: np.ndarray, k: int, min_samples: int,
+                    eps: float = 4.0) -> tuple[np.ndarray, dict]:
+    """Indices of the LT samples: OPTICS on the flattened expert ego futures (N, T, 2) of
+    the samples with a complete future; clusters ranked by size, the k smallest kept."""
+    from sklearn.cluster import OPTICS
+
+    full = np.flatnonzero(valid.all(-1))
+    if len(full) < 2 * min_samples:
+        return np.zeros(0, int), {"clusters": 0}
+    optics = (OPTICS(min_samples=min_samples, cluster_method="dbscan", eps=eps) if eps > 0
+              else OPTICS(min_samples=min_samples))
+    labels = optics.fit(fut[full, :, :2].reshape(len(full), -1)).labels_
+    ids, sizes = np.unique(labels[labels >= 0], return_counts=True)
+    order = ids[np.argsort(sizes, kind="stable")]
+    keep = order[:k]
+    lt = full[np.isin(labels, keep)]
+    return lt, {"clusters": int(len(ids)), "noise": int((labels < 0).sum()),
+                "cluster_sizes": sorted(sizes.tolist()), "kept": [int(x) for x in keep]}
+
+
+def _score(plans: np.ndarray, arrays: dict[str, np.ndarray], idx: np.ndarray | None = None
+           ) -> dict[str, float]:
+    sel = slice(None) if idx is None else idx
+    fut, valid = arrays["agent_fut"][sel], arrays["agent_fut_valid"][sel]
+    res = plan_l2(plans[sel], fut[:, 0], valid[:, 0])
+    others = arrays["agent_mask"][sel][:, 1:, None] & valid[:, 1:]
+    col, counted = plan_collisions(plans[sel], fut[:, 0], arrays["agent_size"][sel][:, 0],
+                                   fut[:, 1:], others, arrays["agent_size"][sel][:, 1:])
+    res.update(collision_rates(col, counted, valid[:, 0]))
+    return res
+
+
+def evaluate_planners(cfg: EvalOpenConfig, planners: list[Planner] | None = None,
+                      progress: bool = True) -> dict:
+    reader = DatasetReader(cfg.data, cfg.split)
+    if len(reader) == 0:
+        raise ValueError(f"{cfg.data}: the {cfg.split} split has no samples")
+    arrays = reader.arrays(SAMPLE_KEYS + ("agent_label", "family"))
+    arrays = {k: np.asarray(v) for k, v in arrays.items()}
+    n = len(reader)
+    if planners is None:
+        planners = [ConstantVelocity()] + [LearnedPlanner(p, cfg.use_command)
+                                           for p in cfg.checkpoints]
+    lt, lt_info = long_tail_split(arrays["agent_fut"][:, 0], arrays["agent_fut_valid"][:, 0],
+                                  cfg.lt_clusters, cfg.optics_min_samples, cfg.optics_eps)
+    ego_label = arrays["agent_label"][:, 0].astype(int)
+    lt_info["size"] = int(len(lt))
+    lt_info["mix"] = {MANOEUVRES[m]: int((ego_label[lt] == m).sum())
+                      for m in np.unique(ego_label[lt])} if len(lt) else {}
+
+    rows = []
+    it = planners
+    if progress:
+        from tqdm import tqdm
+
+        it = tqdm(planners, desc="eval-open", unit="planner")
+    for p in it:
+        plans, motion = [], []
+        for i in range(0, n, cfg.batch_size):
+            chunk = {k: v[i: i + cfg.batch_size] for k, v in arrays.items() if k in SAMPLE_KEYS}
+            if isinstance(p, LearnedPlanner):
+                out = p.outputs(chunk)
+                plans.append(select_mode(out["plan"], out["plan_scores"],
+                                         chunk["command"] if p.use_command else None))
+                motion.append(out["motion"])
+            else:
+                plans.append(p.plan_batch(chunk))
+        plans_a = np.concatenate(plans)
+        row: dict = {"planner": p.name, **_score(plans_a, arrays)}
+        if motion:
+            m = np.concatenate(motion)
+            others = arrays["agent_mask"].copy()
+            others[:, 0] = False
+            row["motion"] = motion_metrics(m[others], arrays["agent_fut"][others],
+                                           arrays["agent_fut_valid"][others])
+        row["by_manoeuvre"] = {}
+        for lab in np.unique(ego_label):
+            if lab < 0:
+                continue
+            r = _score(plans_a, arrays, np.flatnonzero(ego_label == lab))
+            row["by_manoeuvre"][MANOEUVRES[lab]] = {k: r.get(k) for k in ("n", "l2_avg",
+                                                                          "col_avg")}
+        rare = np.flatnonzero(np.isin(ego_label, [MANOEUVRES.index(m) for m in RARE_MANOEUVRES]))
+        row["rare"] = _score(plans_a, arrays, rare) if len(rare) else {"n": 0}
+        row["lt"] = _score(plans_a, arrays, lt) if len(lt) else {"n": 0}
+        rows.append(row)
+
+    counts = json.loads((Path(cfg.data) / "manifest.json").read_text())["counts"]
+    base = next((r for r in rows if r["planner"] == cfg.baseline), None)
+    if base is not None:
+        for r in rows:
+            r["cegr"] = {}
+            for key, metric in (("l2_avg", "l2_avg"), ("col_avg", "col_avg")):
+                for part in ("all", "lt"):
+                    a = r if part == "all" else r["lt"]
+                    b = base if part == "all" else base["lt"]
+                    if metric in a and b.get(metric, 0) > 0:
+                        r["cegr"][f"{part}/{key}"] = cegr(a[metric], b[metric], counts["d_ego"],
+                                                          counts["d_agent"])
+    return {"split": cfg.split, "samples": n, "lt": lt_info, "rows": rows,
+            "d_ego": counts["d_ego"], "d_agent": counts["d_agent"]}
+
+
+def _f(v, nd=2) -> str:
+    return "–" if v is None else f"{v:.{nd}f}"
+
+
+def markdown(res: dict) -> str:
+    L = [f"# Open-loop evaluation ({res['split']} split, {res['samples']} samples)", "",
+         "L2 [m] and collision rate [%] of the executed (highest-scored, command-consistent) "
+         "plan: mean of the per-step values up to t (SparseDrive / VAD convention) and, in "
+         "the second table, the value at t (UniAD convention).", "",
+         "| planner | L2 1s | L2 2s | L2 3s | L2 avg | col 1s | col 2s | col 3s | col avg | "
+         "n | skipped |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in res["rows"]:
+        L.append(f"| {r['planner']} | {_f(r.get('l2_1s'))} | {_f(r.get('l2_2s'))} | "
+                 f"{_f(r.get('l2_3s'))} | {_f(r.get('l2_avg'))} | {_f(r.get('col_1s'))} | "
+                 f"{_f(r.get('col_2s'))} | {_f(r.get('col_3s'))} | {_f(r.get('col_avg'))} | "
+                 f"{r['n']} | {r['skipped']} |")
+    L += ["", "| planner | L2 at 1s | at 2s | at 3s | col at 1s | at 2s | at 3s |",
+          "|---|---|---|---|---|---|---|"]
+    for r in res["rows"]:
+        L.append(f"| {r['planner']} | {_f(r.get('l2_at_1s'))} | {_f(r.get('l2_at_2s'))} | "
+                 f"{_f(r.get('l2_at_3s'))} | {_f(r.get('col_at_1s'))} | "
+                 f"{_f(r.get('col_at_2s'))} | {_f(r.get('col_at_3s'))} |")
+    lt = res["lt"]
+    L += ["", f"Long-tail split: {lt['size']} samples from the {len(lt.get('kept', []))} "
+          f"smallest of {lt.get('clusters', 0)} OPTICS clusters; ego manoeuvres "
+          f"{lt.get('mix', {})}. Rare = ego labelled {', '.join(RARE_MANOEUVRES)}.", "",
+          "| planner | L2 avg (all) | L2 avg (rare) | n rare | L2 avg (LT) | col avg (LT) | "
+          "CEGR L2 | CEGR L2 (LT) |", "|---|---|---|---|---|---|---|---|"]
+    for r in res["rows"]:
+        c = r.get("cegr", {})
+        L.append(f"| {r['planner']} | {_f(r.get('l2_avg'))} | {_f(r['rare'].get('l2_avg'))} | "
+                 f"{r['rare']['n']} | {_f(r['lt'].get('l2_avg'))} | "
+                 f"{_f(r['lt'].get('col_avg'))} | {_f(c.get('all/l2_avg'), 1)} | "
+                 f"{_f(c.get('lt/l2_avg'), 1)} |")
+    L += ["", f"CEGR [%] against `ego_only` with D_ego = {res['d_ego']}, D_agent = "
+          f"{res['d_agent']} (positive: better than the baseline).", "",
+          "| planner | minADE | minFDE | miss rate |", "|---|---|---|---|"]
+    for r in res["rows"]:
+        m = r.get("motion")
+        if m:
+            L.append(f"| {r['planner']} | {_f(m.get('min_ade'))} | {_f(m.get('min_fde'))} | "
+                     f"{_f(m.get('miss_rate'), 3)} |")
+    mans = sorted({m for r in res["rows"] for m in r["by_manoeuvre"]})
+    L += ["", "L2 avg [m] by the ego's manoeuvre (n samples):", "",
+          "| planner | " + " | ".join(mans) + " |", "|---|" + "---|" * len(mans)]
+    for r in res["rows"]:
+        cells = [f"{_f(r['by_manoeuvre'].get(m, {}).get('l2_avg'))} "
+                 f"({r['by_manoeuvre'].get(m, {}).get('n', 0)})" for m in mans]
+        L.append(f"| {r['planner']} | " + " | ".join(cells) + " |")
+    return "\n".join(L) + "\n"
+
+
+def run_eval_open(cfg: EvalOpenConfig, out: Path, progress: bool = True) -> dict:
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    res = evaluate_planners(cfg, progress=progress)
+    save_toml(out / "config.toml", cfg)
+    write_json(out / "eval_open.json", res)
+    write_atomic(out / "eval_open.md", markdown(res))
+    return res

@@ -1,0 +1,64 @@
+"""The planner interface: a sample in (DESIGN.md "The sample"), a trajectory out.
+
+Every planner -- learned or rule-based -- returns ``Trajectory`` poses (T, 3) = x, y, yaw in
+the ego frame of the sample, at the sample's 0.5 s step; the same metric code scores them
+all. ``plan_batch`` takes stacked samples (leading batch axis) and returns (B, T, 3); the
+default loops over ``plan``, learned planners run one forward pass.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Trajectory:
+    """Planned ego poses in the sample's ego frame."""
+
+    poses: np.ndarray
+    """(T, 3): x [m], y [m], yaw [rad] at t = dt, 2 dt, ..., T dt."""
+    dt: float = 0.5
+    """Step [s]."""
+
+    def __post_init__(self) -> None:
+        p = np.asarray(self.poses, dtype=float)
+        if p.ndim != 2 or p.shape[1] != 3 or p.shape[0] < 1:
+            raise ValueError(f"Trajectory.poses must be (T, 3), got {p.shape}")
+        if not np.isfinite(p).all():
+            raise ValueError("Trajectory.poses has non-finite values")
+        if not self.dt > 0:
+            raise ValueError(f"Trajectory.dt must be > 0, got {self.dt}")
+        object.__setattr__(self, "poses", p)
+
+
+class Planner:
+    """Base class: subclasses implement :meth:`plan` (or :meth:`plan_batch`)."""
+
+    name = "planner"
+
+    def plan(self, sample: dict[str, np.ndarray]) -> Trajectory:
+        out = self.plan_batch({k: np.asarray(v)[None] for k, v in sample.items()})
+        return Trajectory(out[0])
+
+    def plan_batch(self, samples: dict[str, np.ndarray]) -> np.ndarray:
+        n = len(samples["agent_hist"])
+        return np.stack([self.plan({k: v[i] for k, v in samples.items()}).poses
+                         for i in range(n)])
+
+
+class ConstantVelocity(Planner):
+    """The ego keeps its current velocity vector (in its own frame) and heading."""
+
+    name = "constant_velocity"
+
+    def __init__(self, future: int = 6, dt: float = 0.5):
+        self.future, self.dt = future, dt
+
+    def plan_batch(self, samples: dict[str, np.ndarray]) -> np.ndarray:
+        cur = np.asarray(samples["agent_hist"])[:, 0, -1]  # (B, 7)
+        t = np.arange(1, self.future + 1) * self.dt
+        xy = cur[:, None, :2] + cur[:, None, 4:6] * t[None, :, None]
+        yaw = np.broadcast_to(np.arctan2(cur[:, 3], cur[:, 2])[:, None], xy.shape[:2])
+        return np.concatenate((xy, yaw[..., None]), -1)

@@ -1,0 +1,159 @@
+"""Planners and open-loop evaluation: box collisions, collision-rate convention, CEGR,
+command-aware mode selection, the LT split, and fump eval-open end to end."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from experiments.eval_open import EvalOpenConfig, long_tail_split, run_eval_open
+from experiments.generate import GenerateConfig, generate
+from experiments.metrics import box_corners, boxes_overlap, cegr, collision_rates, plan_collisions
+from experiments.train import TrainConfig, train
+from models.fump import ModelConfig, load_model
+from planners.base import ConstantVelocity, Trajectory
+from planners.learned import LearnedPlanner, select_mode
+from sim.scenarios import ScenarioConfig
+
+
+def box(x, y, yaw, L=4.0, W=2.0):
+    return box_corners(np.array(x, float), np.array(y, float), np.array(yaw, float),
+                       np.array(L, float), np.array(W, float))
+
+
+def test_boxes_overlap_on_hand_built_cases():
+    assert boxes_overlap(box(0, 0, 0), box(3.9, 0, 0))  # bumpers overlap by 0.1 m
+    assert not boxes_overlap(box(0, 0, 0), box(4.1, 0, 0))
+    assert not boxes_overlap(box(0, 0, 0), box(0, 2.1, 0))  # side by side, 0.1 m apart
+    # Rotated 45 deg: the corner reaches sqrt(2^2 + 1^2) = 2.24 m out along its diagonal.
+    assert boxes_overlap(box(0, 0, 0), box(0, 2.5, np.pi / 2))
+    assert not boxes_overlap(box(0, 0, 0), box(0, 3.1, np.pi / 2))
+    # Diagonal near miss that axis-aligned bounding boxes would call a hit.
+    assert not boxes_overlap(box(0, 0, np.pi / 4), box(3.2, 3.2, np.pi / 4))
+
+
+def test_collision_counts_only_where_the_expert_is_clear():
+    T = 6
+    t = np.arange(1, T + 1) * 0.5
+    gt = np.stack((5 * t, np.zeros(T), np.zeros(T)), -1)[None]  # expert at 5 m/s
+    plan = np.stack((10 * t, np.zeros(T), np.zeros(T)), -1)[None]  # plan twice as fast
+    lead = np.stack((10.0 + 5 * t, np.zeros(T), np.zeros(T)), -1)[None, None]  # 10 m ahead
+    col, counted = plan_collisions(plan, gt, np.array([[4.0, 2.0]]), lead,
+                                   np.ones((1, 1, T), bool), np.array([[[4.0, 2.0]]]))
+    # Centres 4 m apart or less (box length 4 m) from t = 1.5 s (15 vs 17.5 m) to 2.5 s
+    # (25 vs 22.5 m); at 3 s the plan is 5 m past the leader's centre and clear again.
+    assert col[0].tolist() == [False, False, True, True, True, False]
+    assert counted.all()
+    r = collision_rates(col, counted, np.ones((1, T), bool))
+    assert r["col_1s"] == 0.0 and r["col_at_2s"] == 100.0
+    assert r["col_2s"] == pytest.approx(50.0)  # steps 1..4: two of four
+    assert r["col_3s"] == pytest.approx(50.0)
+    # The expert itself inside the leader at every step: nothing is counted.
+    _, counted = plan_collisions(plan, lead[:, 0], np.array([[4.0, 2.0]]), lead,
+                                 np.ones((1, 1, T), bool), np.array([[[4.0, 2.0]]]))
+    assert not counted.any()
+
+
+def test_cegr_on_given_numbers():
+    # 20 % lower L2 than the baseline, 4 of 5 demonstrations from other vehicles: 16 %.
+    assert cegr(0.8, 1.0, d_ego=100, d_agent=400) == pytest.approx(16.0)
+    assert cegr(1.2, 1.0, 100, 400) == pytest.approx(-16.0)
+    with pytest.raises(ValueError, match="positive"):
+        cegr(1.0, 0.0, 1, 1)
+
+
+def test_mode_selection_prefers_modes_that_agree_with_the_command():
+    T = 6
+    straight = np.zeros((T, 3))
+    straight[:, 0] = np.arange(1, T + 1)
+    left = straight.copy()
+    left[:, 2] = np.linspace(0.1, 1.2, T)
+    plans = np.stack((straight, left))[None]
+    scores = np.array([[2.0, 1.0]])
+    assert np.array_equal(select_mode(plans, scores, np.array([0]))[0], left)  # "left"
+    assert np.array_equal(select_mode(plans, scores, np.array([1]))[0], straight)
+    assert np.array_equal(select_mode(plans, scores, None)[0], straight)
+    assert np.array_equal(select_mode(plans, scores, np.array([2]))[0], straight)  # none agrees
+
+
+def test_trajectory_validates():
+    with pytest.raises(ValueError, match=r"\(T, 3\)"):
+        Trajectory(np.zeros((6, 2)))
+    with pytest.raises(ValueError, match="non-finite"):
+        Trajectory(np.full((6, 3), np.nan))
+
+
+def test_constant_velocity_planner():
+    hist = np.zeros((1, 2, 5, 7))
+    hist[0, 0, -1] = [0, 0, 1, 0, 4.0, 1.0, 1]
+    plan = ConstantVelocity().plan({"agent_hist": hist[0]})
+    assert np.allclose(plan.poses[-1], [12.0, 3.0, 0.0])
+
+
+def test_long_tail_split_keeps_the_smallest_clusters():
+    rng = np.random.default_rng(0)
+    t = np.arange(1, 7)[:, None] * 0.5
+
+    def group(n, vx, vy):  # straight futures at velocity (vx, vy), speeds within +-3 %
+        return (np.array([vx, vy]) * (1 + rng.normal(0, 0.03, (n, 1, 1)))) * t[None]
+
+    fut = np.concatenate((group(60, 10, 0), group(20, 6, 4), group(8, 3, -6)))
+    lt, info = long_tail_split(fut, np.ones((len(fut), 6), bool), k=1, min_samples=5, eps=2.0)
+    assert info["cluster_sizes"] == [8, 20, 60]
+    assert lt.tolist() == list(range(80, 88))
+    lt2, _ = long_tail_split(fut, np.ones((len(fut), 6), bool), k=2, min_samples=5, eps=2.0)
+    assert lt2.tolist() == list(range(60, 88))
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    root = tmp_path_factory.mktemp("evalopen")
+    data = root / "data"
+    generate(GenerateConfig(scenes=4, scenes_per_shard=2, seed=2, split=(0.5, 0.5, 0.0),
+                            scenario=ScenarioConfig(duration=7.0)), data, progress=False)
+    ckpts = []
+    for v in ("ego_only", "fump"):
+        cfg = TrainConfig(data=str(data), steps=4, batch_size=4, warmup=1, log_every=2,
+                          val_every=4, model=ModelConfig(variant=v, d_model=16, heads=2))
+        train(cfg, root / v, progress=False)
+        ckpts.append(str(root / v / "last.pt"))
+    return data, ckpts
+
+
+def test_eval_open_end_to_end(trained, tmp_path):
+    data, ckpts = trained
+    cfg = EvalOpenConfig(data=str(data), checkpoints=tuple(ckpts), optics_min_samples=3)
+    res = run_eval_open(cfg, tmp_path / "ev", progress=False)
+    names = [r["planner"] for r in res["rows"]]
+    assert names == ["constant_velocity", "ego_only", "fump"]
+    for r in res["rows"]:
+        assert r["n"] + r["skipped"] == res["samples"] and np.isfinite(r["l2_avg"])
+    fump = res["rows"][2]
+    assert fump["motion"]["min_ade"] > 0 and "all/l2_avg" in fump["cegr"]
+    assert res["rows"][1]["cegr"]["all/l2_avg"] == pytest.approx(0.0)
+    saved = json.loads((tmp_path / "ev" / "eval_open.json").read_text())
+    assert saved["samples"] == res["samples"]
+    assert "| fump |" in (tmp_path / "ev" / "eval_open.md").read_text()
+
+
+def test_learned_planner_and_bad_checkpoints(trained, tmp_path):
+    data, ckpts = trained
+    planner = LearnedPlanner(ckpts[1])
+    from sim.dataset import DatasetReader
+
+    sample = DatasetReader(data, "val")[0]
+    assert planner.plan(sample).poses.shape == (6, 3)
+    ck = torch.load(ckpts[1], weights_only=True)
+    ck["format"] = 99
+    torch.save(ck, tmp_path / "future.pt")
+    with pytest.raises(ValueError, match="format"):
+        load_model(tmp_path / "future.pt")
+    ck = torch.load(ckpts[1], weights_only=True)
+    ck["model_config"]["variant"] = "ump"  # fump weights under another variant's config
+    torch.save(ck, tmp_path / "other.pt")
+    with pytest.raises(ValueError, match="do not fit"):
+        load_model(tmp_path / "other.pt")
+    torch.save({"weights": 1}, tmp_path / "junk.pt")
+    with pytest.raises(ValueError, match="not a FUMP checkpoint"):
+        load_model(tmp_path / "junk.pt")
