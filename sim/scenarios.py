@@ -542,8 +542,9 @@ def _uturn_others(scene: _Scene) -> None:
     inner = next(ln.id for ln in g.lanes if ln.successors and any(
         g.lanes[s].turn == "uturn" for s in ln.successors))
     L = g.lanes[inner].length
-    for _ in range(int(scene.rng.integers(4, 7))):  # these U-turn at the bulb
-        s = float(scene.rng.uniform(L - 120, L - 10))
+    # These U-turn at the bulb; close enough (<= 90 m) that they reach it within an episode.
+    for _ in range(int(scene.rng.integers(5, 8))):
+        s = float(scene.rng.uniform(L - 90, L - 10))
         # No faster than comfortable braking (1.5 m/s^2) down to the bulb's 4 m/s allows.
         v = min(0.8 * g.lanes[inner].speed_limit, math.sqrt(16.0 + 3.0 * max(L - s - 5, 0)))
         scene.put(inner, s, "car", speed=v)
