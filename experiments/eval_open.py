@@ -42,7 +42,7 @@ class EvalOpenConfig:
     """k: the LT split is the samples of the k smallest OPTICS clusters."""
     optics_min_samples: int = 5
     """OPTICS min_samples."""
-    optics_eps: float = 4.0
+    optics_eps: float = 2.0
     """Clusters are extracted from the OPTICS ordering DBSCAN-style at this reachability
     [m, distance between flattened futures]; 0 uses OPTICS' xi method instead (which splits
     the dense cruise mass into many small leaf clusters)."""
@@ -56,9 +56,10 @@ class EvalOpenConfig:
 
 
 def long_tail_split(fut: np.ndarray, valid: np.ndarray, k: int, min_samples: int,
-                    eps: float = 4.0) -> tuple[np.ndarray, dict]:
+                    eps: float = 2.0) -> tuple[np.ndarray, dict]:
     """Indices of the LT samples: OPTICS on the flattened expert ego futures (N, T, 2) of
-    the samples with a complete future; clusters ranked by size, the k smallest kept."""
+    the samples with a complete future; clusters ranked by size, the k smallest kept (never
+    the largest: at most all clusters but one)."""
     from sklearn.cluster import OPTICS
 
     full = np.flatnonzero(valid.all(-1))
@@ -69,7 +70,7 @@ def long_tail_split(fut: np.ndarray, valid: np.ndarray, k: int, min_samples: int
     labels = optics.fit(fut[full, :, :2].reshape(len(full), -1)).labels_
     ids, sizes = np.unique(labels[labels >= 0], return_counts=True)
     order = ids[np.argsort(sizes, kind="stable")]
-    keep = order[:k]
+    keep = order[: min(k, len(order) - 1)]
     lt = full[np.isin(labels, keep)]
     return lt, {"clusters": int(len(ids)), "noise": int((labels < 0).sum()),
                 "cluster_sizes": sorted(sizes.tolist()), "kept": [int(x) for x in keep]}
