@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from sim.geometry import box_corners, boxes_overlap
+
 HORIZONS = (1.0, 2.0, 3.0)
 """Horizons [s] of the L2 table."""
 MISS_THRESHOLD = 2.0
@@ -56,32 +58,6 @@ def motion_metrics(motion: np.ndarray, gt: np.ndarray, valid: np.ndarray) -> dic
     return out
 
 
-def box_corners(x: np.ndarray, y: np.ndarray, yaw: np.ndarray, length: np.ndarray,
-                width: np.ndarray) -> np.ndarray:
-    """Corners (..., 4, 2) of oriented boxes centred at (x, y)."""
-    c, s = np.cos(yaw), np.sin(yaw)
-    hl, hw = length / 2.0, width / 2.0
-    local = np.stack([np.stack(v, -1) for v in ((hl, hw), (-hl, hw), (-hl, -hw), (hl, -hw))], -2)
-    rx = c[..., None] * local[..., 0] - s[..., None] * local[..., 1]
-    ry = s[..., None] * local[..., 0] + c[..., None] * local[..., 1]
-    return np.stack((rx + x[..., None], ry + y[..., None]), -1)
-
-
-def boxes_overlap(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Polygon overlap of oriented rectangles by the separating-axis test, broadcast:
-    a, b (..., 4, 2) corners -> (...) bool (touching counts as overlap)."""
-    out = None
-    for box in (a, b):
-        edges = np.roll(box, -1, axis=-2)[..., :2, :] - box[..., :2, :]  # two axes per box
-        axes = np.stack((-edges[..., 1], edges[..., 0]), -1)  # (..., 2, 2) normals
-        pa = (a[..., None, :, :] * axes[..., :, None, :]).sum(-1)  # (..., 2 axes, 4)
-        pb = (b[..., None, :, :] * axes[..., :, None, :]).sum(-1)
-        sep = (pa.max(-1) < pb.min(-1)) | (pb.max(-1) < pa.min(-1))  # (..., 2)
-        s = sep.any(-1)
-        out = s if out is None else out | s
-    return ~out
-
-
 def plan_collisions(plan: np.ndarray, gt_ego: np.ndarray, ego_size: np.ndarray,
                     agents_fut: np.ndarray, agents_valid: np.ndarray, agents_size: np.ndarray
                     ) -> tuple[np.ndarray, np.ndarray]:
@@ -92,10 +68,10 @@ def plan_collisions(plan: np.ndarray, gt_ego: np.ndarray, ego_size: np.ndarray,
     a step counts only where the expert's own box does not collide there (METRICS.md)."""
     L, W = ego_size[:, None, None, 0], ego_size[:, None, None, 1]
     al, aw = agents_size[:, :, None, 0], agents_size[:, :, None, 1]
-    theirs = box_corners(agents_fut[..., 0], agents_fut[..., 1], agents_fut[..., 2], al, aw)
+    theirs = box_corners(agents_fut[..., :2], agents_fut[..., 2], al, aw)  # (N, A, T, 4, 2)
 
     def hits(traj):
-        mine = box_corners(traj[:, None, :, 0], traj[:, None, :, 1], traj[:, None, :, 2], L, W)
+        mine = box_corners(traj[:, None, :, :2], traj[:, None, :, 2], L, W)
         return (boxes_overlap(mine, theirs) & agents_valid).any(1)  # (N, T)
 
     return hits(plan), ~hits(gt_ego)

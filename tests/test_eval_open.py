@@ -9,25 +9,24 @@ import torch
 
 from experiments.eval_open import EvalOpenConfig, long_tail_split, run_eval_open
 from experiments.generate import GenerateConfig, generate
-from experiments.metrics import box_corners, boxes_overlap, cegr, collision_rates, plan_collisions
+from experiments.metrics import cegr, collision_rates, plan_collisions
 from experiments.train import TrainConfig, train
 from models.fump import ModelConfig, load_model
 from planners.base import ConstantVelocity, Trajectory
 from planners.learned import LearnedPlanner, select_mode
+from sim.geometry import box_corners, boxes_overlap
 from sim.scenarios import ScenarioConfig
 
 
 def box(x, y, yaw, L=4.0, W=2.0):
-    return box_corners(np.array(x, float), np.array(y, float), np.array(yaw, float),
-                       np.array(L, float), np.array(W, float))
+    return box_corners(np.array([x, y], float), np.array(yaw, float), L, W)
 
 
 def test_boxes_overlap_on_hand_built_cases():
     assert boxes_overlap(box(0, 0, 0), box(3.9, 0, 0))  # bumpers overlap by 0.1 m
-    assert not boxes_overlap(box(0, 0, 0), box(4.1, 0, 0))
+    assert not boxes_overlap(box(0, 0, 0), box(4.0, 0, 0))  # touching is not overlapping
     assert not boxes_overlap(box(0, 0, 0), box(0, 2.1, 0))  # side by side, 0.1 m apart
-    # Rotated 45 deg: the corner reaches sqrt(2^2 + 1^2) = 2.24 m out along its diagonal.
-    assert boxes_overlap(box(0, 0, 0), box(0, 2.5, np.pi / 2))
+    assert boxes_overlap(box(0, 0, 0), box(0, 2.5, np.pi / 2))  # crossing, 0.5 m deep
     assert not boxes_overlap(box(0, 0, 0), box(0, 3.1, np.pi / 2))
     # Diagonal near miss that axis-aligned bounding boxes would call a hit.
     assert not boxes_overlap(box(0, 0, np.pi / 4), box(3.2, 3.2, np.pi / 4))
