@@ -1,0 +1,276 @@
+"""Closed-loop metrics from a rollout (METRICS.md): NAVSIM's PDM score and its sub-scores
+(NC, DAC, TTC, EP, C, and EPDMS' LK and DDC), Bench2Drive's route completion, driving score
+and success. One implementation scores every planner, the expert included.
+
+A :class:`Rollout` is what the simulator logged at 10 Hz; vehicle 0 is the ego. Everything
+is computed from the *simulated* states, array-wise over frames and vehicles.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from sim.episode import comfort_flags
+from sim.geometry import box_corners, boxes_overlap, polyline_arclength
+from sim.roads import LaneGraph
+
+STOPPED = 0.05
+"""Speed [m/s] at or below which a vehicle counts as stopped (collision fault)."""
+TTC_HORIZONS = (0.3, 0.6, 0.9)
+"""Constant-velocity look-ahead times of the TTC check [s]."""
+TTC_MIN_SPEED = 5e-3
+"""The TTC check is skipped below this ego speed [m/s]."""
+PENALTY = {"vehicle_collision": 0.60, "static_collision": 0.65, "timeout": 0.70}
+"""Bench2Drive infraction penalties (multiplicative)."""
+
+
+@dataclass
+class Rollout:
+    """One episode at the log rate. Vehicle 0 is the ego.
+
+    time (F,) [s]; xy (F, N, 2) [m]; yaw (F, N) [rad]; speed (F, N) [m/s] (signed along
+    the heading); valid (F, N); size (N, 2) length, width [m]; route: the ego's route lanes;
+    static (N,) True for static objects (none in our scenes: parked cars are vehicles).
+    """
+
+    time: np.ndarray
+    xy: np.ndarray
+    yaw: np.ndarray
+    speed: np.ndarray
+    valid: np.ndarray
+    size: np.ndarray
+    route: list[int]
+    static: np.ndarray = field(default=None)  # type: ignore[assignment]
+
+    def __post_init__(self) -> None:
+        F, N = self.yaw.shape
+        for name, shape in (("xy", (F, N, 2)), ("speed", (F, N)), ("valid", (F, N)),
+                            ("time", (F,)), ("size", (N, 2))):
+            if np.shape(getattr(self, name)) != shape:
+                raise ValueError(f"Rollout.{name} must be {shape}, got "
+                                 f"{np.shape(getattr(self, name))}")
+        if not np.all(np.isfinite(self.xy[self.valid])):
+            raise ValueError("Rollout.xy has non-finite values at valid frames")
+        if self.static is None:
+            self.static = np.zeros(N, bool)
+
+    @property
+    def dt(self) -> float:
+        return float(np.median(np.diff(self.time))) if len(self.time) > 1 else 0.1
+
+    def corners(self) -> np.ndarray:
+        """(F, N, 4, 2) footprints."""
+        return box_corners(self.xy, self.yaw, self.size[:, 0], self.size[:, 1])
+
+
+# -- lanes ------------------------------------------------------------------------------------
+
+
+def _ego_lanes(graph: LaneGraph, r: Rollout, heading: bool = True
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Lane, s and d of the ego at every frame (heading-aware projection, or the nearest
+    lane either way); computed once per rollout, graph and kind."""
+    cache = r.__dict__.setdefault("_lanes", {})
+    key = (id(graph), heading)
+    if key not in cache:
+        cache[key] = graph.project(r.xy[:, 0], r.yaw[:, 0] if heading else None)
+    return cache[key]
+
+
+def straddling(graph: LaneGraph, r: Rollout) -> np.ndarray:
+    """(F,) the ego's footprint crosses its lane's boundary (it occupies two lanes)."""
+    lane, _, d = _ego_lanes(graph, r)
+    width = np.array([graph.lanes[k].width if k >= 0 else 0.0 for k in lane])
+    return (np.abs(d) + r.size[0, 1] / 2 > width / 2 + 0.3) | (lane < 0)
+
+
+def in_junction(graph: LaneGraph, r: Rollout) -> np.ndarray:
+    """(F,) the ego is on a connector lane (inside an intersection or a merge)."""
+    lane, _, _ = _ego_lanes(graph, r)
+    return np.array([k >= 0 and graph.lanes[k].kind == "connector" for k in lane])
+
+
+def drivable_frames(graph: LaneGraph, r: Rollout) -> np.ndarray:
+    """(F,) all four ego corners on the drivable area."""
+    return graph.is_drivable(r.corners()[:, 0]).all(-1)
+
+
+# -- PDMS sub-scores --------------------------------------------------------------------------
+
+
+def _relative(r: Rollout, xy_other: np.ndarray) -> np.ndarray:
+    """Positions (F, N, 2) in the ego's frame at each frame."""
+    d = xy_other - r.xy[:, :1]
+    c, s = np.cos(r.yaw[:, :1]), np.sin(r.yaw[:, :1])
+    return np.stack((c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]), -1)
+
+
+def collisions(graph: LaneGraph, r: Rollout) -> list[dict]:
+    """Collision events of the ego (first frame of each contact with another vehicle), each
+    with its kind (front / rear / lateral, by where the other's centre lies around the ego's
+    box) and whether the ego is at fault (METRICS.md, NC)."""
+    corners = r.corners()
+    hit = boxes_overlap(corners[:, :1], corners) & r.valid & r.valid[:, :1]  # (F, N)
+    hit[:, 0] = False
+    start = hit & ~np.concatenate((np.zeros_like(hit[:1]), hit[:-1]))
+    if not start.any():
+        return []
+    rel = _relative(r, r.xy)
+    hl, hw = r.size[0, 0] / 2, r.size[0, 1] / 2
+    strad = straddling(graph, r) | ~drivable_frames(graph, r)
+    events = []
+    for f, j in zip(*np.nonzero(start), strict=True):
+        dx, dy = rel[f, j]
+        if abs(dx) / hl > abs(dy) / hw:
+            kind = "front" if dx > 0 else "rear"
+        else:
+            kind = "lateral"
+        ego_stopped = abs(r.speed[f, 0]) <= STOPPED
+        other_stopped = abs(r.speed[f, j]) <= STOPPED
+        at_fault = (not ego_stopped) and (kind == "front" or other_stopped
+                                          or (kind == "lateral" and bool(strad[f])))
+        events.append({"frame": int(f), "time": float(r.time[f]), "other": int(j),
+                       "kind": kind, "at_fault": bool(at_fault),
+                       "static": bool(r.static[j])})
+    return events
+
+
+def no_collision(events: list[dict]) -> float:
+    """NC: 0 on an at-fault collision with a vehicle, 0.5 with a static object, else 1."""
+    nc = 1.0
+    for e in events:
+        if e["at_fault"]:
+            nc = min(nc, 0.5 if e["static"] else 0.0)
+    return nc
+
+
+def time_to_collision(graph: LaneGraph, r: Rollout) -> float:
+    """TTC: 0 if at some frame the ego, moved ahead at constant velocity by 0.3, 0.6 or 0.9 s
+    (the others likewise), would overlap a vehicle ahead of it -- or any vehicle not behind
+    it while it straddles lanes, is off the drivable area or is in a junction; else 1."""
+    F, N = r.yaw.shape
+    wide = straddling(graph, r) | ~drivable_frames(graph, r) | in_junction(graph, r)
+    heading = np.stack((np.cos(r.yaw), np.sin(r.yaw)), -1)
+    vel = heading * r.speed[..., None]
+    now = boxes_overlap(r.corners()[:, :1], r.corners()) & r.valid
+    rel = _relative(r, r.xy)
+    ahead = rel[..., 0] > 0
+    not_behind = rel[..., 0] > -r.size[0, 0] / 2
+    relevant = np.where(wide[:, None], not_behind, ahead) & r.valid & ~now
+    relevant[:, 0] = False
+    moving = np.abs(r.speed[:, 0]) >= TTC_MIN_SPEED
+    for t in TTC_HORIZONS:
+        xy = r.xy + vel * t
+        c = box_corners(xy, r.yaw, r.size[:, 0], r.size[:, 1])
+        future = boxes_overlap(c[:, :1], c)  # (F, N)
+        if np.any(future & relevant & moving[:, None]):
+            return 0.0
+    return 1.0
+
+
+def route_polyline(graph: LaneGraph, route: list[int]) -> np.ndarray:
+    """The route's centrelines joined into one polyline (M, 2)."""
+    parts = [graph.lanes[k].centerline for k in route]
+    return np.concatenate([parts[0]] + [p[1:] for p in parts[1:]]) if parts else np.zeros((0, 2))
+
+
+def route_arclength(line: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """Arclength along ``line`` (M, 2) of the nearest point to each of ``xy`` (F, 2)."""
+    s = polyline_arclength(line)
+    a, b = line[:-1], line[1:]
+    d = b - a
+    L2 = np.maximum((d * d).sum(-1), 1e-12)
+    t = np.clip((((xy[:, None] - a[None]) * d[None]).sum(-1)) / L2, 0.0, 1.0)  # (F, M-1)
+    proj = a[None] + t[..., None] * d[None]
+    k = np.argmin(((xy[:, None] - proj) ** 2).sum(-1), axis=1)
+    return s[k] + t[np.arange(len(xy)), k] * np.sqrt(L2[k])
+
+
+def ego_progress(progress: float, reference: float) -> float:
+    """EP: progress divided by the larger of the reference planner's and the ego's own,
+    clipped to [0, 1]; 1 when that maximum is at most 5 m."""
+    m = max(reference, progress)
+    if m <= 5.0:
+        return 1.0
+    return float(np.clip(progress / m, 0.0, 1.0))
+
+
+def comfort(r: Rollout) -> float:
+    """C: 1 if every comfort bound holds over the whole run (sim.episode.comfort_flags)."""
+    return float(comfort_flags(r.time, r.xy[:, 0], r.yaw[:, 0])["all"].all())
+
+
+def lane_keeping(graph: LaneGraph, r: Rollout) -> float:
+    """LK: 0 if the ego centre stays > 0.5 m from its lane's centreline for >= 2 s outside
+    junctions, else 1."""
+    _, _, d = _ego_lanes(graph, r)
+    off = (np.abs(d) > 0.5) & ~in_junction(graph, r)
+    run, longest = 0, 0
+    for o in off:
+        run = run + 1 if o else 0
+        longest = max(longest, run)
+    return 0.0 if longest * r.dt >= 2.0 else 1.0
+
+
+def driving_direction(graph: LaneGraph, r: Rollout) -> float:
+    """DDC: distance driven against the direction of the nearest lane within any 1 s window:
+    < 2 m -> 1, < 6 m -> 0.5, else 0."""
+    lane, s, _ = _ego_lanes(graph, r, heading=False)
+    h = np.array([graph.lanes[k].heading_at(np.clip(np.array([si]), 0, graph.lanes[k].length))[0]
+                  for k, si in zip(lane, s, strict=True)])
+    step = np.diff(r.xy[:, 0], axis=0)
+    along = step[:, 0] * np.cos(h[:-1]) + step[:, 1] * np.sin(h[:-1])
+    against = np.maximum(-along, 0.0)
+    w = max(int(round(1.0 / r.dt)), 1)
+    csum = np.concatenate(([0.0], np.cumsum(against)))
+    worst = float(np.max(csum[w:] - csum[:-w])) if len(csum) > w else float(csum[-1])
+    return 1.0 if worst < 2.0 else (0.5 if worst < 6.0 else 0.0)
+
+
+def pdms(nc: float, dac: float, ttc: float, ep: float, c: float) -> float:
+    """PDMS = NC * DAC * (5 TTC + 5 EP + 2 C) / 12."""
+    return nc * dac * (5 * ttc + 5 * ep + 2 * c) / 12.0
+
+
+# -- Bench2Drive ------------------------------------------------------------------------------
+
+
+def driving_score(rc: float, infractions: list[str], off_route_fraction: float = 0.0) -> float:
+    """DS of one route: RC [%] times the product of the infraction penalties, times
+    (1 - share of the route driven off its lanes)."""
+    unknown = [k for k in infractions if k not in PENALTY]
+    if unknown:
+        raise ValueError(f"unknown infractions {unknown}; known: {sorted(PENALTY)}")
+    return rc * math.prod(PENALTY[k] for k in infractions) * (1.0 - off_route_fraction)
+
+
+def score_rollout(graph: LaneGraph, r: Rollout, reference_progress: float | None = None,
+                  goal_s: float | None = None, timeout: bool = False) -> dict:
+    """Every closed-loop metric of one rollout. ``reference_progress`` [m] is the EP
+    reference (the PDM-Closed planner's progress on the same scene; the ego's own when
+    None); ``goal_s`` [m] the arclength along the route polyline where the route ends for
+    RC (its last point when None); ``timeout`` marks a route not finished in its time."""
+    events = collisions(graph, r)
+    nc = no_collision(events)
+    dac = float(drivable_frames(graph, r).all())
+    ttc = time_to_collision(graph, r)
+    line = route_polyline(graph, r.route)
+    s = route_arclength(line, r.xy[:, 0])
+    progress = float(s[-1] - s[0])
+    ep = ego_progress(progress, progress if reference_progress is None else reference_progress)
+    c = comfort(r)
+    end = float(polyline_arclength(line)[-1]) if goal_s is None else float(goal_s)
+    length = end - float(s[0])
+    rc = float(np.clip(progress / max(length, 1e-6), 0.0, 1.0) * 100)
+    lane, _, _ = _ego_lanes(graph, r)
+    on_route = np.isin(lane, r.route)
+    infractions = [("static_collision" if e["static"] else "vehicle_collision")
+                   for e in events if e["at_fault"]] + (["timeout"] if timeout else [])
+    ds = driving_score(rc, infractions, float(1.0 - on_route.mean()))
+    return {"pdms": pdms(nc, dac, ttc, ep, c), "nc": nc, "dac": dac, "ttc": ttc, "ep": ep,
+            "c": c, "lk": lane_keeping(graph, r), "ddc": driving_direction(graph, r),
+            "progress": progress, "rc": rc, "ds": ds, "infractions": infractions,
+            "success": bool(rc >= 99.0 and not infractions), "collisions": events}
