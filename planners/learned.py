@@ -17,22 +17,24 @@ TURN_YAW = 0.35
 """A plan turns left (right) when its final heading exceeds +TURN_YAW (-TURN_YAW) [rad]."""
 
 
-def command_of(plans: np.ndarray) -> np.ndarray:
-    """The command (index into COMMANDS) each plan (..., T, 3) agrees with, by final yaw."""
+def contradicts(plans: np.ndarray, command: np.ndarray) -> np.ndarray:
+    """Plans (B, K, T, 3) that turn *against* the command (B,): right under "left", left
+    under "right". The command looks 40 m along the route (sim.perception) while a plan
+    spans 3 s, so a plan that does not turn yet agrees with any command."""
     yaw = plans[..., -1, 2]
-    left, right = COMMANDS.index("left"), COMMANDS.index("right")
-    return np.where(yaw > TURN_YAW, left, np.where(yaw < -TURN_YAW, right,
-                                                   COMMANDS.index("straight")))
+    cmd = np.asarray(command)[:, None]
+    return (((cmd == COMMANDS.index("left")) & (yaw < -TURN_YAW))
+            | ((cmd == COMMANDS.index("right")) & (yaw > TURN_YAW)))
 
 
 def select_mode(plans: np.ndarray, scores: np.ndarray, command: np.ndarray | None
                 ) -> np.ndarray:
-    """Highest-scored plan among the modes that agree with the command (all modes where none
-    agrees). plans (B, K, T, 3), scores (B, K), command (B,) -> (B, T, 3)."""
+    """Highest-scored plan among the modes that do not contradict the command (all modes
+    where every one does). plans (B, K, T, 3), scores (B, K), command (B,) -> (B, T, 3)."""
     s = np.array(scores, dtype=float)
     if command is not None:
-        agree = command_of(plans) == np.asarray(command)[:, None]
-        s = np.where(agree.any(-1, keepdims=True) & ~agree, -np.inf, s)
+        bad = contradicts(plans, command)
+        s = np.where(~bad.all(-1, keepdims=True) & bad, -np.inf, s)
     return plans[np.arange(len(plans)), s.argmax(-1)]
 
 

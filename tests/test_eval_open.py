@@ -62,18 +62,22 @@ def test_cegr_on_given_numbers():
         cegr(1.0, 0.0, 1, 1)
 
 
-def test_mode_selection_prefers_modes_that_agree_with_the_command():
+def test_mode_selection_drops_modes_that_turn_against_the_command():
     T = 6
     straight = np.zeros((T, 3))
     straight[:, 0] = np.arange(1, T + 1)
-    left = straight.copy()
+    left, right = straight.copy(), straight.copy()
     left[:, 2] = np.linspace(0.1, 1.2, T)
-    plans = np.stack((straight, left))[None]
-    scores = np.array([[2.0, 1.0]])
-    assert np.array_equal(select_mode(plans, scores, np.array([0]))[0], left)  # "left"
-    assert np.array_equal(select_mode(plans, scores, np.array([1]))[0], straight)
-    assert np.array_equal(select_mode(plans, scores, None)[0], straight)
-    assert np.array_equal(select_mode(plans, scores, np.array([2]))[0], straight)  # none agrees
+    right[:, 2] = -left[:, 2]
+    plans = np.stack((right, straight, left))[None]
+    scores = np.array([[3.0, 2.0, 1.0]])  # the right turn scores best
+    pick = lambda cmd: select_mode(plans, scores, None if cmd is None else np.array([cmd]))[0]
+    assert np.array_equal(pick(0), straight)  # "left": the right turn is dropped
+    assert np.array_equal(pick(2), right)  # "right"
+    assert np.array_equal(pick(1), right)  # "straight" constrains nothing
+    assert np.array_equal(pick(None), right)
+    only_right = np.stack((right, right))[None]
+    assert np.array_equal(select_mode(only_right, scores[:, :2], np.array([0]))[0], right)
 
 
 def test_trajectory_validates():
