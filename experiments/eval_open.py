@@ -124,7 +124,8 @@ def evaluate_planners(cfg: EvalOpenConfig, planners: list[Planner] | None = None
             else:
                 plans.append(p.plan_batch(chunk))
         plans_a = np.concatenate(plans)
-        row: dict = {"planner": p.name, **_score(plans_a, arrays)}
+        row: dict = {"planner": p.name, "seed": getattr(p, "seed", None),
+                     **_score(plans_a, arrays)}
         if motion:
             m = np.concatenate(motion)
             others = arrays["agent_mask"].copy()
@@ -144,9 +145,11 @@ def evaluate_planners(cfg: EvalOpenConfig, planners: list[Planner] | None = None
         rows.append(row)
 
     counts = json.loads((Path(cfg.data) / "manifest.json").read_text())["counts"]
-    base = next((r for r in rows if r["planner"] == cfg.baseline), None)
-    if base is not None:
+    bases = [r for r in rows if r["planner"] == cfg.baseline]
+    if bases:
         for r in rows:
+            # Against the baseline trained with the same seed where there is one.
+            base = next((b for b in bases if b["seed"] == r["seed"]), bases[0])
             r["cegr"] = {}
             for key, metric in (("l2_avg", "l2_avg"), ("col_avg", "col_avg")):
                 for part in ("all", "lt"):
@@ -156,7 +159,43 @@ def evaluate_planners(cfg: EvalOpenConfig, planners: list[Planner] | None = None
                         r["cegr"][f"{part}/{key}"] = cegr(a[metric], b[metric], counts["d_ego"],
                                                           counts["d_agent"])
     return {"split": cfg.split, "samples": n, "lt": lt_info, "rows": rows,
-            "d_ego": counts["d_ego"], "d_agent": counts["d_agent"]}
+            "d_ego": counts["d_ego"], "d_agent": counts["d_agent"], "seeds": over_seeds(rows)}
+
+
+SEED_KEYS = ("l2_avg", "col_avg", "rare/l2_avg", "lt/l2_avg", "motion/min_ade",
+             "cegr/all/l2_avg")
+"""Metrics aggregated over training seeds (``part/metric`` reads a nested table)."""
+
+
+def _get(row: dict, key: str):
+    v = row
+    parts = key.split("/")
+    if parts[0] == "cegr":
+        return row.get("cegr", {}).get("/".join(parts[1:]))
+    for p in parts:
+        v = v.get(p) if isinstance(v, dict) else None
+    return v
+
+
+def over_seeds(rows: list[dict]) -> dict:
+    """Mean and 95 % t-interval half-width over the training seeds of each planner that
+    has more than one (METRICS.md, Statistics)."""
+    from scipy.stats import t as student
+
+    out: dict = {}
+    for name in dict.fromkeys(r["planner"] for r in rows):
+        group = [r for r in rows if r["planner"] == name]
+        if len(group) < 2:
+            continue
+        stats = {"n_seeds": len(group), "seeds": [r["seed"] for r in group]}
+        for key in SEED_KEYS:
+            vals = np.array([v for v in (_get(r, key) for r in group) if v is not None], float)
+            if len(vals) >= 2:
+                half = student.ppf(0.975, len(vals) - 1) * vals.std(ddof=1) / np.sqrt(len(vals))
+                stats[key] = {"mean": float(vals.mean()), "ci95": float(half),
+                              "values": vals.tolist()}
+        out[name] = stats
+    return out
 
 
 def _f(v, nd=2) -> str:
@@ -201,6 +240,14 @@ def markdown(res: dict) -> str:
         if m:
             L.append(f"| {r['planner']} | {_f(m.get('min_ade'))} | {_f(m.get('min_fde'))} | "
                      f"{_f(m.get('miss_rate'), 3)} |")
+    if res.get("seeds"):
+        L += ["", "Over training seeds: mean ± 95 % t-interval half-width.", "",
+              "| planner | seeds | " + " | ".join(SEED_KEYS) + " |",
+              "|---|---|" + "---|" * len(SEED_KEYS)]
+        for name, st in res["seeds"].items():
+            cells = [f"{st[k]['mean']:.3f} ± {st[k]['ci95']:.3f}" if k in st else "–"
+                     for k in SEED_KEYS]
+            L.append(f"| {name} | {st['n_seeds']} | " + " | ".join(cells) + " |")
     mans = sorted({m for r in res["rows"] for m in r["by_manoeuvre"]})
     L += ["", "L2 avg [m] by the ego's manoeuvre (n samples):", "",
           "| planner | " + " | ".join(mans) + " |", "|---|" + "---|" * len(mans)]

@@ -42,7 +42,12 @@ class LearnedPlanner(Planner):
     """Runs a trained variant on samples; ``use_command`` turns command-aware selection on."""
 
     def __init__(self, model: FUMP | str | Path, use_command: bool = True):
-        self.model = load_model(model) if isinstance(model, (str, Path)) else model.eval()
+        self.seed = None
+        if isinstance(model, (str, Path)):
+            path, model = model, load_model(model)  # validates the file first
+            self.seed = torch.load(path, map_location="cpu", weights_only=True).get(
+                "train_config", {}).get("seed")
+        self.model = model.eval()
         self.use_command = use_command
         self.name = self.model.cfg.variant
 

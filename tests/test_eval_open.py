@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from experiments.eval_open import EvalOpenConfig, long_tail_split, run_eval_open
+from experiments.eval_open import EvalOpenConfig, long_tail_split, over_seeds, run_eval_open
 from experiments.generate import GenerateConfig, generate
 from experiments.metrics import cegr, collision_rates, plan_collisions
 from experiments.train import TrainConfig, train
@@ -78,6 +78,18 @@ def test_mode_selection_drops_modes_that_turn_against_the_command():
     assert np.array_equal(pick(None), right)
     only_right = np.stack((right, right))[None]
     assert np.array_equal(select_mode(only_right, scores[:, :2], np.array([0]))[0], right)
+
+
+def test_over_seeds_mean_and_t_interval():
+    rows = [{"planner": "ump", "seed": k, "l2_avg": v, "rare": {"l2_avg": 2 * v}}
+            for k, v in enumerate((0.3, 0.4, 0.5))] + [{"planner": "cv", "seed": None,
+                                                        "l2_avg": 1.0}]
+    st = over_seeds(rows)
+    assert list(st) == ["ump"] and st["ump"]["n_seeds"] == 3
+    assert st["ump"]["l2_avg"]["mean"] == pytest.approx(0.4)
+    # t(0.975, 2) = 4.303; sd = 0.1; half width = 4.303 * 0.1 / sqrt(3)
+    assert st["ump"]["l2_avg"]["ci95"] == pytest.approx(4.3027 * 0.1 / np.sqrt(3), rel=1e-3)
+    assert st["ump"]["rare/l2_avg"]["mean"] == pytest.approx(0.8)
 
 
 def test_trajectory_validates():
