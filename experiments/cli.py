@@ -13,17 +13,26 @@ def _add_config_args(p: argparse.ArgumentParser) -> None:
                    metavar="KEY=VALUE", help="override a config field, e.g. map.family=uturn")
 
 
+def _overrides(args: argparse.Namespace, **flags) -> list[str]:
+    """``--set`` overrides followed by the command's own flags that were given, as
+    ``field=<TOML literal>`` (strings and paths quoted, lists bracketed)."""
+    import json
+
+    def literal(v) -> str:
+        if isinstance(v, (list, tuple)):
+            return "[" + ", ".join(literal(x) for x in v) + "]"
+        return json.dumps(str(v)) if isinstance(v, (str, Path)) else str(v)
+
+    return list(args.overrides) + [f"{k.replace('__', '.')}={literal(v)}"
+                                   for k, v in flags.items() if v is not None and v != []]
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     from experiments.config import load_config
     from experiments.demo import DemoConfig, run_demo
 
-    overrides = list(args.overrides)
-    if args.family:
-        overrides.append(f"map.family={args.family!r}".replace("'", '"'))
-    if args.vehicles is not None:
-        overrides.append(f"vehicles={args.vehicles}")
-    if args.seed is not None:
-        overrides.append(f"seed={args.seed}")
+    overrides = _overrides(args, map__family=args.family or None, vehicles=args.vehicles,
+                           seed=args.seed)
     cfg = load_config(DemoConfig, args.config, overrides)
     out = args.out or Path("runs") / f"demo-{cfg.map.family}-seed{cfg.seed}"
     summary = run_demo(cfg, out, progress=not args.quiet)
@@ -60,11 +69,7 @@ def cmd_generate(args: argparse.Namespace) -> int:
     from experiments.config import load_config
     from experiments.generate import GenerateConfig, generate
 
-    overrides = list(args.overrides)
-    if args.scenes is not None:
-        overrides.append(f"scenes={args.scenes}")
-    if args.seed is not None:
-        overrides.append(f"seed={args.seed}")
+    overrides = _overrides(args, scenes=args.scenes, seed=args.seed)
     cfg = load_config(GenerateConfig, args.config, overrides)
     out = args.out or Path("data") / f"demos-seed{cfg.seed}-n{cfg.scenes}"
     man = generate(cfg, out, workers=args.workers, progress=not args.quiet)
@@ -88,9 +93,7 @@ def cmd_data(args: argparse.Namespace) -> int:
     from experiments.config import load_config
     from experiments.data_tools import QualityConfig, quality_table, run_quality
 
-    overrides = list(args.overrides)
-    if args.episodes is not None:
-        overrides.append(f"episodes={args.episodes}")
+    overrides = _overrides(args, episodes=args.episodes)
     cfg = load_config(QualityConfig, args.config, overrides)
     out = args.out or Path("runs") / f"quality-{cfg.episodes}"
     res = run_quality(cfg, out, progress=not args.quiet)
@@ -104,12 +107,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     from experiments.config import load_config
     from experiments.train import TrainConfig, train
 
-    overrides = list(args.overrides)
-    for key, val in (("model.variant", args.variant), ("data", args.data),
-                     ("steps", args.steps), ("seed", args.seed)):
-        if val is not None:
-            overrides.append(f"{key}={val}" if not isinstance(val, (str, Path))
-                             else f'{key}="{val}"')
+    overrides = _overrides(args, model__variant=args.variant, data=args.data,
+                           steps=args.steps, seed=args.seed)
     cfg = load_config(TrainConfig, args.config, overrides)
     out = args.out or Path("runs") / f"train-{cfg.model.variant}-seed{cfg.seed}"
     s = train(cfg, out, progress=not args.quiet)
@@ -126,11 +125,7 @@ def cmd_eval_open(args: argparse.Namespace) -> int:
     from experiments.config import load_config
     from experiments.eval_open import EvalOpenConfig, markdown, run_eval_open
 
-    overrides = list(args.overrides)
-    if args.data is not None:
-        overrides.append(f'data="{args.data}"')
-    if args.checkpoints:
-        overrides.append("checkpoints=[" + ", ".join(f'"{c}"' for c in args.checkpoints) + "]")
+    overrides = _overrides(args, data=args.data, checkpoints=args.checkpoints)
     cfg = load_config(EvalOpenConfig, args.config, overrides)
     out = args.out or Path("runs") / f"eval-open-{Path(cfg.data).name}-{cfg.split}"
     res = run_eval_open(cfg, out, progress=not args.quiet)

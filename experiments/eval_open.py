@@ -10,7 +10,6 @@ ego-only baseline. Writes ``eval_open.json``, ``eval_open.md`` and ``config.toml
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -19,7 +18,7 @@ import numpy as np
 from experiments.config import save_toml, write_atomic, write_json
 from experiments.metrics import cegr, collision_rates, motion_metrics, plan_collisions, plan_l2
 from planners.base import ConstantVelocity, Planner
-from planners.learned import LearnedPlanner, select_mode
+from planners.learned import LearnedPlanner
 from sim.dataset import SAMPLE_KEYS, DatasetReader
 from sim.scenarios import MANOEUVRES, RARE_MANOEUVRES
 
@@ -116,15 +115,12 @@ def evaluate_planners(cfg: EvalOpenConfig, planners: list[Planner] | None = None
         plans, motion = [], []
         for i in range(0, n, cfg.batch_size):
             chunk = {k: v[i: i + cfg.batch_size] for k, v in arrays.items() if k in SAMPLE_KEYS}
-            if isinstance(p, LearnedPlanner):
-                out = p.outputs(chunk)
-                plans.append(select_mode(out["plan"], out["plan_scores"],
-                                         chunk["command"] if p.use_command else None))
+            pl, out = p.plan_with_outputs(chunk)
+            plans.append(pl)
+            if "motion" in out:
                 motion.append(out["motion"])
-            else:
-                plans.append(p.plan_batch(chunk))
         plans_a = np.concatenate(plans)
-        row: dict = {"planner": p.name, "seed": getattr(p, "seed", None),
+        row: dict = {"planner": p.name, "seed": p.seed,
                      **_score(plans_a, arrays)}
         if motion:
             m = np.concatenate(motion)
@@ -144,7 +140,7 @@ def evaluate_planners(cfg: EvalOpenConfig, planners: list[Planner] | None = None
         row["lt"] = _score(plans_a, arrays, lt) if len(lt) else {"n": 0}
         rows.append(row)
 
-    counts = json.loads((Path(cfg.data) / "manifest.json").read_text())["counts"]
+    counts = reader.manifest["counts"]
     bases = [r for r in rows if r["planner"] == cfg.baseline]
     if bases:
         for r in rows:

@@ -16,6 +16,20 @@ MISS_THRESHOLD = 2.0
 """Miss rate: minFDE above this [m]."""
 
 
+def horizon_table(per_step: np.ndarray, name: str, step: float) -> dict[str, float]:
+    """``{name}_{t}s``: the mean of the per-step values (T,) up to t, for t in HORIZONS;
+    ``{name}_at_{t}s``: the value at t; ``{name}_avg``: the mean of the ``{name}_{t}s``."""
+    out: dict[str, float] = {}
+    for t in HORIZONS:
+        k = int(round(t / step))
+        if k <= per_step.shape[0]:
+            out[f"{name}_{t:g}s"] = float(per_step[:k].mean())
+            out[f"{name}_at_{t:g}s"] = float(per_step[k - 1])
+    out[f"{name}_avg"] = float(np.mean([out[f"{name}_{t:g}s"] for t in HORIZONS
+                                        if f"{name}_{t:g}s" in out]))
+    return out
+
+
 def plan_l2(plan: np.ndarray, gt: np.ndarray, valid: np.ndarray, step: float = 0.5
             ) -> dict[str, float]:
     """L2 of planned vs expert ego positions. ``l2_{t}s`` is the mean of the per-step errors
@@ -26,16 +40,8 @@ def plan_l2(plan: np.ndarray, gt: np.ndarray, valid: np.ndarray, step: float = 0
     full = valid.all(-1)
     err = np.linalg.norm(plan[full, :, :2] - gt[full, :, :2], axis=-1)  # (n, T)
     out: dict[str, float] = {"n": int(full.sum()), "skipped": int((~full).sum())}
-    if not full.any():
-        return out
-    for t in HORIZONS:
-        k = int(round(t / step))
-        if k > err.shape[1]:
-            continue
-        out[f"l2_{t:g}s"] = float(err[:, :k].mean())
-        out[f"l2_at_{t:g}s"] = float(err[:, k - 1].mean())
-    keys = [f"l2_{t:g}s" for t in HORIZONS if f"l2_{t:g}s" in out]
-    out["l2_avg"] = float(np.mean([out[k] for k in keys]))
+    if full.any():
+        out.update(horizon_table(err.mean(0), "l2", step))
     return out
 
 
@@ -85,18 +91,7 @@ def collision_rates(collide: np.ndarray, counted: np.ndarray, valid: np.ndarray,
     full = np.asarray(valid, bool).all(-1)
     c, k = collide[full], counted[full]
     per_step = (c & k).sum(0) / np.maximum(k.sum(0), 1)  # (T,)
-    out: dict[str, float] = {}
-    if not full.any():
-        return out
-    for t in HORIZONS:
-        n = int(round(t / step))
-        if n > per_step.shape[0]:
-            continue
-        out[f"col_{t:g}s"] = float(per_step[:n].mean() * 100)
-        out[f"col_at_{t:g}s"] = float(per_step[n - 1] * 100)
-    keys = [f"col_{t:g}s" for t in HORIZONS if f"col_{t:g}s" in out]
-    out["col_avg"] = float(np.mean([out[k] for k in keys]))
-    return out
+    return horizon_table(per_step * 100, "col", step) if full.any() else {}
 
 
 def cegr(acc: float, acc_base: float, d_ego: int, d_agent: int) -> float:

@@ -415,6 +415,11 @@ def build(cfg: ModelConfig | dict) -> FUMP:
 def load_model(path, map_location: str = "cpu", **overrides: Any) -> FUMP:
     """Rebuild a model from a checkpoint (``torch.load(weights_only=True)``), in eval mode.
     ``overrides`` change config fields that do not alter parameters (e.g. stp_at_eval)."""
+    return load_checkpoint(path, map_location, **overrides)[0]
+
+
+def load_checkpoint(path, map_location: str = "cpu", **overrides: Any) -> tuple[FUMP, dict]:
+    """:func:`load_model`, and the checkpoint's other entries (train_config, step, ...)."""
     ck = torch.load(path, map_location=map_location, weights_only=True)
     if not isinstance(ck, dict) or "model_config" not in ck or "model" not in ck:
         raise ValueError(f"{path}: not a FUMP checkpoint (needs model_config and model)")
@@ -427,4 +432,5 @@ def load_model(path, map_location: str = "cpu", **overrides: Any) -> FUMP:
     except RuntimeError as e:
         raise ValueError(f"{path}: weights do not fit its {model.cfg.variant} config: "
                          f"{str(e).splitlines()[0]}") from e
-    return model.eval()
+    meta = {k: v for k, v in ck.items() if k not in ("model", "optimizer")}
+    return model.eval(), meta

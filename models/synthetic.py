@@ -146,10 +146,9 @@ def transform_batch(batch: dict[str, torch.Tensor], angle: float, shift: tuple[f
     fut = batch["agent_fut"].clone()
     fm = batch["agent_fut_valid"]
     fut[..., :2] = pts(fut[..., :2], fm)
-    da = -angle if mirror else angle
     yaw = fut[..., 2]
-    fut[..., 2] = torch.where(fm, torch.atan2(torch.sin(-yaw if mirror else yaw + da),
-                                              torch.cos(-yaw if mirror else yaw + da)), yaw)
+    moved = -yaw if mirror else yaw + angle
+    fut[..., 2] = torch.where(fm, torch.atan2(torch.sin(moved), torch.cos(moved)), yaw)
     out["agent_fut"] = fut
     poly = batch["map_polylines"].clone()
     pm = batch["map_mask"]

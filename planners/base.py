@@ -37,6 +37,14 @@ class Planner:
     """Base class: subclasses implement :meth:`plan` (or :meth:`plan_batch`)."""
 
     name = "planner"
+    seed: int | None = None
+    """Training seed of a learned planner (None for rule-based ones)."""
+
+    def plan_with_outputs(self, samples: dict[str, np.ndarray]
+                          ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        """:meth:`plan_batch` and whatever else the planner predicts (a learned planner's
+        model outputs, e.g. the other agents' motion); rule-based planners add nothing."""
+        return self.plan_batch(samples), {}
 
     def plan(self, sample: dict[str, np.ndarray]) -> Trajectory:
         out = self.plan_batch({k: np.asarray(v)[None] for k, v in sample.items()})

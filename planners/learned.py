@@ -9,7 +9,7 @@ import numpy as np
 import torch
 
 from models.data import to_tensors
-from models.fump import FUMP, load_model
+from models.fump import FUMP, load_checkpoint
 from planners.base import Planner
 from sim.perception import COMMANDS
 
@@ -42,11 +42,9 @@ class LearnedPlanner(Planner):
     """Runs a trained variant on samples; ``use_command`` turns command-aware selection on."""
 
     def __init__(self, model: FUMP | str | Path, use_command: bool = True):
-        self.seed = None
         if isinstance(model, (str, Path)):
-            path, model = model, load_model(model)  # validates the file first
-            self.seed = torch.load(path, map_location="cpu", weights_only=True).get(
-                "train_config", {}).get("seed")
+            model, meta = load_checkpoint(model)
+            self.seed = meta.get("train_config", {}).get("seed")
         self.model = model.eval()
         self.use_command = use_command
         self.name = self.model.cfg.variant
@@ -56,7 +54,12 @@ class LearnedPlanner(Planner):
         batch = to_tensors(samples)
         return {k: v.numpy() for k, v in self.model(batch).items()}
 
-    def plan_batch(self, samples: dict[str, np.ndarray]) -> np.ndarray:
+    def plan_with_outputs(self, samples: dict[str, np.ndarray]
+                          ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         out = self.outputs(samples)
-        return select_mode(out["plan"], out["plan_scores"],
-                           np.asarray(samples["command"]) if self.use_command else None)
+        plans = select_mode(out["plan"], out["plan_scores"],
+                            np.asarray(samples["command"]) if self.use_command else None)
+        return plans, out
+
+    def plan_batch(self, samples: dict[str, np.ndarray]) -> np.ndarray:
+        return self.plan_with_outputs(samples)[0]
