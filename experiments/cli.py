@@ -134,6 +134,23 @@ def cmd_eval_open(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_eval_closed(args: argparse.Namespace) -> int:
+    from experiments.config import load_config
+    from experiments.eval_closed import EvalClosedConfig, markdown, run_eval_closed
+
+    overrides = _overrides(args, planners=args.planner, splits=args.scenarios,
+                           episodes=args.episodes, seed=args.seed,
+                           closed_loop__tracker=args.tracker, closed_loop__mode=args.mode,
+                           animate=args.animate)
+    cfg = load_config(EvalClosedConfig, args.config, overrides)
+    out = args.out or Path("runs") / f"eval-closed-seed{cfg.seed}-n{cfg.episodes}"
+    res = run_eval_closed(cfg, out, workers=args.workers, progress=not args.quiet)
+    print(markdown(res))
+    print(f"wrote {out}/eval_closed.json, eval_closed.md, eval_closed.png, episodes/*.json, "
+          f"config.toml" + (", *.gif" if cfg.animate else ""))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="fump", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -193,6 +210,25 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, default=None, help="output folder")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_eval_open)
+
+    p = sub.add_parser("eval-closed", help="closed loop: planners -> tracking MPC -> MuJoCo "
+                                           "among expert traffic, PDMS / DS / success "
+                                           "(resumable)")
+    _add_config_args(p)
+    p.add_argument("--planner", action="append", default=[],
+                   help="expert, pdm_closed, idm, constant_velocity or a checkpoint (repeat)")
+    p.add_argument("--scenarios", action="append", default=[],
+                   help="split: held_out, long_tail, adversarial (repeat)")
+    p.add_argument("--episodes", type=int, default=None, help="scenes per family")
+    p.add_argument("--seed", type=int, default=None, help="root seed of the test scenes")
+    p.add_argument("--tracker", default=None, help="mpc, pure_pursuit or stanley")
+    p.add_argument("--mode", default=None, help="reactive or log_replay")
+    p.add_argument("--animate", action="append", default=[],
+                   help="planner:family[:k] episode to draw as a GIF (repeat)")
+    p.add_argument("--workers", type=int, default=1, help="worker processes")
+    p.add_argument("--out", type=Path, default=None, help="run folder (rerun to resume)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_eval_closed)
 
     p = sub.add_parser("bench", help="benchmarks that print ratios to a same-run reference")
     p.add_argument("target", choices=["sim", "mpc", "generate", "model"],

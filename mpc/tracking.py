@@ -93,6 +93,12 @@ class Tracker:
         self.log.append((t, status))
         return cmd, status
 
+    def stop(self, state: TrackerState, t: float, reason: str) -> tuple[Command, Status]:
+        """A comfortable stop on request (e.g. the planner failed), logged like a command."""
+        cmd, status = self._stop(state, reason)
+        self.log.append((t, status))
+        return cmd, status
+
     def _track(self, state: TrackerState, reference: Reference,
                t: float) -> tuple[Command, Status]:
         raise NotImplementedError

@@ -8,7 +8,8 @@ default loops over ``plan``, learned planners run one forward pass.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -33,12 +34,41 @@ class Trajectory:
         object.__setattr__(self, "poses", p)
 
 
+@dataclass
+class PlanContext:
+    """What a closed-loop episode tells its planner besides the sample.
+
+    Rule-based planners read the map and the route here; the runner updates ``pose`` and
+    ``time`` before every call. ``privileged`` is only filled for the privileged expert
+    (the live expert drivers and the true vehicle states).
+    """
+
+    graph: Any
+    """The lane graph (sim.roads.LaneGraph)."""
+    route: list[int]
+    """The ego's route: lane ids, consecutive successors."""
+    pose: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    """The ego's world pose (x, y, yaw) at the sample time."""
+    time: float = 0.0
+    privileged: Any = None
+
+
 class Planner:
-    """Base class: subclasses implement :meth:`plan` (or :meth:`plan_batch`)."""
+    """Base class: subclasses implement :meth:`plan` (or :meth:`plan_batch`).
+
+    A planner with ``needs_context = True`` (the rule-based ones) can only run in closed
+    loop, where :meth:`reset` gives it the episode's :class:`PlanContext`.
+    """
 
     name = "planner"
     seed: int | None = None
     """Training seed of a learned planner (None for rule-based ones)."""
+    needs_context = False
+    context: PlanContext | None = None
+
+    def reset(self, context: PlanContext | None) -> None:
+        """Start an episode (closed loop); forget anything kept from the last one."""
+        self.context = context
 
     def plan_with_outputs(self, samples: dict[str, np.ndarray]
                           ) -> tuple[np.ndarray, dict[str, np.ndarray]]:

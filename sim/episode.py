@@ -90,7 +90,7 @@ def run_episode(scn: Scenario, cfg: ScenarioConfig) -> EpisodeLog:
     for step in range(n_steps + 1):
         if step % every == 0:
             f = step // every
-            states[f] = _row(st)
+            states[f] = state_row(st)
             offroad[f] = world.offroad(st)
             lanes[f] = experts.paths.current_lane()
         if step == n_steps:
@@ -109,7 +109,9 @@ def run_episode(scn: Scenario, cfg: ScenarioConfig) -> EpisodeLog:
         events=[(e.vehicle, e.kind, e.fired_at) for e in experts.events])
 
 
-def _row(st) -> np.ndarray:
+def state_row(st) -> np.ndarray:
+    """(N, len(LOG_FIELDS)) the log row of every vehicle (a dataset episode's or a closed
+    loop's)."""
     return np.concatenate([st.xy, st.yaw[:, None], st.vel, st.speed[:, None], st.accel_body,
                            st.yaw_rate[:, None], st.steer[:, None]], axis=1)
 
@@ -225,11 +227,11 @@ COMFORT_BOUNDS = {"accel_long": (-4.05, 2.40), "accel_lat": 4.89, "jerk": 8.37,
 
 def comfort_flags(time: np.ndarray, xy: np.ndarray, yaw: np.ndarray,
                   window: float = 0.7) -> dict[str, np.ndarray]:
-    """Per-frame comfort checks of one trajectory (F,), from its poses.
+    """Per-frame comfort checks of trajectories (..., F), from their poses.
 
     Derivatives by a Savitzky-Golay filter (window ``window`` s, order 2), as nuPlan
-    smooths ego states before its comfort metrics. Returns {metric: (F,) bool within bounds}
-    and "all".
+    smooths ego states before its comfort metrics. xy (..., F, 2), yaw (..., F); returns
+    {metric: (..., F) bool within bounds} and "all".
     """
     from scipy.signal import savgol_filter
 
@@ -237,18 +239,19 @@ def comfort_flags(time: np.ndarray, xy: np.ndarray, yaw: np.ndarray,
     n = len(time)
     w = int(round(window / dt)) | 1
     if n < w + 2:
-        ok = np.ones(n, dtype=bool)
+        ok = np.ones(np.shape(yaw), dtype=bool)
         return {k: ok for k in (*COMFORT_BOUNDS, "all")}
 
     def deriv(x: np.ndarray, order: int) -> np.ndarray:
-        return savgol_filter(x, w, 3 if order > 1 else 2, deriv=order, delta=dt, mode="interp")
+        return savgol_filter(x, w, 3 if order > 1 else 2, deriv=order, delta=dt, mode="interp",
+                             axis=-1)
 
-    h = np.unwrap(yaw)
-    ax, ay = deriv(xy[:, 0], 2), deriv(xy[:, 1], 2)
+    h = np.unwrap(yaw, axis=-1)
+    ax, ay = deriv(xy[..., 0], 2), deriv(xy[..., 1], 2)
     c, s = np.cos(h), np.sin(h)
     a_lon, a_lat = c * ax + s * ay, -s * ax + c * ay
-    jerk_lon = np.gradient(a_lon, dt)
-    jerk = np.hypot(np.gradient(ax, dt), np.gradient(ay, dt))
+    jerk_lon = np.gradient(a_lon, dt, axis=-1)
+    jerk = np.hypot(np.gradient(ax, dt, axis=-1), np.gradient(ay, dt, axis=-1))
     r = deriv(h, 1)
     r_dot = deriv(h, 2)
     lo, hi = COMFORT_BOUNDS["accel_long"]
@@ -266,8 +269,8 @@ def comfort_flags(time: np.ndarray, xy: np.ndarray, yaw: np.ndarray,
 
 def episode_quality(log: EpisodeLog) -> dict:
     """Collisions, off-road and comfort of every vehicle of an episode."""
-    comfort = np.stack([comfort_flags(log.time, log.states[:, i, :2], log.states[:, i, 2])["all"]
-                        for i in range(log.n)], 1)
+    comfort = comfort_flags(log.time, log.states[..., :2].transpose(1, 0, 2),
+                            log.states[..., 2].T)["all"].T  # (F, N)
     return {
         "collision": bool(len(log.contacts) > 0),
         "collision_pairs": sorted({(int(i), int(j)) for _, i, j in log.contacts}),

@@ -57,11 +57,24 @@ def boxes_overlap(corners_a: np.ndarray, corners_b: np.ndarray) -> np.ndarray:
     Returns:
         (...) bool, True where the two boxes overlap (touching counts as no overlap).
     """
-    a, b = np.broadcast_arrays(corners_a, corners_b)
-    edges = np.concatenate([np.roll(a, -1, -2) - a, np.roll(b, -1, -2) - b], -2)  # (..., 8, 2)
-    axes = np.stack([-edges[..., 1], edges[..., 0]], -1)  # (..., 8, 2) edge normals
-    pa = np.einsum("...kd,...cd->...kc", axes, a)  # (..., 8, 4)
-    pb = np.einsum("...kd,...cd->...kc", axes, b)
+    a, b = np.broadcast_arrays(np.asarray(corners_a, float), np.asarray(corners_b, float))
+    # Bounding circles first: only pairs whose circles meet get the full test.
+    ca, cb = a.mean(-2), b.mean(-2)
+    ra = np.sqrt(((a - ca[..., None, :]) ** 2).sum(-1).max(-1))
+    rb = np.sqrt(((b - cb[..., None, :]) ** 2).sum(-1).max(-1))
+    near = ((ca - cb) ** 2).sum(-1) < (ra + rb) ** 2
+    out = np.zeros(near.shape, bool)
+    if near.any():
+        out[near] = _separating_axes(a[near], b[near])
+    return out
+
+
+def _separating_axes(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(K,) overlap of quadrilaterals a, b (K, 4, 2) by the separating-axis theorem."""
+    edges = np.concatenate([np.roll(a, -1, -2) - a, np.roll(b, -1, -2) - b], -2)  # (K, 8, 2)
+    axes = np.stack([-edges[..., 1], edges[..., 0]], -1)  # (K, 8, 2) edge normals
+    pa = np.einsum("kad,kcd->kac", axes, a)  # (K, 8, 4)
+    pb = np.einsum("kad,kcd->kac", axes, b)
     separated = (pa.max(-1) <= pb.min(-1)) | (pb.max(-1) <= pa.min(-1))
     return ~np.any(separated, axis=-1)
 

@@ -108,34 +108,39 @@ def _relative(r: Rollout, xy_other: np.ndarray) -> np.ndarray:
     return np.stack((c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]), -1)
 
 
-def collisions(graph: LaneGraph, r: Rollout) -> list[dict]:
-    """Collision events of the ego (first frame of each contact with another vehicle), each
-    with its kind (front / rear / lateral, by where the other's centre lies around the ego's
-    box) and whether the ego is at fault (METRICS.md, NC)."""
+KINDS = ("front", "rear", "lateral")
+
+
+def contact_frames(graph: LaneGraph, r: Rollout
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Frame-wise ego contacts: ``hit`` (F, N) the ego's box overlaps vehicle j, ``kind``
+    (F, N) an index into :data:`KINDS` (by where j's centre lies around the ego's box) and
+    ``at_fault`` (F, N) whether the ego would be at fault there (METRICS.md, NC)."""
     corners = r.corners()
     hit = boxes_overlap(corners[:, :1], corners) & r.valid & r.valid[:, :1]  # (F, N)
     hit[:, 0] = False
-    start = hit & ~np.concatenate((np.zeros_like(hit[:1]), hit[:-1]))
-    if not start.any():
-        return []
     rel = _relative(r, r.xy)
     hl, hw = r.size[0, 0] / 2, r.size[0, 1] / 2
+    longitudinal = np.abs(rel[..., 0]) / hl > np.abs(rel[..., 1]) / hw
+    kind = np.where(longitudinal, np.where(rel[..., 0] > 0, 0, 1), 2)
+    if not hit.any():
+        return hit, kind, np.zeros_like(hit)
     strad = straddling(graph, r) | ~drivable_frames(graph, r)
-    events = []
-    for f, j in zip(*np.nonzero(start), strict=True):
-        dx, dy = rel[f, j]
-        if abs(dx) / hl > abs(dy) / hw:
-            kind = "front" if dx > 0 else "rear"
-        else:
-            kind = "lateral"
-        ego_stopped = abs(r.speed[f, 0]) <= STOPPED
-        other_stopped = abs(r.speed[f, j]) <= STOPPED
-        at_fault = (not ego_stopped) and (kind == "front" or other_stopped
-                                          or (kind == "lateral" and bool(strad[f])))
-        events.append({"frame": int(f), "time": float(r.time[f]), "other": int(j),
-                       "kind": kind, "at_fault": bool(at_fault),
-                       "static": bool(r.static[j])})
-    return events
+    ego_moving = np.abs(r.speed[:, :1]) > STOPPED
+    other_stopped = np.abs(r.speed) <= STOPPED
+    at_fault = hit & ego_moving & ((kind == 0) | other_stopped
+                                   | ((kind == 2) & strad[:, None]))
+    return hit, kind, at_fault
+
+
+def collisions(graph: LaneGraph, r: Rollout) -> list[dict]:
+    """Collision events of the ego (first frame of each contact with another vehicle), each
+    with its kind (front / rear / lateral) and whether the ego is at fault (METRICS.md, NC)."""
+    hit, kind, at_fault = contact_frames(graph, r)
+    start = hit & ~np.concatenate((np.zeros_like(hit[:1]), hit[:-1]))
+    return [{"frame": int(f), "time": float(r.time[f]), "other": int(j),
+             "kind": KINDS[kind[f, j]], "at_fault": bool(at_fault[f, j]),
+             "static": bool(r.static[j])} for f, j in zip(*np.nonzero(start), strict=True)]
 
 
 def no_collision(events: list[dict]) -> float:
@@ -147,11 +152,11 @@ def no_collision(events: list[dict]) -> float:
     return nc
 
 
-def time_to_collision(graph: LaneGraph, r: Rollout) -> float:
-    """TTC: 0 if at some frame the ego, moved ahead at constant velocity by 0.3, 0.6 or 0.9 s
-    (the others likewise), would overlap a vehicle ahead of it -- or any vehicle not behind
-    it while it straddles lanes, is off the drivable area or is in a junction; else 1."""
-    F, N = r.yaw.shape
+def ttc_frames(graph: LaneGraph, r: Rollout) -> np.ndarray:
+    """(F,) frames where the TTC check fails: the ego, moved ahead at constant velocity by
+    0.3, 0.6 or 0.9 s (the others likewise), would overlap a vehicle ahead of it -- or any
+    vehicle not behind it while it straddles lanes, is off the drivable area or is in a
+    junction. Vehicles it already overlaps are left to NC."""
     wide = straddling(graph, r) | ~drivable_frames(graph, r) | in_junction(graph, r)
     heading = np.stack((np.cos(r.yaw), np.sin(r.yaw)), -1)
     vel = heading * r.speed[..., None]
@@ -161,14 +166,17 @@ def time_to_collision(graph: LaneGraph, r: Rollout) -> float:
     not_behind = rel[..., 0] > -r.size[0, 0] / 2
     relevant = np.where(wide[:, None], not_behind, ahead) & r.valid & ~now
     relevant[:, 0] = False
-    moving = np.abs(r.speed[:, 0]) >= TTC_MIN_SPEED
+    relevant &= (np.abs(r.speed[:, 0]) >= TTC_MIN_SPEED)[:, None]
+    bad = np.zeros(len(r.time), bool)
     for t in TTC_HORIZONS:
-        xy = r.xy + vel * t
-        c = box_corners(xy, r.yaw, r.size[:, 0], r.size[:, 1])
-        future = boxes_overlap(c[:, :1], c)  # (F, N)
-        if np.any(future & relevant & moving[:, None]):
-            return 0.0
-    return 1.0
+        c = box_corners(r.xy + vel * t, r.yaw, r.size[:, 0], r.size[:, 1])
+        bad |= np.any(boxes_overlap(c[:, :1], c) & relevant, axis=1)
+    return bad
+
+
+def time_to_collision(graph: LaneGraph, r: Rollout) -> float:
+    """TTC: 0 if the check of :func:`ttc_frames` fails at some frame, else 1."""
+    return 0.0 if ttc_frames(graph, r).any() else 1.0
 
 
 def route_polyline(graph: LaneGraph, route: list[int]) -> np.ndarray:
@@ -248,11 +256,13 @@ def driving_score(rc: float, infractions: list[str], off_route_fraction: float =
 
 
 def score_rollout(graph: LaneGraph, r: Rollout, reference_progress: float | None = None,
-                  goal_s: float | None = None, timeout: bool = False) -> dict:
+                  goal_s: float | None = None, timeout: bool = False,
+                  route_lanes: list[int] | None = None) -> dict:
     """Every closed-loop metric of one rollout. ``reference_progress`` [m] is the EP
     reference (the PDM-Closed planner's progress on the same scene; the ego's own when
     None); ``goal_s`` [m] the arclength along the route polyline where the route ends for
-    RC (its last point when None); ``timeout`` marks a route not finished in its time."""
+    RC (its last point when None); ``timeout`` marks a route not finished in its time;
+    ``route_lanes`` the lanes that count as on the route (the route's own when None)."""
     events = collisions(graph, r)
     nc = no_collision(events)
     dac = float(drivable_frames(graph, r).all())
@@ -266,9 +276,12 @@ def score_rollout(graph: LaneGraph, r: Rollout, reference_progress: float | None
     length = end - float(s[0])
     rc = float(np.clip(progress / max(length, 1e-6), 0.0, 1.0) * 100)
     lane, _, _ = _ego_lanes(graph, r)
-    on_route = np.isin(lane, r.route)
-    infractions = [("static_collision" if e["static"] else "vehicle_collision")
-                   for e in events if e["at_fault"]] + (["timeout"] if timeout else [])
+    on_route = np.isin(lane, r.route if route_lanes is None else route_lanes)
+    # Leaving the drivable area is where a CARLA car would hit the kerb or a sidewalk
+    # object: it counts as a static collision (Bench2Drive's penalty 0.65).
+    infractions = ([("static_collision" if e["static"] else "vehicle_collision")
+                    for e in events if e["at_fault"]] + (["static_collision"] if dac < 1 else [])
+                   + (["timeout"] if timeout else []))
     ds = driving_score(rc, infractions, float(1.0 - on_route.mean()))
     return {"pdms": pdms(nc, dac, ttc, ep, c), "nc": nc, "dac": dac, "ttc": ttc, "ep": ep,
             "c": c, "lk": lane_keeping(graph, r), "ddc": driving_direction(graph, r),

@@ -36,6 +36,10 @@ class MapType(IntEnum):
     """A boundary with no marking (inside junctions and merge tapers)."""
 
 
+PROJECT_WINDOW = 4
+"""Segments either side of the nearest vertex that :meth:`Lane.project` solves for."""
+
+
 @dataclass(eq=False)
 class Lane:
     """One lane. Arrays are read-only after construction.
@@ -132,36 +136,15 @@ class Lane:
         flat = pts.reshape(-1, 2)
         c0, a = self.centerline[:-1], np.diff(self.centerline, axis=0)  # (S, 2)
         n0, b = self.normals[:-1], np.diff(self.normals, axis=0)
-        q = flat[:, None, :] - c0[None]  # (N, S, 2)
-        cross = lambda u, v: u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]  # noqa: E731
-        # q = t a + d (n0 + t b)  =>  (a x b) t^2 + (a x n0 - q x b) t - q x n0 = 0
-        A = cross(a, b)[None]
-        B = cross(a, n0)[None] - cross(q, b[None])
-        C = -cross(q, n0[None])
-        lin = np.abs(A) < 1e-12
-        disc = np.maximum(B * B - 4 * A * C, 0.0)
-        sq = np.sqrt(disc)
-        # Numerically stable roots of the quadratic; the linear case where A ~ 0.
-        qq = -0.5 * (B + np.copysign(sq, B))
-        with np.errstate(divide="ignore", invalid="ignore"):
-            r1 = np.where(lin, -C / B, qq / np.where(lin, 1.0, A))
-            r2 = np.where(lin, np.inf, C / qq)
-        best_d = np.full(flat.shape[0], np.inf)
-        best_s = np.zeros(flat.shape[0])
-        tol = 1e-9
-        for t in (r1, r2):
-            valid = np.isfinite(t) & (t >= -tol) & (t <= 1 + tol)
-            tt = np.where(valid, np.clip(t, 0.0, 1.0), 0.0)
-            m = n0[None] + tt[..., None] * b[None]
-            dd = np.einsum("nsk,nsk->ns", q - tt[..., None] * a[None], m) / np.einsum(
-                "nsk,nsk->ns", m, m)
-            dd = np.where(valid, dd, np.inf)
-            j = np.argmin(np.abs(dd), axis=1)
-            dj = dd[np.arange(len(j)), j]
-            better = np.abs(dj) < np.abs(best_d)
-            best_d = np.where(better, dj, best_d)
-            best_s = np.where(better, self.s[j] + tt[np.arange(len(j)), j] * np.diff(self.s)[j],
-                              best_s)
+        S = len(a)
+        if S > 4 * PROJECT_WINDOW:
+            # Only the segments around each point's nearest vertex can hold its foot point
+            # (the lanes bend far less than their spacing); the rest are not solved for.
+            k = self._tree().query(flat)[1]
+            seg = np.clip(k[:, None] + np.arange(-PROJECT_WINDOW, PROJECT_WINDOW)[None], 0, S - 1)
+        else:
+            seg = np.broadcast_to(np.arange(S)[None], (len(flat), S))
+        best_s, best_d = self._solve_spans(flat, seg, c0[seg], a[seg], n0[seg], b[seg])
         # Points outside every segment's span: extrapolate from the nearer end.
         miss = ~np.isfinite(best_d)
         if np.any(miss):
@@ -182,6 +165,53 @@ class Lane:
                 best_d[rest] = np.einsum("nk,nk->n", flat[rest] - self.centerline[k],
                                          self.normals[k])
         return best_s.reshape(pts.shape[:-1]), best_d.reshape(pts.shape[:-1])
+
+    def _tree(self):
+        """A k-d tree of the centerline vertices (built on first use)."""
+        tree = self.__dict__.get("_kdtree")
+        if tree is None:
+            from scipy.spatial import cKDTree
+
+            tree = self.__dict__["_kdtree"] = cKDTree(self.centerline)
+        return tree
+
+    def _solve_spans(self, flat: np.ndarray, seg: np.ndarray, c0: np.ndarray, a: np.ndarray,
+                     n0: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(s, d) of points (N, 2) on the candidate segments seg (N, W) whose span holds
+        them, the smallest |d| winning; d is inf where none does."""
+        q = flat[:, None, :] - c0  # (N, W, 2)
+        cross = lambda u, v: u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]  # noqa: E731
+        # q = t a + d (n0 + t b)  =>  (a x b) t^2 + (a x n0 - q x b) t - q x n0 = 0
+        A = cross(a, b)
+        B = cross(a, n0) - cross(q, b)
+        C = -cross(q, n0)
+        lin = np.abs(A) < 1e-12
+        disc = np.maximum(B * B - 4 * A * C, 0.0)
+        sq = np.sqrt(disc)
+        # Numerically stable roots of the quadratic; the linear case where A ~ 0.
+        qq = -0.5 * (B + np.copysign(sq, B))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            r1 = np.where(lin, -C / B, qq / np.where(lin, 1.0, A))
+            r2 = np.where(lin, np.inf, C / qq)
+        best_d = np.full(flat.shape[0], np.inf)
+        best_s = np.zeros(flat.shape[0])
+        rows = np.arange(len(flat))
+        ds = np.diff(self.s)
+        tol = 1e-9
+        for t in (r1, r2):
+            valid = np.isfinite(t) & (t >= -tol) & (t <= 1 + tol)
+            tt = np.where(valid, np.clip(t, 0.0, 1.0), 0.0)
+            m = n0 + tt[..., None] * b
+            dd = np.einsum("nsk,nsk->ns", q - tt[..., None] * a, m) / np.einsum(
+                "nsk,nsk->ns", m, m)
+            dd = np.where(valid, dd, np.inf)
+            j = np.argmin(np.abs(dd), axis=1)
+            dj = dd[rows, j]
+            better = np.abs(dj) < np.abs(best_d)
+            best_d = np.where(better, dj, best_d)
+            sj = seg[rows, j]
+            best_s = np.where(better, self.s[sj] + tt[rows, j] * ds[sj], best_s)
+        return best_s, best_d
 
 
 @dataclass(frozen=True)

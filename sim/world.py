@@ -274,6 +274,26 @@ class World:
         self._acc_world = np.zeros((self.n, 2))
         return self.state()
 
+    def place(self, idx: np.ndarray, xy: np.ndarray, yaw: np.ndarray, vel: np.ndarray,
+              yaw_rate: np.ndarray) -> None:
+        """Move vehicles ``idx`` to world poses (k, 2), (k,) with world velocities (k, 2) and
+        yaw rates (k,), upright and with rolling wheels: how a log-replay (non-reactive)
+        closed loop replays the other vehicles. Their heights are kept."""
+        idx = np.asarray(idx, dtype=int)
+        if len(idx) == 0:
+            return
+        d = self.data
+        q = self._qpos[idx]
+        d.qpos[q] = xy[:, 0]
+        d.qpos[q + 1] = xy[:, 1]
+        d.qpos[self._i_quat[idx]] = np.stack([np.cos(yaw / 2), np.zeros_like(yaw),
+                                              np.zeros_like(yaw), np.sin(yaw / 2)], 1)
+        v = self._qvel[idx]
+        d.qvel[v], d.qvel[v + 1], d.qvel[v + 2] = vel[:, 0], vel[:, 1], 0.0
+        d.qvel[v + 3], d.qvel[v + 4], d.qvel[v + 5] = 0.0, 0.0, yaw_rate
+        speed = np.cos(yaw) * vel[:, 0] + np.sin(yaw) * vel[:, 1]
+        d.qvel[self._spin_v[idx]] = (speed / self._radius[idx])[:, None]
+
     # --- stepping -------------------------------------------------------------------------
     def step(self, commands: np.ndarray) -> None:
         """Advance one control period with ``commands`` (N, 2): steer [rad], accel [m/s^2]."""

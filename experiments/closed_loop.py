@@ -1,0 +1,291 @@
+"""Closed loop: planner -> tracker -> low-level controller -> MuJoCo, among expert traffic.
+
+One episode of a scene runs like this:
+
+1. The scene's expert-driven episode (``sim.episode.run_episode``, exactly what the dataset
+   logs) is the *reference run*: it sets the route goal (where the expert ego was at
+   ``goal_time``) and, in log-replay mode, the other vehicles' motion.
+2. The closed loop starts from the same spawns with the same driver draws. For the first
+   ``warmup`` seconds (the observation history) the expert drives the ego too, so the two
+   runs are identical up to the hand-over.
+3. From then on, every ``1 / replan_hz`` s the ego's observation is built from the running
+   10 Hz log by ``sim.perception.build_sample`` (the dataset's code) and the planner returns
+   T x 3 poses; the tracker (the RTI MPC by default) turns them into (steer, accel) at
+   20 Hz. The other vehicles are experts reacting to the ego (``reactive``) or replay the
+   reference run (``log_replay``, non-reactive).
+4. A planner that raises or returns non-finite or too-short trajectories is a *planner
+   failure*: it is recorded, and the ego brakes to a comfortable stop until a later plan
+   succeeds.
+5. The 10 Hz log from the hand-over on is scored by ``sim.metrics.score_rollout``: the
+   same code for every planner.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from mpc.model import BicycleParams
+from mpc.reference import Reference
+from mpc.tracking import (
+    MPCConfig,
+    MPCTracker,
+    PurePursuitTracker,
+    StanleyTracker,
+    Tracker,
+    TrackerState,
+)
+from planners.base import PlanContext, Planner, Trajectory
+from sim.episode import (
+    LOG_FIELDS,
+    EpisodeLog,
+    candidate_lanes,
+    make_experts,
+    run_episode,
+    state_row,
+)
+from sim.metrics import Rollout, route_arclength, route_polyline, score_rollout
+from sim.perception import History, NoiseConfig, SampleConfig, build_sample
+from sim.perception import route_polyline as command_route
+from sim.scenarios import Scenario, ScenarioConfig, graph_for
+from sim.vehicle import CLASS_IDS
+from sim.world import World
+
+TRACKERS = ("mpc", "pure_pursuit", "stanley")
+MODES = ("reactive", "log_replay")
+
+
+@dataclass(frozen=True)
+class ClosedLoopConfig:
+    """How a closed-loop episode runs."""
+
+    scenario: ScenarioConfig = ScenarioConfig()
+    sample: SampleConfig = SampleConfig()
+    noise: NoiseConfig = NoiseConfig()
+    """Perception noise on the other agents in the planner's observations."""
+    replan_hz: float = 2.0
+    tracker: str = "mpc"
+    """mpc (RTI MPC on OSQP), pure_pursuit (+ PID speed) or stanley."""
+    mode: str = "reactive"
+    """reactive (the others are experts reacting to the ego) or log_replay (they replay the
+    reference run)."""
+    warmup: float = 2.0
+    """The expert drives the ego this long first: the observation history [s]."""
+    goal_time: float = 15.0
+    """The route goal is where the expert ego was at this time of the reference run [s];
+    the ego has until the end of the episode to get there (else a timeout)."""
+
+    def __post_init__(self) -> None:
+        if self.tracker not in TRACKERS:
+            raise ValueError(f"ClosedLoopConfig.tracker must be one of {TRACKERS}, got "
+                             f"{self.tracker!r}")
+        if self.mode not in MODES:
+            raise ValueError(f"ClosedLoopConfig.mode must be one of {MODES}, got {self.mode!r}")
+        dt = self.scenario.world.dt_ctrl
+        per = 1.0 / (self.replan_hz * dt) if self.replan_hz > 0 else 0.0
+        if not (self.replan_hz > 0 and abs(per - round(per)) < 1e-9
+                and round(per) % round(1.0 / (self.scenario.log_hz * dt)) == 0):
+            raise ValueError(f"ClosedLoopConfig.replan_hz ({self.replan_hz}) must divide the "
+                             f"log rate ({self.scenario.log_hz:g} Hz)")
+        history = self.sample.history * self.sample.step
+        if not (history - 1e-9 <= self.warmup < self.scenario.duration - 1.0):
+            raise ValueError(f"ClosedLoopConfig.warmup must cover the observation history "
+                             f"({history:g} s) and leave time to drive, got {self.warmup}")
+        if abs(self.warmup * self.scenario.log_hz - round(self.warmup * self.scenario.log_hz)
+               ) > 1e-9:
+            raise ValueError("ClosedLoopConfig.warmup must be a multiple of the log step")
+        if not (self.warmup < self.goal_time <= self.scenario.duration):
+            raise ValueError(f"ClosedLoopConfig.goal_time must be in (warmup, duration], got "
+                             f"{self.goal_time}")
+
+
+def make_tracker(name: str, params: BicycleParams | None = None) -> Tracker:
+    """A tracker by name, with the identified vehicle parameters (mpc/params/car.json)."""
+    params = params or BicycleParams.load("car")
+    if name == "mpc":
+        return MPCTracker(params, MPCConfig())
+    if name == "pure_pursuit":
+        return PurePursuitTracker(params)
+    if name == "stanley":
+        return StanleyTracker(params)
+    raise ValueError(f"unknown tracker {name!r}; known: {TRACKERS}")
+
+
+@dataclass
+class EpisodeResult:
+    """One closed-loop episode: its scores, what went wrong, where the time went, and the
+    10 Hz log (all vehicles, vehicle 0 the ego) with the plans and tracker predictions."""
+
+    family: str
+    seed: int
+    planner: str
+    scores: dict
+    planner_failures: list[tuple[float, str]]
+    tracker_fallbacks: int
+    timings: dict[str, float]
+    time: np.ndarray
+    states: np.ndarray
+    size: np.ndarray
+    goal_s: float
+    start_frame: int
+    plans: list[tuple[float, np.ndarray]] = field(default_factory=list)
+    """(time, (T + 1, 3) world poses from the current one)."""
+    predictions: list[tuple[float, np.ndarray]] = field(default_factory=list)
+    """(time, (N + 1, 2) the tracker's predicted positions), at the log frames."""
+
+    def summary(self) -> dict:
+        """The JSON-able record of the episode (what ``eval-closed`` writes per episode)."""
+        s = {k: v for k, v in self.scores.items() if k != "collisions"}
+        return {
+            "family": self.family, "seed": self.seed, "planner": self.planner,
+            "scores": s, "collisions": self.scores["collisions"],
+            "planner_failures": [{"time": t, "reason": r} for t, r in self.planner_failures],
+            "tracker_fallbacks": self.tracker_fallbacks,
+            "timings": {k: round(v, 4) for k, v in self.timings.items()},
+            "goal_s": self.goal_s, "start_frame": self.start_frame,
+            "log": {"time": np.round(self.time, 3).tolist(),
+                    "xy": np.round(self.states[..., :2], 3).tolist(),
+                    "yaw": np.round(self.states[..., 2], 4).tolist(),
+                    "speed": np.round(self.states[..., 5], 3).tolist(),
+                    "size": self.size.tolist()},
+            "plans": [{"time": t, "poses": np.round(p, 3).tolist()} for t, p in self.plans],
+        }
+
+
+def _check_plan(traj: Trajectory, T: int) -> None:
+    if len(traj.poses) < 2:
+        raise ValueError(f"plan too short: {len(traj.poses)} pose(s), need at least 2")
+    if len(traj.poses) > 4 * T:
+        raise ValueError(f"plan too long: {len(traj.poses)} poses")
+
+
+def _replay_state(ref: EpisodeLog, t: float, idx: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Poses, velocities and yaw rates of vehicles ``idx`` in the reference log at time t
+    (linear between the 10 Hz frames)."""
+    dt = float(ref.time[1] - ref.time[0])
+    f = min(t / dt, len(ref.time) - 1.0)
+    i0 = int(math.floor(f))
+    i1 = min(i0 + 1, len(ref.time) - 1)
+    w = f - i0
+    a, b = ref.states[i0, idx], ref.states[i1, idx]
+    lerp = lambda c: (1 - w) * a[:, c] + w * b[:, c]  # noqa: E731
+    yaw = a[:, 2] + w * np.arctan2(np.sin(b[:, 2] - a[:, 2]), np.cos(b[:, 2] - a[:, 2]))
+    vel = np.stack([lerp(3), lerp(4)], 1)
+    return np.stack([lerp(0), lerp(1)], 1), yaw, vel, lerp(8)
+
+
+def run_closed_loop(scn: Scenario, planner: Planner, cfg: ClosedLoopConfig = ClosedLoopConfig(),
+                    reference: EpisodeLog | None = None,
+                    reference_progress: float | None = None,
+                    params: BicycleParams | None = None) -> EpisodeResult:
+    """Run ``planner`` on scene ``scn`` (see the module docstring).
+
+    Args:
+        reference: the scene's expert-driven episode (computed when None).
+        reference_progress: the EP reference (PDM-Closed's progress on this scene) [m].
+    """
+    sc = cfg.scenario
+    if reference is None:
+        reference = run_episode(scn, sc)
+    graph = graph_for(scn.map)
+    world = World(graph, scn.classes, sc.world)
+    st = world.reset(scn.spawns)
+    experts = make_experts(scn, world, sc, np.random.default_rng([scn.seed, 1]))
+    noise_rng = np.random.default_rng([scn.seed, 2])
+    tracker = make_tracker(cfg.tracker, params)
+    route = list(scn.routes[0])
+    line = route_polyline(graph, route)
+    cmd_route = command_route(graph, route)
+    s_ref = route_arclength(line, reference.states[:, 0, :2])
+    goal_s = float(s_ref[min(int(round(cfg.goal_time * sc.log_hz)), len(s_ref) - 1)])
+
+    dt = sc.world.dt_ctrl
+    every_log = int(round(1.0 / (sc.log_hz * dt)))
+    every_plan = int(round(1.0 / (cfg.replan_hz * dt)))
+    n_steps = int(round(sc.duration / dt))
+    i_warm = int(round(cfg.warmup / dt))
+    frames = n_steps // every_log + 1
+    states = np.zeros((frames, world.n, len(LOG_FIELDS)))
+    valid = np.ones((frames, world.n), bool)
+    cls = np.array([CLASS_IDS[c] for c in scn.classes])
+    hist = History(states, valid, world.size, cls, every_log * dt)
+    others = np.arange(1, world.n)
+
+    ctx = PlanContext(graph=graph, route=route)
+    planner.reset(ctx)
+    reference_traj: Reference | None = None
+    failures: list[tuple[float, str]] = []
+    plans: list[tuple[float, np.ndarray]] = []
+    predictions: list[tuple[float, np.ndarray]] = []
+    timings = dict.fromkeys(("physics", "traffic", "observation", "planner", "tracker",
+                             "scoring"), 0.0)
+    clock = time.perf_counter
+    for i in range(n_steps + 1):
+        t = i * dt
+        if i % every_log == 0:
+            f = i // every_log
+            states[f] = state_row(st)
+            if i > i_warm and isinstance(tracker, MPCTracker) and tracker.last_solution:
+                predictions.append((t, tracker.last_solution["x"][:, :2].copy()))
+        if i == n_steps:
+            break
+        driving = i >= i_warm
+        if driving and (i - i_warm) % every_plan == 0:
+            t0 = clock()
+            sample = build_sample(hist, i // every_log, 0, graph, cfg.sample, route_xy=cmd_route,
+                                  noise=cfg.noise, rng=noise_rng)
+            t1 = clock()
+            pose = np.array([st.xy[0, 0], st.xy[0, 1], st.yaw[0]])
+            ctx.pose, ctx.time, ctx.privileged = pose, t, (experts, st)
+            try:
+                traj = planner.plan(sample)
+                _check_plan(traj, cfg.sample.future)
+                reference_traj = Reference.from_plan(traj.poses, traj.dt, pose[:2],
+                                                     float(pose[2]), t)
+                plans.append((t, reference_traj.poses.copy()))
+            except Exception as e:  # noqa: BLE001 -- any planner error is a recorded failure
+                failures.append((t, f"{type(e).__name__}: {e}"))
+                reference_traj = None
+            timings["observation"] += t1 - t0
+            timings["planner"] += clock() - t1
+        t0 = clock()
+        cmds = experts.commands(st)
+        t1 = clock()
+        timings["traffic"] += t1 - t0
+        if driving:
+            ts = TrackerState(x=float(st.xy[0, 0]), y=float(st.xy[0, 1]), yaw=float(st.yaw[0]),
+                              v=float(st.speed[0]), steer=float(st.steer[0]),
+                              accel=float(st.accel_body[0, 0]))
+            if reference_traj is None:
+                cmd, _ = tracker.stop(ts, t, "planner failure")
+            else:
+                cmd, _ = tracker.command(ts, reference_traj, t)
+            cmds[0] = (cmd.steer, cmd.accel)
+            t2 = clock()
+            timings["tracker"] += t2 - t1
+            if cfg.mode == "log_replay":
+                world.place(others, *_replay_state(reference, t, others))
+            t1 = t2
+        world.step(cmds)
+        st = world.state()
+        timings["physics"] += clock() - t1
+
+    t0 = clock()
+    f0 = i_warm // every_log
+    r = Rollout(time=np.arange(frames)[f0:] * every_log * dt,
+                xy=states[f0:, :, :2], yaw=states[f0:, :, 2], speed=states[f0:, :, 5],
+                valid=valid[f0:], size=world.size, route=route)
+    s_end = float(route_arclength(line, states[-1:, 0, :2])[0])
+    scores = score_rollout(graph, r, reference_progress=reference_progress, goal_s=goal_s,
+                           timeout=s_end < goal_s - 0.5,
+                           route_lanes=candidate_lanes(graph, route + reference.routes[0]))
+    timings["scoring"] += clock() - t0
+    timings["simulated"] = sc.duration
+    n_fallback = sum(not s.ok for _, s in tracker.log)
+    scores["planner_failures"] = len(failures)
+    return EpisodeResult(scn.family, scn.seed, planner.name, scores, failures, n_fallback,
+                         timings, np.arange(frames) * every_log * dt, states, world.size.copy(),
+                         goal_s, f0, plans, predictions)

@@ -1,0 +1,353 @@
+"""``fump eval-closed``: planners driven through the tracking MPC in MuJoCo, scored.
+
+Every planner drives the ego of the same held-out scenes (seeds derived from ``seed``,
+never from a dataset's seeds); the scenes are grouped into the splits of the issue:
+
+- ``held_out``: every non-adversarial family;
+- ``long_tail``: the families of the rare ego manoeuvres;
+- ``adversarial``: cut-ins, hard brakes ahead, blind-spot intrusions.
+
+A scene is one task: its reference run, then PDM-Closed (whose progress is every
+planner's EP reference on that scene, METRICS.md), then each planner. Tasks run in a
+process pool; every episode depends only on its scene seed (and torch runs one thread per
+process), so the results are the same with any number of workers. Each episode is written
+to ``episodes/<family>-<k>-<planner>.json`` as it finishes; a rerun on the same folder
+with the same config skips the scenes already done.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import multiprocessing as mp
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from experiments.closed_loop import ClosedLoopConfig, EpisodeResult, run_closed_loop
+from experiments.config import save_toml, to_dict, write_json
+from sim.files import write_atomic
+from sim.scenarios import FAMILIES, sample_scenario
+
+ADVERSARIAL = ("cut_in", "hard_brake", "blind_spot")
+SPLITS = {
+    "held_out": tuple(sorted(f for f in FAMILIES if f not in ADVERSARIAL)),
+    "long_tail": ("overtake", "merge", "intersection_left", "intersection_right",
+                  "roundabout", "uturn"),
+    "adversarial": ADVERSARIAL,
+}
+ABILITIES = {
+    "merging": ("merge",),
+    "overtaking": ("overtake", "lane_change"),
+    "emergency_brake": ("hard_brake", "cut_in"),
+    "give_way": ("intersection_left", "intersection_right", "intersection_straight",
+                 "blind_spot"),
+    "roundabout": ("roundabout",),
+    "uturn": ("uturn",),
+}
+"""Bench2Drive's abilities (and ours: roundabout, U-turn) as groups of scenario families."""
+RULE_PLANNERS = ("expert", "pdm_closed", "idm", "constant_velocity")
+REFERENCE = "pdm_closed"
+
+
+@dataclass(frozen=True)
+class EvalClosedConfig:
+    """What is evaluated closed-loop, on which scenes."""
+
+    planners: tuple[str, ...] = ("expert", "pdm_closed", "idm", "constant_velocity")
+    """Rule-based planner names (expert, pdm_closed, idm, constant_velocity) or model
+    checkpoints (fump train's best.pt)."""
+    splits: tuple[str, ...] = ("held_out", "long_tail", "adversarial")
+    episodes: int = 2
+    """Scenes per family."""
+    seed: int = 7_000
+    """Root seed of the test scenes."""
+    use_command: bool = True
+    """Learned planners pick the best-scored mode that agrees with the navigation command."""
+    closed_loop: ClosedLoopConfig = ClosedLoopConfig()
+    animate: tuple[str, ...] = ()
+    """Episodes drawn as GIFs, as "planner:family[:k]" (k = 0 when left out)."""
+
+    def __post_init__(self) -> None:
+        if not self.planners:
+            raise ValueError("EvalClosedConfig.planners is empty")
+        for p in self.planners:
+            if p not in RULE_PLANNERS and not p.endswith(".pt"):
+                raise ValueError(f"EvalClosedConfig.planners: {p!r} is neither a rule-based "
+                                 f"planner {RULE_PLANNERS} nor a checkpoint (*.pt)")
+        for s in self.splits:
+            if s not in SPLITS:
+                raise ValueError(f"EvalClosedConfig.splits: unknown split {s!r}; known: "
+                                 f"{sorted(SPLITS)}")
+        if not 1 <= self.episodes <= 10_000:
+            raise ValueError(f"EvalClosedConfig.episodes must be >= 1, got {self.episodes}")
+        for a in self.animate:
+            parts = a.split(":")
+            if len(parts) not in (2, 3) or parts[1] not in FAMILIES:
+                raise ValueError(f"EvalClosedConfig.animate: {a!r} is not planner:family[:k]")
+
+    @property
+    def families(self) -> list[str]:
+        return sorted({f for s in self.splits for f in SPLITS[s]})
+
+
+def scene_seed(root: int, family: str, k: int) -> int:
+    """Seed of the k-th test scene of a family (disjoint from dataset scene seeds)."""
+    fam = sorted(FAMILIES).index(family)
+    return int(np.random.SeedSequence([int(root), 104729, fam, int(k)]
+                                      ).generate_state(1, np.uint64)[0])
+
+
+# --- planners ---------------------------------------------------------------------------------
+
+
+def make_planner(spec: str, use_command: bool = True):
+    """A planner from its name or checkpoint path."""
+    from planners.base import ConstantVelocity
+
+    if spec == "expert":
+        from planners.rules import ExpertPlanner
+
+        return ExpertPlanner()
+    if spec == "pdm_closed":
+        from planners.rules import PDMClosed
+
+        return PDMClosed()
+    if spec == "idm":
+        from planners.rules import LaneFollower
+
+        return LaneFollower()
+    if spec == "constant_velocity":
+        return ConstantVelocity()
+    from planners.learned import LearnedPlanner
+
+    if not Path(spec).is_file():
+        raise FileNotFoundError(f"checkpoint {spec} not found")
+    return LearnedPlanner(spec, use_command=use_command)
+
+
+def planner_names(specs: list[str], planners: list) -> list[str]:
+    """Unique display names: the variant, with the run folder where two share one."""
+    names = [p.name for p in planners]
+    return [n if names.count(n) == 1 else f"{n}@{Path(s).parent.name}"
+            for n, s in zip(names, specs, strict=True)]
+
+
+_WORKER: dict = {}
+
+
+def _init_worker(cfg: EvalClosedConfig) -> None:
+    import torch
+
+    torch.set_num_threads(1)
+    specs = list(dict.fromkeys([REFERENCE, *cfg.planners]))
+    planners = [make_planner(s, cfg.use_command) for s in specs]
+    names = planner_names(specs, planners)
+    for p, n in zip(planners, names, strict=True):
+        p.name = n
+    _WORKER.update(cfg=cfg, planners=planners)
+
+
+def _run_scene(task: tuple[str, int]) -> list[dict]:
+    """Every planner on one scene: [episode summary]. PDM-Closed first (EP reference)."""
+    from sim.episode import run_episode
+
+    family, k = task
+    cfg: EvalClosedConfig = _WORKER["cfg"]
+    cl = cfg.closed_loop
+    scn = sample_scenario(cl.scenario, scene_seed(cfg.seed, family, k), family)
+    ref = run_episode(scn, cl.scenario)
+    out, ref_progress = [], None
+    for p in _WORKER["planners"]:
+        r: EpisodeResult = run_closed_loop(scn, p, cl, reference=ref,
+                                           reference_progress=ref_progress)
+        if p.name == REFERENCE and ref_progress is None:
+            ref_progress = r.scores["progress"]
+            # its own EP is against itself: 1 by definition
+        rec = r.summary()
+        rec.update(k=k, reference_progress=ref_progress,
+                   predictions=[{"time": t, "xy": np.round(x, 2).tolist()}
+                                for t, x in r.predictions[::5]])
+        out.append(rec)
+    return out
+
+
+# --- aggregation -------------------------------------------------------------------------------
+
+
+SCORE_KEYS = ("pdms", "nc", "dac", "ttc", "ep", "c", "lk", "ddc", "rc", "ds")
+
+
+def aggregate(records: list[dict], cfg: EvalClosedConfig) -> dict:
+    """Per planner and split: mean sub-scores, success and collision rates, failures; per
+    planner: abilities and their mean."""
+    planners = list(dict.fromkeys(r["planner"] for r in records))
+    out: dict = {"splits": {}, "abilities": {}}
+    for split in cfg.splits:
+        fams = set(SPLITS[split])
+        table = {}
+        for p in planners:
+            rs = [r for r in records if r["planner"] == p and r["family"] in fams]
+            if not rs:
+                continue
+            row = {k: float(np.mean([r["scores"][k] for r in rs])) for k in SCORE_KEYS}
+            row.update(
+                episodes=len(rs),
+                success=float(np.mean([r["scores"]["success"] for r in rs])),
+                collision_rate=float(np.mean([bool(r["collisions"]) for r in rs])),
+                at_fault_rate=float(np.mean([any(c["at_fault"] for c in r["collisions"])
+                                             for r in rs])),
+                planner_failure_episodes=int(sum(bool(r["planner_failures"]) for r in rs)),
+                planner_failures=int(sum(len(r["planner_failures"]) for r in rs)),
+                tracker_fallbacks=int(sum(r["tracker_fallbacks"] for r in rs)))
+            table[p] = row
+        out["splits"][split] = table
+    for p in planners:
+        ab = {}
+        for name, fams in ABILITIES.items():
+            rs = [r for r in records if r["planner"] == p and r["family"] in fams]
+            if rs:
+                ab[name] = float(np.mean([r["scores"]["success"] for r in rs]))
+        ab["mean"] = float(np.mean(list(ab.values()))) if ab else float("nan")
+        out["abilities"][p] = ab
+    out["timing"] = {}
+    for p in planners:
+        rs = [r for r in records if r["planner"] == p]
+        tot = {k: sum(r["timings"][k] for r in rs) for k in rs[0]["timings"]}
+        sim_s = tot.pop("simulated")
+        wall = sum(tot.values())
+        out["timing"][p] = {"real_time_factor": sim_s / max(wall, 1e-9),
+                            "shares": {k: v / max(wall, 1e-9) for k, v in tot.items()}}
+    return out
+
+
+def _f(v: float, nd: int = 3) -> str:
+    return "–" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.{nd}f}"
+
+
+def markdown(res: dict) -> str:
+    lines = ["# Closed-loop evaluation", ""]
+    for split, table in res["splits"].items():
+        lines += [f"## {split} ({', '.join(SPLITS[split])})", "",
+                  "| planner | n | PDMS | NC | DAC | TTC | EP | C | LK | DDC | RC [%] | DS | "
+                  "success | collisions | at fault | planner failures |",
+                  "|---|" + "---|" * 15]
+        for p, r in table.items():
+            lines.append(
+                f"| {p} | {r['episodes']} | {_f(r['pdms'])} | {_f(r['nc'], 2)} | "
+                f"{_f(r['dac'], 2)} | {_f(r['ttc'], 2)} | {_f(r['ep'], 2)} | {_f(r['c'], 2)} | "
+                f"{_f(r['lk'], 2)} | {_f(r['ddc'], 2)} | {_f(r['rc'], 1)} | {_f(r['ds'], 1)} | "
+                f"{_f(r['success'], 2)} | {_f(r['collision_rate'], 2)} | "
+                f"{_f(r['at_fault_rate'], 2)} | {r['planner_failures']} "
+                f"({r['planner_failure_episodes']} ep.) |")
+        lines.append("")
+    names = list(ABILITIES) + ["mean"]
+    lines += ["## Abilities (success rate)", "", "| planner | " + " | ".join(names) + " |",
+              "|---|" + "---|" * len(names)]
+    for p, ab in res["abilities"].items():
+        lines.append(f"| {p} | " + " | ".join(_f(ab.get(n), 2) for n in names) + " |")
+    lines += ["", "## Throughput (simulated s per wall s, one worker) and time shares", "",
+              "| planner | × real time | physics | traffic | observation | planner | tracker | "
+              "scoring |", "|---|" + "---|" * 7]
+    for p, t in res["timing"].items():
+        sh = t["shares"]
+        lines.append(f"| {p} | {t['real_time_factor']:.1f} | " + " | ".join(
+            f"{100 * sh[k]:.0f} %" for k in ("physics", "traffic", "observation", "planner",
+                                              "tracker", "scoring")) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def plot(res: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    splits = list(res["splits"])
+    planners = list(dict.fromkeys(p for s in splits for p in res["splits"][s]))
+    fig, axes = plt.subplots(1, 2, figsize=(11, 3.8))
+    w = 0.8 / max(len(planners), 1)
+    for ax, key, title in ((axes[0], "pdms", "PDMS"), (axes[1], "success", "success rate")):
+        for i, p in enumerate(planners):
+            vals = [res["splits"][s].get(p, {}).get(key, np.nan) for s in splits]
+            ax.bar(np.arange(len(splits)) + (i - (len(planners) - 1) / 2) * w, vals, w, label=p)
+        ax.set_xticks(np.arange(len(splits)), splits)
+        ax.set_ylim(0, 1.05)
+        ax.set_title(title)
+        ax.grid(axis="y", alpha=0.3)
+    axes[1].legend(fontsize=7, loc="lower right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+# --- the run -----------------------------------------------------------------------------------
+
+
+def _episode_path(out: Path, family: str, k: int, planner: str) -> Path:
+    safe = "".join(c if c.isalnum() or c in "-_@." else "_" for c in planner)
+    return out / "episodes" / f"{family}-{k:03d}-{safe}.json"
+
+
+def run_eval_closed(cfg: EvalClosedConfig, out: Path, workers: int = 1,
+                    progress: bool = True) -> dict:
+    """Run every planner on every scene (resumable), aggregate, write the report."""
+    from tqdm import tqdm
+
+    out = Path(out)
+    (out / "episodes").mkdir(parents=True, exist_ok=True)
+    cfg_json = json.dumps(to_dict(cfg), sort_keys=True, default=str)
+    stored = out / "config.json"
+    if stored.exists() and stored.read_text() != cfg_json:
+        raise ValueError(f"{out} holds a closed-loop run with another config "
+                         f"({stored}); use a new --out")
+    write_atomic(stored, cfg_json)
+    save_toml(out / "config.toml", cfg)
+    # Names are resolved once here (checkpoints are read to know their variants).
+    _init_worker(cfg)
+    names = [p.name for p in _WORKER["planners"]]
+    tasks = [(f, k) for f in cfg.families for k in range(cfg.episodes)]
+    todo = [t for t in tasks if not all(_episode_path(out, *t, n).exists() for n in names)]
+    t0 = time.perf_counter()
+    bar = tqdm(total=len(tasks), initial=len(tasks) - len(todo), desc="closed loop",
+               unit="scene", disable=not progress)
+
+    def save(recs: list[dict]) -> None:
+        for r in recs:
+            write_json(_episode_path(out, r["family"], r["k"], r["planner"]), r)
+        bar.update(1)
+
+    if workers <= 1 or len(todo) <= 1:
+        for t in todo:
+            save(_run_scene(t))
+    else:
+        ctx = mp.get_context("spawn")
+        with ctx.Pool(min(workers, len(todo)), initializer=_init_worker, initargs=(cfg,)) as pool:
+            for recs in pool.imap_unordered(_run_scene, todo):
+                save(recs)
+    bar.close()
+    wall = time.perf_counter() - t0
+    records = [json.loads(_episode_path(out, f, k, n).read_text())
+               for f, k in tasks for n in names]
+    specs = list(dict.fromkeys([REFERENCE, *cfg.planners]))
+    shown = [n for n, s in zip(names, specs, strict=True) if s in cfg.planners]
+    res = aggregate([r for r in records if r["planner"] in shown], cfg)
+    res["wall_s"] = wall
+    res["workers"] = workers
+    res["scenes"] = len(tasks)
+    write_json(out / "eval_closed.json", res)
+    write_atomic(out / "eval_closed.md", markdown(res))
+    plot(res, out / "eval_closed.png")
+    for spec in cfg.animate:
+        planner, family, *k = spec.split(":")
+        k = int(k[0]) if k else 0
+        path = _episode_path(out, family, k, planner)
+        if not path.exists():
+            raise ValueError(f"animate {spec!r}: no episode {path.name} in this run")
+        from experiments.animate import animate_episode
+
+        animate_episode(json.loads(path.read_text()), cfg.closed_loop,
+                        out / f"{family}-{k}-{planner}.gif")
+    return res

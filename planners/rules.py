@@ -1,0 +1,326 @@
+"""Rule-based planners for closed loop: the IDM lane follower, a PDM-Closed-style planner and
+the privileged expert. Each needs the episode's :class:`~planners.base.PlanContext` (map,
+route, ego pose); they plan in the ego frame of the sample like every other planner.
+
+PDM-Closed (Dauner et al., "Parting with Misconceptions about Learning-based Vehicle Motion
+Planning", 2023) follows the route centreline and ±1 m offsets of it, each with IDM at
+several target speeds, forecasts the other agents at constant velocity, scores every
+proposal with the PDM formula and executes the best one. The lane follower is the same
+code with one proposal (no offset, the full target speed) and no scoring.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from planners.base import Planner
+from sim.episode import comfort_flags
+from sim.experts import RoutePaths
+from sim.geometry import from_frame, to_frame, wrap_angle
+from sim.metrics import Rollout, contact_frames, drivable_frames, ego_progress, pdms, ttc_frames
+from sim.world import VehicleStates
+
+
+@dataclass(frozen=True)
+class IDMParams:
+    """Longitudinal driver of the rule-based planners."""
+
+    max_accel: float = 1.5
+    comfort_decel: float = 2.0
+    """IDM's comfortable deceleration b, also the braking before curves [m/s^2]."""
+    max_decel: float = 6.0
+    time_headway: float = 1.5
+    min_gap: float = 2.5
+    lat_accel: float = 2.0
+    """Lateral acceleration that sets the speed in curves [m/s^2]."""
+    lateral_length: float = 12.0
+    """Distance over which a lateral offset from the target path decays (1/e) [m]."""
+
+
+REAR_TO_CENTRE = 1.4
+"""Rear axle to footprint centre of a car [m]: the slip angle asin(l_r kappa) between the
+body heading and the path of the centre (the yaw the trackers expect)."""
+AHEAD = 150.0
+"""Length of route taken ahead of the ego [m]."""
+
+
+def project(line: np.ndarray, s_line: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Arclength and signed lateral offset (left +) of points q (..., 2) on a polyline (P, 2)
+    with arclengths s_line (P,)."""
+    shape = q.shape[:-1]
+    q = q.reshape(-1, 2)
+    a, d = line[:-1], np.diff(line, axis=0)
+    L2 = np.maximum((d * d).sum(-1), 1e-12)
+    rel = q[:, None] - a[None]
+    t = np.clip((rel * d[None]).sum(-1) / L2, 0.0, 1.0)
+    off = rel - t[..., None] * d[None]
+    k = np.argmin((off * off).sum(-1), axis=1)
+    r = np.arange(len(q))
+    seg = d[k] / np.sqrt(L2[k])[:, None]
+    s = s_line[k] + t[r, k] * np.sqrt(L2[k])
+    lat = seg[:, 0] * rel[r, k, 1] - seg[:, 1] * rel[r, k, 0]  # cross product: left +
+    return s.reshape(shape), lat.reshape(shape)
+
+
+class _Path:
+    """The route ahead in the ego frame: points, arclength from the ego's projection,
+    heading, signed curvature, and the speed each point allows (limit, curves, braking)."""
+
+    def __init__(self, pts: np.ndarray, limit: np.ndarray, p: IDMParams) -> None:
+        s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
+        s0, d0 = project(pts, s, np.zeros(2))
+        self.pts, self.s, self.d0 = pts, s - float(s0), float(d0)
+        tan = np.diff(pts, axis=0)
+        h = np.unwrap(np.arctan2(tan[:, 1], tan[:, 0]))
+        self.h = np.concatenate([h, h[-1:]])
+        w = 4  # +-2 m at the map's 0.5 m spacing
+        kappa = np.zeros(len(s))
+        kappa[w:-w] = (self.h[2 * w:] - self.h[:-2 * w]) / np.maximum(s[2 * w:] - s[:-2 * w], 1e-6)
+        self.kappa = kappa
+        v_here = np.minimum(limit, np.sqrt(p.lat_accel / np.maximum(np.abs(kappa), 1e-4)))
+        v_allow = v_here.copy()
+        ds = np.diff(s)
+        for i in range(len(s) - 2, -1, -1):  # comfortable braking reaches the next speed
+            v_allow[i] = min(v_here[i], math.sqrt(v_allow[i + 1] ** 2
+                                                  + 2 * p.comfort_decel * ds[i]))
+        self.v_allow = v_allow
+
+    def offset(self, d: float) -> np.ndarray:
+        """The path shifted by d to the left."""
+        n = np.stack([-np.sin(self.h), np.cos(self.h)], -1)
+        return self.pts + d * n
+
+    def at(self, s: np.ndarray, d: np.ndarray, dd_ds: np.ndarray) -> np.ndarray:
+        """Poses (..., 3) at arclength s and lateral offset d with lateral slope dd/ds."""
+        x = np.interp(s, self.s, self.pts[:, 0])
+        y = np.interp(s, self.s, self.pts[:, 1])
+        h = np.interp(s, self.s, self.h)
+        k = np.interp(s, self.s, self.kappa)
+        xy = np.stack([x - d * np.sin(h), y + d * np.cos(h)], -1)
+        yaw = h + np.arctan(dd_ds) - np.arcsin(np.clip(REAR_TO_CENTRE * k, -0.9, 0.9))
+        return np.concatenate([xy, yaw[..., None]], -1)
+
+
+class PDMClosed(Planner):
+    """Centreline offsets x IDM target speeds, others at constant velocity, PDM-scored.
+
+    Args:
+        offsets: lateral offsets of the proposals' paths from the route centreline [m].
+        speed_factors: IDM target speeds as fractions of the allowed speed.
+        horizon: simulated horizon of each proposal [s] (PDM-Closed uses 4 s); the plan
+            returned is its first ``future`` steps of ``dt``.
+        score: False runs the first proposal unscored (the lane follower).
+    """
+
+    name = "pdm_closed"
+    needs_context = True
+
+    def __init__(self, offsets: tuple[float, ...] = (0.0, -1.0, 1.0),
+                 speed_factors: tuple[float, ...] = (1.0, 0.8, 0.6, 0.4, 0.2),
+                 horizon: float = 4.0, sim_dt: float = 0.1, future: int = 6, dt: float = 0.5,
+                 idm: IDMParams = IDMParams(), score: bool = True,
+                 score_every: int = 2) -> None:
+        if future * dt > horizon + 1e-9:
+            raise ValueError("PDMClosed: the horizon must cover future * dt")
+        self.offsets, self.factors = tuple(offsets), tuple(speed_factors)
+        self.horizon, self.sim_dt, self.future, self.dt = horizon, sim_dt, future, dt
+        self.idm, self.score, self.score_every = idm, score, score_every
+        self._paths: RoutePaths | None = None
+        self.last_scores: np.ndarray | None = None
+
+    def reset(self, context) -> None:
+        super().reset(context)
+        self._paths = None
+
+    def _route_ahead(self, sample: dict) -> tuple[_Path, np.ndarray]:
+        ctx = self.context
+        if ctx is None:
+            raise ValueError(f"{self.name} needs a PlanContext (closed loop only)")
+        pose = np.asarray(ctx.pose, float)
+        if self._paths is None:
+            self._paths = RoutePaths(ctx.graph, [list(ctx.route)], pad_to=AHEAD + 50.0)
+            self._paths.locate_global(pose[None, :2])
+        p = self._paths
+        p.locate(pose[None, :2])
+        sp = ctx.graph.config.spacing
+        idx = p.window(np.arange(-int(10 / sp), int(AHEAD / sp)))[0]
+        pts = to_frame(p.points[0, idx], pose[:2], float(pose[2]))
+        return _Path(pts, p.limit[0, idx], self.idm), pose
+
+    def proposals(self, sample: dict) -> tuple[np.ndarray, dict]:
+        """(P, n + 1, 3) proposal poses at sim_dt in the ego frame and what scoring needs."""
+        path, pose = self._route_ahead(sample)
+        p = self.idm
+        hist = np.asarray(sample["agent_hist"])
+        mask = np.asarray(sample["agent_mask"]).astype(bool).copy()
+        mask[0] = False
+        cur = hist[:, -1]  # (A, 7) x, y, cos, sin, vx, vy, valid
+        mask &= cur[:, 6] > 0.5
+        size = np.asarray(sample["agent_size"], float)
+        v_ego = max(float(np.asarray(sample["ego_state"])[0]), 0.0)
+        n = int(round(self.horizon / self.sim_dt))
+        t = np.arange(n + 1) * self.sim_dt
+        others = cur[mask, None, :2] + cur[mask, None, 4:6] * t[None, :, None]  # (a, n+1, 2)
+        o_yaw = np.arctan2(cur[mask, 3], cur[mask, 2])
+        o_size = size[mask]
+        combos = [(o, f) for o in self.offsets for f in self.factors]
+        if not self.score:
+            combos = combos[:1]
+        P = len(combos)
+        off = np.array([c[0] for c in combos])
+        fac = np.array([c[1] for c in combos])
+        # Others on each offset path: arclength, lateral, speed along the path (n+1, a).
+        lead_s = np.full((P, n + 1, len(o_size)), np.inf)
+        lead_v = np.zeros((P, n + 1, len(o_size)))
+        lead_d = np.zeros((P, n + 1, len(o_size)))
+        for o in sorted(set(off)):
+            line = path.offset(o)
+            if len(o_size):
+                s_a, d_a = project(line, path.s, others.transpose(1, 0, 2))
+                h_a = np.interp(s_a, path.s, path.h)
+                v_a = (cur[mask, 4] * np.cos(h_a) + cur[mask, 5] * np.sin(h_a))
+                rows = off == o
+                lead_s[rows], lead_v[rows], lead_d[rows] = s_a, v_a, d_a
+        s = np.zeros(P)
+        v = np.full(P, v_ego)
+        d_own = path.d0 - off  # the ego's offset from each proposal's path
+        L, W = float(size[0, 0]), float(size[0, 1])
+        S, V = [s.copy()], [v.copy()]
+        for k in range(n):
+            v0 = fac * np.interp(s, path.s, path.v_allow)
+            dk = d_own * np.exp(-s / p.lateral_length)
+            band = np.abs(lead_d[:, k] - dk[:, None]) < (W + o_size[None, :, 1]) / 2 + 0.3
+            gap = lead_s[:, k] - s[:, None] - (L + o_size[None, :, 0]) / 2
+            cand = band & (lead_s[:, k] > s[:, None])
+            gap = np.where(cand, gap, np.inf)
+            j = np.argmin(gap, axis=1) if gap.shape[1] else np.zeros(P, int)
+            g = gap[np.arange(P), j] if gap.shape[1] else np.full(P, np.inf)
+            dv = v - (lead_v[np.arange(P), k, j] if gap.shape[1] else 0.0)
+            s_star = p.min_gap + v * p.time_headway + v * dv / (2 * math.sqrt(
+                p.max_accel * p.comfort_decel))
+            inter = np.where(np.isfinite(g), (np.maximum(s_star, 0.0)
+                                              / np.maximum(g, 0.1)) ** 2, 0.0)
+            a = p.max_accel * (1 - (v / np.maximum(v0, 0.1)) ** 4 - inter)
+            a = np.where(v0 < 0.1, np.minimum(a, -p.comfort_decel), a)
+            a = np.clip(a, -p.max_decel, p.max_accel)
+            v = np.maximum(v + a * self.sim_dt, 0.0)
+            s = s + v * self.sim_dt
+            S.append(s.copy())
+            V.append(v.copy())
+        S, V = np.stack(S, 1), np.stack(V, 1)  # (P, n+1)
+        d = off[:, None] + d_own[:, None] * np.exp(-S / p.lateral_length)
+        dd = -d_own[:, None] / p.lateral_length * np.exp(-S / p.lateral_length)
+        poses = path.at(S, d, dd)
+        poses[:, 0] = [0.0, 0.0, 0.0]
+        info = dict(t=t, speed=V, progress=S[:, -1], others=others, o_yaw=o_yaw,
+                    o_speed=np.hypot(cur[mask, 4], cur[mask, 5]), o_size=o_size,
+                    size=size[0], pose=pose)
+        return poses, info
+
+    def scores(self, poses: np.ndarray, info: dict) -> np.ndarray:
+        """PDM score of every proposal, by the closed-loop metric code (sim.metrics): NC,
+        DAC and TTC on every ``score_every``-th simulated step, comfort on all of them."""
+        P = poses.shape[0]
+        a = len(info["o_size"])
+        pose = info["pose"]
+        k = np.arange(0, poses.shape[1], self.score_every)
+        F = len(k)
+        xy = np.zeros((P, F, 1 + a, 2))
+        xy[:, :, 0] = from_frame(poses[:, k, :2], pose[:2], float(pose[2]))
+        xy[:, :, 1:] = from_frame(info["others"][:, k], pose[:2], float(pose[2])
+                                  ).transpose(1, 0, 2)
+        yaw = np.zeros((P, F, 1 + a))
+        yaw[:, :, 0] = wrap_angle(poses[:, k, 2] + pose[2])
+        yaw[:, :, 1:] = wrap_angle(info["o_yaw"] + pose[2])
+        speed = np.zeros((P, F, 1 + a))
+        speed[:, :, 0] = info["speed"][:, k]
+        speed[:, :, 1:] = info["o_speed"]
+        r = Rollout(time=np.tile(info["t"][k], P), xy=xy.reshape(P * F, 1 + a, 2),
+                    yaw=yaw.reshape(P * F, 1 + a), speed=speed.reshape(P * F, 1 + a),
+                    valid=np.ones((P * F, 1 + a), bool),
+                    size=np.concatenate([info["size"][None], info["o_size"]]), route=[])
+        graph = self.context.graph
+        _, _, fault = contact_frames(graph, r)
+        nc = (~fault.any(-1)).reshape(P, F).all(-1).astype(float)
+        dac = drivable_frames(graph, r).reshape(P, F).all(-1).astype(float)
+        ttc = (~ttc_frames(graph, r)).reshape(P, F).all(-1).astype(float)
+        best = float(info["progress"].max())
+        ep = np.array([ego_progress(float(x), best) for x in info["progress"]])
+        world = from_frame(poses[..., :2], pose[:2], float(pose[2]))
+        c = comfort_flags(info["t"], world, poses[..., 2])["all"].all(-1).astype(float)
+        return np.array([pdms(*x) for x in zip(nc, dac, ttc, ep, c, strict=True)])
+
+    def plan(self, sample: dict):
+        from planners.base import Trajectory
+
+        poses, info = self.proposals(sample)
+        if self.score and len(poses) > 1:
+            sc = self.scores(poses, info)
+            self.last_scores = sc
+            best = int(np.argmax(sc))
+        else:
+            best = 0
+        every = int(round(self.dt / self.sim_dt))
+        return Trajectory(poses[best, every::every][:self.future], self.dt)
+
+
+class LaneFollower(PDMClosed):
+    """IDM on the route centreline at the allowed speed: PDM-Closed's first proposal alone."""
+
+    name = "idm"
+
+    def __init__(self, **kw) -> None:
+        super().__init__(offsets=(0.0,), speed_factors=(1.0,), score=False, **kw)
+
+
+class ExpertPlanner(Planner):
+    """The privileged expert: the scene's own rule-based driver for the ego (sim.experts),
+    rolled forward with every other expert on a kinematic bicycle from the *true* states.
+    Its plan goes through the same tracker as any other planner's; it is the reference
+    the others are read against."""
+
+    name = "expert"
+    needs_context = True
+
+    def __init__(self, future: int = 6, dt: float = 0.5) -> None:
+        self.future, self.dt = future, dt
+
+    def plan(self, sample: dict):
+        from planners.base import Trajectory
+
+        ctx = self.context
+        if ctx is None or ctx.privileged is None:
+            raise ValueError("expert planner needs the privileged context (live experts)")
+        experts, st = ctx.privileged
+        ex = copy.deepcopy(experts, memo={id(experts.graph): experts.graph,
+                                          id(experts.conf): experts.conf})
+        dt = experts.dt
+        xy, yaw = st.xy.copy(), st.yaw.copy()
+        v = np.maximum(st.speed, 0.0)
+        lr = ex.wheelbase / 2
+        every = int(round(self.dt / dt))
+        out = []
+        n = len(v)
+        zeros = np.zeros(n)
+        for k in range(1, self.future * every + 1):
+            c, s = np.cos(yaw), np.sin(yaw)
+            fake = VehicleStates(time=st.time + (k - 1) * dt, xy=xy, yaw=yaw, z=zeros,
+                                 up=zeros + 1, vel=np.stack([c * v, s * v], 1),
+                                 vel_body=np.stack([v, zeros], 1),
+                                 accel_body=np.zeros((n, 2)), yaw_rate=zeros, steer=zeros,
+                                 wheel_omega=np.zeros((n, 4)))
+            cmd = ex.commands(fake)
+            beta = np.arctan(lr / ex.wheelbase * np.tan(cmd[:, 0]))
+            xy = xy + dt * v[:, None] * np.stack([np.cos(yaw + beta), np.sin(yaw + beta)], 1)
+            yaw = yaw + dt * v * np.cos(beta) * np.tan(cmd[:, 0]) / ex.wheelbase
+            v = np.maximum(v + dt * cmd[:, 1], 0.0)
+            if k % every == 0:
+                out.append((xy[0].copy(), yaw[0]))
+        pose = np.asarray(ctx.pose, float)
+        pts = to_frame(np.array([p for p, _ in out]), pose[:2], float(pose[2]))
+        yaws = wrap_angle(np.array([y for _, y in out]) - pose[2])
+        return Trajectory(np.c_[pts, yaws], self.dt)
