@@ -172,3 +172,15 @@ def test_learned_planner_and_bad_checkpoints(trained, tmp_path):
     torch.save({"weights": 1}, tmp_path / "junk.pt")
     with pytest.raises(ValueError, match="not a FUMP checkpoint"):
         load_model(tmp_path / "junk.pt")
+
+
+def test_box_prefilter_agrees_with_the_separating_axis_test():
+    from sim.geometry import _separating_axes, box_corners
+
+    rng = np.random.default_rng(0)
+    a = box_corners(rng.uniform(-6, 6, (2000, 2)), rng.uniform(-np.pi, np.pi, 2000),
+                    rng.uniform(1, 12, 2000), rng.uniform(1, 3, 2000))
+    b = box_corners(np.zeros((2000, 2)), rng.uniform(-np.pi, np.pi, 2000), 4.5, 1.9)
+    fast = boxes_overlap(a, b)
+    assert np.array_equal(fast, _separating_axes(a, b))
+    assert 0.2 < fast.mean() < 0.8  # both outcomes are exercised

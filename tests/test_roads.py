@@ -141,3 +141,21 @@ def test_drivable_raster_has_no_seams_between_lanes(family):
         s = ln.s[1:-1]  # the ends of the map's outer lanes sit on the raster's edge
         for d in [0.0] + ([ln.width / 2] if ln.left >= 0 else []):
             assert g.is_drivable(ln.to_xy(s, d)).all(), (ln.id, d)
+
+
+def test_windowed_projection_matches_the_full_solve(graph, rng):
+    """Lane.project solves only the segments around each point's nearest vertex; near the
+    lane (within two widths) that gives what solving every segment gives."""
+    for lane in graph.lanes:
+        s = rng.uniform(-2, lane.length + 2, 200)
+        d = rng.uniform(-2 * lane.width, 2 * lane.width, 200)
+        pts = lane.to_xy(np.clip(s, 0, lane.length), d)
+        s_w, d_w = lane.project(pts)
+        S = len(lane.centerline) - 1
+        seg = np.broadcast_to(np.arange(S)[None], (len(pts), S))
+        c0, a = lane.centerline[:-1], np.diff(lane.centerline, axis=0)
+        n0, b = lane.normals[:-1], np.diff(lane.normals, axis=0)
+        s_f, d_f = lane._solve_spans(pts, seg, c0[seg], a[seg], n0[seg], b[seg])
+        ok = np.isfinite(d_f)
+        assert np.allclose(s_w[ok], s_f[ok], atol=1e-6) and np.allclose(d_w[ok], d_f[ok],
+                                                                         atol=1e-6)

@@ -1,0 +1,180 @@
+"""Closed loop: planner -> tracker -> MuJoCo among expert traffic, scored by sim.metrics.
+
+The expert gate runs the default 20 s episodes; the other tests use short ones.
+"""
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from experiments.closed_loop import ClosedLoopConfig, run_closed_loop
+from experiments.eval_closed import SPLITS, EvalClosedConfig, run_eval_closed
+from planners.base import ConstantVelocity, PlanContext, Planner, Trajectory
+from planners.rules import ExpertPlanner, LaneFollower, PDMClosed
+from sim.episode import run_episode
+from sim.metrics import route_arclength, route_polyline
+from sim.roads import MapConfig, build_map
+from sim.scenarios import ScenarioConfig, sample_scenario
+
+SHORT = ClosedLoopConfig(scenario=ScenarioConfig(duration=8.0), goal_time=6.0)
+
+
+def test_expert_through_the_pipeline_passes_the_gate():
+    """The privileged expert, driving the ego through planner -> MPC -> MuJoCo, scores
+    PDMS >= 0.9 and success >= 0.9 on the non-adversarial families."""
+    cfg = ClosedLoopConfig()
+    res = [run_closed_loop(sample_scenario(cfg.scenario, 11, fam, ), ExpertPlanner(), cfg)
+           for fam in SPLITS["held_out"]]
+    pdms = np.mean([r.scores["pdms"] for r in res])
+    success = np.mean([r.scores["success"] for r in res])
+    detail = {r.family: (round(r.scores["pdms"], 2), r.scores["infractions"]) for r in res}
+    assert pdms >= 0.9 and success >= 0.9, detail
+    assert all(not r.planner_failures and r.tracker_fallbacks == 0 for r in res), detail
+
+
+def test_closed_loop_is_deterministic():
+    scn = sample_scenario(SHORT.scenario, 3, "follow")
+    a = run_closed_loop(scn, LaneFollower(), SHORT)
+    b = run_closed_loop(scn, LaneFollower(), SHORT)
+    assert np.array_equal(a.states, b.states)
+    assert a.scores == b.scores
+
+
+def test_hand_over_starts_from_the_reference_run():
+    """Up to the hand-over the closed loop replays the reference episode exactly."""
+    scn = sample_scenario(SHORT.scenario, 4, "cruise")
+    ref = run_episode(scn, SHORT.scenario)
+    r = run_closed_loop(scn, ConstantVelocity(), SHORT, reference=ref)
+    f0 = r.start_frame
+    assert f0 == 20
+    assert np.array_equal(r.states[:f0 + 1], ref.states[:f0 + 1])
+
+
+def test_log_replay_others_follow_the_reference():
+    cfg = dataclasses.replace(SHORT, mode="log_replay")
+    scn = sample_scenario(cfg.scenario, 5, "intersection_straight")
+    ref = run_episode(scn, cfg.scenario)
+    r = run_closed_loop(scn, ConstantVelocity(), cfg, reference=ref)
+    err = np.linalg.norm(r.states[:, 1:, :2] - ref.states[:, 1:, :2], axis=-1)
+    assert err.max() < 0.5, err.max()
+
+
+class Broken(Planner):
+    """Fails on every other call: NaN poses, then a one-pose plan."""
+
+    name = "broken"
+
+    def __init__(self):
+        self.calls = 0
+
+    def plan(self, sample):
+        self.calls += 1
+        if self.calls <= 2:
+            return ConstantVelocity().plan(sample)
+        if self.calls % 2:
+            return Trajectory(np.full((6, 3), np.nan))  # raises: non-finite poses
+        return Trajectory(np.zeros((1, 3)))  # too short for a reference
+
+
+def test_planner_failure_falls_back_to_a_safe_stop():
+    scn = sample_scenario(SHORT.scenario, 6, "cruise")
+    r = run_closed_loop(scn, Broken(), SHORT)
+    reasons = [why for _, why in r.planner_failures]
+    assert len(reasons) == 10 and r.scores["planner_failures"] == 10
+    assert any("non-finite" in w for w in reasons) and any("too short" in w for w in reasons)
+    speed = r.states[:, 0, 5]
+    assert speed[-1] < 0.3 < speed[r.start_frame]  # braked to a stop, comfortably
+    assert np.all(np.isfinite(r.states))
+
+
+def test_rule_planners_stop_behind_a_stopped_car():
+    """On a straight road with a stopped car 30 m ahead in the ego's lane, the IDM lane
+    follower and PDM-Closed plan to slow down without reaching it."""
+    graph = build_map(MapConfig(family="straight", length=200.0, lanes_per_direction=2))
+    lane = graph.lanes[0]
+    pose = np.r_[lane.to_xy(np.array(50.0)), lane.heading_at(np.array(50.0))]
+    A, H = 16, 5
+    hist = np.zeros((A, H, 7), np.float32)
+    t = np.arange(-H + 1, 1) * 0.5
+    hist[0, :, 0], hist[0, :, 2], hist[0, :, 4], hist[0, :, 6] = 10.0 * t, 1, 10.0, 1
+    hist[1, :, 0], hist[1, :, 2], hist[1, :, 6] = 30.0, 1, 1
+    sample = {"agent_hist": hist, "agent_mask": np.r_[True, True, np.zeros(A - 2, bool)],
+              "agent_size": np.tile([4.5, 1.9], (A, 1)).astype(np.float32),
+              "ego_state": np.array([10.0, 0, 0, 0], np.float32)}
+    for planner in (LaneFollower(), PDMClosed()):
+        planner.reset(PlanContext(graph=graph, route=[0], pose=pose))
+        plan = planner.plan(sample).poses
+        assert plan.shape == (6, 3)
+        step = np.diff(np.r_[[[0.0, 0.0]], plan[:, :2]], axis=0)
+        assert np.all(step[1:, 0] <= step[:-1, 0] + 1e-6), planner.name  # slowing down
+        assert plan[-1, 0] < 30.0 - 4.5 and np.abs(plan[:, 1]).max() < 1.2, planner.name
+    scores = PDMClosed()
+    scores.reset(PlanContext(graph=graph, route=[0], pose=pose))
+    poses, info = scores.proposals(sample)
+    sc = scores.scores(poses, info)
+    assert sc.shape == (15,) and np.all((0 <= sc) & (sc <= 1))
+
+
+def test_route_goal_comes_from_the_reference_run():
+    scn = sample_scenario(SHORT.scenario, 7, "cruise")
+    ref = run_episode(scn, SHORT.scenario)
+    r = run_closed_loop(scn, ExpertPlanner(), SHORT, reference=ref)
+    from sim.scenarios import graph_for
+
+    line = route_polyline(graph_for(scn.map), scn.routes[0])
+    s = route_arclength(line, ref.states[:, 0, :2])
+    assert r.goal_s == pytest.approx(s[60])
+    assert r.scores["rc"] == pytest.approx(100.0) and r.scores["success"]
+
+
+def _tiny_checkpoint(path, variant="fump", fmt=1):
+    from experiments.config import to_dict
+    from models.fump import ModelConfig, build
+
+    model = build(ModelConfig(variant=variant, d_model=16, heads=2))
+    torch.save({"format": fmt, "model_config": to_dict(model.cfg),
+                "model": model.state_dict()}, path)
+    return str(path)
+
+
+def test_eval_closed_is_worker_count_independent(tmp_path):
+    ck = _tiny_checkpoint(tmp_path / "fump.pt")
+    cfg = EvalClosedConfig(planners=("idm", "constant_velocity", ck), splits=("adversarial",),
+                           episodes=1, closed_loop=SHORT, animate=("idm:cut_in",))
+    one = run_eval_closed(cfg, tmp_path / "w1", workers=1, progress=False)
+    two = run_eval_closed(cfg, tmp_path / "w2", workers=2, progress=False)
+    assert one["splits"] == two["splits"] and one["abilities"] == two["abilities"]
+    files = sorted(p.name for p in (tmp_path / "w1" / "episodes").iterdir())
+    assert len(files) == 3 * 4  # 3 scenes x (idm, constant_velocity, fump, pdm_closed)
+    for name in files:
+        a = json.loads((tmp_path / "w1" / "episodes" / name).read_text())
+        b = json.loads((tmp_path / "w2" / "episodes" / name).read_text())
+        a.pop("timings"), b.pop("timings")
+        assert a == b, name
+    assert set(one["splits"]["adversarial"]) == {"idm", "constant_velocity", "fump"}
+    assert (tmp_path / "w1" / "cut_in-0-idm.gif").stat().st_size > 10_000
+    md = (tmp_path / "w1" / "eval_closed.md").read_text()
+    assert "| fump |" in md and "Abilities" in md
+    # Resume: a rerun finds every episode done; another config is refused.
+    again = run_eval_closed(cfg, tmp_path / "w1", workers=1, progress=False)
+    assert again["splits"] == one["splits"]
+    with pytest.raises(ValueError, match="another config"):
+        run_eval_closed(dataclasses.replace(cfg, episodes=2), tmp_path / "w1", progress=False)
+
+
+def test_eval_closed_bad_input(tmp_path):
+    with pytest.raises(ValueError, match="format 99"):
+        run_eval_closed(EvalClosedConfig(planners=(_tiny_checkpoint(tmp_path / "f.pt", fmt=99),),
+                                         splits=("adversarial",), episodes=1,
+                                         closed_loop=SHORT), tmp_path / "bad", progress=False)
+    with pytest.raises(ValueError, match="neither a rule-based"):
+        EvalClosedConfig(planners=("magic",))
+    with pytest.raises(ValueError, match="unknown split"):
+        EvalClosedConfig(splits=("everything",))
+    with pytest.raises(ValueError, match="tracker"):
+        ClosedLoopConfig(tracker="lqr")
+    with pytest.raises(ValueError, match="warmup"):
+        ClosedLoopConfig(warmup=1.0)
