@@ -1,4 +1,5 @@
-# One virtual environment for everything. `make run` is the main job, `make test` the suite.
+# One virtual environment for everything. `make run` is the main job (the quick study),
+# `make test` the suite.
 VENV   ?= .venv
 PYTHON ?= python3
 PY     := $(VENV)/bin/python
@@ -19,7 +20,7 @@ $(VENV)/.installed: pyproject.toml
 	touch $@
 
 run: setup
-	$(VENV)/bin/fump demo
+	$(VENV)/bin/fump study --preset quick
 
 test: setup
 	$(PY) -m pytest

@@ -37,27 +37,34 @@ def animate_episode(record: dict, cfg, path: Path, every: int = 2, fps: int = 5,
         cand = [x for tt, x in items if tt <= now + 1e-9]
         return cand[-1] if cand else None
 
+    # The map once; each frame redraws only the moving parts.
+    draw_map(ax, graph, show_centerlines=False, max_pixels=1200)
+    dynamic: list = []
+
     def draw(f: int):
-        ax.clear()
-        draw_map(ax, graph, show_centerlines=False)
+        for a in dynamic:
+            a.remove()
+        dynamic.clear()
+        patches0, lines0 = len(ax.patches), len(ax.lines)
         ax.plot(xy[record["start_frame"]:f + 1, 0, 0], xy[record["start_frame"]:f + 1, 0, 1],
                 color="tab:red", lw=1.0, alpha=0.6)
         plan = latest(plans, t[f])
-        if plan is not None:
-            ax.plot(plan[:, 0], plan[:, 1], "o-", color="gold", ms=3, lw=1.5, zorder=8,
-                    label="plan")
+        ax.plot(*(plan[:, :2].T if plan is not None else ([], [])), "o-", color="gold", ms=3,
+                lw=1.5, zorder=8, label="plan")
         pred = latest(preds, t[f])
-        if pred is not None:
-            ax.plot(pred[:, 0], pred[:, 1], color="magenta", lw=1.2, zorder=9,
-                    label="MPC prediction")
+        ax.plot(*(pred.T if pred is not None else ([], [])), color="magenta", lw=1.2, zorder=9,
+                label="MPC prediction")
         draw_vehicles(ax, xy[f], yaw[f], size, colors=colors)
+        dynamic.extend(ax.patches[patches0:])
+        dynamic.extend(ax.lines[lines0:])
         cx, cy = xy[f, 0]
         ax.set_xlim(cx - view, cx + view)
         ax.set_ylim(cy - view, cy + view)
         ax.set_title(f"{record['planner']} on {record['family']} (seed {record['seed']})  "
                      f"t = {t[f]:.1f} s   PDMS {s['pdms']:.2f}  RC {s['rc']:.0f} %",
                      fontsize=8)
-        ax.legend(loc="upper right", fontsize=7)
+        if f == frames[0]:
+            ax.legend(loc="upper right", fontsize=7)
         return []
 
     anim = FuncAnimation(fig, draw, frames=frames, blit=False)

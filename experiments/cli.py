@@ -44,6 +44,11 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
+    if args.target == "closed":
+        from experiments.bench_closed import bench_closed
+
+        bench_closed(per_worker=max(int(args.seconds), 1), checkpoint=args.checkpoint)
+        return 0
     if args.target == "model":
         from experiments import bench_models
 
@@ -151,6 +156,29 @@ def cmd_eval_closed(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_study(args: argparse.Namespace) -> int:
+    import time
+    import tomllib
+
+    from experiments.config import apply_overrides, from_dict, to_dict
+    from experiments.study import PRESETS, StudyConfig, run_study
+
+    if args.preset not in PRESETS:
+        raise ValueError(f"unknown preset {args.preset!r}; known: {sorted(PRESETS)}")
+    data = to_dict(PRESETS[args.preset])  # the preset, then the file, then --set
+    if args.config is not None:
+        if not args.config.is_file():
+            raise ValueError(f"config file {args.config} does not exist")
+        data.update(tomllib.loads(args.config.read_text()))
+    cfg = from_dict(StudyConfig, apply_overrides(data, _overrides(args, workers=args.workers)))
+    out = args.out or Path("runs") / f"study-{args.preset}"
+    t = time.perf_counter()
+    run_study(cfg, out, progress=not args.quiet)
+    print(f"\nwrote {out}/report.md (+ report.json, PNGs, GIF) in "
+          f"{(time.perf_counter() - t) / 60:.1f} min")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="fump", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -230,9 +258,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_eval_closed)
 
+    p = sub.add_parser("study", help="the whole study: data -> training -> open and closed "
+                                     "loop -> report.md (resumable)")
+    _add_config_args(p)
+    p.add_argument("--preset", default="quick", help="quick (~15 min here) or full")
+    p.add_argument("--workers", type=int, default=None, help="processes (generation, "
+                                                              "closed loop)")
+    p.add_argument("--out", type=Path, default=None, help="run folder (rerun to resume)")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=cmd_study)
+
     p = sub.add_parser("bench", help="benchmarks that print ratios to a same-run reference")
-    p.add_argument("target", choices=["sim", "mpc", "generate", "model"],
+    p.add_argument("target", choices=["sim", "mpc", "generate", "model", "closed"],
                    help="what to benchmark")
+    p.add_argument("--checkpoint", default=None, help="closed: a FUMP checkpoint (default: "
+                                                      "untrained weights, same cost)")
     p.add_argument("--seconds", type=float, default=2.0, help="wall time per measurement")
     p.set_defaults(func=cmd_bench)
     return parser

@@ -20,10 +20,17 @@ _STYLE = {
 }
 
 
-def draw_map(ax: plt.Axes, graph: LaneGraph, show_centerlines: bool = True) -> None:
-    """Drivable area (grey raster), markings and optionally centerlines."""
+def draw_map(ax: plt.Axes, graph: LaneGraph, show_centerlines: bool = True,
+             max_pixels: int | None = None) -> None:
+    """Drivable area (grey raster), markings and optionally centerlines. ``max_pixels``
+    subsamples the raster to at most that many pixels a side (animations redraw it on
+    every frame)."""
     lo, hi = graph.bounds
-    ax.imshow(graph._raster.T, origin="lower", extent=(lo[0], hi[0], lo[1], hi[1]),
+    raster = graph._raster
+    if max_pixels:
+        k = max(1, -(-max(raster.shape) // max_pixels))
+        raster = raster[::k, ::k]
+    ax.imshow(raster.T, origin="lower", extent=(lo[0], hi[0], lo[1], hi[1]),
               cmap="Greys", vmin=-1.5, vmax=1.3, interpolation="nearest")
     for pts, kind in graph.polylines():
         if kind == MapType.CENTERLINE and not show_centerlines:

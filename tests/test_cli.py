@@ -20,3 +20,32 @@ def test_demo_bad_override_is_a_clear_error(tmp_path, capsys):
     rc = main(["demo", "--quiet", "--set", "map.colour=3", "--out", str(tmp_path / "x")])
     assert rc == 2
     assert "colour" in capsys.readouterr().err
+
+
+def test_study_runs_every_stage_end_to_end(tmp_path):
+    """A miniature `fump study`: data, training, open and closed loop, one report."""
+    from experiments.cli import main
+
+    toml = tmp_path / "tiny.toml"
+    toml.write_text('scenes = 4\nsplit = [0.5, 0.5, 0.0]\nvariants = ["ego_only"]\n'
+                    'steps = 4\nbatch_size = 4\n'
+                    'rule_planners = ["idm"]\nsplits = ["adversarial"]\nworkers = 1\n'
+                    'animate_family = "cut_in"\n'
+                    '[closed_loop]\ngoal_time = 6.0\n[closed_loop.scenario]\nduration = 8.0\n')
+    out = tmp_path / "study"
+    assert main(["study", "--config", str(toml), "--out", str(out), "--quiet"]) == 0
+    report = (out / "report.md").read_text()
+    for part in ("## Demonstrations", "## Training", "## Open loop", "## Closed loop",
+                 "| ego_only |", "| idm |", "cut_in-0-ego_only.gif"):
+        assert part in report, part
+    assert (out / "eval-closed" / "cut_in-0-ego_only.gif").is_file()
+    assert (out / "train" / "ego_only" / "best.pt").is_file()
+
+
+def test_study_bad_preset_and_field(tmp_path, capsys):
+    from experiments.cli import main
+
+    assert main(["study", "--preset", "huge", "--out", str(tmp_path)]) == 2
+    assert "unknown preset" in capsys.readouterr().err
+    assert main(["study", "--set", "episodes=0", "--out", str(tmp_path)]) == 2
+    assert "StudyConfig.episodes" in capsys.readouterr().err
