@@ -129,9 +129,10 @@ def make_planner(spec: str, use_command: bool = True):
 
 
 def planner_names(specs: list[str], planners: list) -> list[str]:
-    """Unique display names: the variant, with the run folder where two share one."""
+    """Unique display names: the variant, with the checkpoint's two parent folders where
+    two share one (``fump@study400/fump``)."""
     names = [p.name for p in planners]
-    return [n if names.count(n) == 1 else f"{n}@{Path(s).parent.name}"
+    return [n if names.count(n) == 1 else f"{n}@{'/'.join(Path(s).parts[-3:-1])}"
             for n, s in zip(names, specs, strict=True)]
 
 

@@ -26,6 +26,7 @@ import torch
 
 from experiments.config import save_toml, to_dict, write_atomic, write_json
 from experiments.metrics import motion_metrics, plan_l2
+from models.augment import perturb_ego
 from models.data import to_tensors
 from models.fump import CHECKPOINT_FORMAT, FUMP, ModelConfig, best_plan
 from sim.dataset import SAMPLE_KEYS, DatasetReader
@@ -64,6 +65,13 @@ class TrainConfig:
     """Validation batches (0: the whole validation split)."""
     threads: int = 1
     """torch threads (small models run fastest on one)."""
+    perturb: float = 0.0
+    """Share of training samples whose ego is perturbed and recovers to the expert path
+    (models.augment; for closed loop). 0 trains on the expert samples as they are."""
+    perturb_offset: float = 1.0
+    """Lateral offset of a perturbation, uniform in +- this [m]."""
+    perturb_yaw: float = 0.1
+    """Heading of a perturbation, uniform in +- this [rad]."""
     model: ModelConfig = field(default_factory=ModelConfig)
     """Architecture and loss weights; ``model.variant`` picks the variant."""
 
@@ -76,6 +84,10 @@ class TrainConfig:
                              f"log_every ({self.log_every})")
         if not (self.lr > 0 and math.isfinite(self.lr)):
             raise ValueError(f"TrainConfig.lr must be > 0, got {self.lr}")
+        if not 0.0 <= self.perturb <= 1.0:
+            raise ValueError(f"TrainConfig.perturb must be in [0, 1], got {self.perturb}")
+        if self.perturb_offset < 0 or self.perturb_yaw < 0:
+            raise ValueError("TrainConfig.perturb_offset and perturb_yaw must be >= 0")
 
 
 def lr_at(cfg: TrainConfig, step: int) -> float:
@@ -252,6 +264,8 @@ def train(cfg: TrainConfig, out: Path, progress: bool = True, stop_after: int | 
             g["lr"] = lr_at(cfg, step)
         gen = step_generator(cfg.seed, step)
         batch = train_split.batch(batch_indices(train_split.n, cfg.batch_size, cfg.seed, step))
+        if cfg.perturb > 0:
+            batch = perturb_ego(batch, gen, cfg.perturb, cfg.perturb_offset, cfg.perturb_yaw)
         result = model(batch, gen)
         loss, parts = model.loss(batch, result, gen)
         opt.zero_grad(set_to_none=True)

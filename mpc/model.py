@@ -137,8 +137,17 @@ class DiscreteModel:
     step: ca.Function
     """F(x, u) -> x_next."""
     linearised: ca.Function
-    """Mapped over the horizon: (X (nx, N), U (nu, N)) -> (A, B, c), each column one step:
-    A (nx*nx, N) and B (nx*nu, N) row-major, c (nx, N) = F - A x - B u."""
+    """Mapped over the horizon: (X (nx, N), U (nu, N)) -> one (nx*nx + nx*nu + nx, N) matrix,
+    each column one step: A row-major, then B row-major, then c = F - A x - B u (one output,
+    so one conversion to numpy per control step; see :meth:`split`)."""
+
+    def split(self, stacked: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """A (N, nx, nx), B (N, nx, nu), c (N, nx) from :attr:`linearised`'s output."""
+        nx, nu = self.nx, self.nu
+        cols = stacked.T
+        N = cols.shape[0]
+        return (cols[:, :nx * nx].reshape(N, nx, nx),
+                cols[:, nx * nx:nx * (nx + nu)].reshape(N, nx, nu), cols[:, nx * (nx + nu):])
 
     def simulate(self, x0: np.ndarray, us: np.ndarray) -> np.ndarray:
         """(N+1, nx) states from x0 under inputs (N, nu)."""
@@ -162,5 +171,6 @@ def discretise(params: BicycleParams, dt: float, horizon: int,
     A, B = ca.jacobian(fx, x), ca.jacobian(fx, u)
     c = fx - ca.mtimes(A, x) - ca.mtimes(B, u)  # affine term of the linearisation
     # Row-major flattening so that a (N, nx, nx) reshape on the numpy side is a view.
-    lin = ca.Function("lin", [x, u], [ca.reshape(A.T, -1, 1), ca.reshape(B.T, -1, 1), c])
+    lin = ca.Function("lin", [x, u], [ca.vertcat(ca.reshape(A.T, -1, 1),
+                                                 ca.reshape(B.T, -1, 1), c)])
     return DiscreteModel(nx=nx, nu=2, dt=dt, step=F, linearised=lin.map(horizon))

@@ -12,6 +12,9 @@ from __future__ import annotations
 import numpy as np
 from scipy.interpolate import CubicSpline
 
+TABLE_DT = 0.01
+"""Step of the tabulated spline [s]."""
+
 
 class Reference:
     """A time-stamped pose sequence in the world frame.
@@ -38,6 +41,11 @@ class Reference:
         self._spline = CubicSpline(times, poses[:, :2], bc_type=bc)
         self._vel_end = self._spline(times[-1], 1)
         self._yaw_rate_end = (self.yaw[-1] - self.yaw[-2]) / (times[-1] - times[-2])
+        # The spline and its derivative tabulated every TABLE_DT s: a control step then
+        # reads them by linear interpolation (error ~ TABLE_DT^2 / 8 * |x''|, < 1e-4 m).
+        n = max(int(np.ceil((times[-1] - times[0]) / TABLE_DT)), 1)
+        self._tt = np.linspace(times[0], times[-1], n + 1)
+        self._table = np.c_[self._spline(self._tt), self._spline(self._tt, 1)]  # x y vx vy
 
     @classmethod
     def from_plan(cls, plan: np.ndarray, dt_plan: float, origin: np.ndarray, origin_yaw: float,
@@ -58,8 +66,9 @@ class Reference:
         """(len(t), 4) x, y, yaw, v at times t (yaw unwrapped along the reference)."""
         t = np.asarray(t, float)
         tc = np.clip(t, self.times[0], self.times[-1])
-        pos = self._spline(tc)
-        vel = self._spline(tc, 1)
+        tab = self._table
+        pos = np.stack([np.interp(tc, self._tt, tab[:, 0]), np.interp(tc, self._tt, tab[:, 1])], 1)
+        vel = np.stack([np.interp(tc, self._tt, tab[:, 2]), np.interp(tc, self._tt, tab[:, 3])], 1)
         beyond = t > self.times[-1]
         pos[beyond] += (t[beyond] - self.times[-1])[:, None] * self._vel_end
         vel[beyond] = self._vel_end

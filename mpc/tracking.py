@@ -310,27 +310,35 @@ class TrackingQP:
         data[self.slot_b] = -B.reshape(-1)
         return data
 
+    def _bound_templates(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """The constant parts of l and u (inputs, steering, jerk, slack), built once."""
+        key = round(dt, 12)
+        if getattr(self, "_bt_key", None) != key:
+            p, N = self.p, self.N
+            lo, hi = np.zeros(self.m), np.zeros(self.m)
+            lo[self.r_input:self.r_steer] = np.tile([p.min_accel, -p.max_steer_rate], N)
+            hi[self.r_input:self.r_steer] = np.tile([p.max_accel, p.max_steer_rate], N)
+            lo[self.r_steer:self.r_jerk] = -p.max_steer
+            hi[self.r_steer:self.r_jerk] = p.max_steer
+            jd = p.max_jerk * dt
+            jl, jh = np.full(2 * N, -np.inf), np.full(2 * N, np.inf)
+            jh[0::2] = jd  # a_k - a_{k-1} - s_k <= j dt
+            jl[1::2] = -jd  # a_k - a_{k-1} + s_k >= -j dt
+            lo[self.r_jerk:self.r_slack], hi[self.r_jerk:self.r_slack] = jl, jh
+            lo[self.r_slack:], hi[self.r_slack:] = 0.0, np.inf
+            self._bt, self._bt_key = (lo, hi), key
+        return self._bt
+
     def bounds(self, x_meas: np.ndarray, c: np.ndarray, u_prev: np.ndarray,
                dt: float) -> tuple[np.ndarray, np.ndarray]:
         """l, u for the measured state, affine terms c (N, nx) and the last input."""
-        p, N, nx = self.p, self.N, self.nx
-        lo, hi = np.zeros(self.m), np.zeros(self.m)
+        lo_t, hi_t = self._bound_templates(dt)
+        lo, hi = lo_t.copy(), hi_t.copy()
+        nx = self.nx
         lo[:nx] = hi[:nx] = x_meas
         lo[self.r_dyn:self.r_input] = hi[self.r_dyn:self.r_input] = c.reshape(-1)
-        umin = np.array([p.min_accel, -p.max_steer_rate])
-        umax = np.array([p.max_accel, p.max_steer_rate])
-        lo[self.r_input:self.r_steer] = np.tile(umin, N)
-        hi[self.r_input:self.r_steer] = np.tile(umax, N)
-        lo[self.r_steer:self.r_jerk] = -p.max_steer
-        hi[self.r_steer:self.r_jerk] = p.max_steer
-        jd = p.max_jerk * dt
-        jl, jh = np.full(2 * N, -np.inf), np.full(2 * N, np.inf)
-        jh[0::2] = jd  # a_k - a_{k-1} - s_k <= j dt
-        jl[1::2] = -jd  # a_k - a_{k-1} + s_k >= -j dt
-        jh[0] += u_prev[0]
-        jl[1] += u_prev[0]
-        lo[self.r_jerk:self.r_slack], hi[self.r_jerk:self.r_slack] = jl, jh
-        lo[self.r_slack:], hi[self.r_slack:] = 0.0, np.inf
+        hi[self.r_jerk] += u_prev[0]  # the first jerk rows hold a_0 - a_prev
+        lo[self.r_jerk + 1] += u_prev[0]
         return lo, hi
 
     def cost(self, z: np.ndarray, q: np.ndarray) -> float:
@@ -428,10 +436,7 @@ class MPCTracker(Tracker):
             x0[2] += 2 * np.pi * np.round((self.prev_x[0, 2] - x0[2]) / (2 * np.pi))
         xref = reference_states(reference, t, x0[2], self.N, self.cfg.dt, self.nx)
         xs, us = self._guess(x0, xref, t)
-        A, B, c = self.model.linearised(xs[:-1].T, us.T)
-        A = A.full().T.reshape(self.N, self.nx, self.nx)  # (N, nx, nx)
-        B = B.full().T.reshape(self.N, self.nx, self.nu)  # (N, nx, nu)
-        c = c.full().T  # (N, nx)
+        A, B, c = self.model.split(self.model.linearised(xs[:-1].T, us.T).full())
         q = self.qp.q_vector(xref, self.u_applied)
         lo, hi = self.qp.bounds(x0, c, self.u_applied, self.cfg.dt)
         return dict(x0=x0, xref=xref, guess=(xs, us), Ax=self.qp.matrix_data(A, B), q=q,

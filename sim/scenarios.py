@@ -303,7 +303,8 @@ def cruise(rng: np.random.Generator, cfg: ScenarioConfig) -> _Scene:
     """The ego drives on along its lane; the map may be a highway, an intersection (ego
     straight through), a merge (ego on the main road), or a U-turn road or a roundabout that
     the ego leaves slowly behind a slow leader while the others turn round behind it."""
-    kind = rng.choice(["highway", "highway", "intersection", "merge", "uturn", "roundabout"])
+    kind = rng.choice(["highway", "highway", "intersection", "merge", "uturn", "uturn",
+                       "roundabout"])
     if kind == "highway":
         scene = _Scene("cruise", "cruise", _highway(rng), rng, cfg)
         g = scene.graph
@@ -543,13 +544,13 @@ def _uturn_others(scene: _Scene) -> None:
         g.lanes[s].turn == "uturn" for s in ln.successors))
     L = g.lanes[inner].length
     # These U-turn at the bulb; close enough (<= 90 m) that they reach it within an episode.
-    for _ in range(int(scene.rng.integers(5, 8))):
+    for _ in range(int(scene.rng.integers(8, 12))):  # tries: a taken spot is skipped
         s = float(scene.rng.uniform(L - 90, L - 10))
         # No faster than comfortable braking (1.5 m/s^2) down to the bulb's 4 m/s allows.
         v = min(0.8 * g.lanes[inner].speed_limit, math.sqrt(16.0 + 3.0 * max(L - s - 5, 0)))
         scene.put(inner, s, "car", speed=v)
     bulb = g.lanes[next(k for k in g.lanes[inner].successors if g.lanes[k].turn == "uturn")]
-    for _ in range(int(scene.rng.integers(1, 3))):  # already turning round
+    for _ in range(int(scene.rng.integers(2, 4))):  # already turning round
         scene.put(bulb.id, float(scene.rng.uniform(3.0, bulb.length - 8.0)), "car",
                   speed=min(3.5, bulb.speed_limit))
     scene.fill(_road_lanes(g), margin_end=60.0)

@@ -130,13 +130,16 @@ def test_route_goal_comes_from_the_reference_run():
     assert r.scores["rc"] == pytest.approx(100.0) and r.scores["success"]
 
 
-def _tiny_checkpoint(path, variant="fump", fmt=1):
+def _tiny_checkpoint(path, variant="fump", fmt=1, nan=False):
     from experiments.config import to_dict
     from models.fump import ModelConfig, build
 
     model = build(ModelConfig(variant=variant, d_model=16, heads=2))
-    torch.save({"format": fmt, "model_config": to_dict(model.cfg),
-                "model": model.state_dict()}, path)
+    weights = model.state_dict()
+    if nan:  # a broken model: every plan it makes is NaN
+        weights = {k: torch.full_like(v, float("nan")) if v.is_floating_point() else v
+                   for k, v in weights.items()}
+    torch.save({"format": fmt, "model_config": to_dict(model.cfg), "model": weights}, path)
     return str(path)
 
 
@@ -163,6 +166,19 @@ def test_eval_closed_is_worker_count_independent(tmp_path):
     assert again["splits"] == one["splits"]
     with pytest.raises(ValueError, match="another config"):
         run_eval_closed(dataclasses.replace(cfg, episodes=2), tmp_path / "w1", progress=False)
+
+
+def test_eval_closed_counts_planner_failures(tmp_path):
+    """A model that plans NaN: every episode records its failures, the ego stops safely,
+    the run goes on and the report counts them."""
+    ck = _tiny_checkpoint(tmp_path / "nan.pt", variant="ego_only", nan=True)
+    cfg = EvalClosedConfig(planners=(ck,), splits=("adversarial",), episodes=1,
+                           closed_loop=SHORT)
+    res = run_eval_closed(cfg, tmp_path / "nan", progress=False)
+    row = res["splits"]["adversarial"]["ego_only"]
+    assert row["episodes"] == 3 and row["planner_failure_episodes"] == 3
+    assert row["planner_failures"] == 3 * 12  # every replan of 6 s at 2 Hz
+    assert "36 (3 ep.)" in (tmp_path / "nan" / "eval_closed.md").read_text()
 
 
 def test_eval_closed_bad_input(tmp_path):

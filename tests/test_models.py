@@ -372,3 +372,36 @@ def test_model_benchmark_runs():
                        cfg=ModelConfig(**SMALL))
     assert [r["variant"] for r in res["rows"]] == ["ad_mlp", "fump"]
     assert all(r["latency_ms"] > 0 and r["parameters"] > 0 for r in res["rows"])
+
+
+def test_ego_perturbation_recovers_to_the_expert_path():
+    """models.augment: the ego history is unchanged in the perturbed frame, everything else
+    is the same scene seen from the perturbed pose, and the target ends on the expert path."""
+    import math
+
+    from models.augment import perturb_ego
+
+    batch = synthetic_batch(4, seed=3)
+    g = torch.Generator().manual_seed(0)
+    same = perturb_ego(batch, g, p=0.0)
+    assert same is batch
+    out = perturb_ego(batch, torch.Generator().manual_seed(1), p=1.0, offset=1.0, yaw=0.1)
+    h0, h1 = batch["agent_hist"], out["agent_hist"]
+    assert torch.equal(h0[:, 0], h1[:, 0])
+    # Recover each sample's perturbation from one moved map point and check the others.
+    for b in range(4):
+        m = batch["map_mask"][b]
+        p0, p1 = batch["map_polylines"][b][m][:, :2], out["map_polylines"][b][m][:, :2]
+        d0, d1 = batch["map_polylines"][b][m][:, 2:], out["map_polylines"][b][m][:, 2:]
+        ang = math.atan2(d1[0, 1], d1[0, 0]) - math.atan2(d0[0, 1], d0[0, 0])
+        c, s = math.cos(ang), math.sin(ang)
+        R = torch.tensor([[c, -s], [s, c]], dtype=torch.float32)
+        shift = p1[0] - p0[0] @ R.T
+        assert torch.allclose(p0 @ R.T + shift, p1, atol=1e-4)  # one rigid motion
+        assert abs(ang) <= 0.1 + 1e-5 and shift.norm() <= 1.0 + 1e-4
+        fut0, fut1 = batch["agent_fut"][b, 0, -1, :2], out["agent_fut"][b, 0, -1, :2]
+        assert torch.allclose(fut0 @ R.T + shift, fut1, atol=1e-4)  # back on the expert path
+        first0, first1 = batch["agent_fut"][b, 0, 0, :2], out["agent_fut"][b, 0, 0, :2]
+        w = (1 / 6) ** 2 * (3 - 2 / 6)  # smoothstep at 0.5 s of a 3 s recovery
+        expected = w * (first0 @ R.T + shift) + (1 - w) * first0  # mostly "as before"
+        assert torch.allclose(first1, expected, atol=1e-4)

@@ -177,3 +177,14 @@ def test_reference_from_plan_is_in_the_world_frame():
     s = ref.sample(np.array([2.0, 3.0, 6.0]))
     assert np.allclose(s[:, :2], [[10, 5], [10, 15], [10, 45]], atol=1e-6)
     assert np.allclose(s[:, 3], 10.0, atol=1e-6) and np.allclose(s[:, 2], np.pi / 2)
+
+
+def test_tabulated_reference_matches_the_spline():
+    """Reference.sample reads a 0.01 s table of the spline: within 1e-3 of the spline."""
+    t = np.arange(7) * 0.5
+    poses = np.c_[10 * t + 0.3 * t ** 3, 2 * np.sin(t), 0.2 * t]
+    ref = Reference(t, poses)
+    q = np.linspace(0.0, 3.0, 301)
+    out = ref.sample(q)
+    assert np.max(np.abs(out[:, :2] - ref._spline(q))) < 1e-3
+    assert np.max(np.abs(out[:, 3] - np.hypot(*ref._spline(q, 1).T))) < 1e-2
