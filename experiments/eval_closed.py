@@ -58,7 +58,7 @@ class EvalClosedConfig:
 
     planners: tuple[str, ...] = ("expert", "pdm_closed", "idm", "constant_velocity")
     """Rule-based planner names (expert, pdm_closed, idm, constant_velocity) or model
-    checkpoints (fump train's best.pt)."""
+    checkpoints (fump train's best.pt; ``best.pt+pdm``: its modes chosen by the PDM score)."""
     splits: tuple[str, ...] = ("held_out", "long_tail", "adversarial")
     episodes: int = 2
     """Scenes per family."""
@@ -74,9 +74,10 @@ class EvalClosedConfig:
         if not self.planners:
             raise ValueError("EvalClosedConfig.planners is empty")
         for p in self.planners:
-            if p not in RULE_PLANNERS and not p.endswith(".pt"):
+            if p not in RULE_PLANNERS and not p.endswith((".pt", ".pt+pdm")):
                 raise ValueError(f"EvalClosedConfig.planners: {p!r} is neither a rule-based "
-                                 f"planner {RULE_PLANNERS} nor a checkpoint (*.pt)")
+                                 f"planner {RULE_PLANNERS} nor a checkpoint (*.pt, or "
+                                 f"*.pt+pdm for its modes chosen by the PDM score)")
         for s in self.splits:
             if s not in SPLITS:
                 raise ValueError(f"EvalClosedConfig.splits: unknown split {s!r}; known: "
@@ -121,11 +122,13 @@ def make_planner(spec: str, use_command: bool = True):
         return LaneFollower()
     if spec == "constant_velocity":
         return ConstantVelocity()
-    from planners.learned import LearnedPlanner
+    from planners.learned import LearnedPlanner, ScoredLearnedPlanner
 
-    if not Path(spec).is_file():
-        raise FileNotFoundError(f"checkpoint {spec} not found")
-    return LearnedPlanner(spec, use_command=use_command)
+    path = spec.removesuffix("+pdm")
+    if not Path(path).is_file():
+        raise FileNotFoundError(f"checkpoint {path} not found")
+    learned = LearnedPlanner(path, use_command=use_command)
+    return ScoredLearnedPlanner(learned) if spec.endswith("+pdm") else learned
 
 
 def planner_names(specs: list[str], planners: list) -> list[str]:

@@ -39,10 +39,14 @@ class StudyConfig:
     steps: int = 300
     """Optimiser steps per variant."""
     batch_size: int = 32
+    perturb: float = 0.0
+    """Share of training samples with the recovery perturbation (TrainConfig.perturb)."""
     train_seeds: int = 1
     """Training seeds per variant."""
     episodes: int = 1
     """Closed-loop scenes per scenario family."""
+    hybrid: bool = True
+    """Also run each learned variant with its modes chosen by the PDM score (``+pdm``)."""
     rule_planners: tuple[str, ...] = ("expert", "pdm_closed", "idm", "constant_velocity")
     splits: tuple[str, ...] = ("held_out", "long_tail", "adversarial")
     """Closed-loop test splits."""
@@ -120,7 +124,7 @@ def run_study(cfg: StudyConfig, out: Path, progress: bool = True) -> dict:
         for s in range(cfg.train_seeds):
             name = v if s == 0 else f"{v}-s{s}"
             tc = TrainConfig(data=str(data), steps=cfg.steps, batch_size=cfg.batch_size,
-                             seed=cfg.seed + s, threads=cfg.threads,
+                             seed=cfg.seed + s, threads=cfg.threads, perturb=cfg.perturb,
                              warmup=min(100, cfg.steps // 10),
                              val_every=max(25, (cfg.steps // 4) // 25 * 25),
                              model=ModelConfig(variant=v))
@@ -138,7 +142,8 @@ def run_study(cfg: StudyConfig, out: Path, progress: bool = True) -> dict:
     t = _stage(f"4/4 closed loop ({cfg.episodes} scene(s) per family)", progress)
     animate_name = cfg.variants[-1]
     seed0 = tuple(str(out / "train" / v / "best.pt") for v in cfg.variants)
-    ec_cfg = EvalClosedConfig(planners=tuple(cfg.rule_planners) + seed0,
+    hybrids = tuple(f"{c}+pdm" for c in seed0) if cfg.hybrid else ()
+    ec_cfg = EvalClosedConfig(planners=tuple(cfg.rule_planners) + seed0 + hybrids,
         splits=cfg.splits, episodes=cfg.episodes, closed_loop=cfg.closed_loop,
         animate=(f"{animate_name}:{cfg.animate_family}",))
     ec = run_eval_closed(ec_cfg, out / "eval-closed", workers=cfg.workers, progress=progress)

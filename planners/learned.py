@@ -63,3 +63,31 @@ class LearnedPlanner(Planner):
 
     def plan_batch(self, samples: dict[str, np.ndarray]) -> np.ndarray:
         return self.plan_with_outputs(samples)[0]
+
+
+class ScoredLearnedPlanner(Planner):
+    """A learned planner's modes, the executed one chosen by the PDM score (drivable area,
+    collisions and TTC against the others at constant velocity, route progress, comfort;
+    planners.rules) instead of the model's own score; ties go to the model's score. The
+    hybrid of learned proposals and rule-based scoring (closed loop only)."""
+
+    needs_context = True
+
+    def __init__(self, learned: LearnedPlanner) -> None:
+        from planners.rules import PDMClosed
+
+        self.learned, self.scorer = learned, PDMClosed()
+        self.name, self.seed = f"{learned.name}+pdm", learned.seed
+
+    def reset(self, context) -> None:
+        super().reset(context)
+        self.scorer.reset(context)
+
+    def plan(self, sample):
+        from planners.base import Trajectory
+
+        out = self.learned.outputs({k: np.asarray(v)[None] for k, v in sample.items()})
+        modes, own = out["plan"][0], out["plan_scores"][0]
+        pdm = self.scorer.score_plans(sample, modes, dt=0.5)
+        rank = np.argsort(np.argsort(own)) / max(len(own), 1)  # in [0, 1): ties only
+        return Trajectory(modes[int(np.argmax(pdm + 1e-3 * rank))])

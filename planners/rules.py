@@ -155,18 +155,12 @@ class PDMClosed(Planner):
         """(P, n + 1, 3) proposal poses at sim_dt in the ego frame and what scoring needs."""
         path, pose = self._route_ahead(sample)
         p = self.idm
-        hist = np.asarray(sample["agent_hist"])
-        mask = np.asarray(sample["agent_mask"]).astype(bool).copy()
-        mask[0] = False
-        cur = hist[:, -1]  # (A, 7) x, y, cos, sin, vx, vy, valid
-        mask &= cur[:, 6] > 0.5
         size = np.asarray(sample["agent_size"], float)
         v_ego = max(float(np.asarray(sample["ego_state"])[0]), 0.0)
         n = int(round(self.horizon / self.sim_dt))
         t = np.arange(n + 1) * self.sim_dt
-        others = cur[mask, None, :2] + cur[mask, None, 4:6] * t[None, :, None]  # (a, n+1, 2)
-        o_yaw = np.arctan2(cur[mask, 3], cur[mask, 2])
-        o_size = size[mask]
+        info = self._forecast(sample, t, pose)
+        others, o_size, cur = info["others"], info["o_size"], info["cur"]
         combos = [(o, f) for o in self.offsets for f in self.factors]
         if not self.score:
             combos = combos[:1]
@@ -182,7 +176,7 @@ class PDMClosed(Planner):
             if len(o_size):
                 s_a, d_a = project(line, path.s, others.transpose(1, 0, 2))
                 h_a = np.interp(s_a, path.s, path.h)
-                v_a = (cur[mask, 4] * np.cos(h_a) + cur[mask, 5] * np.sin(h_a))
+                v_a = cur[:, 4] * np.cos(h_a) + cur[:, 5] * np.sin(h_a)
                 rows = off == o
                 lead_s[rows], lead_v[rows], lead_d[rows] = s_a, v_a, d_a
         s = np.zeros(P)
@@ -216,10 +210,41 @@ class PDMClosed(Planner):
         dd = -d_own[:, None] / p.lateral_length * np.exp(-S / p.lateral_length)
         poses = path.at(S, d, dd)
         poses[:, 0] = [0.0, 0.0, 0.0]
-        info = dict(t=t, speed=V, progress=S[:, -1], others=others, o_yaw=o_yaw,
-                    o_speed=np.hypot(cur[mask, 4], cur[mask, 5]), o_size=o_size,
-                    size=size[0], pose=pose)
+        info.update(speed=V, progress=S[:, -1])
         return poses, info
+
+    @staticmethod
+    def _forecast(sample: dict, t: np.ndarray, pose: np.ndarray) -> dict:
+        """The other agents of the sample at times t, at constant velocity (ego frame)."""
+        hist = np.asarray(sample["agent_hist"])
+        mask = np.asarray(sample["agent_mask"]).astype(bool).copy()
+        mask[0] = False
+        cur = hist[:, -1]  # (A, 7) x, y, cos, sin, vx, vy, valid
+        mask &= cur[:, 6] > 0.5
+        cur = cur[mask]
+        size = np.asarray(sample["agent_size"], float)
+        return dict(t=t, others=cur[:, None, :2] + cur[:, None, 4:6] * t[None, :, None],
+                    o_yaw=np.arctan2(cur[:, 3], cur[:, 2]), o_speed=np.hypot(cur[:, 4],
+                                                                             cur[:, 5]),
+                    o_size=size[mask], size=size[0], pose=pose, cur=cur)
+
+    def score_plans(self, sample: dict, plans: np.ndarray, dt: float) -> np.ndarray:
+        """PDM scores of given plans (K, T, 3) at step dt in the ego frame (e.g. a learned
+        planner's modes): resampled at sim_dt from the current pose, progress along the
+        route, the others forecast at constant velocity -- the same scoring as the
+        proposals'."""
+        path, pose = self._route_ahead(sample)
+        K, T = plans.shape[:2]
+        tk = np.arange(T + 1) * dt
+        t = np.arange(int(round(T * dt / self.sim_dt)) + 1) * self.sim_dt
+        full = np.concatenate([np.zeros((K, 1, 3)), plans], 1)
+        poses = np.stack([np.stack([np.interp(t, tk, full[k, :, j]) for j in range(3)], -1)
+                          for k in range(K)])
+        speed = np.linalg.norm(np.gradient(poses[..., :2], self.sim_dt, axis=1), axis=-1)
+        s_end, _ = project(path.pts, path.s, poses[:, -1, :2])
+        info = self._forecast(sample, t, pose)
+        info.update(speed=speed, progress=np.maximum(s_end, 0.0))
+        return self.scores(poses, info)
 
     def scores(self, poses: np.ndarray, info: dict) -> np.ndarray:
         """PDM score of every proposal, by the closed-loop metric code (sim.metrics): NC,

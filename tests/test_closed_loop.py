@@ -11,13 +11,15 @@ import pytest
 import torch
 
 from experiments.closed_loop import ClosedLoopConfig, run_closed_loop
-from experiments.eval_closed import SPLITS, EvalClosedConfig, run_eval_closed
+from experiments.eval_closed import SPLITS, EvalClosedConfig, make_planner, run_eval_closed
 from planners.base import ConstantVelocity, PlanContext, Planner, Trajectory
 from planners.rules import ExpertPlanner, LaneFollower, PDMClosed
 from sim.episode import run_episode
 from sim.metrics import route_arclength, route_polyline
+from sim.perception import History, build_sample
+from sim.perception import route_polyline as cmd_route
 from sim.roads import MapConfig, build_map
-from sim.scenarios import ScenarioConfig, sample_scenario
+from sim.scenarios import ScenarioConfig, graph_for, sample_scenario
 
 SHORT = ClosedLoopConfig(scenario=ScenarioConfig(duration=8.0), goal_time=6.0)
 
@@ -116,14 +118,21 @@ def test_rule_planners_stop_behind_a_stopped_car():
     poses, info = scores.proposals(sample)
     sc = scores.scores(poses, info)
     assert sc.shape == (15,) and np.all((0 <= sc) & (sc <= 1))
+    # Given plans are scored the same way: into the stopped car is worst, off the road
+    # (7 m to the right) is zero, stopping short in the lane is best.
+    t = np.arange(1, 7) * 0.5
+    plans = np.stack([np.c_[10 * t, np.zeros(6), np.zeros(6)],  # through the car
+                      np.c_[10 * t, -1.2 * t ** 2, -0.3 * t],  # off the road
+                      np.c_[np.minimum(10 * t - 1.7 * t ** 2, 15.0), np.zeros(6),
+                            np.zeros(6)]])  # braking to a stop behind it
+    got = scores.score_plans(sample, plans, dt=0.5)
+    assert got[2] > got[0] and got[1] == 0.0 and got[2] > 0.5, got
 
 
 def test_route_goal_comes_from_the_reference_run():
     scn = sample_scenario(SHORT.scenario, 7, "cruise")
     ref = run_episode(scn, SHORT.scenario)
     r = run_closed_loop(scn, ExpertPlanner(), SHORT, reference=ref)
-    from sim.scenarios import graph_for
-
     line = route_polyline(graph_for(scn.map), scn.routes[0])
     s = route_arclength(line, ref.states[:, 0, :2])
     assert r.goal_s == pytest.approx(s[60])
@@ -194,3 +203,21 @@ def test_eval_closed_bad_input(tmp_path):
         ClosedLoopConfig(tracker="lqr")
     with pytest.raises(ValueError, match="warmup"):
         ClosedLoopConfig(warmup=1.0)
+
+
+def test_scored_learned_planner_picks_the_best_pdm_mode(tmp_path):
+    planner = make_planner(_tiny_checkpoint(tmp_path / "f.pt") + "+pdm")
+    assert planner.name == "fump+pdm" and planner.needs_context
+    scn = sample_scenario(SHORT.scenario, 8, "cruise")
+    ref = run_episode(scn, SHORT.scenario)
+    graph = graph_for(scn.map)
+    hist = History(ref.states, ref.valid, ref.size, ref.cls, 0.1)
+    sample = build_sample(hist, 20, 0, graph, SHORT.sample, route_xy=cmd_route(
+        graph, scn.routes[0]))
+    pose = ref.states[20, 0, :3]
+    planner.reset(PlanContext(graph=graph, route=list(scn.routes[0]), pose=pose))
+    plan = planner.plan(sample).poses
+    modes = planner.learned.outputs({k: v[None] for k, v in sample.items()})["plan"][0]
+    pdm = planner.scorer.score_plans(sample, modes, dt=0.5)
+    k = [i for i in range(len(modes)) if np.allclose(modes[i], plan)]
+    assert k and pdm[k[0]] == pdm.max()
