@@ -141,10 +141,36 @@ class DiscreteModel:
     each column one step: A row-major, then B row-major, then c = F - A x - B u (one output,
     so one conversion to numpy per control step; see :meth:`split`)."""
 
+    def evaluator(self):
+        """A low-overhead evaluation of :attr:`linearised` through CasADi's FunctionBuffer:
+        ``f(xs (N, nx), us (N, nu)) -> (N, nx*nx + nx*nu + nx)`` row per step (the
+        column-major (nx, N) inputs are the row-major (N, nx) arrays). The returned array
+        is reused by the next call."""
+        N = self.linearised.size2_in(0)
+        xb, ub = np.zeros(N * self.nx), np.zeros(N * self.nu)
+        out = np.zeros((N, self.linearised.size1_out(0)))
+        buf, run = self.linearised.buffer()
+        buf.set_arg(0, memoryview(xb))
+        buf.set_arg(1, memoryview(ub))
+        buf.set_res(0, memoryview(out.reshape(-1)))
+
+        def f(xs: np.ndarray, us: np.ndarray) -> np.ndarray:
+            xb[:] = xs.reshape(-1)
+            ub[:] = us.reshape(-1)
+            run()
+            if buf.ret() != 0:
+                raise RuntimeError(f"CasADi evaluation of the linearisation failed "
+                                   f"({buf.ret()})")
+            return out
+
+        f.keep = buf  # the buffer must live as long as the closure
+        return f
+
     def split(self, stacked: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """A (N, nx, nx), B (N, nx, nu), c (N, nx) from :attr:`linearised`'s output."""
+        """A (N, nx, nx), B (N, nx, nu), c (N, nx) from the (N, ...) rows of
+        :meth:`evaluator` (or the transposed output of :attr:`linearised`)."""
         nx, nu = self.nx, self.nu
-        cols = stacked.T
+        cols = stacked
         N = cols.shape[0]
         return (cols[:, :nx * nx].reshape(N, nx, nx),
                 cols[:, nx * nx:nx * (nx + nu)].reshape(N, nx, nu), cols[:, nx * (nx + nu):])
@@ -171,6 +197,8 @@ def discretise(params: BicycleParams, dt: float, horizon: int,
     A, B = ca.jacobian(fx, x), ca.jacobian(fx, u)
     c = fx - ca.mtimes(A, x) - ca.mtimes(B, u)  # affine term of the linearisation
     # Row-major flattening so that a (N, nx, nx) reshape on the numpy side is a view.
-    lin = ca.Function("lin", [x, u], [ca.vertcat(ca.reshape(A.T, -1, 1),
-                                                 ca.reshape(B.T, -1, 1), c)])
+    # Dense output (structural zeros stored), so that a raw buffer evaluation writes every
+    # entry at its place (see DiscreteModel.evaluator).
+    lin = ca.Function("lin", [x, u], [ca.densify(ca.vertcat(ca.reshape(A.T, -1, 1),
+                                                            ca.reshape(B.T, -1, 1), c))])
     return DiscreteModel(nx=nx, nu=2, dt=dt, step=F, linearised=lin.map(horizon))

@@ -65,21 +65,25 @@ class Reference:
     def sample(self, t: np.ndarray) -> np.ndarray:
         """(len(t), 4) x, y, yaw, v at times t (yaw unwrapped along the reference)."""
         t = np.asarray(t, float)
-        tc = np.clip(t, self.times[0], self.times[-1])
-        tab = self._table
-        pos = np.stack([np.interp(tc, self._tt, tab[:, 0]), np.interp(tc, self._tt, tab[:, 1])], 1)
-        vel = np.stack([np.interp(tc, self._tt, tab[:, 2]), np.interp(tc, self._tt, tab[:, 3])], 1)
-        beyond = t > self.times[-1]
-        pos[beyond] += (t[beyond] - self.times[-1])[:, None] * self._vel_end
-        vel[beyond] = self._vel_end
+        t_end = self.times[-1]
+        tc = np.clip(t, self.times[0], t_end)
+        # One index computation on the uniform table for every column.
+        f = (tc - self._tt[0]) * ((len(self._tt) - 1) / max(t_end - self._tt[0], 1e-12))
+        i = np.minimum(f.astype(int), len(self._tt) - 2)
+        w = (f - i)[:, None]
+        row = self._table[i] * (1.0 - w) + self._table[i + 1] * w  # x y vx vy
+        beyond = t > t_end
+        extra = np.maximum(t - t_end, 0.0)
+        pos = row[:, :2] + extra[:, None] * self._vel_end
+        vel = np.where(beyond[:, None], self._vel_end, row[:, 2:])
         speed = np.hypot(vel[:, 0], vel[:, 1])
         # The poses' own yaw (the body heading, which differs from the path tangent by the
         # slip angle at the reference point), linear in time between poses.
-        yaw = np.interp(tc, self.times, self.yaw) + np.where(
-            beyond, (t - self.times[-1]) * self._yaw_rate_end, 0.0)
+        yaw = np.interp(tc, self.times, self.yaw) + extra * self._yaw_rate_end
         # Motion against the heading means the reference is reversing: not supported, the
         # speed is taken as zero there.
-        tangent = np.arctan2(vel[:, 1], vel[:, 0])
-        backwards = (speed > self.stop_speed) & (np.cos(tangent - yaw) < 0)
-        speed = np.where(backwards, 0.0, speed)
-        return np.c_[pos, yaw, speed]
+        backwards = (speed > self.stop_speed) & (vel[:, 0] * np.cos(yaw)
+                                                 + vel[:, 1] * np.sin(yaw) < 0)
+        out = np.empty((len(t), 4))
+        out[:, :2], out[:, 2], out[:, 3] = pos, yaw, np.where(backwards, 0.0, speed)
+        return out

@@ -385,6 +385,7 @@ class MPCTracker(Tracker):
         self.model: DiscreteModel = discretise(params, cfg.dt, cfg.horizon, cfg.kind)
         self.nx, self.nu, self.N = self.model.nx, 2, cfg.horizon
         self.qp = TrackingQP(params, cfg, self.nx)
+        self._linearise = self.model.evaluator()
         self.solver = osqp.OSQP()
         settings = dict(eps_abs=cfg.eps, eps_rel=cfg.eps, max_iter=cfg.max_iter,
                         warm_starting=True, polishing=False, verbose=False,
@@ -436,7 +437,7 @@ class MPCTracker(Tracker):
             x0[2] += 2 * np.pi * np.round((self.prev_x[0, 2] - x0[2]) / (2 * np.pi))
         xref = reference_states(reference, t, x0[2], self.N, self.cfg.dt, self.nx)
         xs, us = self._guess(x0, xref, t)
-        A, B, c = self.model.split(self.model.linearised(xs[:-1].T, us.T).full())
+        A, B, c = self.model.split(self._linearise(xs[:-1], us))
         q = self.qp.q_vector(xref, self.u_applied)
         lo, hi = self.qp.bounds(x0, c, self.u_applied, self.cfg.dt)
         return dict(x0=x0, xref=xref, guess=(xs, us), Ax=self.qp.matrix_data(A, B), q=q,

@@ -188,3 +188,14 @@ def test_tabulated_reference_matches_the_spline():
     out = ref.sample(q)
     assert np.max(np.abs(out[:, :2] - ref._spline(q))) < 1e-3
     assert np.max(np.abs(out[:, 3] - np.hypot(*ref._spline(q, 1).T))) < 1e-2
+
+
+def test_buffer_evaluation_matches_the_casadi_call():
+    model = discretise(BicycleParams(), 0.1, 30)
+    rng = np.random.default_rng(0)
+    xs, us = rng.normal(size=(30, 6)), rng.normal(size=(30, 2))
+    fast = model.evaluator()(xs, us)
+    slow = model.linearised(xs.T, us.T).full().T
+    assert np.allclose(fast, slow, atol=1e-12)
+    A, B, c = model.split(fast)
+    assert A.shape == (30, 6, 6) and B.shape == (30, 6, 2) and c.shape == (30, 6)
