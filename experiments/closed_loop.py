@@ -155,11 +155,11 @@ class EpisodeResult:
         }
 
 
-def _check_plan(traj: Trajectory, T: int) -> None:
+def _check_plan(traj: Trajectory) -> None:
+    """A plan the tracker can follow: at least two poses (a cubic spline through the current
+    pose and them); non-finite poses are refused by Trajectory itself."""
     if len(traj.poses) < 2:
         raise ValueError(f"plan too short: {len(traj.poses)} pose(s), need at least 2")
-    if len(traj.poses) > 4 * T:
-        raise ValueError(f"plan too long: {len(traj.poses)} poses")
 
 
 def _replay_state(ref: EpisodeLog, t: float, idx: np.ndarray) -> tuple[np.ndarray, ...]:
@@ -242,7 +242,7 @@ def run_closed_loop(scn: Scenario, planner: Planner, cfg: ClosedLoopConfig = Clo
             ctx.pose, ctx.time, ctx.privileged = pose, t, (experts, st)
             try:
                 traj = planner.plan(sample)
-                _check_plan(traj, cfg.sample.future)
+                _check_plan(traj)
                 reference_traj = Reference.from_plan(traj.poses, traj.dt, pose[:2],
                                                      float(pose[2]), t)
                 plans.append((t, reference_traj.poses.copy()))

@@ -167,9 +167,8 @@ def _run_scene(task: tuple[str, int]) -> list[dict]:
     for p in _WORKER["planners"]:
         r: EpisodeResult = run_closed_loop(scn, p, cl, reference=ref,
                                            reference_progress=ref_progress)
-        if p.name == REFERENCE and ref_progress is None:
+        if p.name == REFERENCE and ref_progress is None:  # its own EP is 1 by definition
             ref_progress = r.scores["progress"]
-            # its own EP is against itself: 1 by definition
         rec = r.summary()
         rec.update(k=k, reference_progress=ref_progress,
                    predictions=[{"time": t, "xy": np.round(x, 2).tolist()}
@@ -271,7 +270,7 @@ def plot(res: dict, path: Path) -> None:
 
     splits = list(res["splits"])
     planners = list(dict.fromkeys(p for s in splits for p in res["splits"][s]))
-    fig, axes = plt.subplots(1, 2, figsize=(11, 3.8))
+    fig, axes = plt.subplots(1, 2, figsize=(13, 3.8))
     w = 0.8 / max(len(planners), 1)
     for ax, key, title in ((axes[0], "pdms", "PDMS"), (axes[1], "success", "success rate")):
         for i, p in enumerate(planners):
@@ -281,7 +280,7 @@ def plot(res: dict, path: Path) -> None:
         ax.set_ylim(0, 1.05)
         ax.set_title(title)
         ax.grid(axis="y", alpha=0.3)
-    axes[1].legend(fontsize=7, loc="lower right")
+    axes[1].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0))
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
