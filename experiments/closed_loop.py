@@ -252,6 +252,9 @@ def run_closed_loop(scn: Scenario, planner: Planner, cfg: ClosedLoopConfig = Clo
             timings["observation"] += t1 - t0
             timings["planner"] += clock() - t1
         t0 = clock()
+        # Every vehicle's expert runs, the ego's too: its state (route progress, lane-change
+        # decisions) is what the privileged expert planner rolls forward; its command for
+        # the ego is replaced by the tracker's once the planner drives.
         cmds = experts.commands(st)
         t1 = clock()
         timings["traffic"] += t1 - t0
