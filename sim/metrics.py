@@ -274,7 +274,8 @@ def score_rollout(graph: LaneGraph, r: Rollout, reference_progress: float | None
     c = comfort(r)
     end = float(polyline_arclength(line)[-1]) if goal_s is None else float(goal_s)
     length = end - float(s[0])
-    rc = float(np.clip(progress / max(length, 1e-6), 0.0, 1.0) * 100)
+    # A goal within a metre of the start leaves nothing to drive: complete.
+    rc = 100.0 if length <= 1.0 else float(np.clip(progress / length, 0.0, 1.0) * 100)
     lane, _, _ = _ego_lanes(graph, r)
     on_route = np.isin(lane, r.route if route_lanes is None else route_lanes)
     # Leaving the drivable area is where a CARLA car would hit the kerb or a sidewalk

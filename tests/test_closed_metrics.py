@@ -175,3 +175,10 @@ def test_bad_rollout_shapes_are_named():
         Rollout(time=np.zeros(3), xy=np.zeros((3, 2, 2)), yaw=np.zeros((3, 2)),
                 speed=np.zeros((3, 1)), valid=np.ones((3, 2), bool), size=np.ones((2, 2)),
                 route=[0])
+
+
+def test_route_completion_with_nothing_to_drive(road):
+    """A goal within a metre of the start: the route is complete whatever the ego does."""
+    F = 30
+    stay = score_rollout(road, rollout([cruise(20.0, 0.0, F)]), goal_s=20.5)
+    assert stay["rc"] == 100.0 and stay["success"]
