@@ -10,7 +10,8 @@ import torch
 
 from models.data import to_tensors
 from models.fump import FUMP, load_checkpoint
-from planners.base import Planner
+from planners.base import Planner, Trajectory
+from planners.rules import PDMClosed
 from sim.perception import COMMANDS
 
 TURN_YAW = 0.35
@@ -74,8 +75,6 @@ class ScoredLearnedPlanner(Planner):
     needs_context = True
 
     def __init__(self, learned: LearnedPlanner) -> None:
-        from planners.rules import PDMClosed
-
         self.learned, self.scorer = learned, PDMClosed()
         self.name, self.seed = f"{learned.name}+pdm", learned.seed
 
@@ -84,8 +83,6 @@ class ScoredLearnedPlanner(Planner):
         self.scorer.reset(context)
 
     def plan(self, sample):
-        from planners.base import Trajectory
-
         out = self.learned.outputs({k: np.asarray(v)[None] for k, v in sample.items()})
         modes, own = out["plan"][0], out["plan_scores"][0]
         pdm = self.scorer.score_plans(sample, modes, dt=0.5)

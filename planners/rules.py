@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from planners.base import Planner
+from planners.base import Planner, Trajectory
 from sim.episode import comfort_flags
 from sim.experts import RoutePaths
 from sim.geometry import from_frame, to_frame, wrap_angle
@@ -280,8 +280,6 @@ class PDMClosed(Planner):
         return np.array([pdms(*x) for x in zip(nc, dac, ttc, ep, c, strict=True)])
 
     def plan(self, sample: dict):
-        from planners.base import Trajectory
-
         poses, info = self.proposals(sample)
         if self.score and len(poses) > 1:
             sc = self.scores(poses, info)
@@ -315,8 +313,6 @@ class ExpertPlanner(Planner):
         self.future, self.dt = future, dt
 
     def plan(self, sample: dict):
-        from planners.base import Trajectory
-
         ctx = self.context
         if ctx is None or ctx.privileged is None:
             raise ValueError("expert planner needs the privileged context (live experts)")
