@@ -135,6 +135,24 @@ def main(target: str, seconds: float = 2.0) -> int:
     raise ValueError(f"unknown benchmark {target!r}")
 
 
+def bare_physics_rtf(scenes: list, cfg) -> float:
+    """Simulated seconds per wall second of bare ``mj_step`` calls over the scenes
+    (sim.scenarios.Scenario, from their spawns, actuators at rest): the reference the
+    generation and closed-loop benchmarks are read against."""
+    from sim.scenarios import graph_for
+
+    wall = 0.0
+    for scn in scenes:
+        world = World(graph_for(scn.map), scn.classes, cfg.world)
+        world.reset(scn.spawns)
+        m, d = world.model, world.data
+        t0 = time.perf_counter()
+        for _ in range(int(round(cfg.duration / cfg.world.dt_ctrl))):
+            mujoco.mj_step(m, d, nstep=cfg.world.substeps)
+        wall += time.perf_counter() - t0
+    return len(scenes) * cfg.duration / wall
+
+
 def bench_generate(scenes: int = 8) -> dict:
     """Generation throughput with 1 and 2 workers, and bare physics of the same scenes."""
     import os
@@ -142,26 +160,14 @@ def bench_generate(scenes: int = 8) -> dict:
     from pathlib import Path
 
     from experiments.generate import GenerateConfig, generate
-    from sim.episode import make_experts
-    from sim.scenarios import graph_for, sample_scenario, scene_seed
+    from sim.scenarios import sample_scenario, scene_seed
 
     cfg = GenerateConfig(scenes=scenes, scenes_per_shard=1, seed=12345)
     out: dict = {"scenes": scenes, "cores": os.cpu_count()}
     sim_s = scenes * cfg.scenario.duration
-    # Reference: the same scenes, physics only (world.step with the first commands held).
-    t_raw = 0.0
-    for i in range(scenes):
-        scn = sample_scenario(cfg.scenario, scene_seed(cfg.seed, i))
-        world = World(graph_for(scn.map), scn.classes, cfg.scenario.world)
-        st = world.reset(scn.spawns)
-        cmd = make_experts(scn, world, cfg.scenario, np.random.default_rng(0)).commands(st)
-        m, d = world.model, world.data
-        t0 = time.perf_counter()
-        for _ in range(int(round(cfg.scenario.duration / cfg.scenario.world.dt_ctrl))):
-            mujoco.mj_step(m, d, nstep=cfg.scenario.world.substeps)
-        t_raw += time.perf_counter() - t0
-        _ = cmd
-    out["raw_physics_rtf"] = sim_s / t_raw
+    out["raw_physics_rtf"] = bare_physics_rtf(
+        [sample_scenario(cfg.scenario, scene_seed(cfg.seed, i)) for i in range(scenes)],
+        cfg.scenario)
     for workers in (1, 2):
         with tempfile.TemporaryDirectory() as tmp:
             t0 = time.perf_counter()

@@ -13,12 +13,11 @@ import os
 import time
 from concurrent.futures import ProcessPoolExecutor
 
-import mujoco
 import numpy as np
 
+from experiments.bench import bare_physics_rtf
 from experiments.closed_loop import ClosedLoopConfig, run_closed_loop
-from sim.scenarios import graph_for, sample_scenario
-from sim.world import World
+from sim.scenarios import sample_scenario
 
 FAMILIES = ("cruise", "intersection_left", "roundabout", "merge")
 
@@ -52,24 +51,11 @@ def _episodes(args: tuple[list[tuple[str, int]], str | None]) -> tuple[float, di
     return sim, timings, time.perf_counter() - t0
 
 
-def _bare_physics(scenes: list[tuple[str, int]]) -> float:
-    cfg = ClosedLoopConfig()
-    wall = 0.0
-    for fam, seed in scenes:
-        scn = sample_scenario(cfg.scenario, seed, fam)
-        world = World(graph_for(scn.map), scn.classes, cfg.scenario.world)
-        world.reset(scn.spawns)
-        m, d = world.model, world.data
-        t0 = time.perf_counter()
-        for _ in range(int(round(cfg.scenario.duration / cfg.scenario.world.dt_ctrl))):
-            mujoco.mj_step(m, d, nstep=cfg.scenario.world.substeps)
-        wall += time.perf_counter() - t0
-    return len(scenes) * cfg.scenario.duration / wall
-
-
 def bench_closed(per_worker: int = 2, checkpoint: str | None = None) -> dict:
     scenes = [(FAMILIES[i % len(FAMILIES)], 100 + i) for i in range(2 * per_worker)]
-    raw = _bare_physics(scenes[:per_worker])
+    cfg = ClosedLoopConfig()
+    raw = bare_physics_rtf([sample_scenario(cfg.scenario, seed, fam)
+                            for fam, seed in scenes[:per_worker]], cfg.scenario)
     sim, timings, wall = _episodes((scenes[:per_worker], checkpoint))
     sim_s = timings.pop("simulated")
     inside = sum(timings.values())

@@ -158,19 +158,14 @@ def cmd_eval_closed(args: argparse.Namespace) -> int:
 
 def cmd_study(args: argparse.Namespace) -> int:
     import time
-    import tomllib
 
-    from experiments.config import apply_overrides, from_dict, to_dict
+    from experiments.config import load_config
     from experiments.study import PRESETS, StudyConfig, run_study
 
     if args.preset not in PRESETS:
         raise ValueError(f"unknown preset {args.preset!r}; known: {sorted(PRESETS)}")
-    data = to_dict(PRESETS[args.preset])  # the preset, then the file, then --set
-    if args.config is not None:
-        if not args.config.is_file():
-            raise ValueError(f"config file {args.config} does not exist")
-        data.update(tomllib.loads(args.config.read_text()))
-    cfg = from_dict(StudyConfig, apply_overrides(data, _overrides(args, workers=args.workers)))
+    cfg = load_config(StudyConfig, args.config, _overrides(args, workers=args.workers),
+                      base=PRESETS[args.preset])
     out = args.out or Path("runs") / f"study-{args.preset}"
     t = time.perf_counter()
     run_study(cfg, out, progress=not args.quiet)

@@ -47,9 +47,8 @@ from sim.episode import (
     run_episode,
     state_row,
 )
-from sim.metrics import Rollout, route_arclength, route_polyline, score_rollout
-from sim.perception import History, NoiseConfig, SampleConfig, build_sample
-from sim.perception import route_polyline as command_route
+from sim.metrics import Rollout, route_arclength, score_rollout
+from sim.perception import History, NoiseConfig, SampleConfig, build_sample, route_polyline
 from sim.scenarios import Scenario, ScenarioConfig, graph_for
 from sim.vehicle import CLASS_IDS
 from sim.world import World
@@ -197,8 +196,7 @@ def run_closed_loop(scn: Scenario, planner: Planner, cfg: ClosedLoopConfig = Clo
     noise_rng = np.random.default_rng([scn.seed, 2])
     tracker = make_tracker(cfg.tracker, params)
     route = list(scn.routes[0])
-    line = route_polyline(graph, route)
-    cmd_route = command_route(graph, route)
+    line = route_polyline(graph, route)  # navigation command and route progress alike
     s_ref = route_arclength(line, reference.states[:, 0, :2])
     goal_s = float(s_ref[min(int(round(cfg.goal_time * sc.log_hz)), len(s_ref) - 1)])
 
@@ -235,7 +233,7 @@ def run_closed_loop(scn: Scenario, planner: Planner, cfg: ClosedLoopConfig = Clo
         driving = i >= i_warm
         if driving and (i - i_warm) % every_plan == 0:
             t0 = clock()
-            sample = build_sample(hist, i // every_log, 0, graph, cfg.sample, route_xy=cmd_route,
+            sample = build_sample(hist, i // every_log, 0, graph, cfg.sample, route_xy=line,
                                   noise=cfg.noise, rng=noise_rng)
             t1 = clock()
             pose = np.array([st.xy[0, 0], st.xy[0, 1], st.yaw[0]])
@@ -278,7 +276,8 @@ def run_closed_loop(scn: Scenario, planner: Planner, cfg: ClosedLoopConfig = Clo
 
     t0 = clock()
     f0 = i_warm // every_log
-    r = Rollout(time=np.arange(frames)[f0:] * every_log * dt,
+    times = np.arange(frames) * every_log * dt
+    r = Rollout(time=times[f0:],
                 xy=states[f0:, :, :2], yaw=states[f0:, :, 2], speed=states[f0:, :, 5],
                 valid=valid[f0:], size=world.size, route=route)
     s_end = float(route_arclength(line, states[-1:, 0, :2])[0])
@@ -290,5 +289,5 @@ def run_closed_loop(scn: Scenario, planner: Planner, cfg: ClosedLoopConfig = Clo
     n_fallback = sum(not s.ok for _, s in tracker.log)
     scores["planner_failures"] = len(failures)
     return EpisodeResult(scn.family, scn.seed, planner.name, scores, failures, n_fallback,
-                         timings, np.arange(frames) * every_log * dt, states, world.size.copy(),
+                         timings, times, states, world.size.copy(),
                          goal_s, f0, plans, predictions)

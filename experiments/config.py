@@ -91,16 +91,25 @@ def apply_overrides(data: dict, overrides: list[str]) -> dict:
     return out
 
 
+def _merge(base: dict, top: dict) -> dict:
+    """``base`` with ``top``'s values over it, table by table."""
+    out = dict(base)
+    for k, v in top.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
 def load_config(cls: type[T], path: str | Path | None = None,
-                overrides: list[str] | None = None) -> T:
-    """Defaults of ``cls``, updated by the TOML file at ``path``, then by ``overrides``."""
-    data: dict = {}
+                overrides: list[str] | None = None, base: Any = None) -> T:
+    """Defaults of ``cls`` (or the config ``base``, e.g. a preset), updated by the TOML
+    file at ``path``, then by ``overrides``."""
+    data: dict = to_dict(base) if base is not None else {}
     if path is not None:
         path = Path(path)
         if not path.is_file():
             raise ValueError(f"config file {path} does not exist")
         try:
-            data = tomllib.loads(path.read_text())
+            data = _merge(data, tomllib.loads(path.read_text()))
         except tomllib.TOMLDecodeError as e:
             raise ValueError(f"config file {path}: {e}") from e
     data = apply_overrides(data, overrides or [])

@@ -151,7 +151,7 @@ def _init_worker(cfg: EvalClosedConfig) -> None:
     names = planner_names(specs, planners)
     for p, n in zip(planners, names, strict=True):
         p.name = n
-    _WORKER.update(cfg=cfg, planners=planners)
+    _WORKER.update(cfg=cfg, planners=planners, specs=specs)
 
 
 def _run_scene(task: tuple[str, int]) -> list[dict]:
@@ -334,8 +334,7 @@ def run_eval_closed(cfg: EvalClosedConfig, out: Path, workers: int = 1,
     wall = time.perf_counter() - t0
     records = [json.loads(_episode_path(out, f, k, n).read_text())
                for f, k in tasks for n in names]
-    specs = list(dict.fromkeys([REFERENCE, *cfg.planners]))
-    shown = [n for n, s in zip(names, specs, strict=True) if s in cfg.planners]
+    shown = [n for n, s in zip(names, _WORKER["specs"], strict=True) if s in cfg.planners]
     res = aggregate([r for r in records if r["planner"] in shown], cfg)
     res["wall_s"] = wall
     res["workers"] = workers

@@ -187,6 +187,7 @@ class TrackingQP:
         self.i_delta = 4 if self.kin else 6
         self._build_cost()
         self._build_constraints()
+        self._build_bound_templates()
 
     # cost: 1/2 z'Pz + q'z with the state costs on px, py, yaw, speed
     def _state_weights(self) -> np.ndarray:
@@ -310,30 +311,26 @@ class TrackingQP:
         data[self.slot_b] = -B.reshape(-1)
         return data
 
-    def _bound_templates(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
-        """The constant parts of l and u (inputs, steering, jerk, slack), built once."""
-        key = round(dt, 12)
-        if getattr(self, "_bt_key", None) != key:
-            p, N = self.p, self.N
-            lo, hi = np.zeros(self.m), np.zeros(self.m)
-            lo[self.r_input:self.r_steer] = np.tile([p.min_accel, -p.max_steer_rate], N)
-            hi[self.r_input:self.r_steer] = np.tile([p.max_accel, p.max_steer_rate], N)
-            lo[self.r_steer:self.r_jerk] = -p.max_steer
-            hi[self.r_steer:self.r_jerk] = p.max_steer
-            jd = p.max_jerk * dt
-            jl, jh = np.full(2 * N, -np.inf), np.full(2 * N, np.inf)
-            jh[0::2] = jd  # a_k - a_{k-1} - s_k <= j dt
-            jl[1::2] = -jd  # a_k - a_{k-1} + s_k >= -j dt
-            lo[self.r_jerk:self.r_slack], hi[self.r_jerk:self.r_slack] = jl, jh
-            lo[self.r_slack:], hi[self.r_slack:] = 0.0, np.inf
-            self._bt, self._bt_key = (lo, hi), key
-        return self._bt
+    def _build_bound_templates(self) -> None:
+        """The constant parts of l and u (inputs, steering, jerk, slack)."""
+        p, N = self.p, self.N
+        lo, hi = np.zeros(self.m), np.zeros(self.m)
+        lo[self.r_input:self.r_steer] = np.tile([p.min_accel, -p.max_steer_rate], N)
+        hi[self.r_input:self.r_steer] = np.tile([p.max_accel, p.max_steer_rate], N)
+        lo[self.r_steer:self.r_jerk] = -p.max_steer
+        hi[self.r_steer:self.r_jerk] = p.max_steer
+        jd = p.max_jerk * self.cfg.dt
+        jl, jh = np.full(2 * N, -np.inf), np.full(2 * N, np.inf)
+        jh[0::2] = jd  # a_k - a_{k-1} - s_k <= j dt
+        jl[1::2] = -jd  # a_k - a_{k-1} + s_k >= -j dt
+        lo[self.r_jerk:self.r_slack], hi[self.r_jerk:self.r_slack] = jl, jh
+        lo[self.r_slack:], hi[self.r_slack:] = 0.0, np.inf
+        self._lo, self._hi = lo, hi
 
-    def bounds(self, x_meas: np.ndarray, c: np.ndarray, u_prev: np.ndarray,
-               dt: float) -> tuple[np.ndarray, np.ndarray]:
+    def bounds(self, x_meas: np.ndarray, c: np.ndarray,
+               u_prev: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """l, u for the measured state, affine terms c (N, nx) and the last input."""
-        lo_t, hi_t = self._bound_templates(dt)
-        lo, hi = lo_t.copy(), hi_t.copy()
+        lo, hi = self._lo.copy(), self._hi.copy()
         nx = self.nx
         lo[:nx] = hi[:nx] = x_meas
         lo[self.r_dyn:self.r_input] = hi[self.r_dyn:self.r_input] = c.reshape(-1)
@@ -439,7 +436,7 @@ class MPCTracker(Tracker):
         xs, us = self._guess(x0, xref, t)
         A, B, c = self.model.split(self._linearise(xs[:-1], us))
         q = self.qp.q_vector(xref, self.u_applied)
-        lo, hi = self.qp.bounds(x0, c, self.u_applied, self.cfg.dt)
+        lo, hi = self.qp.bounds(x0, c, self.u_applied)
         return dict(x0=x0, xref=xref, guess=(xs, us), Ax=self.qp.matrix_data(A, B), q=q,
                     l=lo, u=hi)
 
@@ -547,7 +544,7 @@ class NMPCTracker(Tracker):
         x0 = model_state(self.params, nx, state)
         xref = reference_states(reference, t, x0[2], N, self.cfg.dt, nx)
         u_prev = self.u_applied if u_prev is None else u_prev
-        lo, hi = qp.bounds(x0, np.zeros((N, nx)), u_prev, self.cfg.dt)
+        lo, hi = qp.bounds(x0, np.zeros((N, nx)), u_prev)
         lbg = np.concatenate([np.zeros(self.n_eq), lo[qp.r_input:]])
         ubg = np.concatenate([np.zeros(self.n_eq), hi[qp.r_input:]])
         if self.z0 is None:

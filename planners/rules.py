@@ -20,7 +20,7 @@ import numpy as np
 from planners.base import Planner, Trajectory
 from sim.episode import comfort_flags
 from sim.experts import RoutePaths
-from sim.geometry import from_frame, to_frame, wrap_angle
+from sim.geometry import from_frame, polyline_project, to_frame, wrap_angle
 from sim.metrics import Rollout, contact_frames, drivable_frames, ego_progress, pdms, ttc_frames
 from sim.world import VehicleStates
 
@@ -48,31 +48,13 @@ AHEAD = 150.0
 """Length of route taken ahead of the ego [m]."""
 
 
-def project(line: np.ndarray, s_line: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Arclength and signed lateral offset (left +) of points q (..., 2) on a polyline (P, 2)
-    with arclengths s_line (P,)."""
-    shape = q.shape[:-1]
-    q = q.reshape(-1, 2)
-    a, d = line[:-1], np.diff(line, axis=0)
-    L2 = np.maximum((d * d).sum(-1), 1e-12)
-    rel = q[:, None] - a[None]
-    t = np.clip((rel * d[None]).sum(-1) / L2, 0.0, 1.0)
-    off = rel - t[..., None] * d[None]
-    k = np.argmin((off * off).sum(-1), axis=1)
-    r = np.arange(len(q))
-    seg = d[k] / np.sqrt(L2[k])[:, None]
-    s = s_line[k] + t[r, k] * np.sqrt(L2[k])
-    lat = seg[:, 0] * rel[r, k, 1] - seg[:, 1] * rel[r, k, 0]  # cross product: left +
-    return s.reshape(shape), lat.reshape(shape)
-
-
 class _Path:
     """The route ahead in the ego frame: points, arclength from the ego's projection,
     heading, signed curvature, and the speed each point allows (limit, curves, braking)."""
 
     def __init__(self, pts: np.ndarray, limit: np.ndarray, p: IDMParams) -> None:
         s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
-        s0, d0 = project(pts, s, np.zeros(2))
+        s0, d0 = polyline_project(pts, np.zeros(2), s)
         self.pts, self.s, self.d0 = pts, s - float(s0), float(d0)
         tan = np.diff(pts, axis=0)
         h = np.unwrap(np.arctan2(tan[:, 1], tan[:, 0]))
@@ -174,7 +156,7 @@ class PDMClosed(Planner):
         for o in sorted(set(off)):
             line = path.offset(o)
             if len(o_size):
-                s_a, d_a = project(line, path.s, others.transpose(1, 0, 2))
+                s_a, d_a = polyline_project(line, others.transpose(1, 0, 2), path.s)
                 h_a = np.interp(s_a, path.s, path.h)
                 v_a = cur[:, 4] * np.cos(h_a) + cur[:, 5] * np.sin(h_a)
                 rows = off == o
@@ -241,7 +223,7 @@ class PDMClosed(Planner):
         poses = np.stack([np.stack([np.interp(t, tk, full[k, :, j]) for j in range(3)], -1)
                           for k in range(K)])
         speed = np.linalg.norm(np.gradient(poses[..., :2], self.sim_dt, axis=1), axis=-1)
-        s_end, _ = project(path.pts, path.s, poses[:, -1, :2])
+        s_end, _ = polyline_project(path.pts, poses[:, -1, :2], path.s)
         info = self._forecast(sample, t, pose)
         info.update(speed=speed, progress=np.maximum(s_end, 0.0))
         return self.scores(poses, info)

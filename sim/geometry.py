@@ -85,6 +85,26 @@ def polyline_arclength(points: np.ndarray) -> np.ndarray:
     return np.concatenate([[0.0], np.cumsum(seg)])
 
 
+def polyline_project(line: np.ndarray, q: np.ndarray, s_line: np.ndarray | None = None
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """Arclength and signed lateral offset (left +) of points q (..., 2) at their nearest
+    point on a polyline (P, 2); ``s_line`` (P,) the vertices' arclengths (from 0 when None)."""
+    s_line = polyline_arclength(line) if s_line is None else s_line
+    shape = q.shape[:-1]
+    q = q.reshape(-1, 2)
+    a, d = line[:-1], np.diff(line, axis=0)
+    L2 = np.maximum((d * d).sum(-1), 1e-12)
+    rel = q[:, None] - a[None]
+    t = np.clip((rel * d[None]).sum(-1) / L2, 0.0, 1.0)
+    off = rel - t[..., None] * d[None]
+    k = np.argmin((off * off).sum(-1), axis=1)
+    r = np.arange(len(q))
+    seg = d[k] / np.sqrt(L2[k])[:, None]
+    s = s_line[k] + t[r, k] * np.sqrt(L2[k])
+    lat = seg[:, 0] * rel[r, k, 1] - seg[:, 1] * rel[r, k, 0]  # cross product: left +
+    return s.reshape(shape), lat.reshape(shape)
+
+
 def resample_polyline(points: np.ndarray, spacing: float) -> np.ndarray:
     """Resample a polyline uniformly by arclength, keeping both end points exactly.
 

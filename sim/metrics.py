@@ -14,7 +14,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from sim.episode import comfort_flags
-from sim.geometry import box_corners, boxes_overlap, polyline_arclength
+from sim.geometry import box_corners, boxes_overlap, polyline_arclength, polyline_project
+from sim.perception import route_polyline
 from sim.roads import LaneGraph
 
 STOPPED = 0.05
@@ -179,22 +180,9 @@ def time_to_collision(graph: LaneGraph, r: Rollout) -> float:
     return 0.0 if ttc_frames(graph, r).any() else 1.0
 
 
-def route_polyline(graph: LaneGraph, route: list[int]) -> np.ndarray:
-    """The route's centrelines joined into one polyline (M, 2)."""
-    parts = [graph.lanes[k].centerline for k in route]
-    return np.concatenate([parts[0]] + [p[1:] for p in parts[1:]]) if parts else np.zeros((0, 2))
-
-
 def route_arclength(line: np.ndarray, xy: np.ndarray) -> np.ndarray:
     """Arclength along ``line`` (M, 2) of the nearest point to each of ``xy`` (F, 2)."""
-    s = polyline_arclength(line)
-    a, b = line[:-1], line[1:]
-    d = b - a
-    L2 = np.maximum((d * d).sum(-1), 1e-12)
-    t = np.clip((((xy[:, None] - a[None]) * d[None]).sum(-1)) / L2, 0.0, 1.0)  # (F, M-1)
-    proj = a[None] + t[..., None] * d[None]
-    k = np.argmin(((xy[:, None] - proj) ** 2).sum(-1), axis=1)
-    return s[k] + t[np.arange(len(xy)), k] * np.sqrt(L2[k])
+    return polyline_project(line, xy)[0]
 
 
 def ego_progress(progress: float, reference: float) -> float:
