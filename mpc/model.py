@@ -140,6 +140,11 @@ class DiscreteModel:
     """Mapped over the horizon: (X (nx, N), U (nu, N)) -> one (nx*nx + nx*nu + nx, N) matrix,
     each column one step: A row-major, then B row-major, then c = F - A x - B u (one output,
     so one conversion to numpy per control step; see :meth:`split`)."""
+    a_pattern: np.ndarray
+    """(nx, nx) bool: the structural non-zeros of A = dF/dx (every other entry is zero for
+    every state and input)."""
+    b_pattern: np.ndarray
+    """(nx, nu) bool: the structural non-zeros of B = dF/du."""
 
     def evaluator(self):
         """A low-overhead evaluation of :attr:`linearised` through CasADi's FunctionBuffer:
@@ -199,6 +204,17 @@ def discretise(params: BicycleParams, dt: float, horizon: int,
     # Row-major flattening so that a (N, nx, nx) reshape on the numpy side is a view.
     # Dense output (structural zeros stored), so that a raw buffer evaluation writes every
     # entry at its place (see DiscreteModel.evaluator).
-    lin = ca.Function("lin", [x, u], [ca.densify(ca.vertcat(ca.reshape(A.T, -1, 1),
-                                                            ca.reshape(B.T, -1, 1), c))])
-    return DiscreteModel(nx=nx, nu=2, dt=dt, step=F, linearised=lin.map(horizon))
+    # Common subexpressions (RK4 stages shared by F, A and B) computed once: ~15 % fewer
+    # instructions for the CasADi virtual machine.
+    lin = ca.Function("lin", [x, u], [ca.cse(ca.densify(ca.vertcat(
+        ca.reshape(A.T, -1, 1), ca.reshape(B.T, -1, 1), c)))])
+    return DiscreteModel(nx=nx, nu=2, dt=dt, step=F, linearised=lin.map(horizon),
+                         a_pattern=pattern(A), b_pattern=pattern(B))
+
+
+def pattern(m: ca.SX) -> np.ndarray:
+    """The structural sparsity of a CasADi matrix as a bool array."""
+    out = np.zeros(m.shape, bool)
+    rows, cols = m.sparsity().get_triplet()
+    out[rows, cols] = True
+    return out

@@ -41,11 +41,26 @@ class Reference:
         self._spline = CubicSpline(times, poses[:, :2], bc_type=bc)
         self._vel_end = self._spline(times[-1], 1)
         self._yaw_rate_end = (self.yaw[-1] - self.yaw[-2]) / (times[-1] - times[-2])
-        # The spline and its derivative tabulated every TABLE_DT s: a control step then
-        # reads them by linear interpolation (error ~ TABLE_DT^2 / 8 * |x''|, < 1e-4 m).
+        # Everything sample() returns, tabulated every TABLE_DT s: a control step then
+        # reads it by linear interpolation (error ~ TABLE_DT^2 / 8 * |x''|, < 1e-4 m).
         n = max(int(np.ceil((times[-1] - times[0]) / TABLE_DT)), 1)
-        self._tt = np.linspace(times[0], times[-1], n + 1)
-        self._table = np.c_[self._spline(self._tt), self._spline(self._tt, 1)]  # x y vx vy
+        tt = np.linspace(times[0], times[-1], n + 1)
+        vel = self._spline(tt, 1)
+        table = np.c_[self._spline(tt), np.interp(tt, times, self.yaw),
+                      self._speed(vel, np.interp(tt, times, self.yaw))]
+        self._table, self._dtable = table, np.diff(table, axis=0)
+        self._t0, self._n, self._inv_step = times[0], n, n / (times[-1] - times[0])
+        # Past the last pose: constant velocity and yaw rate.
+        self._rate_end = np.array([*self._vel_end, self._yaw_rate_end])
+        self._speed_end = float(self._speed(self._vel_end[None], self.yaw[-1:])[0])
+
+    def _speed(self, vel: np.ndarray, yaw: np.ndarray) -> np.ndarray:
+        """Speed along the spline; motion against the heading means the reference is
+        reversing: not supported, the speed is taken as zero there."""
+        speed = np.hypot(vel[:, 0], vel[:, 1])
+        backwards = (speed > self.stop_speed) & (vel[:, 0] * np.cos(yaw)
+                                                 + vel[:, 1] * np.sin(yaw) < 0)
+        return np.where(backwards, 0.0, speed)
 
     @classmethod
     def from_plan(cls, plan: np.ndarray, dt_plan: float, origin: np.ndarray, origin_yaw: float,
@@ -63,27 +78,15 @@ class Reference:
         return cls(times, poses)
 
     def sample(self, t: np.ndarray) -> np.ndarray:
-        """(len(t), 4) x, y, yaw, v at times t (yaw unwrapped along the reference)."""
+        """(len(t), 4) x, y, yaw, v at times t (yaw unwrapped along the reference; the poses'
+        own yaw, i.e. the body heading, linear in time between poses)."""
         t = np.asarray(t, float)
-        t_end = self.times[-1]
-        tc = np.clip(t, self.times[0], t_end)
-        # One index computation on the uniform table for every column.
-        f = (tc - self._tt[0]) * ((len(self._tt) - 1) / max(t_end - self._tt[0], 1e-12))
-        i = np.minimum(f.astype(int), len(self._tt) - 2)
-        w = (f - i)[:, None]
-        row = self._table[i] * (1.0 - w) + self._table[i + 1] * w  # x y vx vy
-        beyond = t > t_end
-        extra = np.maximum(t - t_end, 0.0)
-        pos = row[:, :2] + extra[:, None] * self._vel_end
-        vel = np.where(beyond[:, None], self._vel_end, row[:, 2:])
-        speed = np.hypot(vel[:, 0], vel[:, 1])
-        # The poses' own yaw (the body heading, which differs from the path tangent by the
-        # slip angle at the reference point), linear in time between poses.
-        yaw = np.interp(tc, self.times, self.yaw) + extra * self._yaw_rate_end
-        # Motion against the heading means the reference is reversing: not supported, the
-        # speed is taken as zero there.
-        backwards = (speed > self.stop_speed) & (vel[:, 0] * np.cos(yaw)
-                                                 + vel[:, 1] * np.sin(yaw) < 0)
-        out = np.empty((len(t), 4))
-        out[:, :2], out[:, 2], out[:, 3] = pos, yaw, np.where(backwards, 0.0, speed)
+        f = np.clip((t - self._t0) * self._inv_step, 0.0, self._n)
+        i = np.minimum(f.astype(np.intp), self._n - 1)
+        out = self._table[i] + self._dtable[i] * (f - i)[:, None]
+        extra = t - self.times[-1]
+        beyond = extra > 0
+        if beyond.any():
+            out[beyond, :3] += extra[beyond, None] * self._rate_end
+            out[beyond, 3] = self._speed_end
         return out

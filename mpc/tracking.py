@@ -155,6 +155,10 @@ class MPCConfig:
     """OSQP iteration limit."""
     time_limit: float = 0.0
     """OSQP time limit per solve [s]; 0 means none."""
+    scaling: int = 0
+    """OSQP's Ruiz equilibration iterations. Off by default: with it, every matrix update
+    re-equilibrates the new matrix (0.1 ms of a 0.5 ms step), and this QP's data are of
+    similar magnitude anyway (same iteration counts over the tracking suite with 0 or 10)."""
     kind: str = "kinematic"
     """Model: kinematic or dynamic bicycle."""
 
@@ -164,6 +168,8 @@ class MPCConfig:
         for name in ("dt", "dt_ctrl", "eps"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"MPCConfig.{name} must be > 0, got {getattr(self, name)}")
+        if self.scaling < 0:
+            raise ValueError(f"MPCConfig.scaling must be >= 0, got {self.scaling}")
 
 
 class TrackingQP:
@@ -173,11 +179,26 @@ class TrackingQP:
     Rows: x_0 = x_meas; x_{k+1} - A_k x_k - B_k u_k = c_k; input bounds; steering-angle
     bounds on x_1..x_N; soft jerk bounds on a_cmd; s >= 0. Only q, l, u and the A_k, B_k
     entries of the constraint matrix change from one solve to the next.
+
+    ``a_pattern`` (nx, nx) and ``b_pattern`` (nx, nu) are the structural sparsity of the
+    model's Jacobians (:attr:`mpc.model.DiscreteModel.a_pattern`): entries outside them are
+    zero for every state and input, so they are left out of the matrix; every entry inside
+    them is kept, whatever its value at a given step, so the pattern never changes.
+    Without patterns every entry is structural.
     """
 
-    def __init__(self, params: BicycleParams, cfg: MPCConfig, nx: int) -> None:
+    def __init__(self, params: BicycleParams, cfg: MPCConfig, nx: int,
+                 a_pattern: np.ndarray | None = None,
+                 b_pattern: np.ndarray | None = None) -> None:
         self.p, self.cfg, self.nx, self.nu = params, cfg, nx, 2
         N, nu = cfg.horizon, 2
+        self.a_pattern = (np.ones((nx, nx), bool) if a_pattern is None
+                          else np.asarray(a_pattern, bool))
+        self.b_pattern = (np.ones((nx, nu), bool) if b_pattern is None
+                          else np.asarray(b_pattern, bool))
+        if self.a_pattern.shape != (nx, nx) or self.b_pattern.shape != (nx, nu):
+            raise ValueError(f"Jacobian patterns must be ({nx}, {nx}) and ({nx}, {nu}), got "
+                             f"{self.a_pattern.shape} and {self.b_pattern.shape}")
         self.N = N
         self.ix = lambda k: k * nx  # noqa: E731
         self.iu = lambda k: (N + 1) * nx + k * nu  # noqa: E731
@@ -246,12 +267,12 @@ class TrackingQP:
                 rows.append(r + i)
                 cols.append(self.ix(k + 1) + i)
                 vals.append(1.0)
-                for j in range(nx):  # -A_k, every entry structural
+                for j in np.flatnonzero(self.a_pattern[i]):  # -A_k, structural entries
                     dyn_a_pos.append(len(vals))
                     rows.append(r + i)
                     cols.append(self.ix(k) + j)
                     vals.append(1.0)
-                for j in range(nu):
+                for j in np.flatnonzero(self.b_pattern[i]):
                     dyn_b_pos.append(len(vals))
                     rows.append(r + i)
                     cols.append(self.iu(k) + j)
@@ -301,14 +322,18 @@ class TrackingQP:
         self.A_template = np.array(vals)[order]
         self.A = sp.csc_matrix((self.A_template.copy(), tagged.indices, tagged.indptr),
                                shape=(self.m, self.nz))
-        self.slot_a = pos_to_slot[np.array(dyn_a_pos)]  # (N*nx*nx,) in (k, i, j) order
-        self.slot_b = pos_to_slot[np.array(dyn_b_pos)]  # (N*nx*nu,) in (k, i, j) order
+        # CSC slots of the structural A_k, B_k entries, in (k, i, j) order.
+        self.slot_a = pos_to_slot[np.array(dyn_a_pos, dtype=int)]
+        self.slot_b = pos_to_slot[np.array(dyn_b_pos, dtype=int)]
+        self._a_flat = np.flatnonzero(self.a_pattern.reshape(-1))
+        self._b_flat = np.flatnonzero(self.b_pattern.reshape(-1))
 
     def matrix_data(self, A: np.ndarray, B: np.ndarray) -> np.ndarray:
         """CSC data of the constraint matrix for Jacobians A (N, nx, nx), B (N, nx, nu)."""
+        N = len(A)
         data = self.A_template.copy()
-        data[self.slot_a] = -A.reshape(-1)
-        data[self.slot_b] = -B.reshape(-1)
+        data[self.slot_a] = -A.reshape(N, -1)[:, self._a_flat].reshape(-1)
+        data[self.slot_b] = -B.reshape(N, -1)[:, self._b_flat].reshape(-1)
         return data
 
     def _build_bound_templates(self) -> None:
@@ -381,12 +406,12 @@ class MPCTracker(Tracker):
         self.cfg = cfg
         self.model: DiscreteModel = discretise(params, cfg.dt, cfg.horizon, cfg.kind)
         self.nx, self.nu, self.N = self.model.nx, 2, cfg.horizon
-        self.qp = TrackingQP(params, cfg, self.nx)
+        self.qp = TrackingQP(params, cfg, self.nx, self.model.a_pattern, self.model.b_pattern)
         self._linearise = self.model.evaluator()
         self.solver = osqp.OSQP()
         settings = dict(eps_abs=cfg.eps, eps_rel=cfg.eps, max_iter=cfg.max_iter,
                         warm_starting=True, polishing=False, verbose=False,
-                        check_termination=5, adaptive_rho=True)
+                        check_termination=5, adaptive_rho=True, scaling=cfg.scaling)
         if cfg.time_limit > 0:
             settings["time_limit"] = cfg.time_limit
         n = self.qp.nz
