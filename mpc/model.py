@@ -116,15 +116,33 @@ def dynamic_ode(p: BicycleParams) -> ca.Function:
     return ca.Function("dynamic_ode", [x, u], [xdot], ["x", "u"], ["xdot"])
 
 
-def rk4(ode: ca.Function, nx: int, nu: int, dt: float) -> ca.Function:
-    """One RK4 step of length dt: F(x, u) -> x_next."""
+RK4_STABLE = 2.5
+"""Largest |lambda h| accepted for an RK4 sub-step (its stability limit on the negative real
+axis is 2.785)."""
+
+
+def stable_substeps(ode: ca.Function, nx: int, nu: int, dt: float) -> int:
+    """RK4 sub-steps per step of length dt that keep the integration stable at standstill,
+    where a model is stiffest: the dynamic bicycle's lateral modes there decay at ~ -100/s
+    (cornering stiffness over mass times the 1 m/s speed floor), which one 0.1 s RK4 step
+    turns into a blow-up. The kinematic model needs one."""
     x, u = ca.SX.sym("x", nx), ca.SX.sym("u", nu)
-    k1 = ode(x, u)
-    k2 = ode(x + dt / 2 * k1, u)
-    k3 = ode(x + dt / 2 * k2, u)
-    k4 = ode(x + dt * k3, u)
-    return ca.Function("F", [x, u], [x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)], ["x", "u"],
-                       ["x_next"])
+    jac = ca.Function("ode_jacobian", [x, u], [ca.jacobian(ode(x, u), x)])
+    lam = np.abs(np.linalg.eigvals(np.asarray(jac(np.zeros(nx), np.zeros(nu))))).max()
+    return max(1, math.ceil(dt * lam / RK4_STABLE))
+
+
+def rk4(ode: ca.Function, nx: int, nu: int, dt: float, substeps: int = 1) -> ca.Function:
+    """RK4 over a step of length dt in ``substeps`` equal sub-steps: F(x, u) -> x_next."""
+    x, u = ca.SX.sym("x", nx), ca.SX.sym("u", nu)
+    h, xk = dt / substeps, x
+    for _ in range(substeps):
+        k1 = ode(xk, u)
+        k2 = ode(xk + h / 2 * k1, u)
+        k3 = ode(xk + h / 2 * k2, u)
+        k4 = ode(xk + h * k3, u)
+        xk = xk + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    return ca.Function("F", [x, u], [xk], ["x", "u"], ["x_next"])
 
 
 @dataclass
@@ -196,7 +214,7 @@ def discretise(params: BicycleParams, dt: float, horizon: int,
         ode, nx = dynamic_ode(params), 8
     else:
         raise ValueError(f"model kind must be 'kinematic' or 'dynamic', got {kind!r}")
-    F = rk4(ode, nx, 2, dt)
+    F = rk4(ode, nx, 2, dt, stable_substeps(ode, nx, 2, dt))
     x, u = ca.SX.sym("x", nx), ca.SX.sym("u", 2)
     fx = F(x, u)
     A, B = ca.jacobian(fx, x), ca.jacobian(fx, u)

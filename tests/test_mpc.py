@@ -98,6 +98,22 @@ def test_dynamic_model_tends_to_kinematic_with_stiff_tyres(params):
     assert np.max(np.abs(xk[:, :2] - xd[:, :2])) < 0.1
 
 
+def test_dynamic_model_is_stable_at_standstill(params):
+    # At standstill the lateral modes decay at ~ -100/s: one RK4 step of 0.1 s would blow
+    # them up (|lambda dt| ~ 11 > 2.8); the model is discretised with sub-steps instead.
+    dyn = discretise(params, 0.1, 5, "dynamic")
+    xs = dyn.simulate(np.array([0, 0, 0, 0.0, 0.5, 0.3, 0.0, 0.0]), np.zeros((20, 2)))
+    lateral = np.abs(xs[:, 4:6])
+    assert np.all(np.isfinite(xs)) and np.all(lateral[1:] <= lateral[:-1] + 1e-12)
+    assert np.all(lateral[-1] < 1e-3)
+
+
+def test_dynamic_mpc_tracks_stop_and_go(params):
+    mpc = MPCTracker(params, MPCConfig(kind="dynamic"))
+    (res,) = run_suite(mpc, names=["stop_and_go"])
+    assert res.fallbacks == 0 and res.rms_speed <= 0.3 and res.rms_lateral <= 0.15
+
+
 @pytest.fixture(scope="module")
 def suite_results(params):
     world = suite_world()
