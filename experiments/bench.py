@@ -75,8 +75,12 @@ def bench_mpc() -> None:
 
     params, cfg = BicycleParams.load(), MPCConfig(horizon=30)
     world = suite_world()
+    # IPOPT twice: at the tolerance the tests check the QP against (1e-8), and at OSQP's own
+    # (cfg.eps), the fairer speed comparison.
+    loose = f"NMPC (IPOPT, tol {cfg.eps:g})"
     trackers = {"MPC (OSQP, RTI)": MPCTracker(params, cfg),
                 "NMPC (IPOPT)": NMPCTracker(params, cfg),
+                loose: NMPCTracker(params, cfg, {"ipopt.tol": cfg.eps}),
                 "pure pursuit + PID": PurePursuitTracker(params),
                 "Stanley + PID": StanleyTracker(params)}
     results, timings = {}, {}
@@ -91,7 +95,7 @@ def bench_mpc() -> None:
           "median |")
     print("|---|---|---|---|---|---|")
     med = {}
-    for name in ("MPC (OSQP, RTI)", "NMPC (IPOPT)"):
+    for name in ("MPC (OSQP, RTI)", "NMPC (IPOPT)", loose):
         st = timings[name]
         t = np.array([s.solve_time for s in st]) * 1e3
         sv = np.array([s.solver_time for s in st]) * 1e3
@@ -99,7 +103,9 @@ def bench_mpc() -> None:
         med[name] = np.median(t)
         print(f"| {name} | {len(t)} | {np.median(t):.3f} | {np.percentile(t, 99):.3f} | "
               f"{np.median(sv):.3f} | {np.median(it):.0f} |")
-    print(f"ratio IPOPT / RTI-MPC (median): {med['NMPC (IPOPT)'] / med['MPC (OSQP, RTI)']:.1f}x")
+    rti = med["MPC (OSQP, RTI)"]
+    print(f"ratio IPOPT / RTI-MPC (median): {med['NMPC (IPOPT)'] / rti:.1f}x at tol 1e-8, "
+          f"{med[loose] / rti:.1f}x at tol {cfg.eps:g}")
     print("targets: median <= 0.6 ms, p99 <= 2 ms, >= 8x faster than IPOPT\n")
     print("Tracking suite, RMS lateral [m] / heading [rad] / speed [m/s]:")
     names = [r.name for r in results["MPC (OSQP, RTI)"]]

@@ -147,8 +147,10 @@ class MPCConfig:
     """Weight on the change of the acceleration command between steps."""
     w_dsteer_rate: float = 1.0
     """Weight on the change of the steering rate between steps."""
-    w_slack: float = 1.0e3
-    """Linear and quadratic weight of the jerk slack."""
+    w_slack: float = 1.0e4
+    """Quadratic weight of the jerk slack (one free slack per step: one constraint row, not
+    the three of an exact L1 penalty; at 1e4 a sudden stop from 10 m/s overshoots the 8 m/s^3
+    limit by at most 14 %)."""
     eps: float = 1.0e-4
     """OSQP absolute and relative tolerance."""
     max_iter: int = 4000
@@ -177,8 +179,9 @@ class TrackingQP:
 
     Decision vector z = [x_0 .. x_N, u_0 .. u_{N-1}, s_0 .. s_{N-1}] (s: jerk slacks).
     Rows: x_0 = x_meas; x_{k+1} - A_k x_k - B_k u_k = c_k; input bounds; steering-angle
-    bounds on x_1..x_N; soft jerk bounds on a_cmd; s >= 0. Only q, l, u and the A_k, B_k
-    entries of the constraint matrix change from one solve to the next.
+    bounds on x_1..x_N; soft jerk bounds |a_k - a_{k-1} - s_k| <= j dt on a_cmd, the free
+    slacks s_k penalised quadratically. Only q, l, u and the A_k, B_k entries of the
+    constraint matrix change from one solve to the next.
 
     ``a_pattern`` (nx, nx) and ``b_pattern`` (nx, nu) are the structural sparsity of the
     model's Jacobians (:attr:`mpc.model.DiscreteModel.a_pattern`): entries outside them are
@@ -248,7 +251,6 @@ class TrackingQP:
         # Rate cost of u_0 against the previous input: rd (u_0 - u_prev)^2.
         i0 = self.iu(0)
         q[i0:i0 + self.nu] += -2.0 * self.rd * u_prev
-        q[self.isl(0):self.isl(0) + self.N] += self.cfg.w_slack
         return q
 
     def _build_constraints(self) -> None:
@@ -292,25 +294,19 @@ class TrackingQP:
             vals.append(1.0)
             r += 1
         self.r_jerk = r
-        for k in range(N):  # a_k - a_{k-1} - s_k <= j dt ;  a_k - a_{k-1} + s_k >= -j dt
-            for sign in (-1.0, 1.0):
+        for k in range(N):  # -j dt <= a_k - a_{k-1} - s_k <= j dt, s_k free, cost w s_k^2
+            rows.append(r)
+            cols.append(self.iu(k))
+            vals.append(1.0)
+            if k > 0:
                 rows.append(r)
-                cols.append(self.iu(k))
-                vals.append(1.0)
-                if k > 0:
-                    rows.append(r)
-                    cols.append(self.iu(k - 1))
-                    vals.append(-1.0)
-                rows.append(r)
-                cols.append(self.isl(k))
-                vals.append(sign)
-                r += 1
-        self.r_slack = r
-        for k in range(N):
+                cols.append(self.iu(k - 1))
+                vals.append(-1.0)
             rows.append(r)
             cols.append(self.isl(k))
-            vals.append(1.0)
+            vals.append(-1.0)
             r += 1
+        self.r_slack = r
         self.m = r
         # Tag every entry with its COO position to find it in CSC order after conversion.
         tags = np.arange(1, len(vals) + 1, dtype=float)
@@ -345,11 +341,7 @@ class TrackingQP:
         lo[self.r_steer:self.r_jerk] = -p.max_steer
         hi[self.r_steer:self.r_jerk] = p.max_steer
         jd = p.max_jerk * self.cfg.dt
-        jl, jh = np.full(2 * N, -np.inf), np.full(2 * N, np.inf)
-        jh[0::2] = jd  # a_k - a_{k-1} - s_k <= j dt
-        jl[1::2] = -jd  # a_k - a_{k-1} + s_k >= -j dt
-        lo[self.r_jerk:self.r_slack], hi[self.r_jerk:self.r_slack] = jl, jh
-        lo[self.r_slack:], hi[self.r_slack:] = 0.0, np.inf
+        lo[self.r_jerk:self.r_slack], hi[self.r_jerk:self.r_slack] = -jd, jd
         self._lo, self._hi = lo, hi
 
     def bounds(self, x_meas: np.ndarray, c: np.ndarray,
@@ -359,8 +351,8 @@ class TrackingQP:
         nx = self.nx
         lo[:nx] = hi[:nx] = x_meas
         lo[self.r_dyn:self.r_input] = hi[self.r_dyn:self.r_input] = c.reshape(-1)
-        hi[self.r_jerk] += u_prev[0]  # the first jerk rows hold a_0 - a_prev
-        lo[self.r_jerk + 1] += u_prev[0]
+        lo[self.r_jerk] += u_prev[0]  # the first jerk row holds a_0 - a_prev
+        hi[self.r_jerk] += u_prev[0]
         return lo, hi
 
     def cost(self, z: np.ndarray, q: np.ndarray) -> float:
@@ -544,7 +536,6 @@ class NMPCTracker(Tracker):
         for k in range(1, N + 1):
             qsym[qp.ix(k):qp.ix(k) + nx] = -2.0 * qp.w_state * xref[:, k]
         qsym[qp.iu(0):qp.iu(0) + nu] += -2.0 * qp.rd * u_prev
-        qsym[qp.isl(0):qp.isl(0) + N] += self.cfg.w_slack
         f = 0.5 * ca.mtimes([z.T, Pc, z]) + ca.dot(qsym, z)
         A_rest = ca.DM(qp.A[qp.r_input:, :].toarray())
         g.append(ca.mtimes(A_rest, z))

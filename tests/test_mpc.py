@@ -146,6 +146,20 @@ def _state(**kw):
     return TrackerState(**base)
 
 
+def test_sudden_stop_keeps_the_jerk_near_its_soft_limit(params):
+    # The reference stops from 10 m/s within 1.6 s (6.25 m/s^2): the plan brakes to the
+    # deceleration limit, its command changing by at most ~ max_jerk (soft: 15 % over).
+    t = 0.5 * np.arange(7)
+    x = np.where(t < 1.6, 10 * t - 6.25 * t ** 2 / 2, 8.0)
+    mpc = MPCTracker(params)
+    _, status = mpc.command(TrackerState(0, 0, 0, 10.0, 0, 0), Reference(t, np.c_[x, 0 * t, 0 * t]),
+                            0.0)
+    a = mpc.last_solution["u"][:, 0]
+    jerk = np.abs(np.diff(np.r_[0.0, a])) / mpc.cfg.dt
+    assert status.ok and a.min() <= params.min_accel + 0.1
+    assert jerk.max() <= 1.15 * params.max_jerk
+
+
 def test_failures_fall_back_with_a_status_and_finite_commands(params, rng):
     mpc = MPCTracker(params)
     ref, _ = _random_reference(rng)
