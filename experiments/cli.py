@@ -156,6 +156,22 @@ def cmd_eval_closed(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_dagger(args: argparse.Namespace) -> int:
+    from experiments.config import load_config, save_toml
+    from experiments.dagger import DaggerConfig, markdown, run_dagger
+
+    overrides = _overrides(args, checkpoint=args.checkpoint, data=args.data, rounds=args.rounds,
+                           scenes=args.scenes, steps=args.steps, beta=args.beta)
+    cfg = load_config(DaggerConfig, args.config, overrides)
+    out = args.out or Path("runs") / f"dagger-{Path(cfg.checkpoint).parent.name}"
+    res = run_dagger(cfg, out, workers=args.workers, progress=not args.quiet)
+    save_toml(out / "config.toml", cfg)
+    print(markdown(res))
+    print(f"wrote {out}/dagger.json, dagger.md, dagger.png, config.toml, round-*/data, "
+          f"round-*/train")
+    return 0
+
+
 def cmd_study(args: argparse.Namespace) -> int:
     import time
 
@@ -252,6 +268,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, default=None, help="run folder (rerun to resume)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_eval_closed)
+
+    p = sub.add_parser("dagger", help="closed-loop data for a learned planner: drive, label "
+                                      "with the privileged expert, fine-tune (resumable)")
+    _add_config_args(p)
+    p.add_argument("--checkpoint", default=None, help="the policy to start from (best.pt)")
+    p.add_argument("--data", default=None, help="the expert dataset it was trained on")
+    p.add_argument("--rounds", type=int, default=None, help="collect + fine-tune rounds")
+    p.add_argument("--scenes", type=int, default=None, help="scenes driven per round")
+    p.add_argument("--steps", type=int, default=None, help="fine-tuning steps per round")
+    p.add_argument("--beta", type=float, default=None,
+                   help="share of replanning steps executing the expert's plan")
+    p.add_argument("--workers", type=int, default=1, help="worker processes (collection)")
+    p.add_argument("--out", type=Path, default=None, help="run folder (rerun to resume)")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=cmd_dagger)
 
     p = sub.add_parser("study", help="the whole study: data -> training -> open and closed "
                                      "loop -> report.md (resumable)")

@@ -42,7 +42,13 @@ class TrainConfig:
     """Everything a training run depends on (saved with it)."""
 
     data: str = "data/demos-seed0-n120"
-    """Dataset folder (fump generate)."""
+    """Dataset folder (fump generate); validation is on its val split."""
+    extra_data: tuple[str, ...] = ()
+    """More dataset folders whose train splits join the training set (the closed-loop
+    samples of DAgger rounds, experiments.dagger)."""
+    init: str = ""
+    """A checkpoint whose weights start the run (fine-tuning); its model config must be
+    this run's. Empty: random initialisation from ``seed``."""
     steps: int = 2000
     """Optimiser steps."""
     batch_size: int = 32
@@ -105,13 +111,16 @@ def step_generator(seed: int, step: int) -> torch.Generator:
 class Split:
     """One dataset split held in memory as tensors."""
 
-    def __init__(self, root: str | Path, split: str):
-        reader = DatasetReader(root, split)
-        if len(reader) == 0:
-            raise ValueError(f"{root}: the {split} split has no samples")
-        arrays = reader.arrays(SAMPLE_KEYS + ("family", "agent_label"))
+    def __init__(self, root: str | Path, split: str, extra: tuple[str, ...] = ()):
+        parts = []
+        for r in (root, *extra):
+            reader = DatasetReader(r, split)
+            if len(reader) == 0:
+                raise ValueError(f"{r}: the {split} split has no samples")
+            parts.append(reader.arrays(SAMPLE_KEYS + ("family", "agent_label")))
+        arrays = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
         self.tensors = to_tensors(arrays)
-        self.n = len(reader)
+        self.n = len(arrays["agent_hist"])
 
     def batch(self, idx: torch.Tensor) -> dict[str, torch.Tensor]:
         return {k: v[idx] for k, v in self.tensors.items()}
@@ -165,6 +174,19 @@ def save_checkpoint(path: Path, model: FUMP, opt: torch.optim.Optimizer, cfg: Tr
                 "train_config": to_dict(cfg), "model": model.state_dict(),
                 "optimizer": opt.state_dict(), "step": step, "rows": rows, "best": best}, buf)
     write_atomic(path, buf.getvalue())
+
+
+def init_weights(model: FUMP, path: str | Path) -> None:
+    """Load a checkpoint's weights (and memory buffers) into ``model``; its model config
+    must be the model's."""
+    ck = torch.load(path, map_location="cpu", weights_only=True)
+    if not isinstance(ck, dict) or "model_config" not in ck or "model" not in ck:
+        raise ValueError(f"TrainConfig.init: {path} is not a FUMP checkpoint")
+    if ck["model_config"] != model.cfg.to_dict():
+        diff = sorted(k for k, v in model.cfg.to_dict().items() if ck["model_config"].get(k) != v)
+        raise ValueError(f"TrainConfig.init: {path} has another model config (differs in "
+                         f"{diff})")
+    model.load_state_dict(ck["model"])
 
 
 def write_csv(path: Path, rows: list[dict]) -> None:
@@ -226,9 +248,12 @@ def train(cfg: TrainConfig, out: Path, progress: bool = True, stop_after: int | 
     out.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(cfg.threads)
     torch.use_deterministic_algorithms(True)
-    train_split, val_split = Split(cfg.data, "train"), Split(cfg.data, "val")
+    train_split = Split(cfg.data, "train", cfg.extra_data)
+    val_split = Split(cfg.data, "val")
     torch.manual_seed(cfg.seed)
     model = FUMP(cfg.model)
+    if cfg.init:
+        init_weights(model, cfg.init)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     rows: list[dict] = []
     start, best = 0, math.inf

@@ -45,8 +45,10 @@ class DatasetError(ValueError):
 
 
 def episode_samples(log: EpisodeLog, cfg: SampleConfig, scene: int,
-                    sample_hz: float = 2.0) -> dict[str, np.ndarray]:
-    """Every ego sample of a logged episode, stacked: sample keys + meta keys."""
+                    sample_hz: float = 2.0, only: np.ndarray | None = None
+                    ) -> dict[str, np.ndarray]:
+    """Every ego sample of a logged episode, stacked: sample keys + meta keys. ``only``
+    keeps the sampling instants at those frames (a closed-loop log's replanning frames)."""
     graph = graph_for(log.scenario.map)
     dt = float(log.time[1] - log.time[0])
     hist = History(log.states, log.valid, log.size, log.cls, dt)
@@ -54,6 +56,9 @@ def episode_samples(log: EpisodeLog, cfg: SampleConfig, scene: int,
     first = int(round(cfg.history * cfg.step / dt))
     last = len(log.time) - 1 - int(round(cfg.future * cfg.step / dt))
     frames = list(range(first, last + 1, every))
+    if only is not None:
+        keep = set(np.asarray(only, int).tolist())
+        frames = [f for f in frames if f in keep]
     route_xy = route_polyline(graph, log.routes[0])
     _, lanes = vehicle_lanes(log, every=int(round(cfg.step / dt)))
     step = int(round(cfg.step / dt))
