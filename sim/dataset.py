@@ -280,6 +280,11 @@ class DatasetReader:
         """The scene-level arrays of every shard (logs, labels, quality), concatenated
         along the scene axis, padded to the largest vehicle count."""
         parts = [self._load(k) for k in range(len(self.shards))]
+        for k, p in enumerate(parts):
+            if "scene_states" not in p:
+                raise DatasetError(f"{self.root / self.shards[k].file}: no scene logs (a "
+                                   f"closed-loop dataset of `fump dagger` holds samples only; "
+                                   f"scene statistics need one of `fump generate`)")
         n_max = max(p["scene_states"].shape[2] for p in parts)
         out: dict[str, list] = {}
         for p in parts:

@@ -12,7 +12,7 @@ from experiments.dagger import DaggerConfig, collect_scene, run_dagger
 from experiments.train import init_weights
 from models.fump import FUMP, ModelConfig
 from planners.base import ConstantVelocity
-from sim.dataset import DatasetReader, episode_samples
+from sim.dataset import DatasetError, DatasetReader, episode_samples
 from sim.episode import run_episode
 from sim.scenarios import ScenarioConfig, sample_scenario
 
@@ -88,6 +88,8 @@ def test_dagger_rounds_aggregate_fine_tune_and_resume(tiny_run):
     assert "| 1 |" in (out / "dagger.md").read_text()
     man = json.loads((out / "round-0" / "data" / "manifest.json").read_text())
     assert man["splits"]["val"] == [] and len(man["episodes"]) == 2
+    with pytest.raises(DatasetError, match="no scene logs"):  # samples only, said clearly
+        DatasetReader(out / "round-0" / "data").scenes()
     # Resume: nothing is recomputed; another config is refused.
     shard = out / "round-0" / "data" / "shard-00000.npz"
     stamp = shard.stat().st_mtime_ns
