@@ -21,7 +21,8 @@ loop its own small errors take it elsewhere and it has never learned to recover
    open-loop validation that picks ``best.pt`` is on expert states, the distribution DAgger
    moves away from).
 
-Every stage resumes: shards with their sidecars, training from ``last.pt``. The round
+Every stage resumes: shards with their sidecars, training from ``last.pt``; a rerun with more
+``rounds`` extends the run (any other change of config is refused). The round
 figures (the policy's own closed-loop scores on its collection scenes) go to
 ``dagger.json`` / ``dagger.md`` / ``dagger.png``; the held-out evaluation is
 ``fump eval-closed --planner <out>/round-<R-1>/train/last.pt``.
@@ -327,12 +328,16 @@ def run_dagger(cfg: DaggerConfig, out: Path, workers: int = 1, progress: bool = 
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    cfg_json = json.dumps(to_dict(cfg), sort_keys=True)
+    # More rounds extend a run (its earlier rounds are the same); any other change is refused.
+    same = {k: v for k, v in to_dict(cfg).items() if k != "rounds"}
     stored = out / "config.json"
-    if stored.exists() and stored.read_text() != cfg_json:
-        raise ValueError(f"{out} holds a DAgger run with another config ({stored}); use a "
-                         f"new --out")
-    write_atomic(stored, cfg_json)
+    if stored.exists():
+        old = {k: v for k, v in json.loads(stored.read_text()).items() if k != "rounds"}
+        if old != same:
+            diff = sorted(k for k in set(old) | set(same) if old.get(k) != same.get(k))
+            raise ValueError(f"{out} holds a DAgger run with another config (fields {diff} "
+                             f"differ); use a new --out")
+    write_atomic(stored, json.dumps(to_dict(cfg), sort_keys=True))
     if not Path(cfg.checkpoint).is_file():
         raise FileNotFoundError(f"DaggerConfig.checkpoint: {cfg.checkpoint} not found")
     policy, data_dirs, rounds = str(cfg.checkpoint), [], []

@@ -95,8 +95,12 @@ def test_dagger_rounds_aggregate_fine_tune_and_resume(tiny_run):
     stamp = shard.stat().st_mtime_ns
     assert run_dagger(cfg, out, progress=False)["rounds"] == res["rounds"]
     assert shard.stat().st_mtime_ns == stamp
-    with pytest.raises(ValueError, match="another config"):
+    with pytest.raises(ValueError, match=r"another config \(fields \['beta'\]"):
         run_dagger(dataclasses.replace(cfg, beta=0.5), out, progress=False)
+    # More rounds extend the run.
+    more = run_dagger(dataclasses.replace(cfg, rounds=3), out, progress=False)
+    assert more["rounds"][:2] == res["rounds"] and len(more["rounds"]) == 3
+    assert shard.stat().st_mtime_ns == stamp
 
 
 def test_bad_input(tmp_path, tiny_run):
