@@ -384,7 +384,7 @@ def plot(res: dict, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     rounds = [r["round"] for r in res["rounds"]]
-    fig, ax = plt.subplots(figsize=(5.5, 3.5))
+    fig, ax = plt.subplots(figsize=(6.5, 3.5))
     for key, label, scale in (("pdms", "PDMS", 1), ("dac", "DAC", 1), ("success", "success", 1),
                               ("rc", "route completion", 0.01)):
         ax.plot(rounds, [scale * r["collection"][key] for r in res["rounds"]], "o-",
@@ -394,7 +394,7 @@ def plot(res: dict, path: Path) -> None:
     ax.set_ylim(-0.02, 1.02)
     ax.set_xticks(rounds)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     ax.set_title("On-policy closed-loop scores per round")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
