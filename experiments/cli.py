@@ -161,7 +161,8 @@ def cmd_dagger(args: argparse.Namespace) -> int:
     from experiments.dagger import DaggerConfig, markdown, run_dagger
 
     overrides = _overrides(args, checkpoint=args.checkpoint, data=args.data, rounds=args.rounds,
-                           scenes=args.scenes, steps=args.steps, beta=args.beta)
+                           scenes=args.scenes, steps=args.steps, beta=args.beta,
+                           scenes_from=args.scenes_from)
     cfg = load_config(DaggerConfig, args.config, overrides)
     out = args.out or Path("runs") / f"dagger-{Path(cfg.checkpoint).parent.name}"
     res = run_dagger(cfg, out, workers=args.workers, progress=not args.quiet)
@@ -279,6 +280,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int, default=None, help="fine-tuning steps per round")
     p.add_argument("--beta", type=float, default=None,
                    help="share of replanning steps executing the expert's plan")
+    p.add_argument("--scenes-from", default=None,
+                   help="dataset (its train scenes, default) or new (new seeds each round)")
     p.add_argument("--workers", type=int, default=1, help="worker processes (collection)")
     p.add_argument("--out", type=Path, default=None, help="run folder (rerun to resume)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")

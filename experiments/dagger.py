@@ -85,6 +85,10 @@ class DaggerConfig:
     """Warm-up steps of the fine-tuning."""
     seed: int = 0
     """Seeds the scene draw and the beta coin."""
+    scenes_from: str = "dataset"
+    """``dataset``: the expert dataset's train scenes (a fresh draw each round); ``new``:
+    new scenes from the same scenario sampler, new seeds every round (disjoint from the
+    dataset's and from eval-closed's test scenes)."""
     scenes_per_shard: int = 4
     """Scenes per shard (the unit of work and of resume)."""
     tracker: str = "mpc"
@@ -104,6 +108,9 @@ class DaggerConfig:
             raise ValueError(f"DaggerConfig.lr must be > 0, got {self.lr}")
         if self.warmup < 0:
             raise ValueError(f"DaggerConfig.warmup must be >= 0, got {self.warmup}")
+        if self.scenes_from not in ("dataset", "new"):
+            raise ValueError(f"DaggerConfig.scenes_from must be 'dataset' or 'new', got "
+                             f"{self.scenes_from!r}")
 
 
 class DaggerPlanner(Planner):
@@ -218,13 +225,18 @@ def _collect_shard(task: tuple) -> tuple[int, dict]:
     return k, rec
 
 
-def round_scenes(cfg: DaggerConfig, manifest: dict, r: int) -> list[int]:
-    """The base dataset's train scenes driven in round r: a fresh seeded draw per round."""
+def round_scenes(cfg: DaggerConfig, manifest: dict, r: int) -> tuple[list[int], list[int]]:
+    """The scenes driven in round r: (base dataset scene indices or -1, scene seeds)."""
+    if cfg.scenes_from == "new":
+        seeds = [int(np.random.SeedSequence([cfg.seed, 31337, r, j]).generate_state(
+            1, np.uint64)[0]) for j in range(cfg.scenes)]
+        return [-1] * cfg.scenes, seeds
     train = np.array(manifest["splits"]["train"], int)
     if len(train) == 0:
         raise ValueError(f"{cfg.data}: no train scenes to drive")
     perm = np.random.default_rng([cfg.seed, 7, r]).permutation(train)
-    return [int(i) for i in perm[:min(cfg.scenes, len(train))]]
+    picked = [int(i) for i in perm[:min(cfg.scenes, len(train))]]
+    return picked, [int(manifest["scene_seeds"][i]) for i in picked]
 
 
 def collect(cfg: DaggerConfig, r: int, policy: str, out: Path, workers: int = 1,
@@ -241,8 +253,7 @@ def collect(cfg: DaggerConfig, r: int, policy: str, out: Path, workers: int = 1,
     cl = ClosedLoopConfig(scenario=gen.scenario, sample=gen.sample, tracker=cfg.tracker,
                           replan_hz=gen.sample_hz,
                           goal_time=0.75 * gen.scenario.duration)
-    picked = round_scenes(cfg, base, r)
-    seeds = [int(base["scene_seeds"][i]) for i in picked]
+    picked, seeds = round_scenes(cfg, base, r)
     per = cfg.scenes_per_shard
     shards = [list(enumerate(seeds))[k:k + per] for k in range(0, len(seeds), per)]
     for stale in out.glob("*.tmp"):

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from experiments.closed_loop import ClosedLoopConfig
-from experiments.dagger import DaggerConfig, collect_scene, run_dagger
+from experiments.dagger import DaggerConfig, collect_scene, round_scenes, run_dagger
 from experiments.train import init_weights
 from models.fump import FUMP, ModelConfig
 from planners.base import ConstantVelocity
@@ -103,12 +103,27 @@ def test_dagger_rounds_aggregate_fine_tune_and_resume(tiny_run):
     assert shard.stat().st_mtime_ns == stamp
 
 
+def test_round_scenes_are_fresh_draws(tiny_run):
+    _, data, ck = tiny_run
+    man = DatasetReader(data).manifest
+    cfg = DaggerConfig(data=str(data), checkpoint=str(ck), scenes=2)
+    idx, seeds = round_scenes(cfg, man, 0)
+    assert set(idx) <= set(man["splits"]["train"])
+    assert seeds == [man["scene_seeds"][i] for i in idx]
+    new = dataclasses.replace(cfg, scenes_from="new")
+    a, b = round_scenes(new, man, 0)[1], round_scenes(new, man, 1)[1]
+    assert len(set(a) | set(b)) == 4 and not set(a) & set(man["scene_seeds"])
+    assert round_scenes(new, man, 0)[1] == a  # seeded
+
+
 def test_bad_input(tmp_path, tiny_run):
     _, _, ck = tiny_run
     with pytest.raises(ValueError, match="checkpoint is empty"):
         DaggerConfig()
     with pytest.raises(ValueError, match="beta"):
         DaggerConfig(checkpoint="x.pt", beta=1.5)
+    with pytest.raises(ValueError, match="scenes_from"):
+        DaggerConfig(checkpoint="x.pt", scenes_from="somewhere")
     with pytest.raises(FileNotFoundError, match="nope.pt"):
         run_dagger(DaggerConfig(checkpoint=str(tmp_path / "nope.pt")), tmp_path / "o",
                    progress=False)
