@@ -41,7 +41,7 @@ import numpy as np
 
 from experiments.closed_loop import ClosedLoopConfig, run_closed_loop
 from experiments.config import from_dict, to_dict, write_atomic, write_json
-from experiments.generate import GenerateConfig, _done, shard_name
+from experiments.generate import SHARD_ENTRY, GenerateConfig, _done, shard_counts, write_shard
 from planners.base import Planner, Trajectory
 from planners.rules import ExpertPlanner
 from sim.dataset import (
@@ -49,7 +49,6 @@ from sim.dataset import (
     FORMAT_VERSION,
     DatasetReader,
     episode_samples,
-    write_arrays,
 )
 from sim.episode import EpisodeLog, run_episode
 from sim.files import write_json_atomic
@@ -211,17 +210,8 @@ def _collect_shard(task: tuple) -> tuple[int, dict]:
     if not kept:
         raise RuntimeError(f"shard {k}: no closed-loop samples (episodes too short?)")
     arrays = {key: np.concatenate([s[key] for s in kept]) for key in kept[0]}
-    arrays["format_version"] = np.array(FORMAT_VERSION)
-    path = out / f"{shard_name(k)}.npz"
-    digest = write_arrays(path, arrays)
-    full = arrays["agent_fut_valid"].all(axis=2) & arrays["agent_mask"]
-    rec = {"file": path.name, "scenes": [scenes[0][0], scenes[-1][0] + 1],
-           "samples": int(len(arrays["scene"])), "sha256": digest,
-           "scene_samples": [e["samples"] for e in episodes],
-           "bytes": path.stat().st_size, "d_ego": int(full[:, 0].sum()),
-           "d_agent": int(full[:, 1:].sum()), "episodes": episodes,
-           "wall_seconds": time.perf_counter() - t0}
-    write_json_atomic(out / f"{shard_name(k)}.json", rec)
+    rec = write_shard(out, k, arrays, scenes[0][0], [e["samples"] for e in episodes],
+                      episodes=episodes, wall_seconds=time.perf_counter() - t0)
     return k, rec
 
 
@@ -285,15 +275,11 @@ def collect(cfg: DaggerConfig, r: int, policy: str, out: Path, workers: int = 1,
         "seed": cfg.seed,
         "scene_seeds": seeds,
         "base_scenes": picked,
-        "counts": {"scenes": len(seeds), "shards": len(recs),
-                   "samples": sum(s["samples"] for s in recs),
-                   "d_ego": sum(s["d_ego"] for s in recs),
-                   "d_agent": sum(s["d_agent"] for s in recs)},
+        "counts": {"scenes": len(seeds), **shard_counts(recs)},
         "families": list(FAMILY_NAMES),
         "manoeuvres": list(MANOEUVRES),
         "splits": {"train": list(range(len(seeds))), "val": [], "test": []},
-        "shards": [{k: s[k] for k in ("file", "scenes", "samples", "scene_samples", "sha256",
-                                      "bytes", "d_ego", "d_agent")} for s in recs],
+        "shards": [{k: s[k] for k in SHARD_ENTRY} for s in recs],
         "episodes": episodes,
         "policy_scores": summarise(episodes),
     }
@@ -318,14 +304,13 @@ def round_train_config(cfg: DaggerConfig, policy: str, data_dirs: list[str]):
     """The fine-tuning config of a round: the policy's own training config (model, loss,
     augmentation) with the aggregated data, its weights as the start, and the round's
     schedule."""
-    import torch
-
     from experiments.train import TrainConfig
+    from models.fump import load_checkpoint
 
-    ck = torch.load(policy, map_location="cpu", weights_only=True)
-    if not isinstance(ck, dict) or "train_config" not in ck:
+    _, meta = load_checkpoint(policy)
+    if "train_config" not in meta:
         raise ValueError(f"{policy}: not a checkpoint of `fump train` (no train_config)")
-    base = from_dict(TrainConfig, ck["train_config"], f"{policy} train_config")
+    base = from_dict(TrainConfig, meta["train_config"], f"{policy} train_config")
     log_every = math.gcd(base.log_every, cfg.steps)
     val_every = log_every * max(1, cfg.steps // 4 // log_every)  # checkpoints to resume from
     return replace(base, data=cfg.data, extra_data=tuple(data_dirs), init=str(policy),

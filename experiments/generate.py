@@ -96,18 +96,35 @@ def build_shard(cfg: GenerateConfig, k: int, out: Path) -> dict:
         index.append(i)
     arrays = {key: np.concatenate([s[key] for s in samples]) for key in samples[0]}
     arrays.update(pack_scenes(scenes, index))
+    return write_shard(out, k, arrays, index[0], [int(len(s["scene"])) for s in samples],
+                       sim_seconds=sim_time, wall_seconds=time.perf_counter() - t0)
+
+
+SHARD_ENTRY = ("file", "scenes", "samples", "scene_samples", "sha256", "bytes", "d_ego",
+               "d_agent")
+"""The sidecar fields a manifest lists per shard."""
+
+
+def write_shard(out: Path, k: int, arrays: dict[str, np.ndarray], first_scene: int,
+                scene_samples: list[int], **extra) -> dict:
+    """Write shard k (the arrays and the format version) and then its sidecar (checksum,
+    counts, ``extra``); returns the sidecar record."""
     arrays["format_version"] = np.array(FORMAT_VERSION)
     path = out / f"{shard_name(k)}.npz"
     digest = write_arrays(path, arrays)
     full = arrays["agent_fut_valid"].all(axis=2) & arrays["agent_mask"]
-    rec = {"file": path.name, "scenes": [index[0], index[-1] + 1],
+    rec = {"file": path.name, "scenes": [first_scene, first_scene + len(scene_samples)],
            "samples": int(len(arrays["scene"])), "sha256": digest,
-           "scene_samples": [int(len(s["scene"])) for s in samples],
-           "bytes": path.stat().st_size, "d_ego": int(full[:, 0].sum()),
-           "d_agent": int(full[:, 1:].sum()), "sim_seconds": sim_time,
-           "wall_seconds": time.perf_counter() - t0}
+           "scene_samples": scene_samples, "bytes": path.stat().st_size,
+           "d_ego": int(full[:, 0].sum()), "d_agent": int(full[:, 1:].sum()), **extra}
     write_json_atomic(out / f"{shard_name(k)}.json", rec)
     return rec
+
+
+def shard_counts(shards: list[dict]) -> dict:
+    """Manifest counts summed over shard records."""
+    return {"shards": len(shards), **{k: sum(s[k] for s in shards)
+                                      for k in ("samples", "d_ego", "d_agent")}}
 
 
 def _worker(args: tuple[GenerateConfig, int, str]) -> dict:
@@ -188,17 +205,13 @@ def write_manifest(cfg: GenerateConfig, out: Path, shards: list[dict]) -> dict:
         "generator": to_dict(cfg),
         "seed": cfg.seed,
         "scene_seeds": [scene_seed(cfg.seed, i) for i in range(cfg.scenes)],
-        "counts": {"scenes": cfg.scenes, "shards": len(shards),
-                   "samples": sum(s["samples"] for s in shards),
-                   "d_ego": sum(s["d_ego"] for s in shards),
-                   "d_agent": sum(s["d_agent"] for s in shards),
+        "counts": {"scenes": cfg.scenes, **shard_counts(shards),
                    "sim_seconds": sum(s["sim_seconds"] for s in shards)},
         "families": list(FAMILY_NAMES),
         "manoeuvres": list(MANOEUVRES),
         "ego_mix": cfg.scenario.ego_mix,
         "splits": splits,
-        "shards": [{k: s[k] for k in ("file", "scenes", "samples", "scene_samples", "sha256",
-                                      "bytes", "d_ego", "d_agent")} for s in shards],
+        "shards": [{k: s[k] for k in SHARD_ENTRY} for s in shards],
     }
     write_json_atomic(out / "manifest.json", manifest)
     return manifest

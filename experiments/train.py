@@ -28,7 +28,7 @@ from experiments.config import save_toml, to_dict, write_atomic, write_json
 from experiments.metrics import motion_metrics, plan_l2
 from models.augment import perturb_ego
 from models.data import to_tensors
-from models.fump import CHECKPOINT_FORMAT, FUMP, ModelConfig, best_plan
+from models.fump import CHECKPOINT_FORMAT, FUMP, ModelConfig, best_plan, load_checkpoint
 from sim.dataset import SAMPLE_KEYS, DatasetReader
 
 TRAIN_KEYS = ("loss", "loss_plan", "loss_cls", "loss_motion", "loss_refine", "loss_dist",
@@ -179,14 +179,12 @@ def save_checkpoint(path: Path, model: FUMP, opt: torch.optim.Optimizer, cfg: Tr
 def init_weights(model: FUMP, path: str | Path) -> None:
     """Load a checkpoint's weights (and memory buffers) into ``model``; its model config
     must be the model's."""
-    ck = torch.load(path, map_location="cpu", weights_only=True)
-    if not isinstance(ck, dict) or "model_config" not in ck or "model" not in ck:
-        raise ValueError(f"TrainConfig.init: {path} is not a FUMP checkpoint")
-    if ck["model_config"] != model.cfg.to_dict():
-        diff = sorted(k for k, v in model.cfg.to_dict().items() if ck["model_config"].get(k) != v)
+    start, _ = load_checkpoint(path)
+    if start.cfg != model.cfg:
+        diff = sorted(k for k, v in model.cfg.to_dict().items() if start.cfg.to_dict()[k] != v)
         raise ValueError(f"TrainConfig.init: {path} has another model config (differs in "
                          f"{diff})")
-    model.load_state_dict(ck["model"])
+    model.load_state_dict(start.state_dict())
 
 
 def write_csv(path: Path, rows: list[dict]) -> None:

@@ -45,9 +45,8 @@ class Reference:
         # reads it by linear interpolation (error ~ TABLE_DT^2 / 8 * |x''|, < 1e-4 m).
         n = max(int(np.ceil((times[-1] - times[0]) / TABLE_DT)), 1)
         tt = np.linspace(times[0], times[-1], n + 1)
-        vel = self._spline(tt, 1)
-        table = np.c_[self._spline(tt), np.interp(tt, times, self.yaw),
-                      self._speed(vel, np.interp(tt, times, self.yaw))]
+        yaw = np.interp(tt, times, self.yaw)
+        table = np.c_[self._spline(tt), yaw, self._speed(self._spline(tt, 1), yaw)]
         self._table, self._dtable = table, np.diff(table, axis=0)
         self._t0, self._n, self._inv_step = times[0], n, n / (times[-1] - times[0])
         # Past the last pose: constant velocity and yaw rate.
