@@ -139,6 +139,20 @@ def cmd_eval_open(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_probe(args: argparse.Namespace) -> int:
+    from experiments.probe import ProbeConfig, markdown, run_probe
+
+    cfg = ProbeConfig(checkpoints=tuple(str(c) for c in args.checkpoints), data=str(args.data),
+                      samples=args.samples, shift=args.shift, yaw_rate=args.yaw_rate)
+    if not cfg.checkpoints:
+        raise ValueError("probe: give at least one checkpoint")
+    out = args.out or Path("runs") / "probe"
+    res = run_probe(cfg, out)
+    print(markdown(res, cfg))
+    print(f"wrote {out}/probe.json, probe.md")
+    return 0
+
+
 def cmd_eval_closed(args: argparse.Namespace) -> int:
     from experiments.config import load_config
     from experiments.eval_closed import EvalClosedConfig, markdown, run_eval_closed
@@ -251,6 +265,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_eval_open)
 
+    p = sub.add_parser("probe", help="lateral-response probe of checkpoints: restoring "
+                                     "fraction of a lateral shift, yaw-rate bump response")
+    p.add_argument("checkpoints", nargs="*", type=Path, help="model checkpoints")
+    p.add_argument("--data", type=Path, required=True, help="dataset folder (val split)")
+    p.add_argument("--samples", type=int, default=256)
+    p.add_argument("--shift", type=float, default=0.5, help="lateral shift [m]")
+    p.add_argument("--yaw-rate", type=float, default=0.05, help="yaw-rate bump [rad/s]")
+    p.add_argument("--out", type=Path, default=None, help="output folder")
+    p.set_defaults(func=cmd_probe)
+
     p = sub.add_parser("eval-closed", help="closed loop: planners -> tracking MPC -> MuJoCo "
                                            "among expert traffic, PDMS / DS / success "
                                            "(resumable)")
@@ -261,7 +285,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="split: held_out, long_tail, adversarial (repeat)")
     p.add_argument("--episodes", type=int, default=None, help="scenes per family")
     p.add_argument("--seed", type=int, default=None, help="root seed of the test scenes")
-    p.add_argument("--tracker", default=None, help="mpc, pure_pursuit or stanley")
+    p.add_argument("--tracker", default=None,
+                   help="mpc, pure_pursuit, stanley or perfect (the ego placed on the plan)")
     p.add_argument("--mode", default=None, help="reactive or log_replay")
     p.add_argument("--animate", action="append", default=[],
                    help="planner:family[:k] episode to draw as a GIF (repeat)")

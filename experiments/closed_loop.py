@@ -53,7 +53,7 @@ from sim.scenarios import Scenario, ScenarioConfig, graph_for
 from sim.vehicle import CLASS_IDS
 from sim.world import World
 
-TRACKERS = ("mpc", "pure_pursuit", "stanley")
+TRACKERS = ("mpc", "pure_pursuit", "stanley", "perfect")
 MODES = ("reactive", "log_replay")
 
 
@@ -67,7 +67,9 @@ class ClosedLoopConfig:
     """Perception noise on the other agents in the planner's observations."""
     replan_hz: float = 2.0
     tracker: str = "mpc"
-    """mpc (RTI MPC on OSQP), pure_pursuit (+ PID speed) or stanley."""
+    """mpc (RTI MPC on OSQP), pure_pursuit (+ PID speed), stanley, or perfect (no tracker:
+    the ego is placed on the plan's reference at every control step, to tell planner
+    errors from tracking errors)."""
     mode: str = "reactive"
     """reactive (the others are experts reacting to the ego) or log_replay (they replay the
     reference run)."""
@@ -102,8 +104,12 @@ class ClosedLoopConfig:
 
 
 def make_tracker(name: str, params: BicycleParams | None = None) -> Tracker:
-    """A tracker by name, with the identified vehicle parameters (mpc/params/car.json)."""
+    """A tracker by name, with the identified vehicle parameters (mpc/params/car.json). The
+    perfect tracker's stops and fallbacks are pure pursuit's (only its commands for a
+    planner failure are used)."""
     params = params or BicycleParams.load("car")
+    if name == "perfect":
+        return PurePursuitTracker(params)
     if name == "mpc":
         return MPCTracker(params, MPCConfig())
     if name == "pure_pursuit":
@@ -176,6 +182,15 @@ def _replay_state(ref: EpisodeLog, t: float, idx: np.ndarray) -> tuple[np.ndarra
     return np.stack([lerp(0), lerp(1)], 1), yaw, vel, lerp(8)
 
 
+def _place_on(world: World, ref: Reference, t: float) -> None:
+    """Perfect execution: the ego put at the reference's pose, velocity and yaw rate at time
+    ``t``; the physics step that follows carries it on from there."""
+    (x, y, yaw, v), (_, _, yaw1, _) = ref.sample(np.array([t, t + 0.05]))
+    yaw_rate = (yaw1 - yaw) / 0.05
+    world.place(np.array([0]), np.array([[x, y]]), np.array([yaw]),
+                np.array([[v * np.cos(yaw), v * np.sin(yaw)]]), np.array([yaw_rate]))
+
+
 def run_closed_loop(scn: Scenario, planner: Planner, cfg: ClosedLoopConfig = ClosedLoopConfig(),
                     reference: EpisodeLog | None = None,
                     reference_progress: float | None = None,
@@ -233,7 +248,7 @@ def run_closed_loop(scn: Scenario, planner: Planner, cfg: ClosedLoopConfig = Clo
         driving = i >= i_warm
         if driving and (i - i_warm) % every_plan == 0:
             t0 = clock()
-            sample = build_sample(hist, i // every_log, 0, graph, cfg.sample, route_xy=line,
+            sample = build_sample(hist, i // every_log, 0, graph, cfg.sample, route=route,
                                   noise=cfg.noise, rng=noise_rng)
             t1 = clock()
             pose = np.array([st.xy[0, 0], st.xy[0, 1], st.yaw[0]])
@@ -242,7 +257,7 @@ def run_closed_loop(scn: Scenario, planner: Planner, cfg: ClosedLoopConfig = Clo
                 traj = planner.plan(sample)
                 _check_plan(traj)
                 reference_traj = Reference.from_plan(traj.poses, traj.dt, pose[:2],
-                                                     float(pose[2]), t)
+                                                     float(pose[2]), t, float(st.speed[0]))
                 plans.append((t, reference_traj.poses.copy()))
             except Exception as e:  # noqa: BLE001 -- any planner error is a recorded failure
                 failures.append((t, f"{type(e).__name__}: {e}"))
@@ -262,9 +277,12 @@ def run_closed_loop(scn: Scenario, planner: Planner, cfg: ClosedLoopConfig = Clo
                               accel=float(st.accel_body[0, 0]))
             if reference_traj is None:
                 cmd, _ = tracker.stop(ts, t, "planner failure")
+            elif cfg.tracker == "perfect":
+                _place_on(world, reference_traj, t)
+                cmd = None
             else:
                 cmd, _ = tracker.command(ts, reference_traj, t)
-            cmds[0] = (cmd.steer, cmd.accel)
+            cmds[0] = (0.0, 0.0) if cmd is None else (cmd.steer, cmd.accel)
             t2 = clock()
             timings["tracker"] += t2 - t1
             if cfg.mode == "log_replay":

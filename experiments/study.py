@@ -39,7 +39,7 @@ class StudyConfig:
     steps: int = 300
     """Optimiser steps per variant."""
     batch_size: int = 32
-    perturb: float = 0.0
+    perturb: float = 0.5
     """Share of training samples with the recovery perturbation (TrainConfig.perturb)."""
     train_seeds: int = 1
     """Training seeds per variant."""

@@ -7,7 +7,9 @@ included), the optimiser and the log, so a resumed run continues exactly: the sa
 curve as an uninterrupted one. Outputs in the run folder:
 
 * ``config.toml`` -- the resolved TrainConfig (model config inside);
-* ``last.pt`` (every ``ckpt_every`` steps and at the end), ``best.pt`` (lowest val/l2_avg);
+* ``last.pt`` (every ``val_every`` steps and at the end); ``best.pt``: the highest mean
+  closed-loop PDMS on the selection scenes when ``select_every`` > 0 (experiments.selection;
+  ``best_l2.pt`` then keeps the lowest val/l2_avg), else the lowest val/l2_avg;
 * ``metrics.csv`` -- fixed column names (``train/loss_plan``, ``val/l2_avg``, ...);
 * ``loss_curve.png``, ``summary.json``.
 """
@@ -35,6 +37,8 @@ TRAIN_KEYS = ("loss", "loss_plan", "loss_cls", "loss_motion", "loss_refine", "lo
               "loss_state")
 VAL_KEYS = ("l2_1s", "l2_2s", "l2_3s", "l2_avg", "l2_at_3s", "min_ade", "min_fde",
             "miss_rate", "state_mae_speed")
+SELECT_KEYS = ("pdms", "dac", "success")
+"""Closed-loop selection columns (``select/pdms`` ...; experiments.selection)."""
 
 
 @dataclass(frozen=True)
@@ -71,13 +75,21 @@ class TrainConfig:
     """Validation batches (0: the whole validation split)."""
     threads: int = 1
     """torch threads (small models run fastest on one)."""
-    perturb: float = 0.0
+    perturb: float = 0.5
     """Share of training samples whose ego is perturbed and recovers to the expert path
     (models.augment; for closed loop). 0 trains on the expert samples as they are."""
     perturb_offset: float = 1.0
     """Lateral offset of a perturbation, uniform in +- this [m]."""
     perturb_yaw: float = 0.1
     """Heading of a perturbation, uniform in +- this [rad]."""
+    perturb_recover: float = 1.5
+    """The perturbed ego's target is back on the expert path after this long [s] (a 3 s
+    recovery does not survive 2 Hz receding-horizon execution: FACTS.md)."""
+    select_every: int = 0
+    """Steps between closed-loop selection rounds (a multiple of val_every; 0: off, best.pt
+    by validation L2)."""
+    select_scenes: int = 6
+    """Training scenes of the closed-loop selection (one per non-adversarial family)."""
     model: ModelConfig = field(default_factory=ModelConfig)
     """Architecture and loss weights; ``model.variant`` picks the variant."""
 
@@ -90,10 +102,17 @@ class TrainConfig:
                              f"log_every ({self.log_every})")
         if not (self.lr > 0 and math.isfinite(self.lr)):
             raise ValueError(f"TrainConfig.lr must be > 0, got {self.lr}")
+        if self.select_every < 0 or (self.select_every and self.select_every % self.val_every):
+            raise ValueError(f"TrainConfig.select_every ({self.select_every}) must be 0 or a "
+                             f"multiple of val_every ({self.val_every})")
+        if self.select_scenes < 1:
+            raise ValueError(f"TrainConfig.select_scenes must be >= 1, got "
+                             f"{self.select_scenes}")
         if not 0.0 <= self.perturb <= 1.0:
             raise ValueError(f"TrainConfig.perturb must be in [0, 1], got {self.perturb}")
-        if self.perturb_offset < 0 or self.perturb_yaw < 0:
-            raise ValueError("TrainConfig.perturb_offset and perturb_yaw must be >= 0")
+        if self.perturb_offset < 0 or self.perturb_yaw < 0 or not self.perturb_recover > 0:
+            raise ValueError("TrainConfig.perturb_offset and perturb_yaw must be >= 0, "
+                             "perturb_recover > 0")
 
 
 def lr_at(cfg: TrainConfig, step: int) -> float:
@@ -167,12 +186,14 @@ def evaluate(model: FUMP, split: Split, batch_size: int = 64, max_batches: int =
 
 
 def save_checkpoint(path: Path, model: FUMP, opt: torch.optim.Optimizer, cfg: TrainConfig,
-                    step: int, rows: list[dict], best: float) -> None:
+                    step: int, rows: list[dict], best: float, best_cl: float = -math.inf
+                    ) -> None:
     """Atomic: the previous checkpoint stays whole until the new one is complete."""
     buf = io.BytesIO()
     torch.save({"format": CHECKPOINT_FORMAT, "model_config": model.cfg.to_dict(),
                 "train_config": to_dict(cfg), "model": model.state_dict(),
-                "optimizer": opt.state_dict(), "step": step, "rows": rows, "best": best}, buf)
+                "optimizer": opt.state_dict(), "step": step, "rows": rows, "best": best,
+                "best_cl": best_cl}, buf)
     write_atomic(path, buf.getvalue())
 
 
@@ -188,7 +209,8 @@ def init_weights(model: FUMP, path: str | Path) -> None:
 
 
 def write_csv(path: Path, rows: list[dict]) -> None:
-    cols = ["step", "lr"] + [f"train/{k}" for k in TRAIN_KEYS] + [f"val/{k}" for k in VAL_KEYS]
+    cols = (["step", "lr"] + [f"train/{k}" for k in TRAIN_KEYS] + [f"val/{k}" for k in VAL_KEYS]
+            + [f"select/{k}" for k in SELECT_KEYS])
     s = io.StringIO()
     w = csv.DictWriter(s, fieldnames=cols, extrasaction="ignore")
     w.writeheader()
@@ -219,8 +241,19 @@ def plot_curves(path: Path, rows: list[dict], title: str) -> None:
         if pts:
             b.plot(*zip(*pts, strict=True), marker="o", label=f"val/{k} [m]")
     b.set_xlabel("step")
+    b.set_ylabel("open-loop [m]")
     b.set_title("validation")
-    b.legend(fontsize=8)
+    sel = [(r["step"], r["select/pdms"], r["select/success"]) for r in rows
+           if "select/pdms" in r]
+    if sel:
+        c = b.twinx()
+        st, pd, su = zip(*sel, strict=True)
+        c.plot(st, pd, "k-s", label="select/pdms (closed loop)")
+        c.plot(st, su, "k:^", label="select/success")
+        c.set_ylim(0, 1.05)
+        c.set_ylabel("closed-loop score")
+        c.legend(fontsize=8, loc="upper right")
+    b.legend(fontsize=8, loc="upper left")
     fig.suptitle(title)
     fig.tight_layout()
     buf = io.BytesIO()
@@ -238,10 +271,11 @@ def _tensorboard(out: Path):
     return SummaryWriter(str(out / "tb"))
 
 
-def train(cfg: TrainConfig, out: Path, progress: bool = True, stop_after: int | None = None
-          ) -> dict:
+def train(cfg: TrainConfig, out: Path, progress: bool = True, stop_after: int | None = None,
+          selector=None) -> dict:
     """Train (or resume from ``out/last.pt``); ``stop_after`` stops early after that many
-    steps of this call, as an interruption would (for tests)."""
+    steps of this call, as an interruption would (for tests). ``selector`` (model -> dict of
+    SELECT_KEYS) replaces the closed-loop selector of ``select_every`` (for tests)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(cfg.threads)
@@ -254,7 +288,11 @@ def train(cfg: TrainConfig, out: Path, progress: bool = True, stop_after: int | 
         init_weights(model, cfg.init)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     rows: list[dict] = []
-    start, best = 0, math.inf
+    start, best, best_cl = 0, math.inf, -math.inf
+    if cfg.select_every and selector is None:
+        from experiments.selection import ClosedLoopSelector
+
+        selector = ClosedLoopSelector(cfg.data, cfg.select_scenes)
     last = out / "last.pt"
     if last.exists():
         ck = torch.load(last, map_location="cpu", weights_only=True)
@@ -267,6 +305,7 @@ def train(cfg: TrainConfig, out: Path, progress: bool = True, stop_after: int | 
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["optimizer"])
         start, rows, best = int(ck["step"]), list(ck["rows"]), float(ck["best"])
+        best_cl = float(ck.get("best_cl", -math.inf))
     save_toml(out / "config.toml", cfg)
     n_params = sum(p.numel() for p in model.parameters())
 
@@ -288,7 +327,8 @@ def train(cfg: TrainConfig, out: Path, progress: bool = True, stop_after: int | 
         gen = step_generator(cfg.seed, step)
         batch = train_split.batch(batch_indices(train_split.n, cfg.batch_size, cfg.seed, step))
         if cfg.perturb > 0:
-            batch = perturb_ego(batch, gen, cfg.perturb, cfg.perturb_offset, cfg.perturb_yaw)
+            batch = perturb_ego(batch, gen, cfg.perturb, cfg.perturb_offset, cfg.perturb_yaw,
+                                cfg.perturb_recover)
         result = model(batch, gen)
         loss, parts = model.loss(batch, result, gen)
         opt.zero_grad(set_to_none=True)
@@ -306,11 +346,20 @@ def train(cfg: TrainConfig, out: Path, progress: bool = True, stop_after: int | 
             if s % cfg.val_every == 0 or s == cfg.steps:
                 val = evaluate(model, val_split, max_batches=cfg.val_batches)
                 row.update({f"val/{k}": v for k, v in val.items() if k in VAL_KEYS})
+                selecting = bool(cfg.select_every) and (s % cfg.select_every == 0
+                                                        or s == cfg.steps)
+                if selecting:
+                    cl = selector(model)
+                    row.update({f"select/{k}": float(cl[k]) for k in SELECT_KEYS})
                 rows.append(row)
+                l2_name = "best_l2.pt" if cfg.select_every else "best.pt"
                 if val.get("l2_avg", math.inf) < best:
                     best = val["l2_avg"]
-                    save_checkpoint(out / "best.pt", model, opt, cfg, s, rows, best)
-                save_checkpoint(last, model, opt, cfg, s, rows, best)
+                    save_checkpoint(out / l2_name, model, opt, cfg, s, rows, best, best_cl)
+                if selecting and row["select/pdms"] > best_cl:
+                    best_cl = row["select/pdms"]
+                    save_checkpoint(out / "best.pt", model, opt, cfg, s, rows, best, best_cl)
+                save_checkpoint(last, model, opt, cfg, s, rows, best, best_cl)
                 write_csv(out / "metrics.csv", rows)
             else:
                 rows.append(row)
@@ -334,6 +383,7 @@ def train(cfg: TrainConfig, out: Path, progress: bool = True, stop_after: int | 
                "samples_per_s_this_call": done * cfg.batch_size / max(wall, 1e-9),
                "train_samples": train_split.n, "val_samples": val_split.n,
                "final": {k: v for k, v in (rows[-1] if rows else {}).items()},
+               "best_select_pdms": best_cl if cfg.select_every else None,
                "threads": cfg.threads}
     write_json(out / "summary.json", summary)
     return summary

@@ -6,8 +6,10 @@ moves the ego of a sample to a perturbed pose P = (0, dy, dpsi) in its frame and
 plan to return to the expert's path over the horizon:
 
 - the ego's history moves rigidly with P, so in the new ego frame it is unchanged;
-- every other coordinate (other agents' histories and futures, map polylines) is
-  re-expressed in the frame of P;
+- every other coordinate (other agents' histories and futures, map polylines, the route's
+  reference line) is re-expressed in the frame of P, and the ego's lane-relative offset and
+  heading error (sample v2 ``agent_frenet``) grow by dy and dpsi (exact where the lane is
+  straight and the ego parallel to it, to first order elsewhere);
 - the ego's future target blends from "continue as before" (the expert future seen from
   P) to the expert's own path, with a smoothstep weight reaching 1 at ``recover`` s.
 
@@ -26,7 +28,7 @@ def _rot(v: torch.Tensor, c: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
 
 
 def perturb_ego(batch: dict[str, torch.Tensor], generator: torch.Generator, p: float = 0.5,
-                offset: float = 1.0, yaw: float = 0.1, recover: float = 3.0,
+                offset: float = 1.0, yaw: float = 0.1, recover: float = 1.5,
                 step: float = 0.5) -> dict[str, torch.Tensor]:
     """A copy of ``batch`` with the ego of some samples perturbed (see the module doc)."""
     B = batch["agent_hist"].shape[0]
@@ -35,6 +37,14 @@ def perturb_ego(batch: dict[str, torch.Tensor], generator: torch.Generator, p: f
     dpsi = (torch.rand(B, generator=generator) * 2 - 1) * yaw * on
     if not bool(on.any()):
         return batch
+    return move_ego(batch, dy, dpsi, recover, step)
+
+
+def move_ego(batch: dict[str, torch.Tensor], dy: torch.Tensor, dpsi: torch.Tensor,
+             recover: float = 1.5, step: float = 0.5) -> dict[str, torch.Tensor]:
+    """A copy of ``batch`` with each sample's ego moved to P = (0, dy, dpsi) of its frame,
+    dy (B,) [m] and dpsi (B,) [rad] (the module doc; also the lateral-response probe)."""
+    B = batch["agent_hist"].shape[0]
     out = dict(batch)
     c, s = torch.cos(-dpsi), torch.sin(-dpsi)  # the inverse rotation of P
     shift = torch.stack((torch.zeros_like(dy), dy), -1)
@@ -81,4 +91,15 @@ def perturb_ego(batch: dict[str, torch.Tensor], generator: torch.Generator, p: f
     poly[..., 0:2] = torch.where(pm, to_p(poly[..., 0:2], 2), poly[..., 0:2])
     poly[..., 2:4] = torch.where(pm, dirs_p(poly[..., 2:4], 2), poly[..., 2:4])
     out["map_polylines"] = poly
+    if "route_ref" in batch:
+        route = batch["route_ref"].clone()
+        route[..., 0:2] = to_p(route[..., 0:2], 1)
+        route[..., 2:4] = dirs_p(route[..., 2:4], 1)
+        out["route_ref"] = route
+    if "agent_frenet" in batch:
+        fr = batch["agent_frenet"].clone()
+        ok = fr[:, 0, 2] > 0.5
+        fr[:, 0, 0] = torch.where(ok, fr[:, 0, 0] + dy, fr[:, 0, 0])
+        fr[:, 0, 1] = torch.where(ok, fr[:, 0, 1] + dpsi, fr[:, 0, 1])
+        out["agent_frenet"] = fr
     return out

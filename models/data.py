@@ -1,4 +1,5 @@
-"""torch ``Dataset`` and collate over the demonstration shards (sim.dataset)."""
+"""torch ``Dataset`` and collate over the demonstration shards (sim.shards, sim.schema: no
+simulator import)."""
 
 from __future__ import annotations
 
@@ -8,12 +9,12 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from sim.dataset import META_KEYS, SAMPLE_KEYS, DatasetReader
+from sim.schema import META, META_KEYS, SAMPLE, SAMPLE_KEYS
+from sim.shards import DatasetReader
 
-_FLOAT = {"agent_hist", "agent_size", "agent_fut", "map_polylines", "ego_state", "agent_state",
-          "time"}
-_LONG = {"agent_class", "map_type", "command", "scene", "family", "agent_label", "agent_id",
-         "frame"}
+# From the schema: floats stay float32, integers become int64 indices, bools masks.
+_FLOAT = {k for k, f in {**SAMPLE, **META}.items() if f.dtype.startswith("float")}
+_LONG = {k for k, f in {**SAMPLE, **META}.items() if f.dtype.startswith("int")}
 
 
 def to_tensors(sample: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:

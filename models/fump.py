@@ -28,15 +28,26 @@ from torch import nn
 from models.attention import RelAttention, mlp
 from models.ecsa import ECSA
 from models.encoders import (
+    LANE_DIM,
     POS_SCALE_LOCAL,
+    ROUTE_CTX_DIM,
     VEL_SCALE,
     AgentEncoder,
     Elements,
     MapEncoder,
     agent_poses,
+    lane_features,
     polyline_poses,
+    route_context,
 )
-from models.geometry import REL_DIM, from_local, relative_features, to_local, unrotate
+from models.geometry import (
+    REL_DIM,
+    along_route,
+    from_local,
+    relative_features,
+    to_local,
+    unrotate,
+)
 from models.losses import (
     STATE_SCALE,
     candidate_endpoints,
@@ -49,8 +60,11 @@ from models.memory import MemoryQueue
 from models.uttd import CPTR, JMTG, TRAJ_SCALE
 
 VARIANTS = ("ad_mlp", "ego_only", "ump", "ump_ecsa", "fump")
-SAMPLE_INPUTS = ("agent_hist", "agent_size", "agent_class", "agent_mask", "map_polylines",
-                 "map_type", "map_mask", "ego_state", "command")
+SAMPLE_INPUTS = ("agent_hist", "agent_size", "agent_class", "agent_mask", "agent_frenet",
+                 "agent_lead", "map_polylines", "map_type", "map_mask", "map_speed", "map_route",
+                 "route_ref", "route_speed", "route_mask", "ego_state", "command")
+DROPPED_STATE = (1, 2, 3)
+"""ego_state entries that state dropout zeroes: longitudinal accel, yaw rate, steering."""
 N_COMMANDS = 3
 CHECKPOINT_FORMAT = 1
 """Version of the checkpoint layout (experiments.train.save_checkpoint)."""
@@ -111,6 +125,18 @@ class ModelConfig:
     """Weight of the distribution loss (FUMP)."""
     w_state: float = 0.5
     """Weight of the state-predictor loss."""
+    ego_history: bool = False
+    """Read the ego's past poses (the paper's input). False (every variant alike) keeps only
+    its current pose: a planner that reads its own history copies it forward in closed loop
+    (PlanTF), and STP gets no shortcut to the yaw rate through it."""
+    state_dropout: float = 0.5
+    """Training only: probability that a sample's ego acceleration, yaw rate and steering
+    are zeroed before any module reads them (PlanTF state dropout), every variant."""
+    route_decoding: bool = True
+    """Ego plans as arclength, lateral offset and heading residual along the route's
+    reference line (sample ``route_ref``), converted to poses; False: free-form poses."""
+    route_spacing: float = 1.5
+    """Spacing of ``route_ref`` points [m] (the dataset's SampleConfig.polyline_spacing)."""
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
@@ -128,6 +154,11 @@ class ModelConfig:
         if self.d_model % self.heads:
             raise ValueError(f"ModelConfig.d_model ({self.d_model}) must be a multiple of "
                              f"heads ({self.heads})")
+        if not 0.0 <= self.state_dropout <= 1.0:
+            raise ValueError(f"ModelConfig.state_dropout must be in [0, 1], got "
+                             f"{self.state_dropout}")
+        if not self.route_spacing > 0:
+            raise ValueError(f"ModelConfig.route_spacing must be > 0, got {self.route_spacing}")
         if not 0.0 <= self.state_mask_p <= 1.0:
             raise ValueError(f"ModelConfig.state_mask_p must be in [0, 1], got "
                              f"{self.state_mask_p}")
@@ -190,9 +221,11 @@ class FUMP(nn.Module):
         self.cfg = cfg
         d, K, T, H = cfg.d_model, cfg.modes, cfg.future, cfg.history
         if cfg.variant == "ad_mlp":
-            self.ad = mlp(H * 7 + STATE_DIM, 4 * d, K * (3 * T + 1), layers=3)
-            self.stp = mlp(H * 7, 2 * d, STATE_DIM)
+            n_in = H * 7 + LANE_DIM + ROUTE_CTX_DIM
+            self.ad = mlp(n_in + STATE_DIM, 4 * d, K * (3 * T + 1), layers=3)
+            self.stp = mlp(n_in, 2 * d, STATE_DIM)
             return
+        self.route_ctx = mlp(ROUTE_CTX_DIM, d, d)
         self.agent_enc = AgentEncoder(d, H, cfg.n_classes, local=cfg.ecsa)
         self.map_enc = MapEncoder(d, cfg.n_map_types, local=cfg.ecsa)
         if cfg.ecsa:
@@ -219,8 +252,40 @@ class FUMP(nn.Module):
         if self.cfg.uttd and not self.training and self.cfg.stp_at_eval:
             return tuple(k for k in SAMPLE_INPUTS if k != "ego_state")
         if self.cfg.variant == "ad_mlp":
-            return ("agent_hist", "agent_mask", "ego_state")
+            return ("agent_hist", "agent_mask", "agent_frenet", "agent_lead", "route_ref",
+                    "route_speed", "route_mask", "ego_state")
         return SAMPLE_INPUTS
+
+    def ego_inputs(self, batch: dict[str, torch.Tensor], generator: torch.Generator | None
+                   ) -> dict[str, torch.Tensor]:
+        """The batch as the modules read it: without the ego's past poses unless
+        ``ego_history``, and, in training, with state dropout (a copy; the targets and the
+        STP labels stay those of ``batch``)."""
+        cfg = self.cfg
+        out = dict(batch)
+        if not cfg.ego_history:
+            hist = batch["agent_hist"].clone()
+            hist[:, 0, :-1] = 0.0  # valid flag included: only the current pose remains
+            out["agent_hist"] = hist
+        if self.training and cfg.state_dropout > 0 and "ego_state" in batch:
+            s = batch["ego_state"]
+            drop = torch.rand(s.shape[0], generator=generator) < cfg.state_dropout
+            keep = torch.ones_like(s)
+            keep[:, list(DROPPED_STATE)] = (~drop).to(s.dtype)[:, None]
+            out["ego_state"] = s * keep
+        return out
+
+    def _plan_poses(self, raw: torch.Tensor, batch: dict[str, torch.Tensor],
+                    apos: torch.Tensor, acs: torch.Tensor, local: bool) -> torch.Tensor:
+        """The ego's decoded plans (B, K, T, 3) -> sample-frame poses: along the route's
+        reference line (``route_decoding``) or as free-form poses in the decoding frame."""
+        if self.cfg.route_decoding:
+            return along_route(raw, batch["route_ref"], self.cfg.route_spacing)
+        return to_ego_frame(raw[:, None], apos[:, :1], acs[:, :1], local)[:, 0]
+
+    def _route_ctx(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        return route_context(batch["route_speed"], batch["route_mask"].bool(),
+                             self.cfg.route_spacing)
 
     def _state(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
         s = batch["ego_state"]
@@ -233,6 +298,7 @@ class FUMP(nn.Module):
         """Outputs in the sample's ego frame (module docstring). ``generator`` draws the
         training-time ego-state mask."""
         check_batch(batch, self.input_keys())
+        batch = self.ego_inputs(batch, generator)
         if self.cfg.variant == "ad_mlp":
             return self._ad_mlp(batch)
         cfg = self.cfg
@@ -242,12 +308,18 @@ class FUMP(nn.Module):
         pts, pmask = batch["map_polylines"], batch["map_mask"].bool()
         apos, acs, avel = agent_poses(hist)
         mpos, mcs = polyline_poses(pts, pmask)
-        ha = self.agent_enc(hist, batch["agent_size"], batch["agent_class"].long(), apos, acs)
-        hm = self.map_enc(pts, pmask, batch["map_type"].long(), mpos, mcs)
+        lane = lane_features(batch["agent_frenet"], batch["agent_lead"])
+        ha = self.agent_enc(hist, batch["agent_size"], batch["agent_class"].long(), apos, acs,
+                            lane)
+        hm = self.map_enc(pts, pmask, batch["map_type"].long(), mpos, mcs, batch["map_speed"],
+                          batch["map_route"].long())
+        # The route's speeds ahead join the ego's token in every variant (map context, not
+        # vehicle state: FUMP's stage 1 still sees no ego kinematics).
+        ego = self.route_ctx(self._route_ctx(batch))
         if not cfg.uttd:  # ego state and command through the ego's token
             onehot = F.one_hot(batch["command"].long().clamp(0, N_COMMANDS - 1), N_COMMANDS)
-            ego = self.ego_ctx(torch.cat((self._state(batch), onehot.to(ha.dtype)), -1))
-            ha = torch.cat((ha[:, :1] + ego[:, None], ha[:, 1:]), 1)
+            ego = ego + self.ego_ctx(torch.cat((self._state(batch), onehot.to(ha.dtype)), -1))
+        ha = torch.cat((ha[:, :1] + ego[:, None], ha[:, 1:]), 1)
         el = Elements(torch.cat((ha, hm), 1), torch.cat((apos, mpos), 1),
                       torch.cat((acs, mcs), 1), torch.cat((avel, torch.zeros_like(mpos)), 1),
                       torch.cat((amask, pmask.any(-1)), 1), A)
@@ -277,7 +349,7 @@ class FUMP(nn.Module):
             q0, plan1_local, plan1_score = self.planner(
                 el.h[:, :1], el.h, el.mask, None if rel is None else rel[:, :1])
             q0, plan1_local, plan1_score = q0[:, 0], plan1_local[:, 0], plan1_score[:, 0]
-        plan1 = to_ego_frame(plan1_local[:, None], apos[:, :1], acs[:, :1], cfg.ecsa)[:, 0]
+        plan1 = self._plan_poses(plan1_local, batch, apos, acs, cfg.ecsa)
         state_pred = self.stp(torch.cat((el.h[:, 0], q0.mean(1)), -1))  # normalised
         out.update(motion=motion[..., :2], motion_full=motion, motion_scores=score,
                    plan1=plan1, plan1_scores=plan1_score, state_norm=state_pred)
@@ -294,7 +366,7 @@ class FUMP(nn.Module):
             plan_local, plan_score = self.cptr(q0, plan1_local, state, batch["command"].long(),
                                                mem, mem_ok, el.h, el.mask,
                                                None if rel is None else rel[:, :1])
-            plan = to_ego_frame(plan_local[:, None], apos[:, :1], acs[:, :1], True)[:, 0]
+            plan = self._plan_poses(plan_local, batch, apos, acs, True)
         else:
             plan, plan_score = plan1, plan1_score
         scale = torch.tensor(STATE_SCALE, dtype=state_pred.dtype, device=state_pred.device)
@@ -311,11 +383,14 @@ class FUMP(nn.Module):
         e = hist[:, 0]
         p = to_local(e[..., :2], pos[:, :1], cs[:, :1]) / POS_SCALE_LOCAL
         v = unrotate(e[..., 4:6], cs[:, :1]) / VEL_SCALE
-        x = torch.cat((p, e[..., 2:4], v, e[..., 6:7]), -1).flatten(1)  # (B, H * 7)
+        x = torch.cat((p, e[..., 2:4], v, e[..., 6:7]), -1) * e[..., 6:7]  # (B, H, 7)
+        x = torch.cat((x.flatten(1), lane_features(batch["agent_frenet"][:, 0],
+                                                   batch["agent_lead"][:, 0]),
+                       self._route_ctx(batch)), -1)  # (B, H * 7 + 13)
         y = self.ad(torch.cat((x, self._state(batch)), -1)).view(B, cfg.modes, 3 * cfg.future + 1)
         local = y[..., :-1].unflatten(-1, (cfg.future, 3))
         local = torch.cat((local[..., :2] * TRAJ_SCALE, local[..., 2:]), -1)
-        plan = to_ego_frame(local[:, None], pos[:, :1], cs[:, :1], True)[:, 0]
+        plan = self._plan_poses(local, batch, pos, cs, True)
         t = torch.arange(1, cfg.future + 1, dtype=hist.dtype) * cfg.step
         cv = pos[:, :, None] + vel[:, :, None] * t[None, None, :, None]  # (B, A, T, 2)
         motion = cv[:, :, None].expand(B, A, cfg.modes, cfg.future, 2)

@@ -68,3 +68,28 @@ def relative_features(pos_i: torch.Tensor, cs_i: torch.Tensor, vel_i: torch.Tens
     dv = unrotate(vel_j - vel_i, cs_i) / 10.0
     head = relative_heading(cs_i, cs_j)
     return torch.cat((dist / scale, bearing, d / scale, head, dv), -1)
+
+
+def along_route(raw: torch.Tensor, ref: torch.Tensor, spacing: float) -> torch.Tensor:
+    """Route-relative trajectories -> poses (PLUTO / PDM-style anchoring).
+
+    raw (B, K, T, 3): arclength s [m] from the ego's foot point, lateral offset d [m] (left +)
+    and heading residual [rad] along a reference line ref (B, R, 4) (x, y, cos, sin every
+    ``spacing`` m, sample v2 ``route_ref``). Returns (B, K, T, 3) x, y, yaw in ref's frame;
+    linear between the line's points (so differentiable in s), extrapolated past its ends.
+    """
+    B, K, T, _ = raw.shape
+    R = ref.shape[1]
+    f = raw[..., 0] / spacing
+    i = f.detach().floor().clamp(0, R - 2)
+    w = (f - i)[..., None]  # outside [0, 1] past the ends: linear extrapolation
+    idx = i.long().reshape(B, K * T, 1).expand(-1, -1, 4)
+    p0 = torch.gather(ref, 1, idx).reshape(B, K, T, 4)
+    p1 = torch.gather(ref, 1, idx + 1).reshape(B, K, T, 4)
+    pos = p0[..., :2] + w * (p1[..., :2] - p0[..., :2])
+    wc = w.clamp(0.0, 1.0)
+    dirv = unit(p0[..., 2:] + wc * (p1[..., 2:] - p0[..., 2:]))
+    normal = torch.stack((-dirv[..., 1], dirv[..., 0]), -1)
+    xy = pos + raw[..., 1:2] * normal
+    yaw = torch.atan2(dirv[..., 1], dirv[..., 0]) + raw[..., 2]
+    return torch.cat((xy, torch.atan2(torch.sin(yaw), torch.cos(yaw))[..., None]), -1)

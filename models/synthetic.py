@@ -96,6 +96,28 @@ def synthetic_batch(batch: int = 4, agents: int = 16, polylines: int = 64, point
     ptype = rng.integers(0, 4, (B, M))
     ptype[~pmask_line] = 0
 
+    # v2 arrays: lane-relative offsets, leads, map speeds and route flags drawn at random;
+    # the route reference line is the ego's own CTRV arc (its future path, extended).
+    frenet = np.stack((rng.normal(0, 0.3, (B, A)), rng.normal(0, 0.05, (B, A)),
+                       np.ones((B, A))), -1)
+    lead = np.stack((rng.uniform(2, 60, (B, A)), rng.normal(0, 2, (B, A)),
+                     (rng.random((B, A)) < 0.6).astype(float)), -1)
+    lead[..., :2] *= lead[..., 2:]
+    frenet[~mask], lead[~mask] = 0.0, 0.0
+    mspeed = np.repeat(rng.uniform(5, 15, (B, M, 1, 1)), P, 2).repeat(2, -1)
+    mspeed[~pmask] = 0.0
+    mroute = np.where(pmask_line, rng.integers(0, 3, (B, M)), 0)
+    R = 64
+    kr = w[:, 0] / np.maximum(v[:, 0], 0.5)  # curvature of the ego's arc
+    sr = np.arange(R) * 1.5
+    kk = np.where(np.abs(kr) < 1e-6, 1.0, kr)[:, None]
+    straight = (np.abs(kr) < 1e-6)[:, None]
+    rx = np.where(straight, sr, np.sin(kk * sr) / kk)
+    ry = np.where(straight, 0.0, (1 - np.cos(kk * sr)) / kk)
+    ryaw = np.where(straight, 0.0, kk * sr)
+    route = np.stack((rx, ry, np.cos(ryaw), np.sin(ryaw)), -1).astype(np.float32)
+    rspeed = np.repeat(np.maximum(v[:, :1, None], 5.0), R, 1).repeat(2, -1)
+
     speed = v[:, 0]
     steer = np.arctan(2.8 * w[:, 0] / np.maximum(speed, 0.5))
     ego_state = np.stack((speed, np.zeros(B), w[:, 0], steer), -1).astype(np.float32)
@@ -117,6 +139,13 @@ def synthetic_batch(batch: int = 4, agents: int = 16, polylines: int = 64, point
         "ego_state": torch.as_tensor(ego_state),
         "command": torch.as_tensor(command, dtype=torch.int64),
         "agent_state": torch.as_tensor(agent_state, dtype=torch.float32),
+        "agent_frenet": torch.as_tensor(frenet, dtype=torch.float32),
+        "agent_lead": torch.as_tensor(lead, dtype=torch.float32),
+        "map_speed": torch.as_tensor(mspeed, dtype=torch.float32),
+        "map_route": torch.as_tensor(mroute, dtype=torch.int64),
+        "route_ref": torch.as_tensor(route),
+        "route_speed": torch.as_tensor(rspeed, dtype=torch.float32),
+        "route_mask": torch.ones(B, R, dtype=torch.bool),
     }
 
 
@@ -155,7 +184,17 @@ def transform_batch(batch: dict[str, torch.Tensor], angle: float, shift: tuple[f
     poly[..., 0:2] = pts(poly[..., 0:2], pm)
     poly[..., 2:4] = dirs(poly[..., 2:4], pm)
     out["map_polylines"] = poly
+    if "route_ref" in batch:
+        route = batch["route_ref"].clone()
+        rm = batch["route_mask"] | True  # extended points move with the scene too
+        route[..., 0:2] = pts(route[..., 0:2], rm)
+        route[..., 2:4] = dirs(route[..., 2:4], rm)
+        out["route_ref"] = route
     if mirror:
+        if "agent_frenet" in batch:
+            fr = batch["agent_frenet"].clone()
+            fr[..., :2] = -fr[..., :2]  # lateral offset and heading error change sign
+            out["agent_frenet"] = fr
         st = batch["ego_state"].clone()
         st[:, 2:] = -st[:, 2:]  # yaw rate and steering change sign
         out["ego_state"] = st

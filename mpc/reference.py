@@ -23,7 +23,8 @@ class Reference:
         times: (T,) strictly increasing [s]; poses: (T, 3) x, y, yaw [m, m, rad].
     """
 
-    def __init__(self, times: np.ndarray, poses: np.ndarray, stop_speed: float = 0.3) -> None:
+    def __init__(self, times: np.ndarray, poses: np.ndarray, stop_speed: float = 0.3,
+                 start_speed: float | None = None) -> None:
         times, poses = np.asarray(times, float), np.asarray(poses, float)
         if poses.ndim != 2 or poses.shape[1] != 3:
             raise ValueError(f"reference poses must be (T, 3), got {poses.shape}")
@@ -37,7 +38,16 @@ class Reference:
             raise ValueError("reference times must be strictly increasing")
         self.times, self.poses, self.stop_speed = times, poses, stop_speed
         self.yaw = np.unwrap(poses[:, 2])
-        bc = "natural" if len(poses) > 2 else "not-a-knot"
+        if start_speed is not None:
+            # Clamped start: the spline leaves the first pose along its heading at the given
+            # speed (the ego's current state), natural at the end.
+            if not (np.isfinite(start_speed) and start_speed >= 0):
+                raise ValueError(f"reference start_speed must be finite and >= 0, got "
+                                 f"{start_speed}")
+            v0 = start_speed * np.array([np.cos(poses[0, 2]), np.sin(poses[0, 2])])
+            bc = ((1, v0), (2, np.zeros(2)))
+        else:
+            bc = "natural" if len(poses) > 2 else "not-a-knot"
         self._spline = CubicSpline(times, poses[:, :2], bc_type=bc)
         self._vel_end = self._spline(times[-1], 1)
         self._yaw_rate_end = (self.yaw[-1] - self.yaw[-2]) / (times[-1] - times[-2])
@@ -63,9 +73,11 @@ class Reference:
 
     @classmethod
     def from_plan(cls, plan: np.ndarray, dt_plan: float, origin: np.ndarray, origin_yaw: float,
-                  t0: float) -> "Reference":
+                  t0: float, speed: float | None = None) -> "Reference":
         """A planner's (T, 3) ego-frame poses at ``dt_plan`` steps after ``t0``, in the world
-        frame of the ego pose (origin, origin_yaw), with the current pose prepended."""
+        frame of the ego pose (origin, origin_yaw), with the current pose prepended; with
+        ``speed`` (the ego's current speed) the spline starts along the ego's heading at that
+        speed, so the reference starts at the ego's state."""
         plan = np.asarray(plan, float)
         if plan.ndim != 2 or plan.shape[1] != 3:
             raise ValueError(f"plan must be (T, 3), got {plan.shape}")
@@ -74,7 +86,7 @@ class Reference:
         poses = np.concatenate([[[origin[0], origin[1], origin_yaw]],
                                 np.c_[xy + origin, plan[:, 2] + origin_yaw]])
         times = t0 + dt_plan * np.arange(len(poses))
-        return cls(times, poses)
+        return cls(times, poses, start_speed=speed)
 
     def sample(self, t: np.ndarray) -> np.ndarray:
         """(len(t), 4) x, y, yaw, v at times t (yaw unwrapped along the reference; the poses'

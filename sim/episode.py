@@ -31,7 +31,9 @@ class EpisodeLog:
     vehicle-vehicle contacts seen at any control step (attributed to the next frame);
     lanes: (F, N) lane id each vehicle's expert was following; routes: lane ids per vehicle;
     lane_changes: (N, 2) executed left / right lane changes (what the experts did);
-    events: the scripted events as (vehicle, kind, time fired or NaN).
+    events: the scripted events as (vehicle, kind, time fired or NaN);
+    ego_routes: (first frame, route) each time the ego's expert took another route (a lane
+    change switches the route onto the neighbour lane), starting with frame 0.
     """
 
     scenario: Scenario
@@ -46,6 +48,7 @@ class EpisodeLog:
     routes: list[list[int]]
     lane_changes: np.ndarray
     events: list[tuple[int, str, float]] = dataclasses.field(default_factory=list)
+    ego_routes: list[tuple[int, list[int]]] = dataclasses.field(default_factory=list)
     lanes_geo: dict[int, tuple[np.ndarray, np.ndarray]] = dataclasses.field(
         default_factory=dict, repr=False)
     """Cache of :func:`vehicle_lanes` per frame stride."""
@@ -56,6 +59,16 @@ class EpisodeLog:
 
     def col(self, name: str) -> np.ndarray:
         return self.states[..., COL[name]]
+
+    def ego_route_at(self, frame: int) -> list[int]:
+        """The route the ego's expert followed at ``frame`` (the scenario's without a
+        record, as for closed-loop logs, where the route never changes)."""
+        route = list(self.scenario.routes[0])
+        for f, r in self.ego_routes:
+            if f > frame:
+                break
+            route = list(r)
+        return route
 
 
 def make_experts(scn: Scenario, world: World, cfg: ScenarioConfig,
@@ -87,12 +100,15 @@ def run_episode(scn: Scenario, cfg: ScenarioConfig) -> EpisodeLog:
     offroad = np.zeros((frames, world.n), dtype=bool)
     lanes = np.zeros((frames, world.n), dtype=int)
     contacts: list[tuple[int, int, int]] = []
+    ego_routes: list[tuple[int, list[int]]] = []
     for step in range(n_steps + 1):
         if step % every == 0:
             f = step // every
             states[f] = state_row(st)
             offroad[f] = world.offroad(st)
             lanes[f] = experts.paths.current_lane()
+            if not ego_routes or ego_routes[-1][1] != experts.paths.routes[0]:
+                ego_routes.append((f, list(experts.paths.routes[0])))
         if step == n_steps:
             break
         world.step(experts.commands(st))
@@ -106,7 +122,7 @@ def run_episode(scn: Scenario, cfg: ScenarioConfig) -> EpisodeLog:
         valid=np.ones((frames, world.n), dtype=bool), offroad=offroad,
         contacts=np.array(contacts, dtype=int).reshape(-1, 3), lanes=lanes,
         routes=[list(r) for r in experts.paths.routes], lane_changes=experts.lane_changes.copy(),
-        events=[(e.vehicle, e.kind, e.fired_at) for e in experts.events])
+        events=[(e.vehicle, e.kind, e.fired_at) for e in experts.events], ego_routes=ego_routes)
 
 
 def state_row(st) -> np.ndarray:

@@ -14,13 +14,15 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
-from sim.geometry import polyline_arclength, to_frame, wrap_angle
+from sim.geometry import from_frame, polyline_arclength, polyline_project, to_frame, wrap_angle
 from sim.roads import LaneGraph, MapType
+from sim.schema import COMMANDS, EGO_STATE, LEAD_RANGE, ROUTE_FLAGS  # noqa: F401 (re-exported)
 
-COMMANDS = ("left", "straight", "right")
-"""Navigation commands (the sample's ``command`` is an index into this)."""
-EGO_STATE = ("speed", "accel_long", "yaw_rate", "steer")
-"""The ``ego_state`` / ``agent_state`` entries, in order."""
+CURVE_LAT_ACCEL = 2.0
+"""Lateral acceleration of the curvature-limited speeds on map points [m/s^2] (the
+experts' and the rule planners' comfortable value)."""
+LANE_HEADING_GATE = math.radians(60)
+"""A vehicle belongs to a lane (or a route segment) only if their headings differ by less."""
 
 
 @dataclass(frozen=True)
@@ -45,6 +47,8 @@ class SampleConfig:
     """T: future steps."""
     step: float = 0.5
     """Trajectory step [s]."""
+    route_points: int = 64
+    """R: points of the route reference line (``route_ref``), at the polyline spacing."""
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -101,6 +105,25 @@ class MapPieces:
     points: np.ndarray  # (Q, P, 2)
     mask: np.ndarray  # (Q, P)
     types: np.ndarray  # (Q,)
+    lanes: np.ndarray  # (Q,) the lane each piece belongs to
+    speed: np.ndarray  # (Q, P, 2) the lane's speed limit, curvature-limited speed [m/s]
+
+
+def curvature_speed(points: np.ndarray, limit: np.ndarray | float) -> np.ndarray:
+    """(n,) speed at which each point of a polyline (n, 2) is driven at CURVE_LAT_ACCEL of
+    lateral acceleration (three-point curvature; end points take their neighbour's), capped
+    at ``limit``."""
+    n = len(points)
+    kappa = np.zeros(n)
+    if n >= 3:
+        a, b, c = points[:-2], points[1:-1], points[2:]
+        ab, bc, ca = (np.linalg.norm(b - a, axis=1), np.linalg.norm(c - b, axis=1),
+                      np.linalg.norm(a - c, axis=1))
+        cross = np.abs((b - a)[:, 0] * (c - a)[:, 1] - (b - a)[:, 1] * (c - a)[:, 0])
+        kappa[1:-1] = 2 * cross / np.maximum(ab * bc * ca, 1e-12)
+        kappa[0], kappa[-1] = kappa[1], kappa[-2]
+    v = np.sqrt(CURVE_LAT_ACCEL / np.maximum(kappa, 1e-9))
+    return np.minimum(v, limit)
 
 
 def map_pieces(graph: LaneGraph, cfg: SampleConfig) -> MapPieces:
@@ -113,12 +136,14 @@ def map_pieces(graph: LaneGraph, cfg: SampleConfig) -> MapPieces:
     if key in cache:
         return cache[key]
     P, sp = cfg.points_per_polyline, cfg.polyline_spacing
-    pts, masks, types = [], [], []
-    for line, kind in graph.polylines():
+    pts, masks, types, lanes, speeds = [], [], [], [], []
+    for line, kind, lane in graph.lane_polylines():
         s = polyline_arclength(line)
         n = max(int(math.ceil(s[-1] / sp)), 1)
         t = np.linspace(0.0, s[-1], n + 1)
         res = np.stack([np.interp(t, s, line[:, 0]), np.interp(t, s, line[:, 1])], 1)
+        limit = graph.lanes[lane].speed_limit
+        spd = np.stack([np.full(len(res), limit), curvature_speed(res, limit)], 1)
         for k in range(0, len(res) - 1, P - 1):
             piece = res[k:k + P]
             m = np.zeros(P, dtype=bool)
@@ -126,12 +151,83 @@ def map_pieces(graph: LaneGraph, cfg: SampleConfig) -> MapPieces:
             full = np.zeros((P, 2))
             full[:len(piece)] = piece
             full[len(piece):] = piece[-1]
+            v = np.zeros((P, 2))
+            v[:len(piece)] = spd[k:k + P]
             pts.append(full)
             masks.append(m)
             types.append(int(kind))
-    out = MapPieces(np.array(pts), np.array(masks), np.array(types, dtype=np.int8))
+            lanes.append(lane)
+            speeds.append(v)
+    out = MapPieces(np.array(pts), np.array(masks), np.array(types, dtype=np.int8),
+                    np.array(lanes), np.array(speeds))
     cache[key] = out
     return out
+
+
+@dataclass
+class RouteLine:
+    """A route's centreline (world frame) with its arclength, segment headings and the
+    speed limit of the lane each vertex belongs to."""
+
+    xy: np.ndarray  # (V, 2)
+    s: np.ndarray  # (V,)
+    heading: np.ndarray  # (V - 1,) segment headings
+    limit: np.ndarray  # (V,)
+    lanes: frozenset[int]
+    neighbours: frozenset[int]
+    """Same-direction neighbours of route lanes (and their successors) not on the route."""
+
+
+def route_line(graph: LaneGraph, route: list[int] | tuple[int, ...]) -> RouteLine:
+    """The :class:`RouteLine` of a lane sequence (cached on the graph per route)."""
+    key = tuple(int(k) for k in route)
+    if not key:
+        raise ValueError("route_line: a route needs at least one lane")
+    cache = getattr(graph, "_routes", None)
+    if cache is None:
+        cache = graph._routes = {}  # type: ignore[attr-defined]
+    if key in cache:
+        return cache[key]
+    xy = route_polyline(graph, list(key))
+    limit = np.concatenate([np.full(len(graph.lanes[k].centerline) - (i > 0),
+                                    graph.lanes[k].speed_limit) for i, k in enumerate(key)])
+    # Coincident vertices where lanes join would give zero-length segments: drop them.
+    keep = np.r_[True, np.linalg.norm(np.diff(xy, axis=0), axis=1) > 1e-6]
+    xy, limit = xy[keep], limit[keep]
+    seg = np.diff(xy, axis=0)
+    nb: set[int] = set()
+    for k in key:
+        for n in (graph.lanes[k].left, graph.lanes[k].right):
+            if n >= 0:
+                nb.add(n)
+                nb.update(graph.lanes[n].successors)
+    out = RouteLine(xy, polyline_arclength(xy), np.arctan2(seg[:, 1], seg[:, 0]), limit,
+                    frozenset(key), frozenset(nb - set(key)))
+    cache[key] = out
+    return out
+
+
+def project_gated(xy: np.ndarray, s_line: np.ndarray, heading: np.ndarray, q: np.ndarray,
+                  q_yaw: np.ndarray, gate: float = LANE_HEADING_GATE
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Arclength, lateral offset (left +), heading error (q_yaw - line) and ok of points q
+    (n, 2) at their nearest point on a polyline (V, 2), among the segments whose heading is
+    within ``gate`` of the point's own (a route that passes close to itself, as a U-turn's
+    does, is then never read backwards). ok is False where no segment agrees."""
+    a, d = xy[:-1], np.diff(xy, axis=0)
+    L2 = np.maximum((d * d).sum(-1), 1e-12)
+    rel = q[:, None] - a[None]  # (n, V-1, 2)
+    t = np.clip((rel * d[None]).sum(-1) / L2, 0.0, 1.0)
+    off = rel - t[..., None] * d[None]
+    herr = wrap_angle(q_yaw[:, None] - heading[None])  # (n, V-1)
+    dist = np.where(np.abs(herr) < gate, (off * off).sum(-1), np.inf)
+    k = np.argmin(dist, axis=1)
+    r = np.arange(len(q))
+    ok = np.isfinite(dist[r, k])
+    seg = d[k] / np.sqrt(L2[k])[:, None]
+    s = s_line[k] + t[r, k] * np.sqrt(L2[k])
+    lat = seg[:, 0] * rel[r, k, 1] - seg[:, 1] * rel[r, k, 0]
+    return s, lat, herr[r, k], ok
 
 
 # --- navigation command ------------------------------------------------------------------------
@@ -182,10 +278,16 @@ _X, _Y, _YAW, _VX, _VY, _SPEED, _ALON, _ALAT, _YR, _STEER = range(10)
 
 
 def build_sample(hist: History, frame: int, ego: int, graph: LaneGraph, cfg: SampleConfig,
-                 route_xy: np.ndarray | None = None, noise: NoiseConfig | None = None,
+                 route: list[int] | None = None, noise: NoiseConfig | None = None,
                  rng: np.random.Generator | None = None) -> dict[str, np.ndarray]:
-    """One sample in the ego frame at ``frame``; futures are filled where the history has
-    them (a logged episode) and marked invalid where not (closed loop)."""
+    """One sample (sim.schema) in the ego frame at ``frame``; futures are filled where the
+    history has them (a logged episode) and marked invalid where not (closed loop).
+
+    ``route``: the ego's route (lane ids) at this instant; it gives the navigation command,
+    the route flags, the reference line and the ego's route-relative offsets and lead.
+    Without one the command is "straight" and the route arrays are empty. Lane-relative
+    quantities of the other agents are read from their *perceived* poses (noise included).
+    """
     F, N = hist.valid.shape
     every = int(round(cfg.step / hist.dt))
     if abs(every * hist.dt - cfg.step) > 1e-9:
@@ -278,10 +380,111 @@ def build_sample(hist: History, frame: int, ego: int, graph: LaneGraph, cfg: Sam
     out["map_type"][:len(sel)] = pieces.types[sel]
     out["map_mask"] = np.zeros((M, P), bool)
     out["map_mask"][:len(sel)] = mask
-    cmd = COMMANDS.index("straight") if route_xy is None else navigation_command(
-        route_xy, origin, yaw0)
+    out["map_speed"] = np.zeros((M, P, 2), np.float32)
+    out["map_speed"][:len(sel)] = np.where(mask[..., None], pieces.speed[sel], 0.0)
+    out["map_route"] = np.zeros(M, np.int8)
+    rl = None if route is None else route_line(graph, route)
+    if rl is not None:
+        lanes_sel = pieces.lanes[sel]
+        flag = np.where(np.isin(lanes_sel, list(rl.lanes)), ROUTE_FLAGS.index("on_route"),
+                        np.where(np.isin(lanes_sel, list(rl.neighbours)),
+                                 ROUTE_FLAGS.index("lane_change_target"), 0))
+        out["map_route"][:len(sel)] = flag
+
+    # Lane-relative quantities from what the ego perceives now (the current history step).
+    seen = ok_h[:, -1]
+    cur_xy = from_frame(pos_h[:, -1], origin, yaw0)
+    cur_yaw = wrap_angle(yaw_h[:, -1] + yaw0)
+    cur_v = np.linalg.norm(vel_h[:, -1], axis=1)
+    frenet, lead = _lane_relative(graph, cur_xy, cur_yaw, cur_v, seen, hist.size[ids])
+    if rl is not None:
+        _route_relative(rl, cur_xy, cur_yaw, cur_v, seen, hist.size[ids], frenet, lead, out,
+                        origin, yaw0, cfg)
+    else:
+        out["route_ref"] = np.zeros((cfg.route_points, 4), np.float32)
+        out["route_speed"] = np.zeros((cfg.route_points, 2), np.float32)
+        out["route_mask"] = np.zeros(cfg.route_points, bool)
+    out["agent_frenet"] = np.zeros((A, 3), np.float32)
+    out["agent_frenet"][:n] = frenet
+    out["agent_lead"] = np.zeros((A, 3), np.float32)
+    out["agent_lead"][:n] = lead
+    cmd = COMMANDS.index("straight") if rl is None else navigation_command(rl.xy, origin, yaw0)
     out["command"] = np.array(cmd, np.int8)
     return out
+
+
+def _successors(graph: LaneGraph) -> np.ndarray:
+    """(L, L) bool: lane j is a successor of lane i (cached on the graph)."""
+    adj = getattr(graph, "_successor_matrix", None)
+    if adj is None:
+        adj = np.zeros((len(graph.lanes), len(graph.lanes)), bool)
+        for lane in graph.lanes:
+            adj[lane.id, list(lane.successors)] = True
+        graph._successor_matrix = adj  # type: ignore[attr-defined]
+    return adj
+
+
+def _lane_relative(graph: LaneGraph, xy: np.ndarray, yaw: np.ndarray, speed: np.ndarray,
+                   seen: np.ndarray, size: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Frenet offset / heading error to each agent's lane and the lead in its lane (or on a
+    successor lane): (n, 3) each, rows of unseen agents invalid."""
+    lane, s, d = graph.project(xy, yaw, max_heading_error=LANE_HEADING_GATE)
+    lid = np.maximum(lane, 0)
+    width = np.array([graph.lanes[k].width for k in lid])
+    length = np.array([graph.lanes[k].length for k in lid])
+    head = np.array([graph.lanes[k].heading_at(np.clip(sk, 0.0, graph.lanes[k].length))
+                     for k, sk in zip(lid, s, strict=True)]).reshape(-1)
+    on = seen & (lane >= 0) & (np.abs(d) <= width) & (s >= -1.0) & (s <= length + 1.0)
+    herr = wrap_angle(yaw - head)
+    frenet = np.stack([np.where(on, d, 0.0), np.where(on, herr, 0.0), on.astype(float)], 1)
+    same = lid[:, None] == lid[None]
+    succ = _successors(graph)[lid[:, None], lid[None]]
+    ahead = np.where(same & (s[None] > s[:, None]), s[None] - s[:, None],
+                     np.where(succ, length[:, None] - s[:, None] + s[None], np.inf))
+    both = on[:, None] & on[None] & ~np.eye(len(xy), dtype=bool)
+    gap = np.where(both, ahead - (size[:, None, 0] + size[None, :, 0]) / 2, np.inf)
+    j = np.argmin(gap, axis=1)
+    g = gap[np.arange(len(gap)), j]
+    ok = g < LEAD_RANGE
+    lead = np.stack([np.where(ok, np.maximum(g, 0.0), 0.0), np.where(ok, speed[j] - speed, 0.0),
+                     ok.astype(float)], 1)
+    return frenet, lead
+
+
+def _route_relative(rl: RouteLine, xy, yaw, speed, seen, size, frenet, lead, out, origin,
+                    yaw0, cfg: SampleConfig) -> None:
+    """The ego's rows of ``frenet`` / ``lead`` from its route (in place), and the route
+    reference line (``route_ref``, ``route_speed``, ``route_mask``) into ``out``."""
+    s, d, herr, ok = project_gated(rl.xy, rl.s, rl.heading, xy, yaw)
+    if ok[0]:
+        frenet[0] = (d[0], herr[0], 1.0)
+        s0 = float(s[0])
+    else:  # the ego faces against its whole route: no route-relative offsets
+        frenet[0] = 0.0
+        s0 = float(polyline_project(rl.xy, xy[:1], rl.s)[0][0])
+    cand = seen & ok & (np.abs(d) < 2.0) & (s > s0)
+    cand[0] = False
+    gap = np.where(cand, s - s0 - (size[0, 0] + size[:, 0]) / 2, np.inf)
+    j = int(np.argmin(gap))
+    lead[0] = ((max(gap[j], 0.0), speed[j] - speed[0], 1.0) if ok[0] and gap[j] < LEAD_RANGE
+               else 0.0)
+    # Reference line: every spacing from the ego's foot point; straight on past the end.
+    R, sp = cfg.route_points, cfg.polyline_spacing
+    st = s0 + sp * np.arange(R)
+    end = rl.s[-1]
+    inside = st <= end + 1e-9
+    k = np.clip(np.searchsorted(rl.s, st, side="right") - 1, 0, len(rl.heading) - 1)
+    hd = rl.heading[k]
+    pts = np.stack([np.interp(st, rl.s, rl.xy[:, 0]), np.interp(st, rl.s, rl.xy[:, 1])], 1)
+    extra = np.maximum(st - end, 0.0)
+    pts = pts + extra[:, None] * np.stack([np.cos(hd), np.sin(hd)], 1)
+    limit = rl.limit[np.clip(np.searchsorted(rl.s, st, side="right") - 1, 0, len(rl.s) - 1)]
+    local = to_frame(pts, origin, yaw0)
+    rel = hd - yaw0
+    out["route_ref"] = np.concatenate([local, np.cos(rel)[:, None], np.sin(rel)[:, None]],
+                                      1).astype(np.float32)
+    out["route_speed"] = np.stack([limit, curvature_speed(pts, limit)], 1).astype(np.float32)
+    out["route_mask"] = inside
 
 
 def _perturb(pos, yaw, vel, ok, noise: NoiseConfig, rng: np.random.Generator):

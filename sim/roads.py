@@ -410,12 +410,16 @@ class LaneGraph:
         A boundary shared by two same-direction neighbours appears once (from the lane on
         its right); the two directions of a road each draw their own centre line.
         """
-        out = [(lane.centerline, MapType.CENTERLINE) for lane in self.lanes]
+        return [(line, kind) for line, kind, _ in self.lane_polylines()]
+
+    def lane_polylines(self) -> list[tuple[np.ndarray, MapType, int]]:
+        """:meth:`polylines` with the id of the lane each line belongs to."""
+        out = [(lane.centerline, MapType.CENTERLINE, lane.id) for lane in self.lanes]
         for lane in self.lanes:
             if lane.right_type != MapType.NONE:
-                out.append((lane.boundary(-1), lane.right_type))
+                out.append((lane.boundary(-1), lane.right_type, lane.id))
             if lane.left_type != MapType.NONE and lane.left < 0:
-                out.append((lane.boundary(1), lane.left_type))
+                out.append((lane.boundary(1), lane.left_type, lane.id))
         return out
 
 

@@ -221,3 +221,49 @@ def test_scored_learned_planner_picks_the_best_pdm_mode(tmp_path):
     pdm = planner.scorer.score_plans(sample, modes, dt=0.5)
     k = [i for i in range(len(modes)) if np.allclose(modes[i], plan)]
     assert k and pdm[k[0]] == pdm.max()
+
+
+def test_a_learned_planner_trained_here_keeps_its_lane_on_a_straight_road(tmp_path):
+    """The smallest honest "it drives" check: an ego_only model trained for a few hundred
+    steps on six short cruise/follow scenes, through the MPC in MuJoCo on a straight road for
+    10 s, stays on the drivable area with its body inside its lane (|offset| + half its
+    width <= half the lane width), and keeps moving."""
+    from experiments.generate import GenerateConfig, generate
+    from experiments.train import TrainConfig, train
+    from models.fump import ModelConfig
+
+    sc = ScenarioConfig(duration=12.0, ego_mix={"cruise": 1.0, "follow": 1.0})
+    data = tmp_path / "data"
+    generate(GenerateConfig(scenes=6, scenes_per_shard=3, seed=5, split=(0.84, 0.16, 0.0),
+                            scenario=sc), data, progress=False)
+    cfg = TrainConfig(data=str(data), steps=300, batch_size=16, warmup=20, log_every=50,
+                      val_every=150, model=ModelConfig(variant="ego_only", d_model=32, heads=4))
+    train(cfg, tmp_path / "run", progress=False)
+    planner = make_planner(str(tmp_path / "run" / "best.pt"))
+    seed = next(s for s in range(100, 200)
+                if sample_scenario(sc, s, "cruise").map.family == "straight")
+    scn = sample_scenario(sc, seed, "cruise")
+    cl = ClosedLoopConfig(scenario=sc, goal_time=10.0)
+    res = run_closed_loop(scn, planner, cl)
+    f0 = res.start_frame
+    xy, yaw = res.states[f0:, 0, :2], res.states[f0:, 0, 2]
+    graph = graph_for(scn.map)
+    lane, _, d = graph.project(xy, yaw, lanes=list(scn.routes[0]))
+    assert res.scores["dac"] == 1.0 and not res.planner_failures
+    margin = np.array([graph.lanes[k].width for k in lane]) / 2 - res.size[0, 1] / 2
+    assert (np.abs(d) <= margin).all(), (np.abs(d).max(), margin.min())
+    assert res.states[f0:, 0, 5].mean() > 3.0  # it drives, not parks
+
+
+def test_perfect_tracker_puts_the_ego_on_the_plan():
+    """--tracker perfect: the ego is placed on each plan's reference, so the driven path
+    follows the plans to centimetres; the expert still completes the scene."""
+    scn = sample_scenario(SHORT.scenario, 4, "cruise")
+    cfg = dataclasses.replace(SHORT, tracker="perfect")
+    res = run_closed_loop(scn, ExpertPlanner(), cfg)
+    assert not res.planner_failures and res.scores["dac"] == 1.0
+    t_plan, poses = res.plans[2]
+    f = int(round(t_plan * 10)) + 5  # half a second into that plan: its first pose
+    assert np.linalg.norm(res.states[f, 0, :2] - poses[1, :2]) < 0.15
+    with pytest.raises(ValueError, match="tracker"):
+        ClosedLoopConfig(tracker="teleport")

@@ -11,6 +11,7 @@ from models.fump import FUMP, VARIANTS, ModelConfig, build, ego_l2, load_model
 from models.losses import candidate_endpoints, wta_loss
 from models.memory import MemoryQueue
 from models.synthetic import synthetic_batch, transform_batch
+from sim.schema import SAMPLE
 
 SMALL = dict(d_model=32, heads=4)
 
@@ -88,10 +89,9 @@ def test_permuting_agents_and_polylines(variant, batch):
     pa = torch.cat((torch.zeros(1, dtype=torch.long), 1 + torch.randperm(A - 1, generator=g)))
     pm = torch.randperm(M, generator=g)
     perm = dict(batch)
-    for k in ("agent_hist", "agent_size", "agent_class", "agent_fut", "agent_fut_valid",
-              "agent_mask", "agent_state"):
+    for k in (k for k, f in SAMPLE.items() if f.shape[:1] == ("A",)):
         perm[k] = batch[k][:, pa]
-    for k in ("map_polylines", "map_type", "map_mask"):
+    for k in (k for k, f in SAMPLE.items() if f.shape[:1] == ("M",)):
         perm[k] = batch[k][:, pm]
     with torch.no_grad():
         a, b = model(batch), model(perm)
@@ -402,6 +402,85 @@ def test_ego_perturbation_recovers_to_the_expert_path():
         fut0, fut1 = batch["agent_fut"][b, 0, -1, :2], out["agent_fut"][b, 0, -1, :2]
         assert torch.allclose(fut0 @ R.T + shift, fut1, atol=1e-4)  # back on the expert path
         first0, first1 = batch["agent_fut"][b, 0, 0, :2], out["agent_fut"][b, 0, 0, :2]
-        w = (1 / 6) ** 2 * (3 - 2 / 6)  # smoothstep at 0.5 s of a 3 s recovery
-        expected = w * (first0 @ R.T + shift) + (1 - w) * first0  # mostly "as before"
+        w = (1 / 3) ** 2 * (3 - 2 / 3)  # smoothstep at 0.5 s of the 1.5 s recovery
+        expected = w * (first0 @ R.T + shift) + (1 - w) * first0
         assert torch.allclose(first1, expected, atol=1e-4)
+        r0, r1 = batch["route_ref"][b, :, :2], out["route_ref"][b, :, :2]
+        assert torch.allclose(r0 @ R.T + shift, r1, atol=1e-4)  # the route moves too
+        # The ego's lane offset grows by the lateral shift, its heading error by the turn.
+        dy = float((-shift @ R)[1])
+        f0, f1 = batch["agent_frenet"][b, 0], out["agent_frenet"][b, 0]
+        assert abs(float(f1[0] - f0[0]) - dy) < 1e-4
+        assert abs(float(f1[1] - f0[1]) + ang) < 1e-5
+        assert torch.equal(batch["agent_frenet"][b, 1:], out["agent_frenet"][b, 1:])
+
+
+# -- v2 inputs: ego-state dropout, route-relative decoding --------------------------------------
+
+
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_the_ego_history_is_not_read(variant, batch):
+    """ego_history=False (the default): the ego's past poses change nothing, STP included."""
+    model = small(variant).eval()
+    other = dict(batch)
+    hist = batch["agent_hist"].clone()
+    hist[:, 0, :-1, :6] += torch.randn_like(hist[:, 0, :-1, :6])
+    other["agent_hist"] = hist
+    with torch.no_grad():
+        a, b = model(batch), model(other)
+    for k in ("plan", "plan_scores", "state"):
+        assert torch.equal(a[k], b[k]), k
+
+
+@pytest.mark.parametrize("variant", ("ad_mlp", "ego_only", "fump"))
+def test_state_dropout_removes_the_kinematics_in_training(variant, batch):
+    """With state_dropout = 1 the training forward pass does not read acceleration, yaw
+    rate and steering (their values do not change the plan); at 0 it does."""
+    def run(p, state):
+        torch.manual_seed(0)
+        model = FUMP(ModelConfig(variant=variant, d_model=32, heads=4, memory_capacity=50,
+                                 state_dropout=p, state_mask_p=0.0)).train()
+        b = dict(batch)
+        b["ego_state"] = state
+        return model(b, torch.Generator().manual_seed(3))["plan"]
+
+    bumped = batch["ego_state"].clone()
+    bumped[:, 1:] += 0.3
+    assert torch.equal(run(1.0, batch["ego_state"]), run(1.0, bumped))
+    assert not torch.allclose(run(0.0, batch["ego_state"]), run(0.0, bumped))
+
+
+def test_route_decoding_at_zero_offset_lies_on_the_reference_line():
+    """along_route: s along the line, d = 0, residual 0 -> poses on the polyline with its
+    heading; d shifts along the left normal; past the end it extrapolates straight."""
+    from models.geometry import along_route
+
+    R, sp = 64, 1.5
+    s = torch.arange(R) * sp
+    kappa = 0.02  # an arc of radius 50 m
+    ref = torch.stack((torch.sin(kappa * s) / kappa, (1 - torch.cos(kappa * s)) / kappa,
+                       torch.cos(kappa * s), torch.sin(kappa * s)), -1)[None]
+    st = torch.tensor([0.0, 7.3, 20.0, 41.1, 60.0, 90.0])
+    raw = torch.stack((st, torch.zeros(6), torch.zeros(6)), -1)[None, None]
+    poses = along_route(raw, ref, sp)[0, 0]
+    a, b = ref[0, :-1, :2], ref[0, 1:, :2]  # the reference polyline's segments
+    q = poses[:4, :2, None].transpose(1, 2)  # (4, 1, 2): the poses within the line
+    t = (((q - a) * (b - a)).sum(-1) / ((b - a) ** 2).sum(-1)).clamp(0, 1)
+    dist = (q - (a + t[..., None] * (b - a))).norm(dim=-1).min(1).values
+    assert (dist < 1e-4).all(), dist
+    assert torch.allclose(poses[:, 2], kappa * st, atol=2e-2)
+    left = along_route(raw + torch.tensor([0.0, 1.0, 0.0]), ref, sp)[0, 0]
+    n = torch.stack((-torch.sin(poses[:, 2]), torch.cos(poses[:, 2])), -1)
+    assert torch.allclose(((left[:, :2] - poses[:, :2]) * n).sum(-1), torch.ones(6), atol=2e-2)
+    beyond = along_route(torch.tensor([[[[float(s[-1]) + 10.0, 0.0, 0.0]]]]), ref, sp)[0, 0, 0]
+    chord = ref[0, -1, :2] - ref[0, -2, :2]  # straight on along the last segment
+    assert torch.allclose(beyond[:2], ref[0, -1, :2] + 10.0 * chord / chord.norm(), atol=1e-3)
+
+
+def test_route_decoding_gives_gradients_to_arclength(batch):
+    model = small("ego_only").train()
+    out = model(batch, torch.Generator().manual_seed(0))
+    loss, _ = model.loss(batch, out)
+    loss.backward()
+    g = model.planner.head.traj[-1].weight.grad
+    assert g is not None and torch.isfinite(g).all() and g.abs().sum() > 0

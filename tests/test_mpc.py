@@ -229,3 +229,24 @@ def test_buffer_evaluation_matches_the_casadi_call():
     assert np.allclose(fast, slow, atol=1e-12)
     A, B, c = model.split(fast)
     assert A.shape == (30, 6, 6) and B.shape == (30, 6, 2) and c.shape == (30, 6)
+
+
+def test_reference_from_a_plan_starts_at_the_ego_state():
+    """With the ego's speed the spline leaves the current pose along its heading at that
+    speed, whatever the plan's first poses say; without it (natural spline) it does not."""
+    from mpc.reference import Reference
+
+    yaw0, v0 = 0.7, 8.0
+    # A plan whose first step bends away from the heading (a plan with a heading error).
+    plan = np.array([[4.0, 0.6, 0.15], [8.0, 1.4, 0.2], [12.0, 2.4, 0.25], [16.0, 3.4, 0.25]])
+    ref = Reference.from_plan(plan, 0.5, np.array([3.0, -2.0]), yaw0, 10.0, speed=v0)
+    x, y, yaw, v = ref.sample(np.array([10.0]))[0]
+    assert np.allclose([x, y, yaw], [3.0, -2.0, yaw0], atol=1e-9)
+    assert abs(v - v0) < 1e-6
+    vel = ref._spline(10.0, 1)  # the spline's own start velocity
+    assert np.allclose(vel, v0 * np.array([np.cos(yaw0), np.sin(yaw0)]), atol=1e-9)
+    free = Reference.from_plan(plan, 0.5, np.array([3.0, -2.0]), yaw0, 10.0)
+    fv = free._spline(10.0, 1)
+    assert abs(np.arctan2(fv[1], fv[0]) - yaw0) > 0.02 or abs(np.hypot(*fv) - v0) > 0.5
+    with pytest.raises(ValueError, match="start_speed"):
+        Reference.from_plan(plan, 0.5, np.zeros(2), 0.0, 0.0, speed=float("nan"))

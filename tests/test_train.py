@@ -141,3 +141,42 @@ def test_motion_metrics_on_hand_built_modes():
     assert r["min_fde"] == pytest.approx(1.0)
     assert r["miss_rate"] == 0.0
     assert math.isclose(motion_metrics(modes[:, 1:], gt, np.ones((1, 6), bool))["miss_rate"], 1.0)
+
+
+def test_closed_loop_selection_keeps_the_best_closed_loop_checkpoint(tiny_data, tmp_path):
+    """best.pt follows the selection score (a hand-made sequence here), not validation L2;
+    best_l2.pt keeps the L2 choice; the scores are logged beside the losses."""
+    scores = iter([0.3, 0.8, 0.5, 0.6])
+    seen = []
+
+    def selector(model):
+        seen.append(model.training)
+        return {"pdms": next(scores), "dac": 1.0, "success": 0.5}
+
+    cfg = replace(tiny_cfg(tiny_data, variant="ego_only", select_every=4), steps=16)
+    summary = train(cfg, tmp_path, progress=False, selector=selector)
+    rows = read_csv(tmp_path / "metrics.csv")
+    picked = [float(r["select/pdms"]) for r in rows if r["select/pdms"]]
+    assert picked == [0.3, 0.8, 0.5, 0.6]
+    best = torch.load(tmp_path / "best.pt", weights_only=True)
+    assert best["step"] == 8 and best["best_cl"] == 0.8
+    assert (tmp_path / "best_l2.pt").is_file() and summary["best_select_pdms"] == 0.8
+    with pytest.raises(ValueError, match="select_every"):
+        tiny_cfg(tiny_data, select_every=3)
+
+
+def test_closed_loop_selector_drives_training_scenes(tiny_data):
+    """The real selector: scenes of the dataset's training split, one per family."""
+    import json
+
+    from experiments.selection import ClosedLoopSelector
+    from models.fump import FUMP
+    from sim.scenarios import sample_scenario, scene_seed
+
+    sel = ClosedLoopSelector(tiny_data, n=1)
+    man = json.loads((tiny_data / "manifest.json").read_text())
+    train_seeds = {scene_seed(man["generator"]["seed"], i) for i in man["splits"]["train"]}
+    assert {s.seed for s in sel.scenes} <= train_seeds
+    assert sample_scenario(sel.cl.scenario, sel.scenes[0].seed).family == sel.scenes[0].family
+    res = sel(FUMP(ModelConfig(variant="ego_only", d_model=16, heads=2)).train())
+    assert set(res) == {"pdms", "dac", "success"} and 0.0 <= res["pdms"] <= 1.0
