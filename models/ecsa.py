@@ -45,15 +45,31 @@ def zones(el: Elements) -> torch.Tensor:
     return torch.where(el.mask, z, -1)
 
 
-def knn_in_zone(pos: torch.Tensor, zone: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Indices (B, N, k) of the k nearest other nodes of the same zone, and which exist."""
+TIE_DISTANCE = 1e-3
+"""K-NN distances are compared in buckets of this size [m] ..."""
+TIE_BEARING = 1e-3
+"""... and equal ones ordered by the sender's bearing in the receiver's frame, in buckets of
+this size [rad]: regular procedural maps have exact ties, which float rounding after a
+rigid motion would otherwise break differently (the choice stays rigid-motion invariant)."""
+
+
+def knn_in_zone(pos: torch.Tensor, cs: torch.Tensor, zone: torch.Tensor, k: int
+                ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Indices (B, N, k) of the k nearest other nodes of the same zone, and which exist.
+    Ties (to TIE_DISTANCE) go to the smaller bearing in the receiver's frame (cs: headings)."""
     B, N, _ = pos.shape
     k = max(min(k, N - 1), 1)
-    d2 = ((pos[:, :, None] - pos[:, None]) ** 2).sum(-1)  # (B, N, N)
+    rel = to_local(pos[:, None], pos[:, :, None], cs[:, :, None])  # (B, N, N, 2): j seen by i
+    dist = torch.sqrt((rel * rel).sum(-1) + 1e-12)
+    bearing = torch.atan2(rel[..., 1], rel[..., 0])
+    nb = 2 * round(math.pi / TIE_BEARING) + 2
+    order = (torch.round(bearing.double() / TIE_BEARING) + nb / 2) / nb  # in (0, 1)
+    # float64: a bucket index of ~1e5 leaves float32 no room for the bearing order.
+    key = torch.round(dist.double() / TIE_DISTANCE) + 0.5 * order.double()
     ok = (zone[:, :, None] == zone[:, None]) & (zone[:, None] >= 0)
     ok &= ~torch.eye(N, dtype=torch.bool, device=pos.device)
-    d2 = torch.where(ok, d2, torch.inf)
-    vals, idx = torch.topk(-d2, k, dim=-1)
+    key = torch.where(ok, key, torch.inf)
+    vals, idx = torch.topk(-key, k, dim=-1)
     return idx, torch.isfinite(vals)
 
 
@@ -113,7 +129,7 @@ class ECSA(nn.Module):
 
     def forward(self, el: Elements) -> tuple[Elements, dict[str, torch.Tensor]]:
         zone = zones(el)  # (B, N)
-        nbr, emask = knn_in_zone(el.pos, zone, self.knn)
+        nbr, emask = knn_in_zone(el.pos, el.cs, zone, self.knn)
         h, pos = el.h, el.pos
         for layer in self.egnn:
             h, pos = layer(h, pos, el, nbr, emask)

@@ -484,3 +484,33 @@ def test_route_decoding_gives_gradients_to_arclength(batch):
     loss.backward()
     g = model.planner.head.traj[-1].weight.grad
     assert g is not None and torch.isfinite(g).all() and g.abs().sum() > 0
+
+
+@pytest.fixture(scope="module")
+def real_batch():
+    """Real samples of regular procedural maps (exact ties in neighbour distances)."""
+    from models.data import to_tensors
+    from sim.dataset import episode_samples
+    from sim.episode import run_episode
+    from sim.perception import SampleConfig
+    from sim.scenarios import ScenarioConfig, sample_scenario
+
+    sc = ScenarioConfig(duration=8.0)
+    parts = [episode_samples(run_episode(sample_scenario(sc, 2, fam), sc), SampleConfig(), 0)
+             for fam in ("intersection_left", "roundabout", "uturn")]
+    return to_tensors({k: np.concatenate([p[k] for p in parts]) for k in parts[0]})
+
+
+@pytest.mark.parametrize("variant", ("ump_ecsa", "fump"))
+def test_invariance_holds_on_real_samples(variant, real_batch):
+    """Rotated and translated real samples give the same plans and forecasts moved with
+    them (<= 1e-4 m): neighbour selection is tie-robust (models.ecsa.knn_in_zone)."""
+    model = FUMP(ModelConfig(variant=variant)).eval()
+    with torch.no_grad():
+        a = model(real_batch)
+        for angle, shift in ((2.1, (37.0, -12.5)), (1.0, (5.0, 5.0)), (-2.9, (-20.0, 44.0))):
+            b = model(transform_batch(real_batch, angle, shift))
+            assert (move(a["plan"][..., :2], angle, shift) - b["plan"][..., :2]).norm(
+                dim=-1).max() <= 1e-4
+            am = real_batch["agent_mask"]
+            assert (move(a["motion"], angle, shift) - b["motion"]).norm(dim=-1)[am].max() <= 1e-4
