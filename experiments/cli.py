@@ -81,6 +81,10 @@ def cmd_generate(args: argparse.Namespace) -> int:
     c = man["counts"]
     print(f"wrote {out}: {c['scenes']} scenes, {c['samples']} samples, D_ego {c['d_ego']}, "
           f"D_agent {c['d_agent']} ({c['d_agent'] / max(c['d_ego'], 1):.1f} : 1)")
+    if c.get("d_ego_recovery") or c.get("d_agent_recovery"):
+        print(f"recovery windows (a disturbance in the history): D_ego {c['d_ego_recovery']}, "
+              f"D_agent {c['d_agent_recovery']} "
+              f"({c['d_agent_recovery'] / max(c['d_ego_recovery'], 1):.1f} : 1)")
     return 0
 
 

@@ -78,6 +78,10 @@ class ClosedLoopConfig:
     goal_time: float = 15.0
     """The route goal is where the expert ego was at this time of the reference run [s];
     the ego has until the end of the episode to get there (else a timeout)."""
+    stop_at_goal: bool = True
+    """The episode ends when the ego reaches the goal (CARLA-style route completion): a
+    planner faster than the expert would otherwise drive on past the goal to the map's end,
+    where no demonstration ever went."""
 
     def __post_init__(self) -> None:
         if self.tracker not in TRACKERS:
@@ -236,6 +240,7 @@ def run_closed_loop(scn: Scenario, planner: Planner, cfg: ClosedLoopConfig = Clo
     timings = dict.fromkeys(("physics", "traffic", "observation", "planner", "tracker",
                              "scoring"), 0.0)
     clock = time.perf_counter
+    last = frames - 1
     for i in range(n_steps + 1):
         t = i * dt
         if i % every_log == 0:
@@ -243,6 +248,10 @@ def run_closed_loop(scn: Scenario, planner: Planner, cfg: ClosedLoopConfig = Clo
             states[f] = state_row(st)
             if i > i_warm and isinstance(tracker, MPCTracker) and tracker.last_solution:
                 predictions.append((t, tracker.last_solution["x"][:, :2].copy()))
+            if (cfg.stop_at_goal and i > i_warm
+                    and route_arclength(line, st.xy[:1])[0] >= goal_s):
+                last = f
+                break
         if i == n_steps:
             break
         driving = i >= i_warm
@@ -294,7 +303,8 @@ def run_closed_loop(scn: Scenario, planner: Planner, cfg: ClosedLoopConfig = Clo
 
     t0 = clock()
     f0 = i_warm // every_log
-    times = np.arange(frames) * every_log * dt
+    states, valid = states[:last + 1], valid[:last + 1]
+    times = np.arange(last + 1) * every_log * dt
     r = Rollout(time=times[f0:],
                 xy=states[f0:, :, :2], yaw=states[f0:, :, 2], speed=states[f0:, :, 5],
                 valid=valid[f0:], size=world.size, route=route)
@@ -303,7 +313,7 @@ def run_closed_loop(scn: Scenario, planner: Planner, cfg: ClosedLoopConfig = Clo
                            timeout=s_end < goal_s - 0.5,
                            route_lanes=candidate_lanes(graph, route + reference.routes[0]))
     timings["scoring"] += clock() - t0
-    timings["simulated"] = sc.duration
+    timings["simulated"] = float(times[-1])
     n_fallback = sum(not s.ok for _, s in tracker.log)
     scores["planner_failures"] = len(failures)
     return EpisodeResult(scn.family, scn.seed, planner.name, scores, failures, n_fallback,

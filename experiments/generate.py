@@ -33,6 +33,7 @@ from sim.dataset import (
 from sim.episode import run_episode
 from sim.files import sha256_file, write_json_atomic
 from sim.perception import SampleConfig
+from sim.episode import Disturbances
 from sim.scenarios import MANOEUVRES, ScenarioConfig, sample_scenario, scene_seed
 
 
@@ -52,6 +53,9 @@ class GenerateConfig:
     """Planning samples per second of episode."""
     scenario: ScenarioConfig = field(default_factory=ScenarioConfig)
     sample: SampleConfig = field(default_factory=SampleConfig)
+    disturbances: Disturbances = field(default_factory=Disturbances)
+    """DART-style bursts on every expert's executed commands (off by default); future steps
+    after a burst starts are not labels (sim.dataset.episode_samples)."""
 
     def __post_init__(self) -> None:
         if self.scenes < 1:
@@ -89,7 +93,7 @@ def build_shard(cfg: GenerateConfig, k: int, out: Path) -> dict:
     t0 = time.perf_counter()
     for i in cfg.shard_scenes(k):
         scn = sample_scenario(cfg.scenario, scene_seed(cfg.seed, i))
-        log = run_episode(scn, cfg.scenario)
+        log = run_episode(scn, cfg.scenario, cfg.disturbances)
         sim_time += float(log.time[-1])
         samples.append(episode_samples(log, cfg.sample, i, cfg.sample_hz))
         scenes.append(scene_record(log))
@@ -101,7 +105,7 @@ def build_shard(cfg: GenerateConfig, k: int, out: Path) -> dict:
 
 
 SHARD_ENTRY = ("file", "scenes", "samples", "scene_samples", "sha256", "bytes", "d_ego",
-               "d_agent")
+               "d_agent", "d_ego_recovery", "d_agent_recovery")
 """The sidecar fields a manifest lists per shard."""
 
 
@@ -113,18 +117,22 @@ def write_shard(out: Path, k: int, arrays: dict[str, np.ndarray], first_scene: i
     path = out / f"{shard_name(k)}.npz"
     digest = write_arrays(path, arrays)
     full = arrays["agent_fut_valid"].all(axis=2) & arrays["agent_mask"]
+    recovery = full & arrays["agent_recovering"]
     rec = {"file": path.name, "scenes": [first_scene, first_scene + len(scene_samples)],
            "samples": int(len(arrays["scene"])), "sha256": digest,
            "scene_samples": scene_samples, "bytes": path.stat().st_size,
-           "d_ego": int(full[:, 0].sum()), "d_agent": int(full[:, 1:].sum()), **extra}
+           "d_ego": int(full[:, 0].sum()), "d_agent": int(full[:, 1:].sum()),
+           "d_ego_recovery": int(recovery[:, 0].sum()),
+           "d_agent_recovery": int(recovery[:, 1:].sum()), **extra}
     write_json_atomic(out / f"{shard_name(k)}.json", rec)
     return rec
 
 
 def shard_counts(shards: list[dict]) -> dict:
     """Manifest counts summed over shard records."""
-    return {"shards": len(shards), **{k: sum(s[k] for s in shards)
-                                      for k in ("samples", "d_ego", "d_agent")}}
+    return {"shards": len(shards), **{k: sum(s.get(k, 0) for s in shards)
+                                      for k in ("samples", "d_ego", "d_agent",
+                                                "d_ego_recovery", "d_agent_recovery")}}
 
 
 def _worker(args: tuple[GenerateConfig, int, str]) -> dict:

@@ -71,8 +71,22 @@ def episode_samples(log: EpisodeLog, cfg: SampleConfig, scene: int,
             labels[a] = MANOEUVRES.index(classify(
                 graph, log.states[w, vid, :2], log.states[w, vid, COL["yaw"]],
                 log.states[w, vid, COL["speed"]], lanes[lo:hi + 1, vid]))
+        recovering = np.zeros(cfg.max_agents, bool)
+        if log.disturbed is not None and log.disturbed.any():
+            # A future step is a label only if no burst touched the vehicle between the
+            # sample time and that step; a burst inside the history makes it a recovery.
+            ids = smp["agent_id"]
+            real = ids >= 0
+            dist = log.disturbed[:, np.maximum(ids, 0)] & real[None]  # (F, A)
+            ff = f + step * np.arange(1, cfg.future + 1)
+            hit = np.stack([dist[f + 1:min(g, len(dist) - 1) + 1].any(0) for g in ff], 1)
+            smp["agent_fut_valid"] &= ~hit
+            smp["agent_fut"][~smp["agent_fut_valid"]] = 0.0
+            past = dist[max(f - cfg.history * step, 0):f + 1].any(0)
+            recovering = past & smp["agent_fut_valid"].all(1) & real
         for k in SAMPLE_KEYS:
             out[k].append(smp[k])
+        out["agent_recovering"].append(recovering)
         out["agent_id"].append(smp["agent_id"])
         out["agent_label"].append(labels)
         out["scene"].append(scene)

@@ -96,6 +96,10 @@ META = {
     "time": Field((), "float32", "s", "sample time in the episode"),
     "seed": Field((), "uint64", "-", "scene seed"),
     "frame": Field((), "int16", "-", "log frame of the sample"),
+    "agent_recovering": Field(("A",), "bool", "-",
+                              "the agent's executed commands were disturbed during its history "
+                              "(sim.episode.Disturbances) and its future is clean: a recovery "
+                              "demonstration"),
 }
 
 SAMPLE_KEYS = tuple(SAMPLE)

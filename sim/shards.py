@@ -198,8 +198,11 @@ class DatasetReader:
 
 
 def demonstration_counts(reader: DatasetReader) -> dict[str, int]:
-    """D_ego and D_agent: ego and other-vehicle future trajectories with a full future."""
-    a = reader.arrays(("agent_fut_valid", "agent_mask"))
+    """D_ego and D_agent: ego and other-vehicle future trajectories with a full future; and
+    the same for recovery windows (a disturbance in the history, sim.episode.Disturbances)."""
+    a = reader.arrays(("agent_fut_valid", "agent_mask", "agent_recovering"))
     full = a["agent_fut_valid"].all(axis=2) & a["agent_mask"]
+    rec = a["agent_recovering"] & full
     return {"samples": int(len(full)), "d_ego": int(full[:, 0].sum()),
-            "d_agent": int(full[:, 1:].sum())}
+            "d_agent": int(full[:, 1:].sum()), "d_ego_recovery": int(rec[:, 0].sum()),
+            "d_agent_recovery": int(rec[:, 1:].sum())}

@@ -173,3 +173,38 @@ def test_noise_touches_only_the_other_agents():
 def test_invalid_generate_config_names_the_field(bad, field):
     with pytest.raises(ValueError, match=field):
         GenerateConfig(**bad)
+
+
+def test_disturbances_are_deterministic_and_their_windows_are_not_labels():
+    """DART-style bursts: the same scene gives the same disturbed run; future steps after a
+    burst touched the vehicle are invalid labels; recovery windows are flagged; rate 0 is
+    the undisturbed run bit for bit."""
+    from sim.dataset import episode_samples
+    from sim.episode import Disturbances, run_episode
+    from sim.scenarios import ScenarioConfig, sample_scenario
+
+    sc = ScenarioConfig(duration=9.0)
+    scn = sample_scenario(sc, 5, "cruise")
+    d = Disturbances(rate=0.4, steer=0.05, accel=0.5)
+    a, b = run_episode(scn, sc, d), run_episode(scn, sc, d)
+    assert np.array_equal(a.states, b.states) and np.array_equal(a.disturbed, b.disturbed)
+    clean = run_episode(scn, sc)
+    assert np.array_equal(run_episode(scn, sc, Disturbances()).states, clean.states)
+    assert a.disturbed.any() and not clean.disturbed.any()
+    assert not np.allclose(a.states, clean.states)
+    smp = episode_samples(a, SampleConfig(), 0)
+    step = 5
+    for i, f in enumerate(smp["frame"]):
+        for j, vid in enumerate(smp["agent_id"][i]):
+            if vid < 0:
+                break
+            for k in range(6):
+                g = f + step * (k + 1)
+                touched = a.disturbed[f + 1:min(g, len(a.time) - 1) + 1, vid].any()
+                if touched:
+                    assert not smp["agent_fut_valid"][i, j, k]
+            hist = a.disturbed[max(f - 4 * step, 0):f + 1, vid].any()
+            assert smp["agent_recovering"][i, j] == (hist and smp["agent_fut_valid"][i, j].all())
+    assert smp["agent_recovering"].any()
+    with pytest.raises(ValueError, match="Disturbances.rate"):
+        Disturbances(rate=-1.0)
