@@ -30,10 +30,9 @@ from sim.dataset import (
     scene_split,
     write_arrays,
 )
-from sim.episode import run_episode
+from sim.episode import Disturbances, run_episode
 from sim.files import sha256_file, write_json_atomic
 from sim.perception import SampleConfig
-from sim.episode import Disturbances
 from sim.scenarios import MANOEUVRES, ScenarioConfig, sample_scenario, scene_seed
 
 
