@@ -216,7 +216,7 @@ def run_closed_loop(scn: Scenario, planner: Planner, cfg: ClosedLoopConfig = Clo
     tracker = make_tracker(cfg.tracker, params)
     route = list(scn.routes[0])
     line = route_polyline(graph, route)  # navigation command and route progress alike
-    s_ref = route_arclength(line, reference.states[:, 0, :2])
+    s_ref = route_arclength(line, reference.states[:, 0, :2], reference.states[:, 0, 2])
     goal_s = float(s_ref[min(int(round(cfg.goal_time * sc.log_hz)), len(s_ref) - 1)])
 
     dt = sc.world.dt_ctrl
@@ -249,7 +249,7 @@ def run_closed_loop(scn: Scenario, planner: Planner, cfg: ClosedLoopConfig = Clo
             if i > i_warm and isinstance(tracker, MPCTracker) and tracker.last_solution:
                 predictions.append((t, tracker.last_solution["x"][:, :2].copy()))
             if (cfg.stop_at_goal and i > i_warm
-                    and route_arclength(line, st.xy[:1])[0] >= goal_s):
+                    and route_arclength(line, st.xy[:1], st.yaw[:1])[0] >= goal_s):
                 last = f
                 break
         if i == n_steps:
@@ -308,7 +308,7 @@ def run_closed_loop(scn: Scenario, planner: Planner, cfg: ClosedLoopConfig = Clo
     r = Rollout(time=times[f0:],
                 xy=states[f0:, :, :2], yaw=states[f0:, :, 2], speed=states[f0:, :, 5],
                 valid=valid[f0:], size=world.size, route=route)
-    s_end = float(route_arclength(line, states[-1:, 0, :2])[0])
+    s_end = float(route_arclength(line, states[-1:, 0, :2], states[-1:, 0, 2])[0])
     scores = score_rollout(graph, r, reference_progress=reference_progress, goal_s=goal_s,
                            timeout=s_end < goal_s - 0.5,
                            route_lanes=candidate_lanes(graph, route + reference.routes[0]))

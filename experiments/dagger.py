@@ -151,9 +151,11 @@ def collect_scene(scn, policy: Planner, cl: ClosedLoopConfig, index: int, beta: 
     # EP against the expert's own progress in the reference run (eval-closed reads it
     # against PDM-Closed's, which would cost one more episode per scene).
     line = route_polyline(graph_for(scn.map), list(scn.routes[0]))
-    s_ref = route_arclength(line, reference.states[:, 0, :2])
+    s_ref = route_arclength(line, reference.states[:, 0, :2], reference.states[:, 0, 2])
     f0 = int(round(cl.warmup * sc.log_hz))
-    res = run_closed_loop(scn, planner, cl, reference=reference,
+    # The whole episode (not stopped at the goal): the others' futures of late samples
+    # come from the log's remaining seconds.
+    res = run_closed_loop(scn, planner, replace(cl, stop_at_goal=False), reference=reference,
                           reference_progress=float(s_ref[-1] - s_ref[f0]))
     n = res.states.shape[1]
     log = EpisodeLog(scenario=scn, time=res.time, states=res.states, size=res.size,

@@ -58,7 +58,7 @@ class ClosedLoopSelector:
         if scn.seed not in self._refs:
             ref = run_episode(scn, self.cl.scenario)
             line = route_polyline(graph_for(scn.map), list(scn.routes[0]))
-            s = route_arclength(line, ref.states[:, 0, :2])
+            s = route_arclength(line, ref.states[:, 0, :2], ref.states[:, 0, 2])
             f0 = int(round(self.cl.warmup * self.cl.scenario.log_hz))
             self._refs[scn.seed] = (ref, float(s[-1] - s[f0]))
         return self._refs[scn.seed]

@@ -15,7 +15,7 @@ import numpy as np
 
 from sim.episode import comfort_flags
 from sim.geometry import box_corners, boxes_overlap, polyline_arclength, polyline_project
-from sim.perception import route_polyline
+from sim.perception import project_gated, route_polyline
 from sim.roads import LaneGraph
 
 STOPPED = 0.05
@@ -180,9 +180,22 @@ def time_to_collision(graph: LaneGraph, r: Rollout) -> float:
     return 0.0 if ttc_frames(graph, r).any() else 1.0
 
 
-def route_arclength(line: np.ndarray, xy: np.ndarray) -> np.ndarray:
-    """Arclength along ``line`` (M, 2) of the nearest point to each of ``xy`` (F, 2)."""
-    return polyline_project(line, xy)[0]
+def route_arclength(line: np.ndarray, xy: np.ndarray, yaw: np.ndarray | None = None
+                    ) -> np.ndarray:
+    """Arclength along ``line`` (M, 2) of the nearest point to each of ``xy`` (F, 2); with
+    headings ``yaw`` (F,) only segments within 60 deg of the heading count, so a route that
+    passes close to itself (a U-turn's two legs) is never read on the wrong leg (points that
+    no segment agrees with fall back to the plain nearest point)."""
+    s, _ = polyline_project(line, xy)
+    if yaw is None:
+        return s
+    seg = np.diff(line, axis=0)
+    keep = np.linalg.norm(seg, axis=1) > 1e-9
+    pts = np.concatenate([line[:1], line[1:][keep]])
+    heading = np.arctan2(seg[keep, 1], seg[keep, 0])
+    sg, _, _, ok = project_gated(pts, polyline_arclength(pts), heading, np.asarray(xy, float),
+                                 np.asarray(yaw, float))
+    return np.where(ok, sg, s)
 
 
 def ego_progress(progress: float, reference: float) -> float:
@@ -256,7 +269,7 @@ def score_rollout(graph: LaneGraph, r: Rollout, reference_progress: float | None
     dac = float(drivable_frames(graph, r).all())
     ttc = time_to_collision(graph, r)
     line = route_polyline(graph, r.route)
-    s = route_arclength(line, r.xy[:, 0])
+    s = route_arclength(line, r.xy[:, 0], r.yaw[:, 0])
     progress = float(s[-1] - s[0])
     ep = ego_progress(progress, progress if reference_progress is None else reference_progress)
     c = comfort(r)

@@ -134,7 +134,7 @@ def test_route_goal_comes_from_the_reference_run():
     ref = run_episode(scn, SHORT.scenario)
     r = run_closed_loop(scn, ExpertPlanner(), SHORT, reference=ref)
     line = route_polyline(graph_for(scn.map), scn.routes[0])
-    s = route_arclength(line, ref.states[:, 0, :2])
+    s = route_arclength(line, ref.states[:, 0, :2], ref.states[:, 0, 2])
     assert r.goal_s == pytest.approx(s[60])
     assert r.scores["rc"] == pytest.approx(100.0) and r.scores["success"]
 
