@@ -266,7 +266,8 @@ def run_closed_loop(scn: Scenario, planner: Planner, cfg: ClosedLoopConfig = Clo
                 traj = planner.plan(sample)
                 _check_plan(traj)
                 reference_traj = Reference.from_plan(traj.poses, traj.dt, pose[:2],
-                                                     float(pose[2]), t, float(st.speed[0]))
+                                                     float(pose[2]), t,
+                                                     max(float(st.speed[0]), 0.0))
                 plans.append((t, reference_traj.poses.copy()))
             except Exception as e:  # noqa: BLE001 -- any planner error is a recorded failure
                 failures.append((t, f"{type(e).__name__}: {e}"))

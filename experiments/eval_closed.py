@@ -170,7 +170,7 @@ def _run_scene(task: tuple[str, int]) -> list[dict]:
         if p.name == REFERENCE and ref_progress is None:  # its own EP is 1 by definition
             ref_progress = r.scores["progress"]
         rec = r.summary()
-        rec.update(k=k, reference_progress=ref_progress,
+        rec.update(k=k, reference_progress=ref_progress, train_seed=p.seed,
                    predictions=[{"time": t, "xy": np.round(x, 2).tolist()}
                                 for t, x in r.predictions[::5]])
         out.append(rec)
@@ -215,6 +215,7 @@ def aggregate(records: list[dict], cfg: EvalClosedConfig) -> dict:
                 ab[name] = float(np.mean([r["scores"]["success"] for r in rs]))
         ab["mean"] = float(np.mean(list(ab.values()))) if ab else float("nan")
         out["abilities"][p] = ab
+    out["over_seeds"] = over_seeds(records, cfg)
     out["timing"] = {}
     for p in planners:
         rs = [r for r in records if r["planner"] == p]
@@ -223,6 +224,39 @@ def aggregate(records: list[dict], cfg: EvalClosedConfig) -> dict:
         wall = sum(tot.values())
         out["timing"][p] = {"real_time_factor": sim_s / max(wall, 1e-9),
                             "shares": {k: v / max(wall, 1e-9) for k, v in tot.items()}}
+    return out
+
+
+SEED_KEYS = ("pdms", "success", "dac")
+
+
+def over_seeds(records: list[dict], cfg: EvalClosedConfig) -> dict:
+    """Per split, for every learned planner evaluated with >= 2 training seeds (its name up to
+    ``@``, ``+pdm`` kept apart): the per-seed means, their mean and 95 % t-interval
+    half-width (METRICS.md, Statistics)."""
+    from scipy.stats import t as student
+
+    out: dict = {}
+    seeded = [r for r in records if r.get("train_seed") is not None]
+    groups = dict.fromkeys(r["planner"].split("@")[0] for r in seeded)
+    for split in cfg.splits:
+        fams = set(SPLITS[split])
+        table = {}
+        for g in groups:
+            rs = [r for r in seeded if r["planner"].split("@")[0] == g and r["family"] in fams]
+            seeds = sorted({r["train_seed"] for r in rs})
+            if len(seeds) < 2:
+                continue
+            row: dict = {"seeds": seeds, "episodes_per_seed": len(rs) // len(seeds)}
+            for key in SEED_KEYS:
+                vals = np.array([np.mean([float(r["scores"][key]) for r in rs
+                                          if r["train_seed"] == sd]) for sd in seeds])
+                half = student.ppf(0.975, len(vals) - 1) * vals.std(ddof=1) / np.sqrt(len(vals))
+                row[key] = {"mean": float(vals.mean()), "ci95": float(half),
+                            "values": vals.tolist()}
+            table[g] = row
+        if table:
+            out[split] = table
     return out
 
 
@@ -245,6 +279,16 @@ def markdown(res: dict) -> str:
                 f"{_f(r['success'], 2)} | {_f(r['collision_rate'], 2)} | "
                 f"{_f(r['at_fault_rate'], 2)} | {r['planner_failures']} "
                 f"({r['planner_failure_episodes']} ep.) |")
+        lines.append("")
+    for split, table in res.get("over_seeds", {}).items():
+        lines += [f"## {split}: learned planners over training seeds (mean ± 95 % t-interval "
+                  f"of the per-seed means)", "",
+                  "| planner | seeds | scenes per seed | PDMS | success | DAC |",
+                  "|---|---|---|---|---|---|"]
+        for g, r in table.items():
+            cells = " | ".join(f"{r[k]['mean']:.3f} ± {r[k]['ci95']:.3f}" for k in SEED_KEYS)
+            lines.append(f"| {g} | {', '.join(map(str, r['seeds']))} | "
+                         f"{r['episodes_per_seed']} | {cells} |")
         lines.append("")
     names = list(ABILITIES) + ["mean"]
     lines += ["## Abilities (success rate)", "", "| planner | " + " | ".join(names) + " |",
