@@ -267,3 +267,25 @@ def test_perfect_tracker_puts_the_ego_on_the_plan():
     assert np.linalg.norm(res.states[f, 0, :2] - poses[1, :2]) < 0.15
     with pytest.raises(ValueError, match="tracker"):
         ClosedLoopConfig(tracker="teleport")
+
+
+def test_over_seeds_gives_mean_and_t_interval_of_per_seed_means():
+    """Hand-made records: two training seeds of one variant on two held-out scenes each."""
+    from experiments.eval_closed import over_seeds
+
+    def rec(name, seed, fam, pdms, success):
+        return {"planner": name, "train_seed": seed, "family": fam,
+                "scores": {"pdms": pdms, "success": success, "dac": 1.0}}
+
+    records = [rec("fump@runs/a", 0, "cruise", 0.8, True),
+               rec("fump@runs/a", 0, "merge", 0.6, False),
+               rec("fump@runs/b", 1, "cruise", 1.0, True),
+               rec("fump@runs/b", 1, "merge", 1.0, True),
+               rec("expert", None, "cruise", 1.0, True)]
+    res = over_seeds(records, EvalClosedConfig(splits=("held_out",)))["held_out"]
+    assert set(res) == {"fump"} and res["fump"]["seeds"] == [0, 1]
+    pd = res["fump"]["pdms"]
+    assert pd["values"] == pytest.approx([0.7, 1.0]) and pd["mean"] == pytest.approx(0.85)
+    # t(0.975, 1) = 12.706; std of (0.7, 1.0) with ddof 1 = 0.2121; / sqrt(2)
+    assert pd["ci95"] == pytest.approx(12.706 * 0.21213 / 2 ** 0.5, rel=1e-3)
+    assert res["fump"]["success"]["mean"] == pytest.approx(0.75)
