@@ -17,7 +17,6 @@ from planners.rules import ExpertPlanner, LaneFollower, PDMClosed
 from sim.episode import run_episode
 from sim.metrics import route_arclength, route_polyline
 from sim.perception import History, build_sample
-from sim.perception import route_polyline as cmd_route
 from sim.roads import MapConfig, build_map
 from sim.scenarios import ScenarioConfig, graph_for, sample_scenario
 
@@ -60,7 +59,8 @@ def test_log_replay_others_follow_the_reference():
     scn = sample_scenario(cfg.scenario, 5, "intersection_straight")
     ref = run_episode(scn, cfg.scenario)
     r = run_closed_loop(scn, ConstantVelocity(), cfg, reference=ref)
-    err = np.linalg.norm(r.states[:, 1:, :2] - ref.states[:, 1:, :2], axis=-1)
+    n = len(r.states)  # the episode ends at the goal
+    err = np.linalg.norm(r.states[:, 1:, :2] - ref.states[:n, 1:, :2], axis=-1)
     assert err.max() < 0.5, err.max()
 
 
@@ -212,8 +212,7 @@ def test_scored_learned_planner_picks_the_best_pdm_mode(tmp_path):
     ref = run_episode(scn, SHORT.scenario)
     graph = graph_for(scn.map)
     hist = History(ref.states, ref.valid, ref.size, ref.cls, 0.1)
-    sample = build_sample(hist, 20, 0, graph, SHORT.sample, route_xy=cmd_route(
-        graph, scn.routes[0]))
+    sample = build_sample(hist, 20, 0, graph, SHORT.sample, route=list(scn.routes[0]))
     pose = ref.states[20, 0, :3]
     planner.reset(PlanContext(graph=graph, route=list(scn.routes[0]), pose=pose))
     plan = planner.plan(sample).poses
