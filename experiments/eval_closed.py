@@ -133,9 +133,16 @@ def make_planner(spec: str, use_command: bool = True):
 
 def planner_names(specs: list[str], planners: list) -> list[str]:
     """Unique display names: the variant, with the checkpoint's two parent folders where
-    two share one (``fump@study400/fump``)."""
+    two share one (``fump@study400/fump``), and the checkpoint's file name where it is not
+    best.pt (``fump@study400/fump/best_l2``)."""
     names = [p.name for p in planners]
-    return [n if names.count(n) == 1 else f"{n}@{'/'.join(Path(s).parts[-3:-1])}"
+
+    def where(s: str) -> str:
+        path = Path(s.removesuffix("+pdm"))
+        stem = "" if path.name == "best.pt" else f"/{path.stem}"
+        return f"{'/'.join(path.parts[-3:-1])}{stem}"
+
+    return [n if names.count(n) == 1 else f"{n}@{where(s)}"
             for n, s in zip(names, specs, strict=True)]
 
 
@@ -164,13 +171,13 @@ def _run_scene(task: tuple[str, int]) -> list[dict]:
     scn = sample_scenario(cl.scenario, scene_seed(cfg.seed, family, k), family)
     ref = run_episode(scn, cl.scenario)
     out, ref_progress = [], None
-    for p in _WORKER["planners"]:
+    for p, spec in zip(_WORKER["planners"], _WORKER["specs"], strict=True):
         r: EpisodeResult = run_closed_loop(scn, p, cl, reference=ref,
                                            reference_progress=ref_progress)
         if p.name == REFERENCE and ref_progress is None:  # its own EP is 1 by definition
             ref_progress = r.scores["progress"]
         rec = r.summary()
-        rec.update(k=k, reference_progress=ref_progress, train_seed=p.seed,
+        rec.update(k=k, reference_progress=ref_progress, train_seed=p.seed, spec=spec,
                    predictions=[{"time": t, "xy": np.round(x, 2).tolist()}
                                 for t, x in r.predictions[::5]])
         out.append(rec)
@@ -238,12 +245,18 @@ def over_seeds(records: list[dict], cfg: EvalClosedConfig) -> dict:
 
     out: dict = {}
     seeded = [r for r in records if r.get("train_seed") is not None]
-    groups = dict.fromkeys(r["planner"].split("@")[0] for r in seeded)
+
+    def group(r: dict) -> str:  # the variant (+pdm kept), and the checkpoint file unless best
+        name = r["planner"].split("@")[0]
+        stem = r["planner"].split("@")[1].split("/")[-1] if "@" in r["planner"] else ""
+        return name if not stem.startswith("best_") else f"{name} ({stem})"
+
+    groups = dict.fromkeys(group(r) for r in seeded)
     for split in cfg.splits:
         fams = set(SPLITS[split])
         table = {}
         for g in groups:
-            rs = [r for r in seeded if r["planner"].split("@")[0] == g and r["family"] in fams]
+            rs = [r for r in seeded if group(r) == g and r["family"] in fams]
             seeds = sorted({r["train_seed"] for r in rs})
             if len(seeds) < 2:
                 continue
