@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from sim.experts import Experts
-from sim.roads import LaneGraph
+from sim.roads import LaneGraph, candidate_lanes  # noqa: F401 (re-exported)
 from sim.scenarios import Scenario, ScenarioConfig, graph_for
 from sim.vehicle import CLASS_IDS
 from sim.world import World
@@ -254,18 +254,6 @@ def _merge_lane(graph: LaneGraph, lane: int) -> bool:
     ln = graph.lanes[lane]
     return ln.kind == "ramp" or ln.turn == "merge" or any(
         graph.lanes[p].kind == "ramp" for p in ln.predecessors)
-
-
-def candidate_lanes(graph: LaneGraph, route: list[int]) -> list[int]:
-    """A route's lanes with their neighbours and the neighbours' successors (where a vehicle
-    could be after lane changes)."""
-    out = set(route)
-    for lid in route:
-        for nb in (graph.lanes[lid].left, graph.lanes[lid].right):
-            if nb >= 0:
-                out.add(nb)
-                out.update(graph.lanes[nb].successors)
-    return sorted(out)
 
 
 def vehicle_lanes(log: EpisodeLog, every: int = 5) -> tuple[np.ndarray, np.ndarray]:

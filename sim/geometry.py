@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 
@@ -85,24 +87,68 @@ def polyline_arclength(points: np.ndarray) -> np.ndarray:
     return np.concatenate([[0.0], np.cumsum(seg)])
 
 
+def _nearest_segment(line: np.ndarray, q: np.ndarray, dist_mask: np.ndarray | None = None):
+    """For points q (n, 2): index k of the nearest segment of ``line`` (P, 2) (segments
+    where ``dist_mask`` (n, P - 1) is False are skipped), the position t on it, the offsets
+    rel (n, P - 1, 2), segment vectors d, squared lengths L2, and whether one was found."""
+    a, d = line[:-1], np.diff(line, axis=0)
+    L2 = np.maximum((d * d).sum(-1), 1e-12)
+    rel = q[:, None] - a[None]
+    t = np.clip((rel * d[None]).sum(-1) / L2, 0.0, 1.0)
+    off = rel - t[..., None] * d[None]
+    dist = (off * off).sum(-1)
+    if dist_mask is not None:
+        dist = np.where(dist_mask, dist, np.inf)
+    k = np.argmin(dist, axis=1)
+    r = np.arange(len(q))
+    return k, t[r, k], rel[r, k], d[k], L2[k], np.isfinite(dist[r, k])
+
+
+def _frenet(k, t, rel, d, L2, s_line):
+    seg = d / np.sqrt(L2)[:, None]
+    s = s_line[k] + t * np.sqrt(L2)
+    lat = seg[:, 0] * rel[:, 1] - seg[:, 1] * rel[:, 0]  # cross product: left +
+    return s, lat
+
+
 def polyline_project(line: np.ndarray, q: np.ndarray, s_line: np.ndarray | None = None
                      ) -> tuple[np.ndarray, np.ndarray]:
     """Arclength and signed lateral offset (left +) of points q (..., 2) at their nearest
     point on a polyline (P, 2); ``s_line`` (P,) the vertices' arclengths (from 0 when None)."""
     s_line = polyline_arclength(line) if s_line is None else s_line
     shape = q.shape[:-1]
-    q = q.reshape(-1, 2)
-    a, d = line[:-1], np.diff(line, axis=0)
-    L2 = np.maximum((d * d).sum(-1), 1e-12)
-    rel = q[:, None] - a[None]
-    t = np.clip((rel * d[None]).sum(-1) / L2, 0.0, 1.0)
-    off = rel - t[..., None] * d[None]
-    k = np.argmin((off * off).sum(-1), axis=1)
-    r = np.arange(len(q))
-    seg = d[k] / np.sqrt(L2[k])[:, None]
-    s = s_line[k] + t[r, k] * np.sqrt(L2[k])
-    lat = seg[:, 0] * rel[r, k, 1] - seg[:, 1] * rel[r, k, 0]  # cross product: left +
+    k, t, rel, d, L2, _ = _nearest_segment(line, q.reshape(-1, 2))
+    s, lat = _frenet(k, t, rel, d, L2, s_line)
     return s.reshape(shape), lat.reshape(shape)
+
+
+def project_gated(xy: np.ndarray, s_line: np.ndarray, heading: np.ndarray, q: np.ndarray,
+                  q_yaw: np.ndarray, gate: float = math.radians(60)
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`polyline_project` of points q (n, 2) with headings q_yaw (n,) among the
+    segments whose heading (``heading`` (V - 1,)) is within ``gate`` of the point's own (a
+    route that passes close to itself, as a U-turn's does, is then never read backwards).
+    Returns arclength, lateral offset, heading error (q_yaw - segment) and ok (False where no
+    segment agrees)."""
+    herr = wrap_angle(q_yaw[:, None] - heading[None])  # (n, V-1)
+    k, t, rel, d, L2, ok = _nearest_segment(xy, q, np.abs(herr) < gate)
+    s, lat = _frenet(k, t, rel, d, L2, s_line)
+    return s, lat, herr[np.arange(len(q)), k], ok
+
+
+def point_curvature(points: np.ndarray) -> np.ndarray:
+    """(n,) unsigned three-point curvature [1/m] at the vertices of a polyline (n, 2); end
+    points take their neighbour's (zeros for fewer than three points)."""
+    n = len(points)
+    kappa = np.zeros(n)
+    if n >= 3:
+        a, b, c = points[:-2], points[1:-1], points[2:]
+        ab, bc, ca = (np.linalg.norm(b - a, axis=1), np.linalg.norm(c - b, axis=1),
+                      np.linalg.norm(a - c, axis=1))
+        cross = np.abs((b - a)[:, 0] * (c - a)[:, 1] - (b - a)[:, 1] * (c - a)[:, 0])
+        kappa[1:-1] = 2 * cross / np.maximum(ab * bc * ca, 1e-12)
+        kappa[0], kappa[-1] = kappa[1], kappa[-2]
+    return kappa
 
 
 def resample_polyline(points: np.ndarray, spacing: float) -> np.ndarray:

@@ -14,8 +14,14 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from sim.episode import comfort_flags
-from sim.geometry import box_corners, boxes_overlap, polyline_arclength, polyline_project
-from sim.perception import project_gated, route_polyline
+from sim.geometry import (
+    box_corners,
+    boxes_overlap,
+    polyline_arclength,
+    polyline_project,
+    project_gated,
+)
+from sim.perception import route_polyline
 from sim.roads import LaneGraph
 
 STOPPED = 0.05

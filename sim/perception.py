@@ -14,8 +14,16 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
-from sim.geometry import from_frame, polyline_arclength, polyline_project, to_frame, wrap_angle
-from sim.roads import LaneGraph, MapType
+from sim.geometry import (
+    from_frame,
+    point_curvature,
+    polyline_arclength,
+    polyline_project,
+    project_gated,
+    to_frame,
+    wrap_angle,
+)
+from sim.roads import LaneGraph, MapType, candidate_lanes
 from sim.schema import COMMANDS, EGO_STATE, LEAD_RANGE, ROUTE_FLAGS  # noqa: F401 (re-exported)
 
 CURVE_LAT_ACCEL = 2.0
@@ -113,15 +121,7 @@ def curvature_speed(points: np.ndarray, limit: np.ndarray | float) -> np.ndarray
     """(n,) speed at which each point of a polyline (n, 2) is driven at CURVE_LAT_ACCEL of
     lateral acceleration (three-point curvature; end points take their neighbour's), capped
     at ``limit``."""
-    n = len(points)
-    kappa = np.zeros(n)
-    if n >= 3:
-        a, b, c = points[:-2], points[1:-1], points[2:]
-        ab, bc, ca = (np.linalg.norm(b - a, axis=1), np.linalg.norm(c - b, axis=1),
-                      np.linalg.norm(a - c, axis=1))
-        cross = np.abs((b - a)[:, 0] * (c - a)[:, 1] - (b - a)[:, 1] * (c - a)[:, 0])
-        kappa[1:-1] = 2 * cross / np.maximum(ab * bc * ca, 1e-12)
-        kappa[0], kappa[-1] = kappa[1], kappa[-2]
+    kappa = point_curvature(points)
     v = np.sqrt(CURVE_LAT_ACCEL / np.maximum(kappa, 1e-9))
     return np.minimum(v, limit)
 
@@ -195,39 +195,11 @@ def route_line(graph: LaneGraph, route: list[int] | tuple[int, ...]) -> RouteLin
     keep = np.r_[True, np.linalg.norm(np.diff(xy, axis=0), axis=1) > 1e-6]
     xy, limit = xy[keep], limit[keep]
     seg = np.diff(xy, axis=0)
-    nb: set[int] = set()
-    for k in key:
-        for n in (graph.lanes[k].left, graph.lanes[k].right):
-            if n >= 0:
-                nb.add(n)
-                nb.update(graph.lanes[n].successors)
+    nb = set(candidate_lanes(graph, list(key))) - set(key)
     out = RouteLine(xy, polyline_arclength(xy), np.arctan2(seg[:, 1], seg[:, 0]), limit,
-                    frozenset(key), frozenset(nb - set(key)))
+                    frozenset(key), frozenset(nb))
     cache[key] = out
     return out
-
-
-def project_gated(xy: np.ndarray, s_line: np.ndarray, heading: np.ndarray, q: np.ndarray,
-                  q_yaw: np.ndarray, gate: float = LANE_HEADING_GATE
-                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Arclength, lateral offset (left +), heading error (q_yaw - line) and ok of points q
-    (n, 2) at their nearest point on a polyline (V, 2), among the segments whose heading is
-    within ``gate`` of the point's own (a route that passes close to itself, as a U-turn's
-    does, is then never read backwards). ok is False where no segment agrees."""
-    a, d = xy[:-1], np.diff(xy, axis=0)
-    L2 = np.maximum((d * d).sum(-1), 1e-12)
-    rel = q[:, None] - a[None]  # (n, V-1, 2)
-    t = np.clip((rel * d[None]).sum(-1) / L2, 0.0, 1.0)
-    off = rel - t[..., None] * d[None]
-    herr = wrap_angle(q_yaw[:, None] - heading[None])  # (n, V-1)
-    dist = np.where(np.abs(herr) < gate, (off * off).sum(-1), np.inf)
-    k = np.argmin(dist, axis=1)
-    r = np.arange(len(q))
-    ok = np.isfinite(dist[r, k])
-    seg = d[k] / np.sqrt(L2[k])[:, None]
-    s = s_line[k] + t[r, k] * np.sqrt(L2[k])
-    lat = seg[:, 0] * rel[r, k, 1] - seg[:, 1] * rel[r, k, 0]
-    return s, lat, herr[r, k], ok
 
 
 # --- navigation command ------------------------------------------------------------------------

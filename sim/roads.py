@@ -22,7 +22,7 @@ from typing import Callable
 import numpy as np
 from matplotlib.path import Path as MplPath
 
-from sim.geometry import polyline_arclength, resample_polyline
+from sim.geometry import point_curvature, polyline_arclength, resample_polyline
 
 
 class MapType(IntEnum):
@@ -475,14 +475,20 @@ def offset(points: np.ndarray, headings: np.ndarray, d: float) -> np.ndarray:
 
 def curve_speed(points: np.ndarray, limit: float, lat_accel: float = 2.0) -> float:
     """Speed limit of a curved lane from its tightest radius: sqrt(a_lat * R), capped."""
-    p = points
-    a, b, c = p[:-2], p[1:-1], p[2:]
-    ab, bc, ca = (np.linalg.norm(b - a, axis=1), np.linalg.norm(c - b, axis=1),
-                  np.linalg.norm(a - c, axis=1))
-    cross = np.abs((b - a)[:, 0] * (c - a)[:, 1] - (b - a)[:, 1] * (c - a)[:, 0])
-    kappa = 2 * cross / np.maximum(ab * bc * ca, 1e-12)
-    k = float(np.max(kappa)) if len(kappa) else 0.0
+    k = float(np.max(point_curvature(points)[1:-1])) if len(points) >= 3 else 0.0
     return float(min(limit, math.sqrt(lat_accel / k))) if k > 1e-6 else limit
+
+
+def candidate_lanes(graph: "LaneGraph", route: list[int]) -> list[int]:
+    """A route's lanes with their neighbours and the neighbours' successors (where a vehicle
+    could be after lane changes)."""
+    out = set(route)
+    for lid in route:
+        for nb in (graph.lanes[lid].left, graph.lanes[lid].right):
+            if nb >= 0:
+                out.add(nb)
+                out.update(graph.lanes[nb].successors)
+    return sorted(out)
 
 
 class _Builder:
