@@ -5,8 +5,9 @@ median and p90 over ``calls`` calls after a warm-up, in eval mode under
 ``torch.inference_mode``. Training: samples per second of forward + loss + backward +
 AdamW step at batch 32 with the dataset's A = 16, M = 64, one thread. The reference,
 timed in the same run the same way, is one ``nn.TransformerEncoderLayer`` (width 64,
-4 heads) over the same 96 tokens: the ratio says how many such layers a variant costs,
-which is comparable across machines where milliseconds are not.
+4 heads) over the same 96 tokens, for inference and for training (batch 32): the ratios say
+how many such layers a variant costs, which is comparable across machines where
+milliseconds and samples per second are not.
 """
 
 from __future__ import annotations
@@ -36,6 +37,26 @@ def _latency(fn, calls: int) -> tuple[float, float]:
     return statistics.median(ts) * 1e3, ts[int(0.9 * (len(ts) - 1))] * 1e3
 
 
+def _ref_train(layer: nn.Module, tokens: torch.Tensor, steps: int) -> float:
+    """Samples per second of training the reference layer (forward, a sum loss, backward,
+    AdamW step) at batch 32 on the same 96 tokens per sample."""
+    layer.train()
+    opt = torch.optim.AdamW(layer.parameters(), lr=1e-4)
+
+    def step():
+        loss = layer(tokens).square().mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+
+    step()
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        step()
+    layer.eval()
+    return steps * tokens.shape[0] / (time.perf_counter() - t0)
+
+
 def bench_models(calls: int = 200, train_steps: int = 10, variants=VARIANTS,
                  cfg: ModelConfig | None = None) -> dict:
     threads = torch.get_num_threads()
@@ -49,6 +70,7 @@ def bench_models(calls: int = 200, train_steps: int = 10, variants=VARIANTS,
         with torch.inference_mode():
             ref_ms, _ = _latency(lambda: ref(tokens), calls)
         batch = synthetic_batch(32, 16, 64, seed=1)
+        ref_sps = _ref_train(ref, tokens.expand(32, -1, -1).contiguous(), train_steps)
         rows = []
         for v in variants:
             torch.manual_seed(0)
@@ -73,8 +95,9 @@ def bench_models(calls: int = 200, train_steps: int = 10, variants=VARIANTS,
             sps = train_steps * 32 / (time.perf_counter() - t0)
             rows.append({"variant": v, "parameters": sum(p.numel() for p in model.parameters()),
                          "latency_ms": med, "latency_p90_ms": p90, "ratio_to_ref": med / ref_ms,
-                         "train_samples_per_s": sps})
-        return {"reference_ms": ref_ms, "rows": rows, "calls": calls}
+                         "train_samples_per_s": sps, "train_cost_to_ref": ref_sps / sps})
+        return {"reference_ms": ref_ms, "reference_train_samples_per_s": ref_sps, "rows": rows,
+                "calls": calls}
     finally:
         torch.set_num_threads(threads)
 
@@ -83,14 +106,15 @@ def main(calls: int = 200) -> dict:
     res = bench_models(calls=calls)
     print(f"Model benchmark: batch 1, A = 32, M = 64, one thread, median of {res['calls']} "
           f"calls; reference TransformerEncoderLayer(64, 4) on 96 tokens: "
-          f"{res['reference_ms']:.3f} ms")
+          f"{res['reference_ms']:.3f} ms; training it: "
+          f"{res['reference_train_samples_per_s']:.0f} samples/s")
     print("| variant | parameters | latency [ms] | p90 [ms] | x reference layer | "
-          "train samples/s (B 32, A 16) |")
-    print("|---|---|---|---|---|---|")
+          "train samples/s (B 32, A 16) | train cost x reference layer |")
+    print("|---|---|---|---|---|---|---|")
     for r in res["rows"]:
         print(f"| {r['variant']} | {r['parameters']:,} | {r['latency_ms']:.2f} | "
               f"{r['latency_p90_ms']:.2f} | {r['ratio_to_ref']:.1f} | "
-              f"{r['train_samples_per_s']:.0f} |")
+              f"{r['train_samples_per_s']:.0f} | {r['train_cost_to_ref']:.1f} |")
     fump = next(r for r in res["rows"] if r["variant"] == "fump")
     print(f"target: fump <= {TARGET_MS:.0f} ms -> {fump['latency_ms']:.2f} ms "
           f"({'met' if fump['latency_ms'] <= TARGET_MS else 'NOT met'})")

@@ -10,6 +10,7 @@ receiver's frame (models.geometry) the attention is invariant to rigid motions o
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 
@@ -38,25 +39,76 @@ class RelAttention(nn.Module):
     def forward(self, q: torch.Tensor, kv: torch.Tensor, mask: torch.Tensor,
                 rel: torch.Tensor | None = None) -> torch.Tensor:
         """q (B, I, Q, D); kv (B, J, D) or (B, I, J, D); mask (B, J) or (B, I, J), True where
-        a key exists; rel (B, I, J, R) or None. Returns the updated q."""
+        a key exists; rel (B, I, J, R) or None. Returns the updated q (a receiver without
+        keys gets a zero attention output, not NaN)."""
         B, I, Q, D = q.shape
         kvn = self.norm_kv(kv)
         k, v = self.wk(kvn), self.wv(kvn)
-        if k.dim() == 3:
-            k, v, mask = k[:, None], v[:, None], mask[:, None]  # (B, 1, J, D)
-        if rel is not None:
+        qh = self.wq(self.norm_q(q)).view(B, I, Q, self.h, self.dh)
+        if rel is None:
+            out = self._fused(qh, k, v, mask)
+        else:
             if self.rel is None:
                 raise ValueError("RelAttention built without rel_dim got relative encodings")
-            rk, rv = self.rel(rel).chunk(2, -1)  # (B, I, J, D)
-            k, v = k + rk, v + rv
-        J = k.shape[-2]
-        qh = self.wq(self.norm_q(q)).view(B, I, Q, self.h, self.dh)
-        kh = k.reshape(B, k.shape[1], J, self.h, self.dh).expand(B, I, J, self.h, self.dh)
-        vh = v.reshape(B, v.shape[1], J, self.h, self.dh).expand(B, I, J, self.h, self.dh)
-        logits = torch.einsum("biqhd,bijhd->biqhj", qh, kh) / self.dh**0.5  # (B, I, Q, h, J)
-        m = mask[:, :, None, None, :]
-        logits = logits.masked_fill(~m, -1e9)
-        att = torch.softmax(logits, -1) * m  # rows without keys give zeros, not NaN
-        out = torch.einsum("biqhj,bijhd->biqhd", att, vh).reshape(B, I, Q, D)
-        q = q + self.wo(out)
+            out = self._relative(qh, k, v, mask, rel)
+        q = q + self.wo(out.reshape(B, I, Q, D))
         return q + self.ff(self.norm_ff(q))
+
+    def _fused(self, qh: torch.Tensor, k: torch.Tensor, v: torch.Tensor, mask: torch.Tensor
+               ) -> torch.Tensor:
+        """Plain attention through torch's fused kernel. Returns (B, I, Q, h, dh)."""
+        B, I, Q, h, dh = qh.shape
+        if k.dim() == 3:  # keys shared by all receivers: the receivers join the queries
+            J = k.shape[1]
+            qs = qh.reshape(B, I * Q, h, dh).transpose(1, 2)  # (B, h, I Q, dh)
+            ks, vs = (x.view(B, J, h, dh).transpose(1, 2) for x in (k, v))  # (B, h, J, dh)
+            m = mask.view(B, 1, 1, J)
+        else:
+            J = k.shape[2]
+            qs = qh.reshape(B * I, Q, h, dh).transpose(1, 2)  # (B I, h, Q, dh)
+            ks, vs = (x.reshape(B * I, J, h, dh).transpose(1, 2) for x in (k, v))
+            m = mask.reshape(B * I, 1, 1, J)
+        has = m.any(-1, keepdim=True)  # a row without keys attends to all, then is zeroed
+        out = F.scaled_dot_product_attention(qs, ks, vs, attn_mask=m | ~has)
+        out = out * has.to(out.dtype)
+        return out.transpose(1, 2).reshape(B, I, Q, h, dh)
+
+    def _relative(self, qh: torch.Tensor, k: torch.Tensor, v: torch.Tensor, mask: torch.Tensor,
+                  rel: torch.Tensor) -> torch.Tensor:
+        """Attention with the relative encoding added to keys and values. Its MLP's last
+        linear layer is folded into the queries and the attention weights
+        (``q . (W r + b) = (W^T q) . r + q . b``), so the per-pair keys and values
+        (B, I, J, D) are never built, only the hidden layer r (B, I, J, E) is. Returns
+        (B, I, Q, h, dh)."""
+        B, I, Q, h, dh = qh.shape
+        D = h * dh
+        if mask.dim() == 2:
+            mask = mask[:, None]  # (B, 1, J)
+        if k.dim() == 3:  # shared keys: the receivers join the queries
+            J = k.shape[1]
+            kh, vh = k.view(B, J, h, dh), v.view(B, J, h, dh)
+            logits = torch.einsum("bnhd,bjhd->bnhj", qh.reshape(B, I * Q, h, dh), kh)
+            logits = logits.view(B, I, Q, h, J)
+        else:
+            J = k.shape[2]
+            kh, vh = k.view(B, I, J, h, dh), v.view(B, I, J, h, dh)
+            logits = torch.einsum("biqhd,bijhd->biqhj", qh, kh)  # (B, I, Q, h, J)
+        r = self.rel[:-1](rel)  # (B, I, J, E): hidden layer of the relative encoding
+        last = self.rel[-1]
+        E = r.shape[-1]
+        wk, wv = last.weight[:D].view(h, dh, E), last.weight[D:].view(h, dh, E)
+        bk, bv = last.bias[:D].view(h, dh), last.bias[D:].view(h, dh)
+        qr = torch.einsum("biqhd,hde->biqhe", qh, wk)  # queries seen by the hidden layer
+        # r @ qr^T (not qr @ r^T): r's gradient then comes back in r's own layout.
+        lr = torch.matmul(r, qr.reshape(B, I, Q * h, E).transpose(-1, -2))  # (B, I, J, Q h)
+        lr = lr.view(B, I, J, Q, h).permute(0, 1, 3, 4, 2)
+        logits = (logits + lr + torch.einsum("biqhd,hd->biqh", qh, bk)[..., None]) / dh**0.5
+        m = mask[:, :, None, None, :]
+        att = torch.softmax(logits.masked_fill(~m, -1e9), -1) * m  # no keys: zeros, not NaN
+        if vh.dim() == 4:
+            out = torch.einsum("bnhj,bjhd->bnhd", att.reshape(B, I * Q, h, J), vh)
+            out = out.view(B, I, Q, h, dh)
+        else:
+            out = torch.einsum("biqhj,bijhd->biqhd", att, vh)
+        ar = torch.matmul(att.reshape(B, I, Q * h, J), r).view(B, I, Q, h, E)  # weighted r
+        return out + torch.einsum("biqhe,hde->biqhd", ar, wv) + att.sum(-1)[..., None] * bv

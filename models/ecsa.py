@@ -95,7 +95,7 @@ class EGNNLayer(nn.Module):
 
     def forward(self, h: torch.Tensor, pos: torch.Tensor, el: Elements, nbr: torch.Tensor,
                 emask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        hj, pj = _gather(h, nbr), _gather(pos, nbr)  # (B, N, k, D), (B, N, k, 2)
+        pj = _gather(pos, nbr)  # (B, N, k, 2)
         csj, vj = _gather(el.cs, nbr), _gather(el.vel, nbr)
         shape = pj.shape
         rel = relative_features(pos[:, :, None].expand(shape), el.cs[:, :, None].expand(shape),
@@ -103,7 +103,13 @@ class EGNNLayer(nn.Module):
         diff = pos[:, :, None] - pj  # (B, N, k, 2) [m]
         r2 = (diff * diff).sum(-1, keepdim=True)
         e = emask[..., None].to(h.dtype)
-        m = self.msg(torch.cat((h[:, :, None].expand_as(hj), hj, rel, r2 / 900.0), -1)) * e
+        # The message MLP's first layer on cat(h_i, h_j, rel, r2), split by input block: the
+        # node terms are projected once per node (B, N, D), not once per edge (B, N, k, D).
+        first, D = self.msg[0], h.shape[-1]
+        w_i, w_j, w_e = first.weight.split((D, D, first.in_features - 2 * D), 1)
+        pre = ((h @ w_i.T + first.bias)[:, :, None] + _gather(h @ w_j.T, nbr)
+               + torch.cat((rel, r2 / 900.0), -1) @ w_e.T)  # (B, N, k, D)
+        m = self.msg[1:](pre) * e
         deg = e.sum(2).clamp(min=1.0)  # (B, N, 1)
         w = torch.tanh(self.coord(m)) * e  # (B, N, k, 1), bounded
         step = (diff / torch.sqrt(r2 + EPS) * w).sum(2) / deg  # |step| <= 1

@@ -337,13 +337,16 @@ OVERFIT_STEPS = 800
 @pytest.mark.parametrize("variant", VARIANTS)
 def test_each_variant_overfits_32_samples(variant):
     """Training ego L2 (highest-scored plan, mean over the 6 steps, eval mode -- FUMP with its
-    state predictor) below 0.2 m. Warm-up + cosine schedule as in fump train."""
+    state predictor) below 0.2 m. Warm-up + cosine schedule as in fump train. Overfitting a
+    fixed set: the stochastic input regularisers (STP state mask, ego-state dropout) are off;
+    with them on, the result flips with float rounding (measured: the same model at three
+    init seeds gave 0.11 / 0.27 / 0.33 m)."""
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # small tensors: one thread is fastest
     try:
         torch.manual_seed(0)
         data = synthetic_batch(32, 4, 8, seed=11)
-        model = FUMP(ModelConfig(variant=variant, **SMALL, state_mask_p=0.0))
+        model = FUMP(ModelConfig(variant=variant, **SMALL, state_mask_p=0.0, state_dropout=0.0))
         opt = torch.optim.AdamW(model.parameters(), lr=5e-3, weight_decay=0.0)
         g = torch.Generator().manual_seed(0)
         for i in range(OVERFIT_STEPS):
@@ -372,6 +375,76 @@ def test_model_benchmark_runs():
                        cfg=ModelConfig(**SMALL))
     assert [r["variant"] for r in res["rows"]] == ["ad_mlp", "fump"]
     assert all(r["latency_ms"] > 0 and r["parameters"] > 0 for r in res["rows"])
+    assert res["reference_train_samples_per_s"] > 0
+    assert all(r["train_cost_to_ref"] > 0 for r in res["rows"])
+
+
+@pytest.mark.parametrize("shared", [True, False])
+def test_rel_attention_equals_the_per_pair_formula(shared):
+    """RelAttention folds the relative encoding's last layer into queries and weights; it
+    must equal attention over explicit per-pair keys k + W r + b and values v + W' r + b'
+    (float64, with a receiver that has no keys at all), outputs and parameter gradients."""
+    from models.attention import RelAttention
+
+    torch.manual_seed(0)
+    att = RelAttention(16, 4, 5).double()
+    B, I, Q, J, D, h = 2, 3, 4, 6, 16, 4
+    q = torch.randn(B, I, Q, D, dtype=torch.float64)
+    kv = torch.randn(*((B, J, D) if shared else (B, I, J, D)), dtype=torch.float64)
+    mask = torch.rand(*((B, J) if shared else (B, I, J))) > 0.3
+    mask[0] = False
+    rel = torch.randn(B, I, J, 5, dtype=torch.float64)
+
+    def reference():
+        kvn = att.norm_kv(kv)
+        k, v, m = att.wk(kvn), att.wv(kvn), mask
+        if shared:
+            k, v, m = k[:, None], v[:, None], m[:, None]
+        rk, rv = att.rel(rel).chunk(2, -1)
+        k, v = (k + rk).view(B, I, J, h, D // h), (v + rv).view(B, I, J, h, D // h)
+        qh = att.wq(att.norm_q(q)).view(B, I, Q, h, D // h)
+        logits = torch.einsum("biqhd,bijhd->biqhj", qh, k) / (D // h) ** 0.5
+        mm = m[:, :, None, None, :]
+        w = torch.softmax(logits.masked_fill(~mm, -1e9), -1) * mm
+        out = q + att.wo(torch.einsum("biqhj,bijhd->biqhd", w, v).reshape(B, I, Q, D))
+        return out + att.ff(att.norm_ff(out))
+
+    fast, slow = att(q, kv, mask, rel), reference()
+    assert torch.allclose(fast, slow, atol=1e-12)
+    g_fast = torch.autograd.grad(fast.square().sum(), list(att.parameters()))
+    g_slow = torch.autograd.grad(slow.square().sum(), list(att.parameters()))
+    for a, b in zip(g_fast, g_slow, strict=True):
+        assert torch.allclose(a, b, atol=1e-10)
+
+
+def test_egnn_message_layer_equals_the_concatenated_input():
+    """The EGNN message MLP's first layer, split by input block, equals it on the
+    concatenation (h_i, h_j, rel, r2) of the paper's message function."""
+    from models.ecsa import EGNNLayer, _gather
+    from models.encoders import Elements
+    from models.geometry import relative_features
+
+    torch.manual_seed(1)
+    layer = EGNNLayer(8, 1.0).double()
+    B, N, k = 2, 7, 3
+    h = torch.randn(B, N, 8, dtype=torch.float64)
+    pos = torch.randn(B, N, 2, dtype=torch.float64) * 5
+    yaw = torch.rand(B, N, dtype=torch.float64) * 6
+    el = Elements(h, pos, torch.stack((yaw.cos(), yaw.sin()), -1),
+                  torch.randn(B, N, 2, dtype=torch.float64), torch.ones(B, N, dtype=torch.bool), 3)
+    nbr = torch.randint(0, N, (B, N, k))
+    emask = torch.rand(B, N, k) > 0.2
+    h_new, _ = layer(h, pos, el, nbr, emask)
+    hj, pj = _gather(h, nbr), _gather(pos, nbr)
+    shape = pj.shape
+    rel = relative_features(pos[:, :, None].expand(shape), el.cs[:, :, None].expand(shape),
+                            el.vel[:, :, None].expand(shape), pj, _gather(el.cs, nbr),
+                            _gather(el.vel, nbr))
+    r2 = ((pos[:, :, None] - pj) ** 2).sum(-1, keepdim=True)
+    e = emask[..., None].double()
+    m = layer.msg(torch.cat((h[:, :, None].expand_as(hj), hj, rel, r2 / 900.0), -1)) * e
+    want = h + layer.node(torch.cat((h, m.sum(2) / e.sum(2).clamp(min=1.0)), -1))
+    assert torch.allclose(h_new, want, atol=1e-12)
 
 
 def test_ego_perturbation_recovers_to_the_expert_path():
