@@ -82,6 +82,11 @@ class ClosedLoopConfig:
     """The episode ends when the ego reaches the goal (CARLA-style route completion): a
     planner faster than the expert would otherwise drive on past the goal to the map's end,
     where no demonstration ever went."""
+    live_route: bool = True
+    """The planner's route is the one the ego's own expert keeps on the live closed-loop
+    state (its MOBIL lane changes switch it), as the dataset logged it for every sample;
+    False: the scene's initial route for the whole episode (a lane change never appears
+    in the route, so no route-anchored planner overtakes)."""
 
     def __post_init__(self) -> None:
         if self.tracker not in TRACKERS:
@@ -144,6 +149,9 @@ class EpisodeResult:
     """(time, (T + 1, 3) world poses from the current one)."""
     predictions: list[tuple[float, np.ndarray]] = field(default_factory=list)
     """(time, (N + 1, 2) the tracker's predicted positions), at the log frames."""
+    ego_routes: list[tuple[int, list[int]]] = field(default_factory=list)
+    """(first log frame, route) each time the planner was given another route (live_route),
+    in sim.episode.EpisodeLog's convention."""
 
     def summary(self) -> dict:
         """The JSON-able record of the episode (what ``eval-closed`` writes per episode)."""
@@ -155,6 +163,7 @@ class EpisodeResult:
             "tracker_fallbacks": self.tracker_fallbacks,
             "timings": {k: round(v, 4) for k, v in self.timings.items()},
             "goal_s": self.goal_s, "start_frame": self.start_frame,
+            "ego_routes": [{"frame": f, "route": r} for f, r in self.ego_routes],
             "log": {"time": np.round(self.time, 3).tolist(),
                     "xy": np.round(self.states[..., :2], 3).tolist(),
                     "yaw": np.round(self.states[..., 2], 4).tolist(),
@@ -231,7 +240,8 @@ def run_closed_loop(scn: Scenario, planner: Planner, cfg: ClosedLoopConfig = Clo
     hist = History(states, valid, world.size, cls, every_log * dt)
     others = np.arange(1, world.n)
 
-    ctx = PlanContext(graph=graph, route=route)
+    ctx = PlanContext(graph=graph, route=list(route))
+    ego_routes: list[tuple[int, list[int]]] = []
     planner.reset(ctx)
     reference_traj: Reference | None = None
     failures: list[tuple[float, str]] = []
@@ -257,7 +267,10 @@ def run_closed_loop(scn: Scenario, planner: Planner, cfg: ClosedLoopConfig = Clo
         driving = i >= i_warm
         if driving and (i - i_warm) % every_plan == 0:
             t0 = clock()
-            sample = build_sample(hist, i // every_log, 0, graph, cfg.sample, route=route,
+            if cfg.live_route and list(experts.paths.routes[0]) != ctx.route:
+                ctx.route = list(experts.paths.routes[0])
+                ego_routes.append((i // every_log, list(ctx.route)))
+            sample = build_sample(hist, i // every_log, 0, graph, cfg.sample, route=ctx.route,
                                   noise=cfg.noise, rng=noise_rng)
             t1 = clock()
             pose = np.array([st.xy[0, 0], st.xy[0, 1], st.yaw[0]])
@@ -319,4 +332,4 @@ def run_closed_loop(scn: Scenario, planner: Planner, cfg: ClosedLoopConfig = Clo
     scores["planner_failures"] = len(failures)
     return EpisodeResult(scn.family, scn.seed, planner.name, scores, failures, n_fallback,
                          timings, times, states, world.size.copy(),
-                         goal_s, f0, plans, predictions)
+                         goal_s, f0, plans, predictions, ego_routes)

@@ -163,7 +163,8 @@ def collect_scene(scn, policy: Planner, cl: ClosedLoopConfig, index: int, beta: 
                      valid=np.ones(res.states.shape[:2], bool),
                      offroad=np.zeros(res.states.shape[:2], bool),
                      contacts=np.zeros((0, 3), int), lanes=np.full(res.states.shape[:2], -1),
-                     routes=reference.routes, lane_changes=np.zeros((n, 2), int))
+                     routes=reference.routes, lane_changes=np.zeros((n, 2), int),
+                     ego_routes=res.ego_routes)  # the routes the policy was given
     log_dt = 1.0 / sc.log_hz
     labels = {int(round(t / log_dt)): poses for t, poses in planner.labels.items()}
     record = {"scene": index, "family": scn.family, "seed": int(scn.seed),

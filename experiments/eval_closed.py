@@ -177,7 +177,8 @@ def _run_scene(task: tuple[str, int]) -> list[dict]:
         if p.name == REFERENCE and ref_progress is None:  # its own EP is 1 by definition
             ref_progress = r.scores["progress"]
         rec = r.summary()
-        rec.update(k=k, reference_progress=ref_progress, train_seed=p.seed, spec=spec,
+        rec.update(k=k, reference_progress=ref_progress, train_seed=p.seed,
+                   recipe=getattr(p, "recipe", None), spec=spec,
                    predictions=[{"time": t, "xy": np.round(x, 2).tolist()}
                                 for t, x in r.predictions[::5]])
         out.append(rec)
@@ -239,17 +240,30 @@ SEED_KEYS = ("pdms", "success", "dac")
 
 def over_seeds(records: list[dict], cfg: EvalClosedConfig) -> dict:
     """Per split, for every learned planner evaluated with >= 2 training seeds (its name up to
-    ``@``, ``+pdm`` kept apart): the per-seed means, their mean and 95 % t-interval
-    half-width (METRICS.md, Statistics)."""
+    ``@``, ``+pdm`` kept apart, the checkpoint file unless best.pt, and its training recipe:
+    the training config without the seed): the per-seed means, their mean and 95 %
+    t-interval half-width (METRICS.md, Statistics)."""
     from scipy.stats import t as student
 
     out: dict = {}
     seeded = [r for r in records if r.get("train_seed") is not None]
 
-    def group(r: dict) -> str:  # the variant (+pdm kept), and the checkpoint file unless best
+    def base(r: dict) -> str:  # the variant (+pdm kept), and the checkpoint file unless best
         name = r["planner"].split("@")[0]
-        stem = r["planner"].split("@")[1].split("/")[-1] if "@" in r["planner"] else ""
-        return name if not stem.startswith("best_") else f"{name} ({stem})"
+        file = Path(r.get("spec") or "").stem
+        return name if file in ("best", "") else f"{name} ({file})"
+
+    recipes: dict[str, list] = {}
+    for r in seeded:
+        recipes.setdefault(base(r), [])
+        if r.get("recipe") not in recipes[base(r)]:
+            recipes[base(r)].append(r.get("recipe"))
+
+    def group(r: dict) -> str:  # recipes of one name told apart: "fump [recipe 2 of 2]"
+        rs = recipes[base(r)]
+        return base(r) if len(rs) == 1 else (
+            f"{base(r)} [recipe {rs.index(r.get('recipe')) + 1} of {len(rs)}: "
+            f"{r.get('recipe')}]")
 
     groups = dict.fromkeys(group(r) for r in seeded)
     for split in cfg.splits:

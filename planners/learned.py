@@ -3,6 +3,9 @@ navigation command."""
 
 from __future__ import annotations
 
+import hashlib
+import json
+
 from pathlib import Path
 
 import numpy as np
@@ -45,7 +48,12 @@ class LearnedPlanner(Planner):
     def __init__(self, model: FUMP | str | Path, use_command: bool = True):
         if isinstance(model, (str, Path)):
             model, meta = load_checkpoint(model)
-            self.seed = meta.get("train_config", {}).get("seed")
+            train = dict(meta.get("train_config", {}))
+            self.seed = train.pop("seed", None)
+            # The training recipe without its seed: checkpoints that share it are seeds of
+            # one experiment (experiments.eval_closed.over_seeds groups by it).
+            self.recipe = hashlib.sha1(json.dumps(train, sort_keys=True, default=str)
+                                       .encode()).hexdigest()[:8] if train else None
         self.model = model.eval()
         self.use_command = use_command
         self.name = self.model.cfg.variant
@@ -77,6 +85,7 @@ class ScoredLearnedPlanner(Planner):
     def __init__(self, learned: LearnedPlanner) -> None:
         self.learned, self.scorer = learned, PDMClosed()
         self.name, self.seed = f"{learned.name}+pdm", learned.seed
+        self.recipe = getattr(learned, "recipe", None)
 
     def reset(self, context) -> None:
         super().reset(context)

@@ -123,7 +123,7 @@ class PDMClosed(Planner):
         if ctx is None:
             raise ValueError(f"{self.name} needs a PlanContext (closed loop only)")
         pose = np.asarray(ctx.pose, float)
-        if self._paths is None:
+        if self._paths is None or self._paths.routes[0] != list(ctx.route):  # new or switched
             self._paths = RoutePaths(ctx.graph, [list(ctx.route)], pad_to=AHEAD + 50.0)
             self._paths.locate_global(pose[None, :2])
         p = self._paths

@@ -64,8 +64,8 @@ class EpisodeLog:
         return self.states[..., COL[name]]
 
     def ego_route_at(self, frame: int) -> list[int]:
-        """The route the ego's expert followed at ``frame`` (the scenario's without a
-        record, as for closed-loop logs, where the route never changes)."""
+        """The route the ego's expert followed at ``frame`` (the scenario's initial route
+        before the first record; closed-loop logs record the routes their planner got)."""
         route = list(self.scenario.routes[0])
         for f, r in self.ego_routes:
             if f > frame:

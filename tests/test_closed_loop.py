@@ -288,3 +288,63 @@ def test_over_seeds_gives_mean_and_t_interval_of_per_seed_means():
     # t(0.975, 1) = 12.706; std of (0.7, 1.0) with ddof 1 = 0.2121; / sqrt(2)
     assert pd["ci95"] == pytest.approx(12.706 * 0.21213 / 2 ** 0.5, rel=1e-3)
     assert res["fump"]["success"]["mean"] == pytest.approx(0.75)
+
+
+def test_over_seeds_keeps_recipes_and_checkpoint_files_apart():
+    """Seeds group only within one training recipe and one checkpoint file: another
+    dataset's model of the same variant, or last.pt beside best.pt, is its own row."""
+    from experiments.eval_closed import over_seeds
+
+    def rec(seed, recipe, spec, pdms):
+        return {"planner": "ego_only@x", "train_seed": seed, "recipe": recipe, "spec": spec,
+                "family": "cruise", "scores": {"pdms": pdms, "success": True, "dac": 1.0}}
+
+    records = [rec(0, "aaa", "r/a0/best.pt", 0.5), rec(1, "aaa", "r/a1/best.pt", 0.7),
+               rec(0, "bbb", "r/b0/best.pt", 0.9), rec(1, "bbb", "r/b1/best.pt", 1.0),
+               rec(0, "aaa", "r/a0/last.pt", 0.2), rec(1, "aaa", "r/a1/last.pt", 0.4)]
+    res = over_seeds(records, EvalClosedConfig(splits=("held_out",)))["held_out"]
+    assert len(res) == 3
+    means = sorted(round(row["pdms"]["mean"], 3) for row in res.values())
+    assert means == [0.3, 0.6, 0.95]
+    assert "ego_only (last)" in res
+
+
+class RouteRecorder(Planner):
+    """The privileged expert's plans; records the route it was given at every call."""
+
+    name = "route_recorder"
+    needs_context = True
+
+    def __init__(self):
+        from planners.rules import ExpertPlanner
+
+        self.inner, self.routes, self.first_points = ExpertPlanner(), [], []
+
+    def reset(self, context):
+        super().reset(context)
+        self.inner.reset(context)
+
+    def plan(self, sample):
+        self.routes.append(tuple(self.context.route))
+        self.first_points.append(np.asarray(sample["route_ref"])[0, :2].copy())
+        return self.inner.plan(sample)
+
+
+def test_live_route_follows_the_ego_experts_lane_change():
+    """With live_route the planner's route (context and the sample's route_ref) switches
+    when the ego's own expert changes lanes on the live state, as the dataset logs it; with
+    live_route off it stays the scene's initial route."""
+    cfg = ClosedLoopConfig(scenario=ScenarioConfig(duration=10.0), goal_time=8.0,
+                           stop_at_goal=False)
+    scn = next(sample_scenario(cfg.scenario, s, "lane_change") for s in range(40)
+               if run_episode(sample_scenario(cfg.scenario, s, "lane_change"),
+                              cfg.scenario).ego_routes[1:])
+    live, fixed = RouteRecorder(), RouteRecorder()
+    run_closed_loop(scn, live, cfg)
+    run_closed_loop(scn, fixed, dataclasses.replace(cfg, live_route=False))
+    assert len(set(fixed.routes)) == 1 and fixed.routes[0] == tuple(scn.routes[0])
+    assert len(set(live.routes)) >= 2 and live.routes[0] == tuple(scn.routes[0])
+    switch = next(i for i, r in enumerate(live.routes) if r != live.routes[0])
+    # After the switch the route reference starts on the other lane, about a lane away.
+    lateral = np.linalg.norm(live.first_points[switch] - fixed.first_points[switch])
+    assert 2.0 < lateral < 5.0, lateral
