@@ -49,8 +49,11 @@ class LearnedPlanner(Planner):
             model, meta = load_checkpoint(model)
             train = dict(meta.get("train_config", {}))
             self.seed = train.pop("seed", None)
-            # The training recipe without its seed: checkpoints that share it are seeds of
-            # one experiment (experiments.eval_closed.over_seeds groups by it).
+            # The training recipe without what differs from seed to seed (the seed, and for
+            # a fine-tune its start checkpoint and that policy's collected data): checkpoints
+            # that share it are seeds of one experiment (eval_closed.over_seeds groups them).
+            train.pop("init", None)
+            train.pop("extra_data", None)
             self.recipe = hashlib.sha1(json.dumps(train, sort_keys=True, default=str)
                                        .encode()).hexdigest()[:8] if train else None
         self.model = model.eval()
