@@ -76,7 +76,11 @@ class NoiseConfig:
     """Perception noise on the other agents (all zero: clean). Severities in SI units."""
 
     gaussian: float = 0.0
-    """Standard deviation of position noise [m] (headings get gaussian / 5 rad)."""
+    """Standard deviation of position noise [m], per axis."""
+    heading: float = 0.0
+    """Standard deviation of heading noise [rad]."""
+    box: float = 0.0
+    """Box-size scaling: lengths and widths are reported (1 + box) times their size."""
     uniform: float = 0.0
     """Half width of uniform position noise [m]."""
     scale: float = 0.0
@@ -315,6 +319,8 @@ def build_sample(hist: History, frame: int, ego: int, graph: LaneGraph, cfg: Sam
                          ok_h[..., None].astype(float)], -1)
     out["agent_hist"][:n] = np.where(ok_h[..., None], ah, 0.0)
     out["agent_size"][:n] = hist.size[ids]
+    if noise is not None and noise.box:
+        out["agent_size"][1:n] *= 1.0 + noise.box  # the others' boxes, as perceived
     out["agent_class"][:n] = hist.cls[ids]
     fut = np.concatenate([to_frame(sf[..., :2], origin, yaw0),
                           wrap_angle(sf[..., _YAW] - yaw0)[..., None]], -1)
@@ -466,7 +472,8 @@ def _perturb(pos, yaw, vel, ok, noise: NoiseConfig, rng: np.random.Generator):
     shape = pos[o].shape
     if noise.gaussian:
         pos[o] += rng.normal(0.0, noise.gaussian, shape)
-        yaw[o] += rng.normal(0.0, noise.gaussian / 5.0, yaw[o].shape)
+    if noise.heading:
+        yaw[o] += rng.normal(0.0, noise.heading, yaw[o].shape)
     if noise.uniform:
         pos[o] += rng.uniform(-noise.uniform, noise.uniform, shape)
     if noise.scale:

@@ -13,6 +13,7 @@ from experiments.generate import GenerateConfig, generate
 from models.data import DemoDataset, collate
 from sim.dataset import FORMAT_VERSION, DatasetError, DatasetReader, demonstration_counts
 from sim.episode import run_episode
+from sim.geometry import wrap_angle
 from sim.perception import History, NoiseConfig, SampleConfig, build_sample
 from sim.scenarios import ScenarioConfig, graph_for, sample_scenario
 
@@ -165,6 +166,45 @@ def test_noise_touches_only_the_other_agents():
     with pytest.raises(ValueError, match="gaussian"):
         NoiseConfig(gaussian=-1.0)
     assert math.isfinite(float(clean["agent_fut"][0, -1, 0]))
+
+
+def test_each_noise_at_level_zero_is_the_identity_and_its_level_is_what_it_claims():
+    """Robustness levels (issue: noise injection): every noise at 0 gives bit-equal samples;
+    position and heading noise have the set standard deviation (within 5 %, 4000+ draws),
+    box scaling scales the others' boxes exactly, drops remove the set share."""
+    from dataclasses import fields
+
+    cfg = ScenarioConfig(duration=8.0)
+    log = run_episode(sample_scenario(cfg, 3, "cruise"), cfg)
+    hist = History(log.states, log.valid, log.size, log.cls, 0.1)
+    g = graph_for(log.scenario.map)
+    scfg = SampleConfig()
+    clean = build_sample(hist, 40, 0, g, scfg)
+    n = int(clean["agent_mask"].sum())
+    for f in fields(NoiseConfig):
+        zero = build_sample(hist, 40, 0, g, scfg, noise=NoiseConfig(**{f.name: 0}),
+                            rng=np.random.default_rng(1))
+        for k, v in clean.items():
+            assert np.array_equal(zero[k], v), (f.name, k)
+
+    def draws(noise, reps):
+        return [build_sample(hist, 40, 0, g, scfg, noise=noise, rng=np.random.default_rng(r))
+                for r in range(reps)]
+
+    ok = clean["agent_hist"][1:n, :, 6] > 0
+    dp = np.concatenate([(d["agent_hist"][1:n, :, :2] - clean["agent_hist"][1:n, :, :2])[ok]
+                         for d in draws(NoiseConfig(gaussian=0.5), 60)])
+    assert dp.size > 4000 and abs(dp.std() / 0.5 - 1) < 0.05
+    yaw = lambda h: np.arctan2(h[..., 3], h[..., 2])  # noqa: E731
+    dy = np.concatenate([wrap_angle(yaw(d["agent_hist"][1:n]) - yaw(clean["agent_hist"][1:n]))[ok]
+                         for d in draws(NoiseConfig(heading=0.05), 100)])
+    assert dy.size > 4000 and abs(dy.std() / 0.05 - 1) < 0.05
+    boxed = build_sample(hist, 40, 0, g, scfg, noise=NoiseConfig(box=0.2))
+    assert np.allclose(boxed["agent_size"][1:n], 1.2 * clean["agent_size"][1:n], rtol=1e-6)
+    assert np.array_equal(boxed["agent_size"][0], clean["agent_size"][0])  # the ego's own
+    kept = np.mean([d["agent_hist"][1:n, :, 6][ok].mean()
+                    for d in draws(NoiseConfig(drop=0.3), 40)])
+    assert abs(kept - 0.7) < 0.03
 
 
 @pytest.mark.parametrize("bad, field", [(dict(scenes=0), "scenes"),
