@@ -25,6 +25,7 @@ from sim.geometry import (
 )
 from sim.roads import LaneGraph, MapType, candidate_lanes
 from sim.schema import COMMANDS, EGO_STATE, LEAD_RANGE, ROUTE_FLAGS  # noqa: F401 (re-exported)
+from sim.vehicle import CLASS_IDS, VEHICLE_CLASSES
 
 CURVE_LAT_ACCEL = 2.0
 """Lateral acceleration of the curvature-limited speeds on map points [m/s^2] (the
@@ -81,6 +82,10 @@ class NoiseConfig:
     """Standard deviation of heading noise [rad]."""
     box: float = 0.0
     """Box-size scaling: lengths and widths are reported (1 + box) times their size."""
+    ghost: float = 0.0
+    """False positives: mean number (Poisson) of ghost detections added to a sample where
+    slots are free, parked car-sized boxes at uniform positions within GHOST_RADIUS [m] of
+    the ego (at least GHOST_CLEARANCE away), uniform headings, no future."""
     uniform: float = 0.0
     """Half width of uniform position noise [m]."""
     scale: float = 0.0
@@ -108,6 +113,23 @@ class NoiseConfig:
 
 
 # --- the map ---------------------------------------------------------------------------------
+
+
+GHOST_RADIUS = 30.0
+"""Ghost detections (NoiseConfig.ghost) lie within this distance of the ego [m] ..."""
+GHOST_CLEARANCE = 4.0
+"""... and at least this far from it [m]."""
+
+
+def _ghosts(k: int, H: int, rng: np.random.Generator):
+    """k ghost detections in the ego frame: positions (k, H, 2), yaws (k, H), velocities
+    (k, H, 2), uniform in area over the annulus, still for the whole history."""
+    r = np.sqrt(rng.uniform(GHOST_CLEARANCE**2, GHOST_RADIUS**2, k))
+    bearing = rng.uniform(-math.pi, math.pi, k)
+    yaw = rng.uniform(-math.pi, math.pi, k)
+    pos = np.stack([r * np.cos(bearing), r * np.sin(bearing)], -1)
+    return (np.repeat(pos[:, None], H, 1), np.repeat(yaw[:, None], H, 1),
+            np.zeros((k, H, 2)))
 
 
 @dataclass
@@ -301,9 +323,23 @@ def build_sample(hist: History, frame: int, ego: int, graph: LaneGraph, cfg: Sam
     c, s = math.cos(yaw0), math.sin(yaw0)
     vel_h = np.stack([c * sh[..., _VX] + s * sh[..., _VY], -s * sh[..., _VX] + c * sh[..., _VY]],
                      -1)
+    size, cls = hist.size[ids], hist.cls[ids]
     if noise is not None and not noise.clean:
         rng = rng if rng is not None else np.random.default_rng(0)
         pos_h, yaw_h, vel_h, ok_h = _perturb(pos_h, yaw_h, vel_h, ok_h, noise, rng)
+        k = min(int(rng.poisson(noise.ghost)), A - n) if noise.ghost else 0
+        if k:  # ghosts: rows without an id, a state or a future
+            gp, gy, gv = _ghosts(k, H, rng)
+            pos_h, yaw_h, vel_h = (np.concatenate(x) for x in ((pos_h, gp), (yaw_h, gy),
+                                                                (vel_h, gv)))
+            ok_h = np.concatenate([ok_h, np.ones((k, H), bool)])
+            ok_f = np.concatenate([ok_f, np.zeros((k, T), bool)])
+            sf = np.concatenate([sf, np.zeros((k, T, sf.shape[-1]))])
+            car = VEHICLE_CLASSES["car"]
+            size = np.concatenate([size, np.tile([car.length, car.width], (k, 1))])
+            cls = np.concatenate([cls, np.full(k, CLASS_IDS["car"])])
+            ids = np.concatenate([ids, np.full(k, -1)])
+            n += k
 
     out = {
         "agent_hist": np.zeros((A, H, 7), np.float32),
@@ -318,17 +354,17 @@ def build_sample(hist: History, frame: int, ego: int, graph: LaneGraph, cfg: Sam
     ah = np.concatenate([pos_h, np.cos(yaw_h)[..., None], np.sin(yaw_h)[..., None], vel_h,
                          ok_h[..., None].astype(float)], -1)
     out["agent_hist"][:n] = np.where(ok_h[..., None], ah, 0.0)
-    out["agent_size"][:n] = hist.size[ids]
+    out["agent_size"][:n] = size
     if noise is not None and noise.box:
         out["agent_size"][1:n] *= 1.0 + noise.box  # the others' boxes, as perceived
-    out["agent_class"][:n] = hist.cls[ids]
+    out["agent_class"][:n] = cls
     fut = np.concatenate([to_frame(sf[..., :2], origin, yaw0),
                           wrap_angle(sf[..., _YAW] - yaw0)[..., None]], -1)
     out["agent_fut"][:n] = np.where(ok_f[..., None], fut, 0.0)
     out["agent_fut_valid"][:n] = ok_f
     out["agent_mask"][:n] = True
-    now = st[frame, ids]
-    out["agent_state"][:n] = now[:, [_SPEED, _ALON, _YR, _STEER]]
+    now = st[frame, ids[ids >= 0]]  # ghosts (id -1, the last rows) have no state
+    out["agent_state"][:len(now)] = now[:, [_SPEED, _ALON, _YR, _STEER]]
     out["agent_id"][:n] = ids
     out["ego_state"] = out["agent_state"][0].copy()
 
@@ -374,9 +410,9 @@ def build_sample(hist: History, frame: int, ego: int, graph: LaneGraph, cfg: Sam
     cur_xy = from_frame(pos_h[:, -1], origin, yaw0)
     cur_yaw = wrap_angle(yaw_h[:, -1] + yaw0)
     cur_v = np.linalg.norm(vel_h[:, -1], axis=1)
-    frenet, lead = _lane_relative(graph, cur_xy, cur_yaw, cur_v, seen, hist.size[ids])
+    frenet, lead = _lane_relative(graph, cur_xy, cur_yaw, cur_v, seen, size)
     if rl is not None:
-        _route_relative(rl, cur_xy, cur_yaw, cur_v, seen, hist.size[ids], frenet, lead, out,
+        _route_relative(rl, cur_xy, cur_yaw, cur_v, seen, size, frenet, lead, out,
                         origin, yaw0, cfg)
     else:
         out["route_ref"] = np.zeros((cfg.route_points, 4), np.float32)

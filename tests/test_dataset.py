@@ -171,7 +171,8 @@ def test_noise_touches_only_the_other_agents():
 def test_each_noise_at_level_zero_is_the_identity_and_its_level_is_what_it_claims():
     """Robustness levels (issue: noise injection): every noise at 0 gives bit-equal samples;
     position and heading noise have the set standard deviation (within 5 %, 4000+ draws),
-    box scaling scales the others' boxes exactly, drops remove the set share."""
+    box scaling scales the others' boxes exactly, drops remove the set share, ghosts add the
+    set mean number of still, future-less boxes in their annulus and leave the real agents."""
     from dataclasses import fields
 
     cfg = ScenarioConfig(duration=8.0)
@@ -205,6 +206,17 @@ def test_each_noise_at_level_zero_is_the_identity_and_its_level_is_what_it_claim
     kept = np.mean([d["agent_hist"][1:n, :, 6][ok].mean()
                     for d in draws(NoiseConfig(drop=0.3), 40)])
     assert abs(kept - 0.7) < 0.03
+    ghosted = draws(NoiseConfig(ghost=2.0), 200)
+    extra = np.array([d["agent_mask"].sum() - n for d in ghosted])
+    assert abs(extra.mean() - 2.0) < 0.3  # Poisson mean; its standard error is 0.1
+    for d in ghosted[:20]:
+        m = int(d["agent_mask"].sum())
+        for k in ("agent_hist", "agent_size", "agent_fut", "agent_id", "agent_state"):
+            assert np.array_equal(d[k][:n], clean[k][:n]), k  # the real agents untouched
+        r = np.linalg.norm(d["agent_hist"][n:m, :, :2], axis=-1)
+        assert np.all((r >= 4.0 - 1e-4) & (r <= 30.0 + 1e-4))
+        assert np.all(d["agent_id"][n:m] == -1) and not d["agent_fut_valid"][n:m].any()
+        assert np.all(d["agent_hist"][n:m, :, 6] == 1) and np.all(d["agent_hist"][n:m, :, 4:6] == 0)
 
 
 @pytest.mark.parametrize("bad, field", [(dict(scenes=0), "scenes"),
