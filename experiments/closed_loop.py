@@ -50,7 +50,7 @@ from sim.episode import (
 from sim.metrics import Rollout, route_arclength, score_rollout
 from sim.perception import History, NoiseConfig, SampleConfig, build_sample, route_polyline
 from sim.scenarios import Scenario, ScenarioConfig, graph_for
-from sim.vehicle import CLASS_IDS
+from sim.vehicle import CLASS_IDS, VEHICLE_CLASSES, ActuatorFault, VehiclePerturbation
 from sim.world import World
 
 TRACKERS = ("mpc", "pure_pursuit", "stanley", "perfect")
@@ -82,6 +82,9 @@ class ClosedLoopConfig:
     """The episode ends when the ego reaches the goal (CARLA-style route completion): a
     planner faster than the expert would otherwise drive on past the goal to the map's end,
     where no demonstration ever went."""
+    ego_vehicle: VehiclePerturbation = VehiclePerturbation()
+    """Physics perturbation of the ego's MuJoCo vehicle (friction, mass, actuator delay,
+    steering bias), from the first step on; the trackers keep the nominal model."""
     live_route: bool = True
     """The planner's route is the one the ego's own expert keeps on the live closed-loop
     state (its MOBIL lane changes switch it), as the dataset logged it for every sample;
@@ -218,7 +221,15 @@ def run_closed_loop(scn: Scenario, planner: Planner, cfg: ClosedLoopConfig = Clo
     if reference is None:
         reference = run_episode(scn, sc)
     graph = graph_for(scn.map)
-    world = World(graph, scn.classes, sc.world)
+    pert = cfg.ego_vehicle
+    if pert.clean:
+        world = World(graph, scn.classes, sc.world)
+        fault = None
+    else:
+        nominal = [VEHICLE_CLASSES[c] for c in scn.classes]
+        world = World(graph, scn.classes, sc.world, params=[pert.built(nominal[0])] + nominal[1:],
+                      controller_params=nominal)
+        fault = ActuatorFault(pert, sc.world.dt_ctrl)
     st = world.reset(scn.spawns)
     experts = make_experts(scn, world, sc, np.random.default_rng([scn.seed, 1]))
     noise_rng = np.random.default_rng([scn.seed, 2])
@@ -311,6 +322,8 @@ def run_closed_loop(scn: Scenario, planner: Planner, cfg: ClosedLoopConfig = Clo
             if cfg.mode == "log_replay":
                 world.place(others, *_replay_state(reference, t, others))
             t1 = t2
+        if fault is not None:
+            cmds[0] = fault(cmds[0])
         world.step(cmds)
         st = world.state()
         timings["physics"] += clock() - t1

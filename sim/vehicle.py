@@ -133,6 +133,66 @@ VEHICLE_CLASSES: dict[str, VehicleParams] = {
 CLASS_IDS = {name: i for i, name in enumerate(VEHICLE_CLASSES)}
 
 
+@dataclass(frozen=True)
+class VehiclePerturbation:
+    """A vehicle that is not what its controllers and planners assume (robustness studies).
+    Identity by default."""
+
+    friction: float = 1.0
+    """Tyre-road friction is this times the class's (VehicleParams.tyre_friction) [-]."""
+    mass: float = 1.0
+    """The body is this times heavier; its low-level controller keeps the nominal mass [-]."""
+    delay: float = 0.0
+    """Commands reach the actuators this late [s] (a multiple of the control period)."""
+    steer_bias: float = 0.0
+    """Added to every steering command [rad] (a miscalibrated steering angle sensor)."""
+
+    def __post_init__(self) -> None:
+        for name in ("friction", "mass"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"VehiclePerturbation.{name} must be > 0, got {v!r}")
+        if not (math.isfinite(self.delay) and self.delay >= 0):
+            raise ValueError(f"VehiclePerturbation.delay must be >= 0 s, got {self.delay!r}")
+        if not (math.isfinite(self.steer_bias) and abs(self.steer_bias) < 0.3):
+            raise ValueError(f"VehiclePerturbation.steer_bias must be within +-0.3 rad, got "
+                             f"{self.steer_bias!r}")
+
+    @property
+    def clean(self) -> bool:
+        return self == VehiclePerturbation()
+
+    def built(self, p: VehicleParams) -> VehicleParams:
+        """The parameters the perturbed vehicle is built with."""
+        from dataclasses import replace
+
+        return replace(p, tyre_friction=p.tyre_friction * self.friction, mass=p.mass * self.mass,
+                       wheel_mass=p.wheel_mass * self.mass)
+
+
+class ActuatorFault:
+    """The command path of one perturbed vehicle: steering bias, then the delay line."""
+
+    def __init__(self, perturbation: VehiclePerturbation, dt_ctrl: float):
+        steps = perturbation.delay / dt_ctrl
+        if abs(steps - round(steps)) > 1e-9:
+            raise ValueError(f"VehiclePerturbation.delay ({perturbation.delay} s) must be a "
+                             f"multiple of the control period ({dt_ctrl} s)")
+        self.steps, self.bias = int(round(steps)), perturbation.steer_bias
+        self._queue: list[np.ndarray] = []
+
+    def __call__(self, command) -> np.ndarray:
+        """(steer, accel) as commanded -> as the actuators get it this control step."""
+        cmd = np.array(command, dtype=float)
+        cmd[0] += self.bias
+        if self.steps == 0:
+            return cmd
+        if not self._queue:  # before the first command: the actuators hold the first one
+            self._queue = [cmd.copy() for _ in range(self.steps)]
+        self._queue.append(cmd)
+        return self._queue.pop(0)
+
+
 def ackermann_angles(delta: np.ndarray, params: VehicleParams) -> np.ndarray:
     """Left and right front-wheel angles (..., 2) for bicycle steering angles delta [rad]."""
     t = np.tan(delta)

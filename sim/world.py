@@ -164,7 +164,12 @@ class World:
     """
 
     def __init__(self, graph: LaneGraph, classes: list[str],
-                 config: WorldConfig = WorldConfig(), params: list[VehicleParams] | None = None):
+                 config: WorldConfig = WorldConfig(), params: list[VehicleParams] | None = None,
+                 controller_params: list[VehicleParams] | None = None):
+        """``params``: the vehicles as built (default: their class's); ``controller_params``:
+        what the low-level controllers believe them to be (default: ``params``), so that a
+        perturbed vehicle (heavier, less grip) is driven by a controller tuned for the
+        nominal one."""
         if len(classes) == 0:
             raise ValueError("World needs at least one vehicle")
         unknown = [c for c in classes if c not in VEHICLE_CLASSES]
@@ -180,7 +185,12 @@ class World:
         self.data = mujoco.MjData(self.model)
         self.n = len(classes)
         self.size = np.array([[p.length, p.width] for p in self.params])
-        self.controller = LowLevelController(self.params, config.dt_ctrl)
+        if controller_params is not None and len(controller_params) != len(classes):
+            raise ValueError(f"World: {len(controller_params)} controller_params for "
+                             f"{len(classes)} vehicles")
+        self.controller = LowLevelController(
+            self.params if controller_params is None else list(controller_params),
+            config.dt_ctrl)
         m = self.model
         jid = lambda name: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, name)  # noqa: E731
         aid = lambda name: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, name)  # noqa: E731

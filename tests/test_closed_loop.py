@@ -348,3 +348,20 @@ def test_live_route_follows_the_ego_experts_lane_change():
     # After the switch the route reference starts on the other lane, about a lane away.
     lateral = np.linalg.norm(live.first_points[switch] - fixed.first_points[switch])
     assert 2.0 < lateral < 5.0, lateral
+
+
+def test_ego_vehicle_perturbation_changes_the_ego_only():
+    """A perturbed ego vehicle (less grip, heavier, late and biased steering) changes the
+    ego's driven path; the clean default is the reference-identical hand-over."""
+    from sim.vehicle import VehiclePerturbation
+
+    scn = sample_scenario(SHORT.scenario, 4, "cruise")
+    clean = run_closed_loop(scn, ConstantVelocity(), SHORT)
+    pert = VehiclePerturbation(friction=0.6, mass=1.3, delay=0.1, steer_bias=0.02)
+    bad = run_closed_loop(scn, ConstantVelocity(), dataclasses.replace(SHORT, ego_vehicle=pert))
+    n = min(len(clean.states), len(bad.states))
+    lateral = np.abs(bad.states[:n, 0, 1] - clean.states[:n, 0, 1])
+    assert lateral.max() > 0.2
+    assert np.all(np.isfinite(bad.states))
+    with pytest.raises(ValueError, match="friction"):
+        VehiclePerturbation(friction=0.0)

@@ -129,3 +129,67 @@ def test_ackermann_inner_wheel_turns_more_and_inverts():
 def test_invalid_params_name_the_field(field, value):
     with pytest.raises(ValueError, match=field):
         VehicleParams(**{field: value})
+
+
+# --- physics perturbations (robustness studies) ------------------------------------------
+
+
+def _perturbed(long_straight, **kw):
+    from sim.vehicle import VehiclePerturbation
+
+    pert = VehiclePerturbation(**kw)
+    car = VEHICLE_CLASSES["car"]
+    return World(long_straight, ["car"], WorldConfig(markings=False), params=[pert.built(car)],
+                 controller_params=[car]), pert
+
+
+def test_lower_friction_gives_a_larger_radius_at_the_same_steer_and_speed(long_straight):
+    delta, speed = 0.12, 11.0  # kinematic path: 0.87 g lateral, within mu = 1, not 0.5
+    radii = []
+    for mu in (1.0, 0.5):
+        world, _ = _perturbed(long_straight, friction=mu)
+        assert world.params[0].tyre_friction == pytest.approx(mu)
+        rear, speeds = _steady_circle(world, delta, speed)
+        radii.append(_circle_radius(rear))
+        assert speeds.mean() ** 2 / radii[-1] < 1.15 * mu * 9.81  # grip-limited
+    assert radii[1] > 1.3 * radii[0]
+
+
+def test_a_heavier_body_with_the_nominal_controller_accelerates_less(long_straight):
+    gains = []
+    for m in (1.0, 1.5):
+        world, _ = _perturbed(long_straight, mass=m)
+        world.reset([Spawn(lane=0, s=20.0, speed=2.0)])
+        v0 = world.state().speed[0]
+        for _ in range(20):  # 1 s at 2 m/s^2
+            world.step(np.array([[0.0, 2.0]]))
+        gains.append(world.state().speed[0] - v0)
+    assert gains[1] < 0.9 * gains[0]
+
+
+def test_actuator_delay_and_steering_bias(long_straight):
+    """A 0.25 s delay: the yaw-rate response to a steering step starts 5 control steps later;
+    a 0.02 rad steering bias turns a car commanded straight, to the bias's side."""
+    from sim.vehicle import ActuatorFault
+
+    def yaw_rates(**kw):
+        world, pert = _perturbed(long_straight, **kw)
+        fault = ActuatorFault(pert, world.config.dt_ctrl)
+        world.reset([Spawn(lane=0, s=20.0, speed=8.0)])
+        out, yaw = [], world.state().yaw[0]
+        for k in range(40):
+            cmd = fault([0.1 if k >= 10 else 0.0, 0.0])
+            world.step(cmd[None])
+            y = world.state().yaw[0]
+            out.append((y - yaw) / world.config.dt_ctrl)
+            yaw = y
+        return np.array(out)
+
+    base, late = yaw_rates(), yaw_rates(delay=0.25)
+    onset = lambda r: int(np.argmax(np.abs(r) > 0.02))  # noqa: E731
+    assert onset(late) - onset(base) == 5
+    biased = yaw_rates(steer_bias=0.02)
+    assert biased[5] > 0.01 and abs(base[5]) < 1e-3
+    with pytest.raises(ValueError, match="delay"):
+        ActuatorFault(pert := _perturbed(long_straight, delay=0.03)[1], 0.05)
+    assert pert.delay == 0.03
