@@ -243,7 +243,7 @@ def over_seeds(records: list[dict], cfg: EvalClosedConfig) -> dict:
     ``@``, ``+pdm`` kept apart, the checkpoint file unless best.pt, and its training recipe:
     the training config without the seed): the per-seed means, their mean and 95 %
     t-interval half-width (METRICS.md, Statistics)."""
-    from scipy.stats import t as student
+    from experiments.metrics import t_interval
 
     out: dict = {}
     seeded = [r for r in records if r.get("train_seed") is not None]
@@ -278,9 +278,8 @@ def over_seeds(records: list[dict], cfg: EvalClosedConfig) -> dict:
             for key in SEED_KEYS:
                 vals = np.array([np.mean([float(r["scores"][key]) for r in rs
                                           if r["train_seed"] == sd]) for sd in seeds])
-                half = student.ppf(0.975, len(vals) - 1) * vals.std(ddof=1) / np.sqrt(len(vals))
-                row[key] = {"mean": float(vals.mean()), "ci95": float(half),
-                            "values": vals.tolist()}
+                mean, half = t_interval(vals)
+                row[key] = {"mean": mean, "ci95": half, "values": vals.tolist()}
             table[g] = row
         if table:
             out[split] = table

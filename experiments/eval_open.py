@@ -16,7 +16,14 @@ from pathlib import Path
 import numpy as np
 
 from experiments.config import save_toml, write_atomic, write_json
-from experiments.metrics import cegr, collision_rates, motion_metrics, plan_collisions, plan_l2
+from experiments.metrics import (
+    cegr,
+    collision_rates,
+    motion_metrics,
+    plan_collisions,
+    plan_l2,
+    t_interval,
+)
 from planners.base import ConstantVelocity, Planner
 from planners.learned import LearnedPlanner
 from sim.dataset import SAMPLE_KEYS, DatasetReader
@@ -176,8 +183,6 @@ def _get(row: dict, key: str):
 def over_seeds(rows: list[dict]) -> dict:
     """Mean and 95 % t-interval half-width over the training seeds of each planner that
     has more than one (METRICS.md, Statistics)."""
-    from scipy.stats import t as student
-
     out: dict = {}
     for name in dict.fromkeys(r["planner"] for r in rows):
         group = [r for r in rows if r["planner"] == name]
@@ -187,9 +192,8 @@ def over_seeds(rows: list[dict]) -> dict:
         for key in SEED_KEYS:
             vals = np.array([v for v in (_get(r, key) for r in group) if v is not None], float)
             if len(vals) >= 2:
-                half = student.ppf(0.975, len(vals) - 1) * vals.std(ddof=1) / np.sqrt(len(vals))
-                stats[key] = {"mean": float(vals.mean()), "ci95": float(half),
-                              "values": vals.tolist()}
+                mean, half = t_interval(vals)
+                stats[key] = {"mean": mean, "ci95": half, "values": vals.tolist()}
         out[name] = stats
     return out
 

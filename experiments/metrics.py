@@ -6,6 +6,8 @@ One implementation scores every model and planner. Arrays are numpy; trajectorie
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from sim.geometry import box_corners, boxes_overlap
@@ -100,3 +102,27 @@ def cegr(acc: float, acc_base: float, d_ego: int, d_agent: int) -> float:
     if acc_base <= 0:
         raise ValueError(f"CEGR needs a positive baseline metric, got {acc_base}")
     return (acc_base - acc) / acc_base * (1.0 - d_ego / (d_ego + d_agent)) * 100.0
+
+
+def rce(clean: float, noisy: float, higher_is_better: bool = True) -> float:
+    """Relative corruption error [%] (METRICS.md, Robustness): the relative degradation from
+    the clean to the noisy metric, positive when the noise made it worse."""
+    if not (math.isfinite(clean) and math.isfinite(noisy)) or clean == 0:
+        raise ValueError(f"RCE needs finite metrics and a non-zero clean one, got {clean}, "
+                         f"{noisy}")
+    drop = clean - noisy if higher_is_better else noisy - clean
+    return drop / abs(clean) * 100.0
+
+
+def t_interval(values) -> tuple[float, float]:
+    """Mean and 95 % Student-t half-width of per-seed means (METRICS.md, Statistics); the
+    half-width is nan for a single value."""
+    from scipy.stats import t as student
+
+    v = np.asarray(values, float)
+    if v.size == 0:
+        raise ValueError("t_interval of no values")
+    if v.size == 1:
+        return float(v[0]), math.nan
+    return float(v.mean()), float(student.ppf(0.975, v.size - 1) * v.std(ddof=1)
+                                  / math.sqrt(v.size))

@@ -2,6 +2,7 @@
 command-aware mode selection, the LT split, and fump eval-open end to end."""
 
 import json
+import math
 
 import numpy as np
 import pytest
@@ -9,7 +10,7 @@ import torch
 
 from experiments.eval_open import EvalOpenConfig, long_tail_split, over_seeds, run_eval_open
 from experiments.generate import GenerateConfig, generate
-from experiments.metrics import cegr, collision_rates, plan_collisions
+from experiments.metrics import cegr, collision_rates, plan_collisions, rce, t_interval
 from experiments.train import TrainConfig, train
 from models.fump import ModelConfig, load_model
 from planners.base import ConstantVelocity, Trajectory
@@ -184,3 +185,17 @@ def test_box_prefilter_agrees_with_the_separating_axis_test():
     fast = boxes_overlap(a, b)
     assert np.array_equal(fast, _separating_axes(a, b))
     assert 0.2 < fast.mean() < 0.8  # both outcomes are exercised
+
+
+def test_rce_and_t_interval_on_given_numbers():
+    assert rce(0.8, 0.6) == pytest.approx(25.0)  # PDMS fell by a quarter
+    assert rce(0.5, 0.75, higher_is_better=False) == pytest.approx(50.0)  # L2 grew by half
+    assert rce(0.5, 0.4, higher_is_better=False) == pytest.approx(-20.0)  # noise helped
+    with pytest.raises(ValueError, match="non-zero"):
+        rce(0.0, 0.1)
+    mean, half = t_interval([0.7, 1.0])
+    assert mean == pytest.approx(0.85) and half == pytest.approx(12.706 * 0.21213 / 2**0.5,
+                                                                  rel=1e-3)
+    mean, half = t_interval([0.6, 0.8, 1.0])  # t(0.975, 2) = 4.303, std 0.2
+    assert half == pytest.approx(4.303 * 0.2 / 3**0.5, rel=1e-3)
+    assert math.isnan(t_interval([0.5])[1])
