@@ -174,6 +174,22 @@ def cmd_eval_closed(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_robustness(args: argparse.Namespace) -> int:
+    from experiments.config import load_config
+    from experiments.robustness import RobustnessConfig, markdown, run_robustness
+
+    overrides = _overrides(args, planners=args.planner, noises=args.noise, levels=args.levels,
+                           splits=args.scenarios, episodes=args.episodes, data=args.data,
+                           open_scenes=args.open_scenes)
+    cfg = load_config(RobustnessConfig, args.config, overrides)
+    out = args.out or Path("runs") / f"robustness-n{cfg.episodes}"
+    res = run_robustness(cfg, out, workers=args.workers, progress=not args.quiet)
+    print(markdown(res, cfg))
+    print(f"wrote {out}/robustness.json, robustness.md, robustness.png, config.toml, "
+          f"closed/<noise>-<level>/")
+    return 0
+
+
 def cmd_dagger(args: argparse.Namespace) -> int:
     from experiments.config import load_config, save_toml
     from experiments.dagger import DaggerConfig, markdown, run_dagger
@@ -298,6 +314,30 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, default=None, help="run folder (rerun to resume)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_eval_closed)
+
+    p = sub.add_parser("robustness", help="noise-injection study: every planner under "
+                                          "perception and physics noises at three "
+                                          "severities, closed and open loop, RCE (resumable)",
+                       epilog="example: fump robustness --planner pdm_closed --planner "
+                              "runs/v2/fump/last.pt --data data/v2-n400 --noise gaussian "
+                              "--noise friction --workers 2")
+    _add_config_args(p)
+    p.add_argument("--planner", action="append", default=[],
+                   help="expert, pdm_closed, idm, constant_velocity or a checkpoint (repeat)")
+    p.add_argument("--noise", action="append", default=[],
+                   help="a noise of experiments.robustness.NOISES (repeat; default: all)")
+    p.add_argument("--levels", type=int, default=None, help="severities per noise (1-3)")
+    p.add_argument("--scenarios", action="append", default=[],
+                   help="closed-loop split (the first is tabulated)")
+    p.add_argument("--episodes", type=int, default=None, help="closed-loop scenes per family")
+    p.add_argument("--data", type=Path, default=None,
+                   help="dataset whose test scenes the open-loop part rebuilds")
+    p.add_argument("--open-scenes", type=int, default=None,
+                   help="test scenes rebuilt for the open loop")
+    p.add_argument("--workers", type=int, default=1, help="worker processes")
+    p.add_argument("--out", type=Path, default=None, help="run folder (rerun to resume)")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=cmd_robustness)
 
     p = sub.add_parser("dagger", help="closed-loop data for a learned planner: drive, label "
                                       "with the privileged expert, fine-tune (resumable)")

@@ -20,7 +20,7 @@ import json
 import numpy as np
 
 from sim.episode import COL, EpisodeLog, classify, episode_labels, episode_quality, vehicle_lanes
-from sim.perception import History, SampleConfig, build_sample
+from sim.perception import History, NoiseConfig, SampleConfig, build_sample
 from sim.scenarios import FAMILIES, MANOEUVRES, graph_for
 from sim.schema import FORMAT_VERSION, META_KEYS, SAMPLE_KEYS  # noqa: F401 (re-exported)
 from sim.shards import (  # noqa: F401 (re-exported: the dataset's files)
@@ -41,10 +41,13 @@ FAMILY_NAMES = tuple(sorted(FAMILIES))
 
 
 def episode_samples(log: EpisodeLog, cfg: SampleConfig, scene: int,
-                    sample_hz: float = 2.0, only: np.ndarray | None = None
+                    sample_hz: float = 2.0, only: np.ndarray | None = None,
+                    noise: NoiseConfig | None = None, rng: np.random.Generator | None = None
                     ) -> dict[str, np.ndarray]:
     """Every ego sample of a logged episode, stacked: sample keys + meta keys. ``only``
-    keeps the sampling instants at those frames (a closed-loop log's replanning frames)."""
+    keeps the sampling instants at those frames (a closed-loop log's replanning frames);
+    ``noise`` corrupts the other agents' observations (robustness studies; drawn from
+    ``rng``), never the futures."""
     graph = graph_for(log.scenario.map)
     dt = float(log.time[1] - log.time[0])
     hist = History(log.states, log.valid, log.size, log.cls, dt)
@@ -60,7 +63,8 @@ def episode_samples(log: EpisodeLog, cfg: SampleConfig, scene: int,
     out: dict[str, list] = {k: [] for k in SAMPLE_KEYS + META_KEYS}
     family = FAMILY_NAMES.index(log.scenario.family)
     for f in frames:
-        smp = build_sample(hist, f, 0, graph, cfg, route=log.ego_route_at(f))
+        smp = build_sample(hist, f, 0, graph, cfg, route=log.ego_route_at(f), noise=noise,
+                           rng=rng)
         # Each agent's manoeuvre over the sample's window (history and future).
         lo, hi = (f - cfg.history * step) // step, (f + cfg.future * step) // step
         labels = np.full(cfg.max_agents, -1, np.int8)

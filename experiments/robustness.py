@@ -1,0 +1,336 @@
+"""``fump robustness``: noise-injection study, every planner under perception and physics
+noises at stated severities, open and closed loop, with RCE (METRICS.md, Robustness).
+
+- **Closed loop**: for each noise and severity, ``eval-closed`` on the same test scenes
+  (its own resumable run folder, ``closed/<noise>-<level>/``; ``closed/clean/`` once).
+  Perception noises corrupt the other agents in every observation the planner gets
+  (sim.perception.NoiseConfig); physics noises change the ego's MuJoCo vehicle
+  (sim.vehicle.VehiclePerturbation) while the trackers keep the nominal model. The noise
+  draws are seeded by the scene, so a result does not depend on the worker count.
+- **Open loop** (learned planners and constant velocity; rule-based planners need the
+  closed loop's map context): the dataset's first ``open_scenes`` test scenes are
+  simulated again from the generator config in its manifest and their samples rebuilt
+  with the noise (the expert futures stay clean); ego L2 and plan collisions as eval-open.
+  Physics noises do not change logged samples: their open-loop cells are "–".
+- **RCE** per noise and severity, and its mean over the severities: PDMS and success in
+  closed loop (higher is better), L2 in open loop (lower is better).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from experiments.closed_loop import ClosedLoopConfig
+from experiments.config import save_toml, to_dict, write_json
+from experiments.metrics import rce, t_interval
+from sim.files import write_atomic
+from sim.perception import NoiseConfig
+from sim.vehicle import VehiclePerturbation
+
+NOISES: dict[str, tuple[str, tuple[float, ...], str]] = {
+    # name: (kind, severities, unit); the field of NoiseConfig / VehiclePerturbation = name
+    "gaussian": ("perception", (0.25, 0.5, 1.0), "m (std)"),
+    "heading": ("perception", (0.05, 0.1, 0.2), "rad (std)"),
+    "box": ("perception", (0.1, 0.25, 0.5), "relative size error"),
+    "drop": ("perception", (0.1, 0.3, 0.5), "probability"),
+    "ghost": ("perception", (0.5, 1.0, 2.0), "ghosts per sample (mean)"),
+    "blur": ("perception", (0.3, 0.5, 0.7), "weight of the previous step"),
+    "latency": ("perception", (1, 3, 5), "log frames (0.1 s)"),
+    "friction": ("physics", (0.8, 0.6, 0.4), "x tyre friction"),
+    "mass": ("physics", (1.2, 1.5, 2.0), "x mass"),
+    "delay": ("physics", (0.1, 0.2, 0.3), "s"),
+    "steer_bias": ("physics", (0.01, 0.02, 0.04), "rad"),
+}
+"""Every noise of the study with its three severities (mild, medium, strong)."""
+
+CLOSED_KEYS = ("pdms", "success", "collision_rate")
+
+
+@dataclass(frozen=True)
+class RobustnessConfig:
+    """What the robustness study runs."""
+
+    planners: tuple[str, ...] = ("expert", "pdm_closed", "idm", "constant_velocity")
+    """As eval-closed's (rule-based names or checkpoints)."""
+    noises: tuple[str, ...] = tuple(NOISES)
+    """Which noises of NOISES."""
+    levels: int = 3
+    """The first this many severities of each noise (1-3)."""
+    splits: tuple[str, ...] = ("held_out",)
+    episodes: int = 1
+    """Closed-loop scenes per family."""
+    seed: int = 7_000
+    """Root seed of the closed-loop test scenes (eval-closed's)."""
+    data: str = ""
+    """Dataset whose test scenes the open-loop part rebuilds ("" = no open loop)."""
+    open_scenes: int = 10
+    """Test scenes rebuilt for the open loop."""
+    closed_loop: ClosedLoopConfig = ClosedLoopConfig()
+
+    def __post_init__(self) -> None:
+        unknown = [n for n in self.noises if n not in NOISES]
+        if unknown:
+            raise ValueError(f"RobustnessConfig.noises: unknown {unknown}; known: "
+                             f"{list(NOISES)}")
+        if not 1 <= self.levels <= 3:
+            raise ValueError(f"RobustnessConfig.levels must be 1-3, got {self.levels}")
+        if self.open_scenes < 1 or self.episodes < 1:
+            raise ValueError("RobustnessConfig.open_scenes and episodes must be >= 1")
+
+
+def conditions(cfg: RobustnessConfig) -> list[tuple[str, float | None]]:
+    """(noise, severity) of every run, the clean one first as ("clean", None)."""
+    return [("clean", None)] + [(n, lv) for n in cfg.noises for lv in NOISES[n][1][:cfg.levels]]
+
+
+def corrupted(cl: ClosedLoopConfig, noise: str, level: float | None) -> ClosedLoopConfig:
+    """The closed-loop config with one noise at one severity (clean for None)."""
+    if level is None:
+        return cl
+    kind = NOISES[noise][0]
+    value = int(level) if noise == "latency" else float(level)
+    if kind == "perception":
+        return replace(cl, noise=NoiseConfig(**{noise: value}))
+    return replace(cl, ego_vehicle=VehiclePerturbation(**{noise: value}))
+
+
+def _tag(noise: str, level: float | None) -> str:
+    return "clean" if level is None else f"{noise}-{level:g}"
+
+
+# --- closed loop ------------------------------------------------------------------------------
+
+
+def _closed(cfg: RobustnessConfig, out: Path, workers: int, progress: bool) -> dict:
+    """{tag: {split: {planner: {metric: (mean, ci95)}}}} from one eval-closed per condition."""
+    from experiments.eval_closed import SPLITS, EvalClosedConfig, run_eval_closed
+
+    res: dict = {}
+    for noise, level in conditions(cfg):
+        tag = _tag(noise, level)
+        ec = EvalClosedConfig(planners=cfg.planners, splits=cfg.splits, episodes=cfg.episodes,
+                              seed=cfg.seed, closed_loop=corrupted(cfg.closed_loop, noise, level))
+        if progress:
+            print(f"robustness: closed loop, {tag}", flush=True)
+        run_eval_closed(ec, out / "closed" / tag, workers=workers, progress=progress)
+        records = [json.loads(p.read_text())
+                   for p in sorted((out / "closed" / tag / "episodes").glob("*.json"))]
+        res[tag] = {}
+        for split in cfg.splits:
+            fams = set(SPLITS[split])
+            table = {}
+            for name in dict.fromkeys(r["planner"] for r in records):
+                rs = [r for r in records if r["planner"] == name and r["family"] in fams]
+                vals = {"pdms": [r["scores"]["pdms"] for r in rs],
+                        "success": [float(r["scores"]["success"]) for r in rs],
+                        "collision_rate": [float(bool(r["collisions"])) for r in rs]}
+                table[name] = {k: list(t_interval(v)) for k, v in vals.items()}
+                table[name]["n"] = len(rs)
+            res[tag][split] = table
+    return res
+
+
+# --- open loop --------------------------------------------------------------------------------
+
+
+def _open(cfg: RobustnessConfig, progress: bool) -> dict:
+    """{tag: {planner: {"l2_avg": (mean, ci95), "col_avg": (mean, ci95), "n": samples}}} for
+    the perception noises (physics ones are absent); the learned planners of cfg.planners."""
+    from experiments.config import from_dict
+    from experiments.eval_open import _score
+    from experiments.generate import GenerateConfig
+    from planners.base import ConstantVelocity
+    from planners.learned import LearnedPlanner
+    from sim.dataset import episode_samples
+    from sim.episode import run_episode
+    from sim.scenarios import sample_scenario, scene_seed
+    from sim.schema import SAMPLE_KEYS
+
+    man = json.loads((Path(cfg.data) / "manifest.json").read_text())
+    gen = from_dict(GenerateConfig, man["generator"], f"{cfg.data} generator config")
+    test = sorted(int(i) for i in man["splits"]["test"])[:cfg.open_scenes]
+    if not test:
+        raise ValueError(f"{cfg.data}: no test scene to rebuild for the open loop")
+    logs = [(i, run_episode(sample_scenario(gen.scenario, scene_seed(gen.seed, i)),
+                            gen.scenario)) for i in test]
+    planners = [ConstantVelocity()] + [LearnedPlanner(p) for p in cfg.planners
+                                       if p.endswith(".pt")]
+    from experiments.eval_closed import planner_names
+
+    names = planner_names(["constant_velocity"] + [p for p in cfg.planners if p.endswith(".pt")],
+                          planners)
+    res: dict = {}
+    for noise, level in conditions(cfg):
+        if noise != "clean" and NOISES[noise][0] != "perception":
+            continue
+        tag = _tag(noise, level)
+        nz = None if level is None else corrupted(ClosedLoopConfig(), noise, level).noise
+        parts = [episode_samples(log, gen.sample, i, gen.sample_hz, noise=nz,
+                                 rng=np.random.default_rng([int(i), 2]))
+                 for i, log in logs]
+        arrays = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+        res[tag] = {}
+        for name, p in zip(names, planners, strict=True):
+            plans = p.plan_batch({k: arrays[k] for k in SAMPLE_KEYS})
+            per = [_score(plans, arrays, np.array([j])) for j in range(len(plans))]
+            l2 = [r["l2_avg"] for r in per if r.get("l2_avg") is not None
+                  and math.isfinite(r["l2_avg"])]
+            col = [r["col_avg"] for r in per if r.get("col_avg") is not None
+                   and math.isfinite(r["col_avg"])]
+            res[tag][name] = {"l2_avg": list(t_interval(l2)), "col_avg": list(t_interval(col)),
+                              "n": len(l2)}
+        if progress:
+            print(f"robustness: open loop, {tag}: {len(arrays['frame'])} samples", flush=True)
+    return res
+
+
+# --- tables, plots, the report -----------------------------------------------------------------
+
+
+def rce_table(res: dict, cfg: RobustnessConfig) -> dict:
+    """{part: {noise: {planner: {"levels": [RCE per severity], "mean": mean}}}}."""
+    out: dict = {}
+    parts = [("closed/pdms", "closed", "pdms", True), ("closed/success", "closed", "success",
+                                                       True), ("open/l2_avg", "open", "l2_avg",
+                                                               False)]
+    split = cfg.splits[0]
+    for part, where, key, higher in parts:
+        table = res.get(where) or {}
+        clean = table.get("clean")
+        if clean is None:
+            continue
+        clean = clean[split] if where == "closed" else clean
+        out[part] = {}
+        for noise in cfg.noises:
+            tags = [_tag(noise, lv) for lv in NOISES[noise][1][:cfg.levels]]
+            if not all(t in table for t in tags):
+                continue
+            rows = {}
+            for name, base in clean.items():
+                vals = []
+                for t in tags:
+                    cur = table[t][split] if where == "closed" else table[t]
+                    c, v = base[key][0], cur.get(name, {}).get(key, [math.nan])[0]
+                    vals.append(rce(c, v, higher) if c and math.isfinite(c) and math.isfinite(v)
+                                else math.nan)
+                finite = [v for v in vals if math.isfinite(v)]
+                rows[name] = {"levels": vals, "mean": float(np.mean(finite)) if finite
+                              else math.nan}
+            out[part][noise] = rows
+    return out
+
+
+def _cell(v: float, nd: int = 1) -> str:
+    return "–" if v is None or not math.isfinite(v) else f"{v:+.{nd}f}"
+
+
+def markdown(res: dict, cfg: RobustnessConfig) -> str:
+    split = cfg.splits[0]
+    lines = ["# Robustness (noise injection)", "",
+             f"Closed loop: {split} scenes, {cfg.episodes} per family, reactive traffic, "
+             f"{cfg.closed_loop.tracker} tracker; open loop: "
+             + (f"{cfg.open_scenes} test scenes of `{cfg.data}` rebuilt with the noise."
+                if cfg.data else "not run (no --data)."),
+             "",
+             "**RCE** (relative corruption error, METRICS.md) = (clean − noisy) / clean × 100 % "
+             "for PDMS and success, (noisy − clean) / clean × 100 % for L2: positive is a "
+             "degradation. **PDMS**: NAVSIM's predictive driver model score (0–1). "
+             "**L2**: mean ego plan error over 0.5–3 s [m]. Cells: RCE [%] at the severities "
+             "in order, then their mean; \"–\": not defined there (physics noises do not "
+             "change logged samples; a zero clean score has no relative error).", "",
+             "## Severities", "", "| noise | kind | severities | unit |", "|---|---|---|---|"]
+    for n in cfg.noises:
+        kind, lv, unit = NOISES[n]
+        lines.append(f"| {n} | {kind} | {', '.join(f'{x:g}' for x in lv[:cfg.levels])} | "
+                     f"{unit} |")
+    for part, title in (("closed/pdms", "Closed-loop PDMS, RCE [%]"),
+                        ("closed/success", "Closed-loop success, RCE [%]"),
+                        ("open/l2_avg", "Open-loop ego L2, RCE [%]")):
+        table = res["rce"].get(part)
+        if not table:
+            continue
+        planners = list(next(iter(table.values())).keys()) if table else []
+        lines += ["", f"## {title}", "", "| noise | " + " | ".join(planners) + " |",
+                  "|---|" + "---|" * len(planners)]
+        for noise, rows in table.items():
+            cells = []
+            for p in planners:
+                r = rows.get(p)
+                cells.append("–" if r is None else " / ".join(_cell(v) for v in r["levels"])
+                             + f" (mean {_cell(r['mean'])})")
+            lines.append(f"| {noise} | " + " | ".join(cells) + " |")
+    clean = res.get("closed", {}).get("clean", {}).get(split, {})
+    if clean:
+        lines += ["", "## Clean closed loop (the reference of every RCE)", "",
+                  "| planner | n | PDMS | success | collision rate |", "|---|---|---|---|---|"]
+        for p, r in clean.items():
+            lines.append(f"| {p} | {r['n']} | {r['pdms'][0]:.3f} | {r['success'][0]:.2f} | "
+                         f"{r['collision_rate'][0]:.2f} |")
+    return "\n".join(lines) + "\n"
+
+
+def plot(res: dict, cfg: RobustnessConfig, path: Path) -> None:
+    """One panel per noise: closed-loop PDMS vs severity (clean at 0 on the x axis), one line
+    per planner, 95 % t-interval error bars over the scenes."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    split = cfg.splits[0]
+    closed = res.get("closed", {})
+    if "clean" not in closed:
+        return
+    planners = list(closed["clean"][split])
+    cols = min(4, len(cfg.noises))
+    rows = math.ceil(len(cfg.noises) / cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(3.6 * cols, 3.0 * rows), squeeze=False)
+    for ax, noise in zip(axes.flat, cfg.noises, strict=False):
+        lv = NOISES[noise][1][:cfg.levels]
+        xs = [0.0 if noise not in ("friction", "mass") else 1.0, *lv]
+        for k, p in enumerate(planners):
+            ys, es = [], []
+            for t in ["clean"] + [_tag(noise, x) for x in lv]:
+                m, h = closed.get(t, {}).get(split, {}).get(p, {}).get("pdms", [math.nan] * 2)
+                ys.append(m)
+                es.append(0.0 if not math.isfinite(h) else h)
+            ax.errorbar(np.array(xs) + (k - len(planners) / 2) * 0.004 * (max(xs) - min(xs)),
+                        ys, yerr=es, marker="o", ms=3, capsize=2, label=p)
+        ax.set_title(noise)
+        ax.set_xlabel(NOISES[noise][2])
+        ax.set_ylabel("PDMS (closed loop)")
+        ax.set_ylim(-0.05, 1.05)
+        ax.grid(alpha=0.3)
+    for ax in list(axes.flat)[len(cfg.noises):]:
+        ax.axis("off")
+    handles, labels = axes.flat[0].get_legend_handles_labels()
+    n = closed["clean"][split][planners[0]]["n"]
+    fig.legend(handles, labels, loc="lower center", ncol=min(len(planners), 5),
+               bbox_to_anchor=(0.5, -0.02))
+    fig.suptitle(f"Closed-loop PDMS under noise ({split})\nn = {n} scenes per point; "
+                 f"error bars: 95 % t-interval; clean at 0 (1 for x-scales)", fontsize=9)
+    fig.tight_layout(rect=(0, 0.06, 1, 0.97))
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def run_robustness(cfg: RobustnessConfig, out: Path, workers: int = 1,
+                   progress: bool = True) -> dict:
+    """The whole study (resumable: finished closed-loop episodes are kept)."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    save_toml(out / "config.toml", cfg)
+    write_json(out / "config.json", to_dict(cfg))
+    res: dict = {"closed": _closed(cfg, out, workers, progress)}
+    if cfg.data:
+        res["open"] = _open(cfg, progress)
+    res["rce"] = rce_table(res, cfg)
+    write_json(out / "robustness.json", res)
+    write_atomic(out / "robustness.md", markdown(res, cfg))
+    plot(res, cfg, out / "robustness.png")
+    return res
