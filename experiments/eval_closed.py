@@ -137,13 +137,24 @@ def planner_names(specs: list[str], planners: list) -> list[str]:
     best.pt (``fump@study400/fump/best_l2``)."""
     names = [p.name for p in planners]
 
-    def where(s: str) -> str:
+    def where(s: str, depth: int) -> str:
         path = Path(s.removesuffix("+pdm"))
         stem = "" if path.name == "best.pt" else f"/{path.stem}"
-        return f"{'/'.join(path.parts[-3:-1])}{stem}"
+        return f"{'/'.join(path.parts[-1 - depth:-1])}{stem}"
 
-    return [n if names.count(n) == 1 else f"{n}@{where(s)}"
-            for n, s in zip(names, specs, strict=True)]
+    out = []
+    for n, s in zip(names, specs, strict=True):
+        if names.count(n) == 1:
+            out.append(n)
+            continue
+        # As few parent folders as tell this checkpoint from the others of its name.
+        twins = [t for m, t in zip(names, specs, strict=True) if m == n and t != s]
+        depth = 2
+        while depth < len(Path(s).parts) and any(where(t, depth) == where(s, depth)
+                                                 for t in twins):
+            depth += 1
+        out.append(f"{n}@{where(s, depth)}")
+    return out
 
 
 _WORKER: dict = {}

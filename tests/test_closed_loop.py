@@ -365,3 +365,22 @@ def test_ego_vehicle_perturbation_changes_the_ego_only():
     assert np.all(np.isfinite(bad.states))
     with pytest.raises(ValueError, match="friction"):
         VehiclePerturbation(friction=0.0)
+
+
+def test_planner_names_are_unique_for_checkpoints_in_look_alike_folders():
+    """Display names (and so episode files) of checkpoints sharing a variant: two parent
+    folders where they tell them apart, more where not (DAgger's round-1/train/last.pt)."""
+    from experiments.eval_closed import planner_names
+
+    class P:
+        def __init__(self, name):
+            self.name = name
+
+    specs = ["runs/dagger/ego_only/round-1/train/last.pt",
+             "runs/dagger/ego_only-s1/round-1/train/last.pt", "runs/v2/fump/best.pt",
+             "runs/v2/fump-s1/best.pt", "runs/v2/ego_only/best.pt+pdm", "expert"]
+    names = planner_names(specs, [P("ego_only"), P("ego_only"), P("fump"), P("fump"),
+                                  P("ego_only+pdm"), P("expert")])
+    assert len(set(names)) == len(names)
+    assert names[2:] == ["fump@v2/fump", "fump@v2/fump-s1", "ego_only+pdm", "expert"]
+    assert names[0] == "ego_only@ego_only/round-1/train/last"
