@@ -49,3 +49,22 @@ def test_study_bad_preset_and_field(tmp_path, capsys):
     assert "unknown preset" in capsys.readouterr().err
     assert main(["study", "--set", "episodes=0", "--out", str(tmp_path)]) == 2
     assert "StudyConfig.episodes" in capsys.readouterr().err
+
+
+def test_missing_checkpoint_and_interrupt_are_one_line(tmp_path, capsys, monkeypatch):
+    """A user error (a checkpoint that is not there) and Ctrl-C end in one line on stderr
+    with exit codes 2 and 130, no traceback."""
+    from experiments import cli
+
+    missing = tmp_path / "missing.pt"
+    assert cli.main(["eval-closed", "--planner", str(missing), "--out",
+                     str(tmp_path / "ev")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "missing.pt" in err[0] and "Traceback" not in err[0]
+
+    def interrupted(args):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(cli, "cmd_probe", interrupted)
+    assert cli.main(["probe", "--data", str(tmp_path)]) == 130
+    assert "rerun the same command to resume" in capsys.readouterr().err
