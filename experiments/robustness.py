@@ -311,11 +311,11 @@ def plot(res: dict, cfg: RobustnessConfig, path: Path) -> None:
     handles, labels = axes.flat[0].get_legend_handles_labels()
     n = closed["clean"][split][planners[0]]["n"]
     fig.legend(handles, labels, loc="lower center", ncol=min(len(planners), 5),
-               bbox_to_anchor=(0.5, -0.02))
+               bbox_to_anchor=(0.5, 0.0))
     fig.suptitle(f"Closed-loop PDMS under noise ({split})\nn = {n} scenes per point; "
                  f"error bars: 95 % t-interval; clean at 0 (1 for x-scales)", fontsize=9)
-    fig.tight_layout(rect=(0, 0.06, 1, 0.97))
-    fig.savefig(path, dpi=110)
+    fig.tight_layout(rect=(0, 0.05 + 0.1 / rows, 1, 0.97))
+    fig.savefig(path, dpi=110, bbox_inches="tight")
     plt.close(fig)
 
 
