@@ -88,15 +88,18 @@ def conditions(cfg: RobustnessConfig) -> list[tuple[str, float | None]]:
     return [("clean", None)] + [(n, lv) for n in cfg.noises for lv in NOISES[n][1][:cfg.levels]]
 
 
+def perception_noise(noise: str, level: float) -> NoiseConfig:
+    """One perception noise at one severity (latency in whole log frames)."""
+    return NoiseConfig(**{noise: int(level) if noise == "latency" else float(level)})
+
+
 def corrupted(cl: ClosedLoopConfig, noise: str, level: float | None) -> ClosedLoopConfig:
     """The closed-loop config with one noise at one severity (clean for None)."""
     if level is None:
         return cl
-    kind = NOISES[noise][0]
-    value = int(level) if noise == "latency" else float(level)
-    if kind == "perception":
-        return replace(cl, noise=NoiseConfig(**{noise: value}))
-    return replace(cl, ego_vehicle=VehiclePerturbation(**{noise: value}))
+    if NOISES[noise][0] == "perception":
+        return replace(cl, noise=perception_noise(noise, level))
+    return replace(cl, ego_vehicle=VehiclePerturbation(**{noise: float(level)}))
 
 
 def _tag(noise: str, level: float | None) -> str:
@@ -142,6 +145,7 @@ def _open(cfg: RobustnessConfig, progress: bool) -> dict:
     """{tag: {planner: {"l2_avg": (mean, ci95), "col_avg": (mean, ci95), "n": samples}}} for
     the perception noises (physics ones are absent); the learned planners of cfg.planners."""
     from experiments.config import from_dict
+    from experiments.eval_closed import planner_names
     from experiments.eval_open import _score
     from experiments.generate import GenerateConfig
     from planners.base import ConstantVelocity
@@ -160,8 +164,6 @@ def _open(cfg: RobustnessConfig, progress: bool) -> dict:
                             gen.scenario)) for i in test]
     planners = [ConstantVelocity()] + [LearnedPlanner(p) for p in cfg.planners
                                        if p.endswith(".pt")]
-    from experiments.eval_closed import planner_names
-
     names = planner_names(["constant_velocity"] + [p for p in cfg.planners if p.endswith(".pt")],
                           planners)
     res: dict = {}
@@ -169,7 +171,7 @@ def _open(cfg: RobustnessConfig, progress: bool) -> dict:
         if noise != "clean" and NOISES[noise][0] != "perception":
             continue
         tag = _tag(noise, level)
-        nz = None if level is None else corrupted(ClosedLoopConfig(), noise, level).noise
+        nz = None if level is None else perception_noise(noise, level)
         parts = [episode_samples(log, gen.sample, i, gen.sample_hz, noise=nz,
                                  rng=np.random.default_rng([int(i), 2]))
                  for i, log in logs]

@@ -144,13 +144,19 @@ def test_torch_dataset_and_collate(small):
     assert sum(b["scene"].shape[0] for b in loader) == len(ds)
 
 
-def test_noise_touches_only_the_other_agents():
+@pytest.fixture(scope="module")
+def cruise_scene():
+    """A logged cruise episode's history, graph, sample config and clean sample at frame 40."""
     cfg = ScenarioConfig(duration=8.0)
     log = run_episode(sample_scenario(cfg, 3, "cruise"), cfg)
     hist = History(log.states, log.valid, log.size, log.cls, 0.1)
     g = graph_for(log.scenario.map)
     scfg = SampleConfig()
-    clean = build_sample(hist, 40, 0, g, scfg)
+    return hist, g, scfg, build_sample(hist, 40, 0, g, scfg)
+
+
+def test_noise_touches_only_the_other_agents(cruise_scene):
+    hist, g, scfg, clean = cruise_scene
     assert clean["agent_mask"].sum() >= 2
     for noise in (NoiseConfig(gaussian=0.5), NoiseConfig(scale=0.1), NoiseConfig(shear=0.1),
                   NoiseConfig(blur=0.5), NoiseConfig(latency=3)):
@@ -168,19 +174,14 @@ def test_noise_touches_only_the_other_agents():
     assert math.isfinite(float(clean["agent_fut"][0, -1, 0]))
 
 
-def test_each_noise_at_level_zero_is_the_identity_and_its_level_is_what_it_claims():
+def test_each_noise_at_level_zero_is_the_identity_and_its_level_is_what_it_claims(cruise_scene):
     """Robustness levels (issue: noise injection): every noise at 0 gives bit-equal samples;
     position and heading noise have the set standard deviation (within 5 %, 4000+ draws),
     box scaling scales the others' boxes exactly, drops remove the set share, ghosts add the
     set mean number of still, future-less boxes in their annulus and leave the real agents."""
     from dataclasses import fields
 
-    cfg = ScenarioConfig(duration=8.0)
-    log = run_episode(sample_scenario(cfg, 3, "cruise"), cfg)
-    hist = History(log.states, log.valid, log.size, log.cls, 0.1)
-    g = graph_for(log.scenario.map)
-    scfg = SampleConfig()
-    clean = build_sample(hist, 40, 0, g, scfg)
+    hist, g, scfg, clean = cruise_scene
     n = int(clean["agent_mask"].sum())
     for f in fields(NoiseConfig):
         zero = build_sample(hist, 40, 0, g, scfg, noise=NoiseConfig(**{f.name: 0}),
