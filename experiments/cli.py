@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
@@ -136,6 +137,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     cfg = load_config(TrainConfig, args.config, overrides)
     out = args.out or Path("runs") / f"train-{cfg.model.variant}-seed{cfg.seed}"
     s = train(cfg, out, progress=not args.quiet)
+    if int(os.environ.get("RANK", "0")):  # under torchrun, rank 0 reports
+        return 0
     f = s["final"]
     print(f"{cfg.model.variant}: {s['parameters']:,} parameters, step {s['steps_done']}, "
           f"val/l2_avg {f.get('val/l2_avg', float('nan')):.3f} m, val/min_ade "
@@ -495,7 +498,9 @@ EXAMPLES = {
     "sysid": "fump sysid --vehicle car",
     "generate": "fump generate --scenes 200 --workers 2 --out data/demos",
     "data": "fump data stats data/demos",
-    "train": "fump train --variant fump --data data/demos --steps 1500 --out runs/fump",
+    "train": "fump train --variant fump --data data/demos --steps 1500 --out runs/fump\n"
+             "  torchrun --standalone --nproc_per_node 2 -m experiments.cli train --variant fump "
+             "--data data/demos --out runs/fump   # DDP, same results",
     "eval-open": "fump eval-open runs/*/last.pt --data data/demos --out runs/eval-open",
     "probe": "fump probe runs/fump/last.pt --data data/demos",
     "eval-closed": "fump eval-closed --planner pdm_closed --planner runs/fump/last.pt "

@@ -16,10 +16,12 @@ curve as an uninterrupted one. Outputs in the run folder:
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import io
 import json
 import math
+import os
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -32,6 +34,7 @@ from experiments.metrics import motion_metrics, plan_l2
 from models.augment import perturb_ego
 from models.data import to_tensors
 from models.fump import CHECKPOINT_FORMAT, FUMP, ModelConfig, best_plan, load_checkpoint
+from models.parallel import BatchGenerator, mean_over_processes, world
 from sim.dataset import SAMPLE_KEYS, DatasetReader
 
 TRAIN_KEYS = ("loss", "loss_plan", "loss_cls", "loss_motion", "loss_refine", "loss_dist",
@@ -298,12 +301,47 @@ def _tensorboard(out: Path):
     return SummaryWriter(str(out / "tb"))
 
 
+@contextlib.contextmanager
+def process_group():
+    """Join the DDP process group that ``torchrun`` describes (WORLD_SIZE > 1 in the
+    environment), over gloo: training runs on CPU. Yields (rank, world size); (0, 1) and
+    nothing to join outside torchrun."""
+    import torch.distributed as dist
+
+    size = int(os.environ.get("WORLD_SIZE", "1"))
+    if size == 1 or dist.is_initialized():
+        yield world()
+        return
+    dist.init_process_group("gloo")
+    try:
+        yield world()
+    finally:
+        dist.destroy_process_group()
+
+
 def train(cfg: TrainConfig, out: Path, progress: bool = True, stop_after: int | None = None,
           selector=None) -> dict:
     """Train (or resume from ``out/last.pt``); ``stop_after`` stops early after that many
     steps of this call, as an interruption would (for tests). ``selector`` (model -> dict of
-    SELECT_KEYS) replaces the closed-loop selector of ``select_every`` (for tests)."""
-    out = Path(out)
+    SELECT_KEYS) replaces the closed-loop selector of ``select_every`` (for tests).
+
+    Under ``torchrun --nproc_per_node N`` the run is data-parallel (DDP, gloo): each process
+    takes a contiguous 1/N of every step's global batch of ``batch_size`` samples, with the
+    same per-sample draws, loss denominators and memory updates as one process
+    (models.parallel), so the loss curve is one process's up to float rounding; rank 0
+    validates, selects and writes. A run resumes under any process count."""
+    with process_group() as (rank, size):
+        return _train(cfg, Path(out), progress and rank == 0, stop_after, selector, rank, size)
+
+
+def _train(cfg: TrainConfig, out: Path, progress: bool, stop_after: int | None, selector,
+           rank: int, size: int) -> dict:
+    if cfg.batch_size % size:
+        raise ValueError(f"TrainConfig.batch_size ({cfg.batch_size}) must be a multiple of the "
+                         f"number of processes ({size})")
+    lead = rank == 0  # the process that validates, selects and writes
+    local = cfg.batch_size // size
+    rows_of_rank = slice(rank * local, (rank + 1) * local)
     out.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(cfg.threads)
     torch.use_deterministic_algorithms(True)
@@ -316,7 +354,7 @@ def train(cfg: TrainConfig, out: Path, progress: bool = True, stop_after: int | 
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     rows: list[dict] = []
     start, best, best_cl = 0, math.inf, -math.inf
-    if cfg.select_every and selector is None:
+    if cfg.select_every and selector is None and lead:
         from experiments.selection import ClosedLoopSelector
 
         selector = ClosedLoopSelector(cfg.data, cfg.select_scenes)
@@ -329,12 +367,17 @@ def train(cfg: TrainConfig, out: Path, progress: bool = True, stop_after: int | 
         opt.load_state_dict(ck["optimizer"])
         start, rows, best = int(ck["step"]), list(ck["rows"]), float(ck["best"])
         best_cl = float(ck.get("best_cl", -math.inf))
-    save_toml(out / "config.toml", cfg)
+    if lead:
+        save_toml(out / "config.toml", cfg)
     n_params = sum(p.numel() for p in model.parameters())
     if start >= cfg.steps and (out / "summary.json").exists():  # finished: read, not redone
         stored = json.loads((out / "summary.json").read_text())
         stored.setdefault("train_scenes", train_split.scenes)
         return stored
+    # The memory queue is updated identically on every process (models.parallel): no
+    # buffer broadcast. Every parameter takes part in every step (checked for all variants).
+    forward = model if size == 1 else torch.nn.parallel.DistributedDataParallel(
+        model, forward_sync_buffers=False)
 
     bar = None
     if progress:
@@ -342,7 +385,7 @@ def train(cfg: TrainConfig, out: Path, progress: bool = True, stop_after: int | 
 
         bar = tqdm(total=cfg.steps, initial=start, desc=f"train {cfg.model.variant}",
                    unit="step", dynamic_ncols=True)
-    tb = _tensorboard(out)
+    tb = _tensorboard(out) if lead else None
     acc: dict[str, list[float]] = {}
     t0, done = time.perf_counter(), 0
     for step in range(start, cfg.steps):
@@ -351,17 +394,19 @@ def train(cfg: TrainConfig, out: Path, progress: bool = True, stop_after: int | 
         model.train()
         for g in opt.param_groups:
             g["lr"] = lr_at(cfg, step)
-        gen = step_generator(cfg.seed, step)
-        batch = train_split.batch(batch_indices(train_split.n, cfg.batch_size, cfg.seed, step))
+        gen = BatchGenerator(step_generator(cfg.seed, step), cfg.batch_size, rows_of_rank.start)
+        idx = batch_indices(train_split.n, cfg.batch_size, cfg.seed, step)[rows_of_rank]
+        batch = train_split.batch(idx)
         if cfg.perturb > 0:
             batch = perturb_ego(batch, gen, cfg.perturb, cfg.perturb_offset, cfg.perturb_yaw,
                                 cfg.perturb_recover)
-        result = model(batch, gen)
+        result = forward(batch, gen)
         loss, parts = model.loss(batch, result, gen)
         opt.zero_grad(set_to_none=True)
-        loss.backward()
+        loss.backward()  # DDP: the gradients are averaged over the processes here
         torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.clip)
         opt.step()
+        parts = mean_over_processes(parts)
         done += 1
         for k, v in parts.items():
             acc.setdefault(k, []).append(v)
@@ -370,7 +415,7 @@ def train(cfg: TrainConfig, out: Path, progress: bool = True, stop_after: int | 
             row = {"step": s, "lr": lr_at(cfg, step)}
             row.update({f"train/{k}": float(np.mean(v)) for k, v in acc.items()})
             acc = {}
-            if s % cfg.val_every == 0 or s == cfg.steps:
+            if (s % cfg.val_every == 0 or s == cfg.steps) and lead:
                 val = evaluate(model, val_split, max_batches=cfg.val_batches)
                 row.update({f"val/{k}": v for k, v in val.items() if k in VAL_KEYS})
                 selecting = bool(cfg.select_every) and (s % cfg.select_every == 0
@@ -402,18 +447,21 @@ def train(cfg: TrainConfig, out: Path, progress: bool = True, stop_after: int | 
     if tb is not None:
         tb.close()
     wall = time.perf_counter() - t0
-    finished = bool(rows) and rows[-1]["step"] == cfg.steps
-    write_csv(out / "metrics.csv", rows)
-    plot_curves(out / "loss_curve.png", rows, f"{cfg.model.variant} on {cfg.data}")
     summary = {"variant": cfg.model.variant, "steps_done": rows[-1]["step"] if rows else 0,
-               "finished": finished, "parameters": n_params, "best_val_l2_avg": best,
+               "finished": bool(rows) and rows[-1]["step"] == cfg.steps,
+               "parameters": n_params, "best_val_l2_avg": best,
                "samples_per_s_this_call": done * cfg.batch_size / max(wall, 1e-9),
                "train_samples": train_split.n, "train_scenes": train_split.scenes,
                "val_samples": val_split.n,
                "final": {k: v for k, v in (rows[-1] if rows else {}).items()},
                "best_select_pdms": best_cl if cfg.select_every else None,
-               "threads": cfg.threads}
-    write_json(out / "summary.json", summary)
+               "threads": cfg.threads, "processes": size}
+    if lead:
+        write_csv(out / "metrics.csv", rows)
+        plot_curves(out / "loss_curve.png", rows, f"{cfg.model.variant} on {cfg.data}")
+        write_json(out / "summary.json", summary)
+    if size > 1:
+        torch.distributed.barrier()  # the others return once rank 0 has written
     return summary
 
 

@@ -21,20 +21,22 @@ from __future__ import annotations
 
 import torch
 
+from models.parallel import Generator, rand
+
 
 def _rot(v: torch.Tensor, c: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
     """Rotate (..., 2) vectors by per-sample angles (cos c, sin s broadcast over ...)."""
     return torch.stack((c * v[..., 0] - s * v[..., 1], s * v[..., 0] + c * v[..., 1]), -1)
 
 
-def perturb_ego(batch: dict[str, torch.Tensor], generator: torch.Generator, p: float = 0.5,
+def perturb_ego(batch: dict[str, torch.Tensor], generator: Generator, p: float = 0.5,
                 offset: float = 1.0, yaw: float = 0.1, recover: float = 1.5,
                 step: float = 0.5) -> dict[str, torch.Tensor]:
     """A copy of ``batch`` with the ego of some samples perturbed (see the module doc)."""
     B = batch["agent_hist"].shape[0]
-    on = torch.rand(B, generator=generator) < p
-    dy = (torch.rand(B, generator=generator) * 2 - 1) * offset * on
-    dpsi = (torch.rand(B, generator=generator) * 2 - 1) * yaw * on
+    on = rand(generator, B) < p
+    dy = (rand(generator, B) * 2 - 1) * offset * on
+    dpsi = (rand(generator, B) * 2 - 1) * yaw * on
     if not bool(on.any()):
         return batch
     return move_ego(batch, dy, dpsi, recover, step)

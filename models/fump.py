@@ -57,6 +57,7 @@ from models.losses import (
     wta_loss,
 )
 from models.memory import MemoryQueue
+from models.parallel import Generator, base, gather_rows, rand
 from models.uttd import CPTR, JMTG, TRAJ_SCALE
 
 VARIANTS = ("ad_mlp", "ego_only", "ump", "ump_ecsa", "fump")
@@ -259,7 +260,7 @@ class FUMP(nn.Module):
                     "route_speed", "route_mask", "ego_state")
         return SAMPLE_INPUTS
 
-    def ego_inputs(self, batch: dict[str, torch.Tensor], generator: torch.Generator | None
+    def ego_inputs(self, batch: dict[str, torch.Tensor], generator: Generator
                    ) -> dict[str, torch.Tensor]:
         """The batch as the modules read it: without the ego's past poses unless
         ``ego_history``, and, in training, with state dropout (a copy; the targets and the
@@ -272,7 +273,7 @@ class FUMP(nn.Module):
             out["agent_hist"] = hist
         if self.training and cfg.state_dropout > 0 and "ego_state" in batch:
             s = batch["ego_state"]
-            drop = torch.rand(s.shape[0], generator=generator) < cfg.state_dropout
+            drop = rand(generator, s.shape[0]) < cfg.state_dropout
             keep = torch.ones_like(s)
             keep[:, list(DROPPED_STATE)] = (~drop).to(s.dtype)[:, None]
             out["ego_state"] = s * keep
@@ -296,7 +297,7 @@ class FUMP(nn.Module):
 
     # -- forward ------------------------------------------------------------------------------
 
-    def forward(self, batch: dict[str, torch.Tensor], generator: torch.Generator | None = None
+    def forward(self, batch: dict[str, torch.Tensor], generator: Generator = None
                 ) -> dict[str, torch.Tensor]:
         """Outputs in the sample's ego frame (module docstring). ``generator`` draws the
         training-time ego-state mask."""
@@ -361,7 +362,7 @@ class FUMP(nn.Module):
             if self.training or not cfg.stp_at_eval:
                 state = self._state(batch)
                 if self.training and cfg.state_mask_p > 0:
-                    keep = torch.rand(B, 1, generator=generator) >= cfg.state_mask_p
+                    keep = rand(generator, B, 1) >= cfg.state_mask_p
                     state = state * keep.to(state.dtype)
             else:
                 state = state_pred.detach()
@@ -409,7 +410,7 @@ class FUMP(nn.Module):
     # -- losses -------------------------------------------------------------------------------
 
     def loss(self, batch: dict[str, torch.Tensor], out: dict[str, torch.Tensor],
-             generator: torch.Generator | None = None, update_memory: bool = True
+             generator: Generator = None, update_memory: bool = True
              ) -> tuple[torch.Tensor, dict[str, float]]:
         """Total training loss and its parts (fixed names). In training, FUMP also offers
         the other agents' futures to the memory queue."""
@@ -451,17 +452,19 @@ class FUMP(nn.Module):
     @torch.no_grad()
     def _offer_memory(self, batch: dict[str, torch.Tensor], ade: torch.Tensor,
                       others: torch.Tensor, valid: torch.Tensor,
-                      generator: torch.Generator | None) -> None:
-        """Other agents with a complete future, in their own frames, with their loss."""
+                      generator: Generator) -> None:
+        """Other agents with a complete future, in their own frames, with their loss. Under
+        DDP every process offers the whole global batch's candidates, in batch order
+        (models.parallel), so the replicated queues stay equal."""
         full = others & valid.all(-1)  # (B, A)
-        if not bool(full.any()):
-            return
         pos, cs, _ = agent_poses(batch["agent_hist"])
         gt = batch["agent_fut"]
         xy = to_local(gt[..., :2], pos[:, :, None], cs[:, :, None])
         yaw = wrap(gt[..., 2] - torch.atan2(cs[..., 1], cs[..., 0])[..., None])
-        traj = torch.cat((xy, yaw[..., None]), -1)[full]  # (n, T, 3)
-        self.memory.update(traj, ade[full], generator)
+        traj = gather_rows(torch.cat((xy, yaw[..., None]), -1)[full])  # (n, T, 3)
+        loss = gather_rows(ade[full])  # (n,)
+        if traj.shape[0]:
+            self.memory.update(traj, loss, base(generator))
 
 
 # -- metrics and checkpoints ------------------------------------------------------------------

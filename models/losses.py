@@ -7,6 +7,7 @@ import torch
 import torch.nn.functional as F
 
 from models.geometry import to_local, unrotate
+from models.parallel import global_count
 
 CLS_TAU = 0.2
 """Temperature [m] of the soft mode-classification targets softmax(-error / tau)."""
@@ -49,7 +50,7 @@ def wta_loss(pred: torch.Tensor, scores: torch.Tensor, gt: torch.Tensor, valid: 
     # classification target does not flip between near-equal modes from step to step.
     target = torch.softmax(-err.detach() / CLS_TAU, -1)
     ce = -(target * torch.log_softmax(scores, -1)).sum(-1)
-    n = has.sum().clamp(min=1.0)
+    n = global_count(has.sum())  # the whole batch's count under DDP (models.parallel)
     ade = torch.gather(err, -1, best[..., None]).squeeze(-1)
     return {"reg": (reg * has).sum() / n, "cls": (ce * has).sum() / n, "ade": ade, "best": best}
 
@@ -94,7 +95,7 @@ def distribution_loss(endpoints: torch.Tensor, cand: torch.Tensor, cmask: torch.
     w = cmask.to(d.dtype)
     per = (dmin * w).sum(-1) / w.sum(-1).clamp(min=1.0)
     has = cmask.any(-1).to(d.dtype)
-    return (per * has).sum() / has.sum().clamp(min=1.0)
+    return (per * has).sum() / global_count(has.sum())
 
 
 STATE_SCALE = (10.0, 2.0, 0.5, 0.5)

@@ -3,6 +3,8 @@ open-loop metrics on hand-built cases."""
 
 import csv
 import math
+import subprocess
+import sys
 from dataclasses import replace
 
 import numpy as np
@@ -10,10 +12,12 @@ import pytest
 import torch
 
 from experiments.cli import main
+from experiments.config import save_toml
 from experiments.generate import GenerateConfig, generate
 from experiments.metrics import motion_metrics, plan_l2
-from experiments.train import TrainConfig, batch_indices, lr_at, train
+from experiments.train import TrainConfig, _train, batch_indices, lr_at, train
 from models.fump import ModelConfig, load_model
+from models.parallel import BatchGenerator, rand
 from sim.scenarios import ScenarioConfig
 
 
@@ -79,6 +83,55 @@ def test_training_reduces_the_loss(tiny_data, tmp_path):
     train(cfg, tmp_path / "run", progress=False)
     rows = read_csv(tmp_path / "run" / "metrics.csv")
     assert float(rows[-1]["train/loss"]) < 0.5 * float(rows[0]["train/loss"])
+
+
+def test_two_ddp_processes_continue_a_run_as_one_process_would(tiny_data, tmp_path):
+    """torchrun, 2 CPU processes (gloo), global batch 4 = 2 x 2: resuming a one-process
+    run's step-4 checkpoint, steps 5-8 (memory queue filling, perturbation, state mask)
+    give one process's loss curve, validation and weights up to float rounding."""
+    cfg = tiny_cfg(tiny_data)
+    train(cfg, tmp_path / "one", progress=False)
+    two = tmp_path / "two"
+    train(cfg, two, progress=False, stop_after=4)
+    save_toml(tmp_path / "cfg.toml", cfg)
+    run = subprocess.run(
+        [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+         "-m", "experiments.cli", "train", "--config", str(tmp_path / "cfg.toml"), "--out",
+         str(two), "--quiet"], capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr[-3000:]
+    a, b = read_csv(tmp_path / "one" / "metrics.csv"), read_csv(two / "metrics.csv")
+    assert [r["step"] for r in a] == [r["step"] for r in b] == ["2", "4", "6", "8"]
+    for ra, rb in zip(a, b, strict=True):
+        for k, v in ra.items():
+            if v and k != "step":
+                assert float(rb[k]) == pytest.approx(float(v), rel=1e-5, abs=1e-6), (ra["step"], k)
+    wa = torch.load(tmp_path / "one" / "last.pt", weights_only=True)["model"]
+    wb = torch.load(two / "last.pt", weights_only=True)["model"]
+    assert int(wa["memory.size"]) == int(wb["memory.size"]) > 0
+    # Biases that shift a softmax's logits (attention keys, the folded relative encoding,
+    # the mode-score head) have an exact gradient of 0: Adam turns its rounding noise into
+    # lr-sized steps, so they are held to the Adam bound (lr per step), the rest to 5e-5.
+    shift = ("wk.bias", "rel.3.bias", "score.3.bias")
+    for k, v in wa.items():
+        tol = 4 * cfg.lr if k.endswith(shift) else 5e-5
+        assert torch.allclose(v.double(), wb[k].double(), atol=tol), k
+    assert '"processes": 2' in (two / "summary.json").read_text()
+
+
+def test_a_split_batch_draws_each_sample_the_numbers_of_the_whole_batch():
+    full = rand(torch.Generator().manual_seed(3), 6, 2)
+    halves = [rand(BatchGenerator(torch.Generator().manual_seed(3), 6, start), 3, 2)
+              for start in (0, 3)]
+    assert torch.equal(torch.cat(halves), full)
+    with pytest.raises(ValueError, match="rows 4:7"):
+        rand(BatchGenerator(torch.Generator(), 6, 4), 3)
+
+
+def test_ddp_batch_must_split_evenly(tiny_data, tmp_path):
+    with pytest.raises(ValueError, match="batch_size .4. must be a multiple of the number of "
+                                         "processes .3."):
+        _train(tiny_cfg(tiny_data), tmp_path / "x", False, None, None, rank=0, size=3)
+    assert not (tmp_path / "x").exists()
 
 
 def test_batches_cover_each_epoch_once():
