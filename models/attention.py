@@ -37,13 +37,20 @@ class RelAttention(nn.Module):
         self.ff = mlp(d, 2 * d, d)
 
     def forward(self, q: torch.Tensor, kv: torch.Tensor, mask: torch.Tensor,
-                rel: torch.Tensor | None = None) -> torch.Tensor:
+                rel: torch.Tensor | None = None, rows: torch.Tensor | None = None
+                ) -> torch.Tensor:
         """q (B, I, Q, D); kv (B, J, D) or (B, I, J, D); mask (B, J) or (B, I, J), True where
         a key exists; rel (B, I, J, R) or None. Returns the updated q (a receiver without
-        keys gets a zero attention output, not NaN)."""
+        keys gets a zero attention output, not NaN).
+
+        ``rows`` (B,) packs receivers of several samples into q's first dimension: q's row
+        b reads the keys kv[rows[b]] (kv (B', J, D), mask (B', J)), projected once per
+        sample and then gathered."""
         B, I, Q, D = q.shape
         kvn = self.norm_kv(kv)
         k, v = self.wk(kvn), self.wv(kvn)
+        if rows is not None:
+            k, v, mask = k[rows], v[rows], mask[rows]
         qh = self.wq(self.norm_q(q)).view(B, I, Q, self.h, self.dh)
         if rel is None:
             out = self._fused(qh, k, v, mask)

@@ -170,8 +170,8 @@ class ECSA(nn.Module):
         rel = relative_features(pos[:, :, None].expand(rshape), el.cs[:, :, None].expand(rshape),
                                 el.vel[:, :, None].expand(rshape), centre[:, None].expand(rshape),
                                 cs[:, None].expand(rshape), vel[:, None].expand(rshape))
-        kv = g[:, None].expand(-1, N, -1, -1)  # (B, N, Z, D)
-        h2 = self.back(h[:, :, None], kv, present[:, None].expand(-1, N, -1), rel)[:, :, 0]
+        # The zone nodes are the same keys for every node of a sample: shared, not expanded.
+        h2 = self.back(h[:, :, None], g, present, rel)[:, :, 0]
         h = torch.where(el.mask[..., None], h2, h)
         # The decoders keep the true element poses; the EGNN coordinates are returned beside.
         out = Elements(h, el.pos, el.cs, el.vel, el.mask, el.n_agents)

@@ -331,27 +331,35 @@ class FUMP(nn.Module):
         if cfg.ecsa:
             el, extra = self.ecsa(el)
             out["ecsa_h"], out["ecsa_coords"], out["zone"] = el.h, extra["coords"], extra["zone"]
-            N = el.h.shape[1]
-            shape = (B, A, N, 2)
-            rel = relative_features(apos[:, :, None].expand(shape), acs[:, :, None].expand(shape),
-                                    avel[:, :, None].expand(shape), el.pos[:, None].expand(shape),
-                                    el.cs[:, None].expand(shape), el.vel[:, None].expand(shape))
+            # Every scene node seen from each real agent (R of them, batch order), the
+            # decoders' relative encodings; the ego (agent 0) is the first of its sample.
+            b, i = torch.nonzero(amask, as_tuple=True)
+            shape = (b.shape[0], el.h.shape[1], 2)  # (R, N, 2)
+            rel = relative_features(apos[b, i][:, None].expand(shape),
+                                    acs[b, i][:, None].expand(shape),
+                                    avel[b, i][:, None].expand(shape), el.pos[b], el.cs[b],
+                                    el.vel[b])  # (R, N, REL_DIM)
+            rel_ego = rel[i == 0][:, None]  # (B, 1, N, REL_DIM)
         else:
             h = el.h[:, None]  # (B, 1, N, D): every node queries every node
             for layer in self.scene:
                 h = layer(h, h[:, 0], el.mask)
             el = Elements(h[:, 0] * el.mask[..., None], el.pos, el.cs, el.vel, el.mask, A)
-            rel = None
+            rel = rel_ego = None
 
-        # Stage 1 (JMTG): every agent, the ego included, through one decoder.
-        q, traj, score = self.motion(el.h[:, :A], el.h, el.mask, rel)
+        # Stage 1 (JMTG): every agent, the ego included, through one decoder. With relative
+        # encodings only the real agents are decoded (packed; padding gets zeros): the
+        # per-pair encodings are the cost. Without, the dense layout is faster (fused
+        # attention over keys shared by all receivers).
+        q, traj, score = self.motion(el.h[:, :A], el.h, el.mask, rel,
+                                     amask if cfg.ecsa else None)
         motion = to_ego_frame(traj, apos, acs, cfg.ecsa)  # (B, A, K, T, 3)
         score = score.masked_fill(~amask[..., None], 0.0)
         if cfg.shared_decoder:
             q0, plan1_local, plan1_score = q[:, 0], traj[:, 0], score[:, 0]
         else:  # ego-only baseline: its own plan decoder
             q0, plan1_local, plan1_score = self.planner(
-                el.h[:, :1], el.h, el.mask, None if rel is None else rel[:, :1])
+                el.h[:, :1], el.h, el.mask, rel_ego)
             q0, plan1_local, plan1_score = q0[:, 0], plan1_local[:, 0], plan1_score[:, 0]
         plan1 = self._plan_poses(plan1_local, batch, apos, acs, cfg.ecsa)
         state_pred = self.stp(torch.cat((el.h[:, 0], q0.mean(1)), -1))  # normalised
@@ -369,7 +377,7 @@ class FUMP(nn.Module):
             mem, mem_ok = self.memory.match(plan1_local.detach())
             plan_local, plan_score = self.cptr(q0, plan1_local, state, batch["command"].long(),
                                                mem, mem_ok, el.h, el.mask,
-                                               None if rel is None else rel[:, :1])
+                                               rel_ego)
             plan = self._plan_poses(plan_local, batch, apos, acs, True)
         else:
             plan, plan_score = plan1, plan1_score

@@ -51,19 +51,41 @@ class JMTG(nn.Module):
         self.head = TrajectoryHead(d, T)
 
     def forward(self, h_target: torch.Tensor, scene_h: torch.Tensor, scene_mask: torch.Tensor,
-                rel: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """h_target (B, I, D) targets; scene_h (B, N, D); scene_mask (B, N); rel (B, I, N, R).
-        Returns queries (B, I, K, D), trajectories (B, I, K, T, 3) in each target's decoding
-        frame, scores (B, I, K)."""
+                rel: torch.Tensor | None, target_mask: torch.Tensor | None = None
+                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """h_target (B, I, D) targets; scene_h (B, N, D); scene_mask (B, N); rel (B, I, N, R),
+        or (R, N, R_dim) for the R targets of ``target_mask`` in batch order. Returns
+        queries (B, I, K, D), trajectories (B, I, K, T, 3) in each target's decoding frame,
+        scores (B, I, K).
+
+        ``target_mask`` (B, I): only these targets are decoded (the others, padding, get
+        zeros). Each target's queries attend only to its own scene, so the R real targets
+        are packed into one batch of receivers (R, 1, K, D): the cost follows the agents a
+        batch has, not its padded size."""
         B, I, _ = h_target.shape
-        K = self.modes.shape[0]
-        q = h_target[:, :, None] + self.modes[None, None]  # (B, I, K, D)
-        ones = torch.ones(B, I, K, dtype=torch.bool, device=q.device)
+        if target_mask is None:
+            q, rows = h_target[:, :, None] + self.modes[None, None], None  # (B, I, K, D)
+        else:
+            b, i = torch.nonzero(target_mask, as_tuple=True)  # (R,), batch order
+            q = (h_target[b, i][:, None] + self.modes)[:, None]  # (R, 1, K, D)
+            rows = b
+            rel = None if rel is None else rel[:, None]  # (R, 1, N, R_dim)
+        ones = torch.ones(q.shape[:3], dtype=torch.bool, device=q.device)
         for cross, self_ in zip(self.cross, self.self_, strict=True):
-            q = cross(q, scene_h, scene_mask, rel)
+            q = cross(q, scene_h, scene_mask, rel, rows)
             q = self_(q, q, ones)
         traj, score = self.head(q)
-        return q, traj, score
+        if target_mask is None:
+            return q, traj, score
+        return (_unpack(q[:, 0], b, i, B, I), _unpack(traj[:, 0], b, i, B, I),
+                _unpack(score[:, 0], b, i, B, I))
+
+
+def _unpack(x: torch.Tensor, b: torch.Tensor, i: torch.Tensor, B: int, I: int) -> torch.Tensor:
+    """Rows x (R, ...) of targets (b, i) -> (B, I, ...), zeros elsewhere."""
+    out = x.new_zeros((B, I, *x.shape[1:]))
+    out[b, i] = x
+    return out
 
 
 class CPTR(nn.Module):

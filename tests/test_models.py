@@ -102,6 +102,29 @@ def test_permuting_agents_and_polylines(variant, batch):
     assert torch.allclose(a["plan_scores"], b["plan_scores"], atol=1e-4)
 
 
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_a_sample_does_not_depend_on_its_padding_or_its_batch(variant, batch):
+    """Real agents' outputs are the same alone (batch of 1) and with garbage in the padded
+    agents' inputs: the decoders pack the real agents (models.uttd.JMTG), and DDP splits
+    batches (models.parallel)."""
+    model = small(variant).eval()
+    noisy = {k: v.clone() for k, v in batch.items()}
+    pad = ~batch["agent_mask"].bool()
+    g = torch.Generator().manual_seed(1)
+    for k in ("agent_hist", "agent_size", "agent_frenet", "agent_lead"):
+        noisy[k][pad] = torch.randn(noisy[k][pad].shape, generator=g) * 50
+    with torch.no_grad():
+        a, b = model(batch), model(noisy)
+        alone = [model({k: v[j:j + 1] for k, v in batch.items()}) for j in range(len(pad))]
+    am = batch["agent_mask"].bool()
+    for key in ("plan", "plan_scores", "state"):
+        assert torch.allclose(a[key], b[key], atol=1e-5), key
+        assert torch.allclose(a[key], torch.cat([o[key] for o in alone]), atol=1e-5), key
+    assert torch.allclose(a["motion"][am], b["motion"][am], atol=1e-5)
+    one = torch.cat([o["motion"] for o in alone])
+    assert torch.allclose(a["motion"][am], one[am], atol=1e-5)
+
+
 # -- memory queue ------------------------------------------------------------------------------
 
 
