@@ -40,7 +40,6 @@ from mpc.tracking import (
 )
 from planners.base import PlanContext, Planner, Trajectory
 from sim.episode import (
-    LOG_FIELDS,
     EpisodeLog,
     candidate_lanes,
     make_experts,
@@ -50,6 +49,7 @@ from sim.episode import (
 from sim.metrics import Rollout, route_arclength, score_rollout
 from sim.perception import History, NoiseConfig, SampleConfig, build_sample, route_polyline
 from sim.scenarios import Scenario, ScenarioConfig, graph_for
+from sim.schema import COL, LOG_FIELDS
 from sim.vehicle import CLASS_IDS, VEHICLE_CLASSES, ActuatorFault, VehiclePerturbation
 from sim.world import World
 
@@ -177,8 +177,8 @@ class EpisodeResult:
             "plan_dt": None if math.isnan(self.plan_dt) else self.plan_dt,
             "log": {"time": np.round(self.time, 3).tolist(),
                     "xy": np.round(self.states[..., :2], 3).tolist(),
-                    "yaw": np.round(self.states[..., 2], 4).tolist(),
-                    "speed": np.round(self.states[..., 5], 3).tolist(),
+                    "yaw": np.round(self.states[..., COL["yaw"]], 4).tolist(),
+                    "speed": np.round(self.states[..., COL["speed"]], 3).tolist(),
                     "size": self.size.tolist()},
             "plans": [{"time": t, "poses": np.round(p, 3).tolist()} for t, p in self.plans],
         }
@@ -315,7 +315,8 @@ def episode_steps(scn: Scenario, cfg: ClosedLoopConfig = ClosedLoopConfig(),
     tracker = make_tracker(cfg.tracker, params)
     route = list(scn.routes[0])
     line = route_polyline(graph, route)  # navigation command and route progress alike
-    s_ref = route_arclength(line, reference.states[:, 0, :2], reference.states[:, 0, 2])
+    s_ref = route_arclength(line, reference.states[:, 0, :2],
+                            reference.states[:, 0, COL["yaw"]])
     goal_s = float(s_ref[min(int(round(cfg.goal_time * sc.log_hz)), len(s_ref) - 1)])
 
     dt = sc.world.dt_ctrl
@@ -438,9 +439,10 @@ def episode_steps(scn: Scenario, cfg: ClosedLoopConfig = ClosedLoopConfig(),
     states, valid = states[:last + 1], valid[:last + 1]
     times = np.arange(last + 1) * every_log * dt
     r = Rollout(time=times[f0:],
-                xy=states[f0:, :, :2], yaw=states[f0:, :, 2], speed=states[f0:, :, 5],
+                xy=states[f0:, :, :2], yaw=states[f0:, :, COL["yaw"]],
+                speed=states[f0:, :, COL["speed"]],
                 valid=valid[f0:], size=world.size, route=route)
-    s_end = float(route_arclength(line, states[-1:, 0, :2], states[-1:, 0, 2])[0])
+    s_end = float(route_arclength(line, states[-1:, 0, :2], states[-1:, 0, COL["yaw"]])[0])
     scores = score_rollout(graph, r, reference_progress=reference_progress, goal_s=goal_s,
                            timeout=s_end < goal_s - 0.5,
                            route_lanes=candidate_lanes(graph, route + reference.routes[0]))

@@ -60,6 +60,7 @@ from sim.files import write_json_atomic
 from sim.metrics import route_arclength
 from sim.perception import route_polyline
 from sim.scenarios import FAMILY_NAMES, MANOEUVRES, graph_for, sample_scenario
+from sim.schema import COL
 from sim.vehicle import CLASS_IDS
 
 SCORE_KEYS = ("pdms", "nc", "dac", "ttc", "ep", "rc", "success")
@@ -156,7 +157,8 @@ def collect_scene(scn, policy: Planner, cl: ClosedLoopConfig, index: int, beta: 
     # EP against the expert's own progress in the reference run (eval-closed reads it
     # against PDM-Closed's, which would cost one more episode per scene).
     line = route_polyline(graph_for(scn.map), list(scn.routes[0]))
-    s_ref = route_arclength(line, reference.states[:, 0, :2], reference.states[:, 0, 2])
+    s_ref = route_arclength(line, reference.states[:, 0, :2],
+                            reference.states[:, 0, COL["yaw"]])
     f0 = int(round(cl.warmup * sc.log_hz))
     # The whole episode (not stopped at the goal): the others' futures of late samples
     # come from the log's remaining seconds.

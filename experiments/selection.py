@@ -23,6 +23,7 @@ from sim.episode import run_episode
 from sim.metrics import route_arclength
 from sim.perception import route_polyline
 from sim.scenarios import ADVERSARIAL, graph_for, sample_scenario, scene_seed
+from sim.schema import COL
 
 SELECT_KEYS = ("pdms", "dac", "success")
 """What a selection round logs (``select/pdms`` ...); best.pt follows the mean PDMS."""
@@ -57,7 +58,7 @@ class ClosedLoopSelector:
         if scn.seed not in self._refs:
             ref = run_episode(scn, self.cl.scenario)
             line = route_polyline(graph_for(scn.map), list(scn.routes[0]))
-            s = route_arclength(line, ref.states[:, 0, :2], ref.states[:, 0, 2])
+            s = route_arclength(line, ref.states[:, 0, :2], ref.states[:, 0, COL["yaw"]])
             f0 = int(round(self.cl.warmup * self.cl.scenario.log_hz))
             self._refs[scn.seed] = (ref, float(s[-1] - s[f0]))
         return self._refs[scn.seed]

@@ -21,7 +21,7 @@ from scipy.optimize import minimize_scalar
 from experiments.config import write_json
 from mpc.model import PARAMS_DIR, BicycleParams
 from sim.roads import MapConfig, build_map
-from sim.vehicle import VEHICLE_CLASSES
+from sim.vehicle import VEHICLE_CLASSES, bicycle_yaw_rate, rear_to_centre
 from sim.world import World, WorldConfig
 
 
@@ -42,7 +42,7 @@ def _hold(world: World, steer: float, accel_fn, seconds: float) -> list:
 def identify(cls: str = "car") -> dict:
     vp = VEHICLE_CLASSES[cls]
     world = _world(cls)
-    lr = vp.wheelbase / 2  # the footprint centre lies midway between the axles
+    lr = rear_to_centre(vp.wheelbase)
     # 1. Steady circles: (v, delta, yaw rate).
     samples = []
     for v in (4.0, 8.0, 12.0):
@@ -58,8 +58,7 @@ def identify(cls: str = "car") -> dict:
     S = np.array(samples)
 
     def yaw_rate(L, v, d):
-        beta = np.arctan(lr / L * np.tan(d))
-        return v * np.cos(beta) * np.tan(d) / L
+        return bicycle_yaw_rate(v, d, L, lr)[1]
 
     fit = minimize_scalar(lambda L: np.sum((yaw_rate(L, S[:, 0], S[:, 1]) - S[:, 2]) ** 2),
                           bounds=(0.5 * vp.wheelbase, 1.5 * vp.wheelbase), method="bounded")

@@ -11,7 +11,6 @@ code with one proposal (no offset, the full target speed) and no scoring.
 
 from __future__ import annotations
 
-import copy
 import math
 from dataclasses import dataclass
 
@@ -22,7 +21,7 @@ from sim.episode import comfort_flags
 from sim.experts import RoutePaths
 from sim.geometry import from_frame, polyline_project, to_frame, wrap_angle
 from sim.metrics import Rollout, contact_frames, drivable_frames, ego_progress, pdms, ttc_frames
-from sim.world import VehicleStates
+from sim.vehicle import CLASS_NAMES, VEHICLE_CLASSES, rear_to_centre
 
 
 @dataclass(frozen=True)
@@ -41,9 +40,6 @@ class IDMParams:
     """Distance over which a lateral offset from the target path decays (1/e) [m]."""
 
 
-REAR_TO_CENTRE = 1.4
-"""Rear axle to footprint centre of a car [m]: the slip angle asin(l_r kappa) between the
-body heading and the path of the centre (the yaw the trackers expect)."""
 AHEAD = 150.0
 """Length of route taken ahead of the ego [m]."""
 
@@ -52,7 +48,10 @@ class _Path:
     """The route ahead in the ego frame: points, arclength from the ego's projection,
     heading, signed curvature, and the speed each point allows (limit, curves, braking)."""
 
-    def __init__(self, pts: np.ndarray, limit: np.ndarray, p: IDMParams) -> None:
+    def __init__(self, pts: np.ndarray, limit: np.ndarray, p: IDMParams, lr: float) -> None:
+        self.lr = lr
+        """Rear axle to footprint centre [m]: the slip angle asin(l_r kappa) between the body
+        heading and the path of the centre (the yaw the trackers expect)."""
         s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
         s0, d0 = polyline_project(pts, np.zeros(2), s)
         self.pts, self.s, self.d0 = pts, s - float(s0), float(d0)
@@ -83,7 +82,7 @@ class _Path:
         h = np.interp(s, self.s, self.h)
         k = np.interp(s, self.s, self.kappa)
         xy = np.stack([x - d * np.sin(h), y + d * np.cos(h)], -1)
-        yaw = h + np.arctan(dd_ds) - np.arcsin(np.clip(REAR_TO_CENTRE * k, -0.9, 0.9))
+        yaw = h + np.arctan(dd_ds) - np.arcsin(np.clip(self.lr * k, -0.9, 0.9))
         return np.concatenate([xy, yaw[..., None]], -1)
 
 
@@ -131,7 +130,8 @@ class PDMClosed(Planner):
         sp = ctx.graph.config.spacing
         idx = p.window(np.arange(-int(10 / sp), int(AHEAD / sp)))[0]
         pts = to_frame(p.points[0, idx], pose[:2], float(pose[2]))
-        return _Path(pts, p.limit[0, idx], self.idm), pose
+        ego = VEHICLE_CLASSES[CLASS_NAMES[int(np.asarray(sample["agent_class"])[0])]]
+        return _Path(pts, p.limit[0, idx], self.idm, rear_to_centre(ego.wheelbase)), pose
 
     def proposals(self, sample: dict) -> tuple[np.ndarray, dict]:
         """(P, n + 1, 3) proposal poses at sim_dt in the ego frame and what scoring needs."""
@@ -299,31 +299,9 @@ class ExpertPlanner(Planner):
         if ctx is None or ctx.privileged is None:
             raise ValueError("expert planner needs the privileged context (live experts)")
         experts, st = ctx.privileged
-        ex = copy.deepcopy(experts, memo={id(experts.graph): experts.graph,
-                                          id(experts.conf): experts.conf})
-        dt = experts.dt
-        xy, yaw = st.xy.copy(), st.yaw.copy()
-        v = np.maximum(st.speed, 0.0)
-        lr = ex.wheelbase / 2
-        every = int(round(self.dt / dt))
-        out = []
-        n = len(v)
-        zeros = np.zeros(n)
-        for k in range(1, self.future * every + 1):
-            c, s = np.cos(yaw), np.sin(yaw)
-            fake = VehicleStates(time=st.time + (k - 1) * dt, xy=xy, yaw=yaw, z=zeros,
-                                 up=zeros + 1, vel=np.stack([c * v, s * v], 1),
-                                 vel_body=np.stack([v, zeros], 1),
-                                 accel_body=np.zeros((n, 2)), yaw_rate=zeros, steer=zeros,
-                                 wheel_omega=np.zeros((n, 4)))
-            cmd = ex.commands(fake)
-            beta = np.arctan(lr / ex.wheelbase * np.tan(cmd[:, 0]))
-            xy = xy + dt * v[:, None] * np.stack([np.cos(yaw + beta), np.sin(yaw + beta)], 1)
-            yaw = yaw + dt * v * np.cos(beta) * np.tan(cmd[:, 0]) / ex.wheelbase
-            v = np.maximum(v + dt * cmd[:, 1], 0.0)
-            if k % every == 0:
-                out.append((xy[0].copy(), yaw[0]))
+        every = int(round(self.dt / experts.dt))
+        xy, yaw = experts.predict(st, self.future * every, every)
         pose = np.asarray(ctx.pose, float)
-        pts = to_frame(np.array([p for p, _ in out]), pose[:2], float(pose[2]))
-        yaws = wrap_angle(np.array([y for _, y in out]) - pose[2])
+        pts = to_frame(xy[:, 0], pose[:2], float(pose[2]))
+        yaws = wrap_angle(yaw[:, 0] - pose[2])
         return Trajectory(np.c_[pts, yaws], self.dt)

@@ -13,13 +13,9 @@ import numpy as np
 from sim.experts import Experts
 from sim.roads import LaneGraph, candidate_lanes  # noqa: F401 (re-exported)
 from sim.scenarios import Scenario, ScenarioConfig, graph_for
+from sim.schema import COL, LOG_FIELDS  # noqa: F401 (re-exported)
 from sim.vehicle import CLASS_IDS
 from sim.world import World
-
-LOG_FIELDS = ("x", "y", "yaw", "vx", "vy", "speed", "accel_long", "accel_lat", "yaw_rate",
-              "steer")
-"""Columns of :attr:`EpisodeLog.states` (world velocity vx, vy; body-frame accelerations)."""
-COL = {name: i for i, name in enumerate(LOG_FIELDS)}
 
 
 @dataclass
@@ -268,7 +264,8 @@ def vehicle_lanes(log: EpisodeLog, every: int = 5) -> tuple[np.ndarray, np.ndarr
     out = np.full((len(idx), log.n), -1)
     for i in range(log.n):
         cand = candidate_lanes(graph, log.scenario.routes[i] + log.routes[i])
-        out[:, i] = geometric_lanes(graph, log.states[idx, i, :2], log.states[idx, i, 2], cand)
+        out[:, i] = geometric_lanes(graph, log.states[idx, i, :2],
+                                    log.states[idx, i, COL["yaw"]], cand)
     log.lanes_geo[every] = (idx, out)
     return idx, out
 
@@ -277,7 +274,7 @@ def episode_labels(log: EpisodeLog) -> list[str]:
     """Each vehicle's manoeuvre over the whole episode."""
     graph = graph_for(log.scenario.map)
     idx, lanes = vehicle_lanes(log)
-    return [classify(graph, log.states[idx, i, :2], log.states[idx, i, 2],
+    return [classify(graph, log.states[idx, i, :2], log.states[idx, i, COL["yaw"]],
                      log.states[idx, i, COL["speed"]], lanes[:, i]) for i in range(log.n)]
 
 
@@ -332,7 +329,7 @@ def comfort_flags(time: np.ndarray, xy: np.ndarray, yaw: np.ndarray,
 def episode_quality(log: EpisodeLog) -> dict:
     """Collisions, off-road and comfort of every vehicle of an episode."""
     comfort = comfort_flags(log.time, log.states[..., :2].transpose(1, 0, 2),
-                            log.states[..., 2].T)["all"].T  # (F, N)
+                            log.states[..., COL["yaw"]].T)["all"].T  # (F, N)
     return {
         "collision": bool(len(log.contacts) > 0),
         "collision_pairs": sorted({(int(i), int(j)) for _, i, j in log.contacts}),

@@ -25,6 +25,7 @@ vehicles do is what MuJoCo makes of them.
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass, field, fields
 
@@ -32,6 +33,7 @@ import numpy as np
 
 from sim.geometry import polyline_arclength
 from sim.roads import LaneGraph
+from sim.vehicle import bicycle_step, rear_to_centre
 from sim.world import VehicleStates
 
 # --- driver parameters ---------------------------------------------------------------------
@@ -470,6 +472,31 @@ class Experts:
         self._mobil_now = False
         self.yielding = np.zeros(self.n, dtype=bool)
 
+    def predict(self, st: VehicleStates, steps: int, every: int = 1
+                ) -> tuple[np.ndarray, np.ndarray]:
+        """Every vehicle's future if all of them keep driving by these rules from the states
+        ``st``: a copy of the experts (this one is not advanced) drives a kinematic bicycle
+        per vehicle (sim.vehicle.bicycle_step) for ``steps`` control periods. Returns the
+        poses after every ``every``-th period: xy (steps // every, N, 2), yaw (.., N)."""
+        ex = copy.deepcopy(self, memo={id(self.graph): self.graph, id(self.conf): self.conf})
+        xy, yaw = st.xy.copy(), st.yaw.copy()
+        v = np.maximum(st.speed, 0.0)
+        n = len(v)
+        zeros = np.zeros(n)
+        out_xy, out_yaw = [], []
+        for k in range(1, steps + 1):
+            c, s = np.cos(yaw), np.sin(yaw)
+            now = VehicleStates(time=st.time + (k - 1) * self.dt, xy=xy, yaw=yaw, z=zeros,
+                                up=zeros + 1, vel=np.stack([c * v, s * v], 1),
+                                vel_body=np.stack([v, zeros], 1), accel_body=np.zeros((n, 2)),
+                                yaw_rate=zeros, steer=zeros, wheel_omega=np.zeros((n, 4)))
+            cmd = ex.commands(now)
+            xy, yaw, v = bicycle_step(xy, yaw, v, cmd[:, 0], cmd[:, 1], self.dt, ex.wheelbase)
+            if k % every == 0:
+                out_xy.append(xy.copy())
+                out_yaw.append(yaw.copy())
+        return np.stack(out_xy), np.stack(out_yaw)
+
     # --- per step ---------------------------------------------------------------------------
     def commands(self, st: VehicleStates) -> np.ndarray:
         """(N, 2) steer [rad] and accel [m/s^2] commands for the current states."""
@@ -518,7 +545,7 @@ class Experts:
     def _steer(self, st: VehicleStates) -> np.ndarray:
         p, c = self.paths, self.cfg
         heading = np.stack([np.cos(st.yaw), np.sin(st.yaw)], 1)
-        rear = st.xy - (self.wheelbase / 2)[:, None] * heading
+        rear = st.xy - rear_to_centre(self.wheelbase)[:, None] * heading
         speed = np.maximum(st.speed, 0.0)
         look = np.maximum(c.min_lookahead, c.lookahead_time * speed)
         target, tan = p.point_at(p.progress() + look)

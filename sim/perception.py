@@ -24,7 +24,7 @@ from sim.geometry import (
     wrap_angle,
 )
 from sim.roads import LaneGraph, MapType, candidate_lanes
-from sim.schema import COMMANDS, EGO_STATE, LEAD_RANGE, ROUTE_FLAGS  # noqa: F401 (re-exported)
+from sim.schema import COL, COMMANDS, EGO_STATE, LEAD_RANGE, ROUTE_FLAGS  # noqa: F401 (re-exported)
 from sim.vehicle import CLASS_IDS, VEHICLE_CLASSES
 
 CURVE_LAT_ACCEL = 2.0
@@ -272,7 +272,6 @@ class History:
     dt: float
 
 
-_X, _Y, _YAW, _VX, _VY, _SPEED, _ALON, _ALAT, _YR, _STEER = range(10)
 
 
 def build_sample(hist: History, frame: int, ego: int, graph: LaneGraph, cfg: SampleConfig,
@@ -295,7 +294,7 @@ def build_sample(hist: History, frame: int, ego: int, graph: LaneGraph, cfg: Sam
         raise ValueError(f"build_sample: frame {frame} / ego {ego} not valid in the history")
     A, H, T = cfg.max_agents, cfg.H, cfg.future
     st = hist.states
-    origin, yaw0 = st[frame, ego, :2], float(st[frame, ego, _YAW])
+    origin, yaw0 = st[frame, ego, :2], float(st[frame, ego, COL["yaw"]])
 
     # Agents: the ego, then the others by distance at the sample time.
     dist = np.linalg.norm(st[frame, :, :2] - origin, axis=1)
@@ -319,10 +318,10 @@ def build_sample(hist: History, frame: int, ego: int, graph: LaneGraph, cfg: Sam
     sf = st[np.clip(ff, 0, F - 1)][:, ids].transpose(1, 0, 2)  # (n, T, C)
 
     pos_h = to_frame(sh[..., :2], origin, yaw0)
-    yaw_h = wrap_angle(sh[..., _YAW] - yaw0)
+    yaw_h = wrap_angle(sh[..., COL["yaw"]] - yaw0)
     c, s = math.cos(yaw0), math.sin(yaw0)
-    vel_h = np.stack([c * sh[..., _VX] + s * sh[..., _VY], -s * sh[..., _VX] + c * sh[..., _VY]],
-                     -1)
+    vx, vy = sh[..., COL["vx"]], sh[..., COL["vy"]]
+    vel_h = np.stack([c * vx + s * vy, -s * vx + c * vy], -1)
     size, cls = hist.size[ids], hist.cls[ids]
     if noise is not None and not noise.clean:
         rng = rng if rng is not None else np.random.default_rng(0)
@@ -359,12 +358,12 @@ def build_sample(hist: History, frame: int, ego: int, graph: LaneGraph, cfg: Sam
         out["agent_size"][1:n] *= 1.0 + noise.box  # the others' boxes, as perceived
     out["agent_class"][:n] = cls
     fut = np.concatenate([to_frame(sf[..., :2], origin, yaw0),
-                          wrap_angle(sf[..., _YAW] - yaw0)[..., None]], -1)
+                          wrap_angle(sf[..., COL["yaw"]] - yaw0)[..., None]], -1)
     out["agent_fut"][:n] = np.where(ok_f[..., None], fut, 0.0)
     out["agent_fut_valid"][:n] = ok_f
     out["agent_mask"][:n] = True
     now = st[frame, ids[ids >= 0]]  # ghosts (id -1, the last rows) have no state
-    out["agent_state"][:len(now)] = now[:, [_SPEED, _ALON, _YR, _STEER]]
+    out["agent_state"][:len(now)] = now[:, [COL[k] for k in EGO_STATE]]
     out["agent_id"][:n] = ids
     out["ego_state"] = out["agent_state"][0].copy()
 

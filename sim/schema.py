@@ -28,6 +28,14 @@ same-direction neighbour of a route lane (where a lane change could go)."""
 LEAD_RANGE = 60.0
 """Leads farther than this are not reported (``agent_lead`` invalid) [m]."""
 
+LOG_FIELDS = ("x", "y", "yaw", "vx", "vy", "speed", "accel_long", "accel_lat", "yaw_rate",
+              "steer")
+"""Columns of an episode log's ``states`` (sim.episode.EpisodeLog; world frame: position
+[m], yaw [rad], world velocity vx, vy [m/s], speed [m/s], body-frame accelerations
+[m/s^2], yaw rate [rad/s], steering angle [rad]). The samples are built from these rows."""
+COL = {name: i for i, name in enumerate(LOG_FIELDS)}
+"""Index of each :data:`LOG_FIELDS` column: ``states[..., COL["yaw"]]``."""
+
 DIMS = {
     "A": "agents, the ego first (SampleConfig.max_agents)",
     "H": "history steps, the current one last (SampleConfig.history + 1)",

@@ -131,6 +131,8 @@ VEHICLE_CLASSES: dict[str, VehicleParams] = {
 }
 """Vehicle classes from the same builder; the index in this dict is the sample's class id."""
 CLASS_IDS = {name: i for i, name in enumerate(VEHICLE_CLASSES)}
+CLASS_NAMES = tuple(VEHICLE_CLASSES)
+"""Class names by id (the samples' ``agent_class``)."""
 
 
 @dataclass(frozen=True)
@@ -191,6 +193,32 @@ class ActuatorFault:
             self._queue = [cmd.copy() for _ in range(self.steps)]
         self._queue.append(cmd)
         return self._queue.pop(0)
+
+
+def rear_to_centre(wheelbase):
+    """Rear axle to footprint centre [m] (float or array): the axles sit at +-wheelbase / 2
+    (module docstring), so this is the kinematic bicycle's lever arm l_r about the centre."""
+    return wheelbase / 2
+
+
+def bicycle_yaw_rate(v, steer, wheelbase, lr=None):
+    """Slip angle beta = atan(l_r / L tan(steer)) of the footprint centre and the yaw rate
+    v cos(beta) tan(steer) / L of the kinematic bicycle (arrays broadcast; ``lr`` defaults
+    to :func:`rear_to_centre`). Returns (beta, yaw rate)."""
+    lr = rear_to_centre(wheelbase) if lr is None else lr
+    beta = np.arctan(lr / wheelbase * np.tan(steer))
+    return beta, v * np.cos(beta) * np.tan(steer) / wheelbase
+
+
+def bicycle_step(xy: np.ndarray, yaw: np.ndarray, v: np.ndarray, steer: np.ndarray,
+                 accel: np.ndarray, dt: float, wheelbase: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One explicit Euler step of the kinematic bicycle about the footprint centre, for N
+    vehicles: xy (N, 2), yaw, v, steer, accel, wheelbase (N,). The speed stays >= 0."""
+    # The heading turns by the yaw "rate" of the distance travelled, dt v.
+    beta, turn = bicycle_yaw_rate(dt * v, steer, wheelbase)
+    xy = xy + dt * v[:, None] * np.stack([np.cos(yaw + beta), np.sin(yaw + beta)], 1)
+    return xy, yaw + turn, np.maximum(v + dt * accel, 0.0)
 
 
 def ackermann_angles(delta: np.ndarray, params: VehicleParams) -> np.ndarray:
