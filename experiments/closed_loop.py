@@ -38,7 +38,7 @@ from mpc.tracking import (
     Tracker,
     TrackerState,
 )
-from planners.base import PlanContext, Planner, Trajectory
+from planners.base import ExpertSnapshot, PlanContext, Planner, Trajectory, unprivileged
 from sim.episode import (
     EpisodeLog,
     candidate_lanes,
@@ -253,14 +253,14 @@ def run_closed_loop(scn: Scenario, planner: Planner, cfg: ClosedLoopConfig = Clo
         reference_progress: the EP reference (PDM-Closed's progress on this scene) [m].
     """
     steps = episode_steps(scn, cfg, reference, reference_progress, params, planner.name)
-    ctx = next(steps)
-    planner.reset(ctx)
+    next(steps)
+    planner.reset()
     answer = None
     try:
         while True:
             req = steps.send(answer)
             try:
-                answer = planner.plan(req.sample)
+                answer = planner.plan(req.sample, unprivileged(planner, req.context))
             except Exception as e:  # noqa: BLE001 -- any planner error is a recorded failure
                 answer = e
     except StopIteration as done:
@@ -331,9 +331,9 @@ def episode_steps(scn: Scenario, cfg: ClosedLoopConfig = ClosedLoopConfig(),
     hist = History(states, valid, world.size, cls, every_log * dt)
     others = np.arange(1, world.n)
 
-    ctx = PlanContext(graph=graph, route=list(route))
+    live = list(route)  # the ego expert's route now (its lane changes switch it)
     ego_routes: list[tuple[int, list[int]]] = []
-    yield ctx
+    yield PlanContext(graph=graph, route=live)
     reference_traj: Reference | None = None
     control: Control | None = None
     agent_controls: dict[int, Control] = {}
@@ -361,14 +361,15 @@ def episode_steps(scn: Scenario, cfg: ClosedLoopConfig = ClosedLoopConfig(),
         driving = i >= i_warm
         if driving and (i - i_warm) % every_plan == 0:
             t0 = clock()
-            if cfg.live_route and list(experts.paths.routes[0]) != ctx.route:
-                ctx.route = list(experts.paths.routes[0])
-                ego_routes.append((i // every_log, list(ctx.route)))
-            sample = build_sample(hist, i // every_log, 0, graph, cfg.sample, route=ctx.route,
+            if cfg.live_route and list(experts.paths.routes[0]) != live:
+                live = list(experts.paths.routes[0])
+                ego_routes.append((i // every_log, list(live)))
+            sample = build_sample(hist, i // every_log, 0, graph, cfg.sample, route=live,
                                   noise=cfg.noise, rng=noise_rng)
             t1 = clock()
             pose = np.array([st.xy[0, 0], st.xy[0, 1], st.yaw[0]])
-            ctx.pose, ctx.time, ctx.privileged = pose, t, (experts, st)
+            ctx = PlanContext(graph=graph, route=live, pose=pose, time=t,
+                              privileged=ExpertSnapshot(experts, st))
             others_obs = {j: build_sample(hist, i // every_log, j, graph, cfg.sample,
                                           route=list(experts.paths.routes[j]))
                           for j in agents}

@@ -48,7 +48,7 @@ from experiments.config import (
     write_json,
 )
 from experiments.generate import SHARD_ENTRY, GenerateConfig, _done, shard_counts, write_shard
-from planners.base import Planner, Trajectory
+from planners.base import PlanContext, Planner, Trajectory, unprivileged
 from planners.rules import ExpertPlanner
 from sim.dataset import (
     FORMAT_VERSION,
@@ -123,6 +123,7 @@ class DaggerPlanner(Planner):
     and keeps the privileged expert's plan of every call as the label, by time."""
 
     needs_context = True
+    privileged = True  # its labels come from the privileged expert
 
     def __init__(self, policy: Planner, beta: float, rng: np.random.Generator,
                  future: int, dt: float) -> None:
@@ -132,19 +133,19 @@ class DaggerPlanner(Planner):
         self.labels: dict[float, np.ndarray] = {}
         self.expert_steps = 0
 
-    def reset(self, context) -> None:
-        super().reset(context)
-        self.policy.reset(context)
-        self.expert.reset(context)
+    def reset(self) -> None:
+        self.policy.reset()
+        self.expert.reset()
         self.labels, self.expert_steps = {}, 0
 
-    def plan(self, sample: dict) -> Trajectory:
-        label = self.expert.plan(sample)
-        self.labels[round(float(self.context.time), 6)] = label.poses
+    def plan(self, sample: dict, context: PlanContext | None = None) -> Trajectory:
+        label = self.expert.plan(sample, context)
+        self.labels[round(float(context.time), 6)] = label.poses
         if self.beta > 0 and self.rng.random() < self.beta:
             self.expert_steps += 1
             return label
-        return self.policy.plan(sample)
+        # The policy sees what any planner of its kind would: no privileged snapshot.
+        return self.policy.plan(sample, unprivileged(self.policy, context))
 
 
 def collect_scene(scn, policy: Planner, cl: ClosedLoopConfig, index: int, beta: float,

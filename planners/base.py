@@ -9,10 +9,16 @@ stacked samples (leading batch axis) and returns (B, T, 3); the default loops ov
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:  # types only: planners/ reads the simulator's objects, never builds them
+    from sim.experts import Experts
+    from sim.roads import LaneGraph
+    from sim.world import VehicleStates
 
 
 @dataclass(frozen=True)
@@ -35,30 +41,46 @@ class Trajectory:
         object.__setattr__(self, "poses", p)
 
 
-@dataclass
+@dataclass(frozen=True)
+class ExpertSnapshot:
+    """What the privileged planner sees at a planning instant: the live expert drivers and
+    the true vehicle states. Read only: :meth:`sim.experts.Experts.predict` rolls a copy."""
+
+    experts: Experts
+    states: VehicleStates
+
+
+@dataclass(frozen=True)
 class PlanContext:
-    """What a closed-loop episode tells its planner besides the sample.
+    """What a closed-loop episode tells its planner besides the sample, new at every
+    planning call (frozen: nothing a planner or the runner does changes one it was given).
+    Rule-based planners read the map, the route and the ego's pose here; ``privileged`` is
+    filled only for planners whose class sets ``privileged = True`` (the expert)."""
 
-    Rule-based planners read the map and the route here; the runner updates ``pose`` and
-    ``time`` before every call. ``privileged`` is only filled for the privileged expert
-    (the live expert drivers and the true vehicle states).
-    """
-
-    graph: Any
-    """The lane graph (sim.roads.LaneGraph)."""
-    route: list[int]
-    """The ego's route: lane ids, consecutive successors."""
+    graph: LaneGraph
+    route: tuple[int, ...]
+    """The ego's route at this instant: lane ids, consecutive successors."""
     pose: np.ndarray = field(default_factory=lambda: np.zeros(3))
-    """The ego's world pose (x, y, yaw) at the sample time."""
+    """The ego's world pose (x [m], y [m], yaw [rad]) at the sample time (read-only)."""
     time: float = 0.0
-    privileged: Any = None
+    """Episode time of the sample [s]."""
+    privileged: ExpertSnapshot | None = None
+
+    def __post_init__(self) -> None:
+        pose = np.array(self.pose, dtype=float)
+        if pose.shape != (3,):
+            raise ValueError(f"PlanContext.pose must be (x, y, yaw), got shape {pose.shape}")
+        pose.flags.writeable = False
+        object.__setattr__(self, "pose", pose)
+        object.__setattr__(self, "route", tuple(int(r) for r in self.route))
 
 
 class Planner:
     """Base class: subclasses implement :meth:`plan` (or :meth:`plan_batch`).
 
     A planner with ``needs_context = True`` (the rule-based ones) can only run in closed
-    loop, where :meth:`reset` gives it the episode's :class:`PlanContext`.
+    loop, which passes a :class:`PlanContext` with every :meth:`plan` call; one with
+    ``privileged = True`` also gets the live experts in it.
     """
 
     name = "planner"
@@ -67,7 +89,7 @@ class Planner:
     seed: int | None = None
     """Training seed of a learned planner (None for rule-based ones)."""
     needs_context = False
-    context: PlanContext | None = None
+    privileged = False
 
     def __init_subclass__(cls, **kw) -> None:
         # plan and plan_batch default to each other: a planner must override one of them,
@@ -76,9 +98,8 @@ class Planner:
         if cls.plan is Planner.plan and cls.plan_batch is Planner.plan_batch:
             raise TypeError(f"planner {cls.__name__} must implement plan or plan_batch")
 
-    def reset(self, context: PlanContext | None) -> None:
+    def reset(self) -> None:
         """Start an episode (closed loop); forget anything kept from the last one."""
-        self.context = context
 
     def plan_with_outputs(self, samples: dict[str, np.ndarray]
                           ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
@@ -86,14 +107,33 @@ class Planner:
         model outputs, e.g. the other agents' motion); rule-based planners add nothing."""
         return self.plan_batch(samples), {}
 
-    def plan(self, sample: dict[str, np.ndarray]) -> Trajectory:
+    def plan(self, sample: dict[str, np.ndarray], context: PlanContext | None = None
+             ) -> Trajectory:
+        """One sample's plan; ``context`` is the closed loop's at this call (None in open
+        loop, where a planner that needs one raises)."""
         out = self.plan_batch({k: np.asarray(v)[None] for k, v in sample.items()})
         return Trajectory(out[0], self.dt)
 
     def plan_batch(self, samples: dict[str, np.ndarray]) -> np.ndarray:
+        """Stacked samples (leading batch axis) -> plans (B, T, 3), without a context."""
         n = len(samples["agent_hist"])
         return np.stack([self.plan({k: v[i] for k, v in samples.items()}).poses
                          for i in range(n)])
+
+
+def unprivileged(planner: Planner, context: PlanContext | None) -> PlanContext | None:
+    """``context`` as ``planner`` may see it: without the expert snapshot unless the
+    planner's class is privileged."""
+    if context is None or planner.privileged or context.privileged is None:
+        return context
+    return dataclasses.replace(context, privileged=None)
+
+
+def require_context(planner: Planner, context: PlanContext | None) -> PlanContext:
+    """``context``, or a ValueError naming the planner (it runs in closed loop only)."""
+    if context is None:
+        raise ValueError(f"{planner.name} needs a PlanContext (closed loop only)")
+    return context
 
 
 class ConstantVelocity(Planner):

@@ -12,7 +12,7 @@ import torch
 
 from models.data import to_tensors
 from models.fump import FUMP, load_checkpoint
-from planners.base import Planner, Trajectory
+from planners.base import PlanContext, Planner, Trajectory
 from planners.rules import PDMClosed
 from sim.perception import COMMANDS
 
@@ -103,13 +103,12 @@ class ScoredLearnedPlanner(Planner):
         self.name, self.seed, self.dt = f"{learned.name}+pdm", learned.seed, learned.dt
         self.recipe = getattr(learned, "recipe", None)
 
-    def reset(self, context) -> None:
-        super().reset(context)
-        self.scorer.reset(context)
+    def reset(self) -> None:
+        self.scorer.reset()
 
-    def plan(self, sample):
+    def plan(self, sample, context: PlanContext | None = None) -> Trajectory:
         out = self.learned.outputs({k: np.asarray(v)[None] for k, v in sample.items()})
         modes, own = out["plan"][0], out["plan_scores"][0]
-        pdm = self.scorer.score_plans(sample, modes, dt=self.dt)
+        pdm = self.scorer.score_plans(sample, modes, self.dt, context)
         rank = np.argsort(np.argsort(own)) / max(len(own), 1)  # in [0, 1): ties only
         return Trajectory(modes[int(np.argmax(pdm + 1e-3 * rank))], self.dt)

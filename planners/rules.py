@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from planners.base import Planner, Trajectory
+from planners.base import PlanContext, Planner, Trajectory, require_context
 from sim.episode import comfort_flags
 from sim.experts import RoutePaths
 from sim.geometry import from_frame, polyline_project, to_frame, wrap_angle
@@ -113,14 +113,11 @@ class PDMClosed(Planner):
         self._paths: RoutePaths | None = None
         self.last_scores: np.ndarray | None = None
 
-    def reset(self, context) -> None:
-        super().reset(context)
+    def reset(self) -> None:
         self._paths = None
 
-    def _route_ahead(self, sample: dict) -> tuple[_Path, np.ndarray]:
-        ctx = self.context
-        if ctx is None:
-            raise ValueError(f"{self.name} needs a PlanContext (closed loop only)")
+    def _route_ahead(self, sample: dict, ctx: PlanContext | None) -> tuple[_Path, np.ndarray]:
+        ctx = require_context(self, ctx)
         pose = np.asarray(ctx.pose, float)
         if self._paths is None or self._paths.routes[0] != list(ctx.route):  # new or switched
             self._paths = RoutePaths(ctx.graph, [list(ctx.route)], pad_to=AHEAD + 50.0)
@@ -133,9 +130,10 @@ class PDMClosed(Planner):
         ego = VEHICLE_CLASSES[CLASS_NAMES[int(np.asarray(sample["agent_class"])[0])]]
         return _Path(pts, p.limit[0, idx], self.idm, rear_to_centre(ego.wheelbase)), pose
 
-    def proposals(self, sample: dict) -> tuple[np.ndarray, dict]:
+    def proposals(self, sample: dict, context: PlanContext | None
+                  ) -> tuple[np.ndarray, dict]:
         """(P, n + 1, 3) proposal poses at sim_dt in the ego frame and what scoring needs."""
-        path, pose = self._route_ahead(sample)
+        path, pose = self._route_ahead(sample, context)
         p = self.idm
         size = np.asarray(sample["agent_size"], float)
         v_ego = max(float(np.asarray(sample["ego_state"])[0]), 0.0)
@@ -210,12 +208,13 @@ class PDMClosed(Planner):
                                                                              cur[:, 5]),
                     o_size=size[mask], size=size[0], pose=pose, cur=cur)
 
-    def score_plans(self, sample: dict, plans: np.ndarray, dt: float) -> np.ndarray:
+    def score_plans(self, sample: dict, plans: np.ndarray, dt: float,
+                    context: PlanContext | None) -> np.ndarray:
         """PDM scores of given plans (K, T, 3) at step dt in the ego frame (e.g. a learned
         planner's modes): resampled at sim_dt from the current pose, progress along the
         route, the others forecast at constant velocity -- the same scoring as the
         proposals'."""
-        path, pose = self._route_ahead(sample)
+        path, pose = self._route_ahead(sample, context)
         K, T = plans.shape[:2]
         tk = np.arange(T + 1) * dt
         t = np.arange(int(round(T * dt / self.sim_dt)) + 1) * self.sim_dt
@@ -226,9 +225,10 @@ class PDMClosed(Planner):
         s_end, _ = polyline_project(path.pts, poses[:, -1, :2], path.s)
         info = self._forecast(sample, t, pose)
         info.update(speed=speed, progress=np.maximum(s_end, 0.0))
-        return self.scores(poses, info)
+        return self.scores(poses, info, context)
 
-    def scores(self, poses: np.ndarray, info: dict) -> np.ndarray:
+    def scores(self, poses: np.ndarray, info: dict, context: PlanContext | None
+               ) -> np.ndarray:
         """PDM score of every proposal, by the closed-loop metric code (sim.metrics): NC,
         DAC and TTC on every ``score_every``-th simulated step, comfort on all of them."""
         P = poses.shape[0]
@@ -250,7 +250,7 @@ class PDMClosed(Planner):
                     yaw=yaw.reshape(P * F, 1 + a), speed=speed.reshape(P * F, 1 + a),
                     valid=np.ones((P * F, 1 + a), bool),
                     size=np.concatenate([info["size"][None], info["o_size"]]), route=[])
-        graph = self.context.graph
+        graph = require_context(self, context).graph
         _, _, fault = contact_frames(graph, r)
         nc = (~fault.any(-1)).reshape(P, F).all(-1).astype(float)
         dac = drivable_frames(graph, r).reshape(P, F).all(-1).astype(float)
@@ -261,10 +261,10 @@ class PDMClosed(Planner):
         c = comfort_flags(info["t"], world, poses[..., 2])["all"].all(-1).astype(float)
         return np.array([pdms(*x) for x in zip(nc, dac, ttc, ep, c, strict=True)])
 
-    def plan(self, sample: dict):
-        poses, info = self.proposals(sample)
+    def plan(self, sample: dict, context: PlanContext | None = None) -> Trajectory:
+        poses, info = self.proposals(sample, context)
         if self.score and len(poses) > 1:
-            sc = self.scores(poses, info)
+            sc = self.scores(poses, info, context)
             self.last_scores = sc
             best = int(np.argmax(sc))
         else:
@@ -290,15 +290,16 @@ class ExpertPlanner(Planner):
 
     name = "expert"
     needs_context = True
+    privileged = True
 
     def __init__(self, future: int = 6, dt: float = 0.5) -> None:
         self.future, self.dt = future, dt
 
-    def plan(self, sample: dict):
-        ctx = self.context
-        if ctx is None or ctx.privileged is None:
+    def plan(self, sample: dict, context: PlanContext | None = None) -> Trajectory:
+        ctx = require_context(self, context)
+        if ctx.privileged is None:
             raise ValueError("expert planner needs the privileged context (live experts)")
-        experts, st = ctx.privileged
+        experts, st = ctx.privileged.experts, ctx.privileged.states
         every = int(round(self.dt / experts.dt))
         xy, yaw = experts.predict(st, self.future * every, every)
         pose = np.asarray(ctx.pose, float)

@@ -72,7 +72,7 @@ class Broken(Planner):
     def __init__(self):
         self.calls = 0
 
-    def plan(self, sample):
+    def plan(self, sample, context=None):
         self.calls += 1
         if self.calls <= 2:
             return ConstantVelocity().plan(sample)
@@ -105,18 +105,19 @@ def test_rule_planners_stop_behind_a_stopped_car():
     hist[1, :, 0], hist[1, :, 2], hist[1, :, 6] = 30.0, 1, 1
     sample = {"agent_hist": hist, "agent_mask": np.r_[True, True, np.zeros(A - 2, bool)],
               "agent_size": np.tile([4.5, 1.9], (A, 1)).astype(np.float32),
+              "agent_class": np.zeros(A, np.int64),  # cars
               "ego_state": np.array([10.0, 0, 0, 0], np.float32)}
+    ctx = PlanContext(graph=graph, route=[0], pose=pose)
     for planner in (LaneFollower(), PDMClosed()):
-        planner.reset(PlanContext(graph=graph, route=[0], pose=pose))
-        plan = planner.plan(sample).poses
+        planner.reset()
+        plan = planner.plan(sample, ctx).poses
         assert plan.shape == (6, 3)
         step = np.diff(np.r_[[[0.0, 0.0]], plan[:, :2]], axis=0)
         assert np.all(step[1:, 0] <= step[:-1, 0] + 1e-6), planner.name  # slowing down
         assert plan[-1, 0] < 30.0 - 4.5 and np.abs(plan[:, 1]).max() < 1.2, planner.name
     scores = PDMClosed()
-    scores.reset(PlanContext(graph=graph, route=[0], pose=pose))
-    poses, info = scores.proposals(sample)
-    sc = scores.scores(poses, info)
+    poses, info = scores.proposals(sample, ctx)
+    sc = scores.scores(poses, info, ctx)
     assert sc.shape == (15,) and np.all((0 <= sc) & (sc <= 1))
     # Given plans are scored the same way: into the stopped car is worst, off the road
     # (7 m to the right) is zero, stopping short in the lane is best.
@@ -125,7 +126,7 @@ def test_rule_planners_stop_behind_a_stopped_car():
                       np.c_[10 * t, -1.2 * t ** 2, -0.3 * t],  # off the road
                       np.c_[np.minimum(10 * t - 1.7 * t ** 2, 15.0), np.zeros(6),
                             np.zeros(6)]])  # braking to a stop behind it
-    got = scores.score_plans(sample, plans, dt=0.5)
+    got = scores.score_plans(sample, plans, 0.5, ctx)
     assert got[2] > got[0] and got[1] == 0.0 and got[2] > 0.5, got
 
 
@@ -232,10 +233,11 @@ def test_scored_learned_planner_picks_the_best_pdm_mode(tmp_path):
     hist = History(ref.states, ref.valid, ref.size, ref.cls, 0.1)
     sample = build_sample(hist, 20, 0, graph, SHORT.sample, route=list(scn.routes[0]))
     pose = ref.states[20, 0, :3]
-    planner.reset(PlanContext(graph=graph, route=list(scn.routes[0]), pose=pose))
-    plan = planner.plan(sample).poses
+    ctx = PlanContext(graph=graph, route=list(scn.routes[0]), pose=pose)
+    planner.reset()
+    plan = planner.plan(sample, ctx).poses
     modes = planner.learned.outputs({k: v[None] for k, v in sample.items()})["plan"][0]
-    pdm = planner.scorer.score_plans(sample, modes, dt=0.5)
+    pdm = planner.scorer.score_plans(sample, modes, 0.5, ctx)
     k = [i for i in range(len(modes)) if np.allclose(modes[i], plan)]
     assert k and pdm[k[0]] == pdm.max()
 
@@ -327,25 +329,55 @@ def test_over_seeds_keeps_recipes_and_checkpoint_files_apart():
     assert "ego_only (last)" in res
 
 
+class ContextRecorder(Planner):
+    """Constant velocity; keeps every context it was given."""
+
+    name = "context_recorder"
+    dt = 0.5
+
+    def __init__(self):
+        self.contexts = []
+
+    def plan(self, sample, context=None):
+        self.contexts.append(context)
+        return ConstantVelocity().plan(sample)
+
+
+def test_each_call_gets_a_frozen_context_without_the_experts_unless_privileged():
+    scn = sample_scenario(SHORT.scenario, 4, "cruise")
+    rec = ContextRecorder()
+    run_closed_loop(scn, rec, SHORT)
+    ctx = rec.contexts
+    assert len(ctx) > 2 and len({id(c) for c in ctx}) == len(ctx)  # a new one per call
+    assert all(c.privileged is None for c in ctx)  # not a privileged planner
+    assert np.all(np.diff([c.time for c in ctx]) > 0)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        ctx[0].time = 0.0
+    with pytest.raises(ValueError, match="read-only"):
+        ctx[0].pose[0] = 1.0
+    with pytest.raises(ValueError, match="needs a PlanContext"):
+        PDMClosed().plan({})
+
+
 class RouteRecorder(Planner):
     """The privileged expert's plans; records the route it was given at every call."""
 
     name = "route_recorder"
     needs_context = True
+    privileged = True
 
     def __init__(self):
         from planners.rules import ExpertPlanner
 
         self.inner, self.routes, self.first_points = ExpertPlanner(), [], []
 
-    def reset(self, context):
-        super().reset(context)
-        self.inner.reset(context)
+    def reset(self):
+        self.inner.reset()
 
-    def plan(self, sample):
-        self.routes.append(tuple(self.context.route))
+    def plan(self, sample, context=None):
+        self.routes.append(tuple(context.route))
         self.first_points.append(np.asarray(sample["route_ref"])[0, :2].copy())
-        return self.inner.plan(sample)
+        return self.inner.plan(sample, context)
 
 
 def test_live_route_follows_the_ego_experts_lane_change():
