@@ -51,14 +51,14 @@ class RelAttention(nn.Module):
         k, v = self.wk(kvn), self.wv(kvn)
         if rows is not None:
             k, v, mask = k[rows], v[rows], mask[rows]
-        qh = self.wq(self.norm_q(q)).view(B, I, Q, self.h, self.dh)
+        qh = self.wq(self.norm_q(q)).view(B, I, Q, self.h, self.dh)  # heads split off D
         if rel is None:
             out = self._fused(qh, k, v, mask)
         else:
             if self.rel is None:
                 raise ValueError("RelAttention built without rel_dim got relative encodings")
             out = self._relative(qh, k, v, mask, rel)
-        q = q + self.wo(out.reshape(B, I, Q, D))
+        q = q + self.wo(out.reshape(B, I, Q, D))  # heads joined: (B, I, Q, D)
         return q + self.ff(self.norm_ff(q))
 
     def _fused(self, qh: torch.Tensor, k: torch.Tensor, v: torch.Tensor, mask: torch.Tensor
@@ -69,16 +69,16 @@ class RelAttention(nn.Module):
             J = k.shape[1]
             qs = qh.reshape(B, I * Q, h, dh).transpose(1, 2)  # (B, h, I Q, dh)
             ks, vs = (x.view(B, J, h, dh).transpose(1, 2) for x in (k, v))  # (B, h, J, dh)
-            m = mask.view(B, 1, 1, J)
+            m = mask.view(B, 1, 1, J)  # broadcast over heads and queries
         else:
             J = k.shape[2]
             qs = qh.reshape(B * I, Q, h, dh).transpose(1, 2)  # (B I, h, Q, dh)
-            ks, vs = (x.reshape(B * I, J, h, dh).transpose(1, 2) for x in (k, v))
-            m = mask.reshape(B * I, 1, 1, J)
+            ks, vs = (x.reshape(B * I, J, h, dh).transpose(1, 2) for x in (k, v))  # (B I, h, J, dh)
+            m = mask.reshape(B * I, 1, 1, J)  # one key set per receiver
         has = m.any(-1, keepdim=True)  # a row without keys attends to all, then is zeroed
         out = F.scaled_dot_product_attention(qs, ks, vs, attn_mask=m | ~has)
         out = out * has.to(out.dtype)
-        return out.transpose(1, 2).reshape(B, I, Q, h, dh)
+        return out.transpose(1, 2).reshape(B, I, Q, h, dh)  # receivers back out of the batch
 
     def _relative(self, qh: torch.Tensor, k: torch.Tensor, v: torch.Tensor, mask: torch.Tensor,
                   rel: torch.Tensor) -> torch.Tensor:
@@ -93,27 +93,29 @@ class RelAttention(nn.Module):
             mask = mask[:, None]  # (B, 1, J)
         if k.dim() == 3:  # shared keys: the receivers join the queries
             J = k.shape[1]
-            kh, vh = k.view(B, J, h, dh), v.view(B, J, h, dh)
+            kh, vh = k.view(B, J, h, dh), v.view(B, J, h, dh)  # heads split off D
             logits = torch.einsum("bnhd,bjhd->bnhj", qh.reshape(B, I * Q, h, dh), kh)
-            logits = logits.view(B, I, Q, h, J)
+            logits = logits.view(B, I, Q, h, J)  # receivers out of the query axis
         else:
             J = k.shape[2]
-            kh, vh = k.view(B, I, J, h, dh), v.view(B, I, J, h, dh)
+            kh, vh = k.view(B, I, J, h, dh), v.view(B, I, J, h, dh)  # per receiver, per head
             logits = torch.einsum("biqhd,bijhd->biqhj", qh, kh)  # (B, I, Q, h, J)
         r = self.rel[:-1](rel)  # (B, I, J, E): hidden layer of the relative encoding
         last = self.rel[-1]
         E = r.shape[-1]
+        # The last layer's (2 D, E) weight and (2 D,) bias, split into keys' and values'
+        # halves and per head: (h, dh, E) and (h, dh).
         wk, wv = last.weight[:D].view(h, dh, E), last.weight[D:].view(h, dh, E)
         bk, bv = last.bias[:D].view(h, dh), last.bias[D:].view(h, dh)
         qr = torch.einsum("biqhd,hde->biqhe", qh, wk)  # queries seen by the hidden layer
         # r @ qr^T (not qr @ r^T): r's gradient then comes back in r's own layout.
         lr = torch.matmul(r, qr.reshape(B, I, Q * h, E).transpose(-1, -2))  # (B, I, J, Q h)
-        lr = lr.view(B, I, J, Q, h).permute(0, 1, 3, 4, 2)
+        lr = lr.view(B, I, J, Q, h).permute(0, 1, 3, 4, 2)  # (B, I, Q, h, J), as logits
         logits = (logits + lr + torch.einsum("biqhd,hd->biqh", qh, bk)[..., None]) / dh**0.5
         m = mask[:, :, None, None, :]
         att = torch.softmax(logits.masked_fill(~m, -1e9), -1) * m  # no keys: zeros, not NaN
         if vh.dim() == 4:
-            out = torch.einsum("bnhj,bjhd->bnhd", att.reshape(B, I * Q, h, J), vh)
+            out = torch.einsum("bnhj,bjhd->bnhd", att.reshape(B, I * Q, h, J), vh)  # n = I Q
             out = out.view(B, I, Q, h, dh)
         else:
             out = torch.einsum("biqhj,bijhd->biqhd", att, vh)

@@ -54,6 +54,7 @@ def move_ego(batch: dict[str, torch.Tensor], dy: torch.Tensor, dpsi: torch.Tenso
     def to_p(pts: torch.Tensor, dims: int) -> torch.Tensor:
         """Points (B, ..., 2) into P's frame."""
         view = (B,) + (1,) * dims
+        # Per-sample shift (B, 2) and angle (B,) broadcast over pts' middle axes.
         return _rot(pts - shift.view(*view, 2), c.view(view), s.view(view))
 
     def dirs_p(v: torch.Tensor, dims: int) -> torch.Tensor:
@@ -73,7 +74,7 @@ def move_ego(batch: dict[str, torch.Tensor], dy: torch.Tensor, dpsi: torch.Tenso
     fut = batch["agent_fut"].clone()
     fm = batch["agent_fut_valid"][..., None]
     moved_xy = to_p(fut[..., :2], 2)
-    moved_yaw = fut[..., 2] - dpsi.view(B, 1, 1)
+    moved_yaw = fut[..., 2] - dpsi.view(B, 1, 1)  # (B, A, T): per sample, every agent, step
     T = fut.shape[2]
     t = torch.arange(1, T + 1, dtype=fut.dtype) * step
     x = torch.clamp(t / recover, 0.0, 1.0)

@@ -76,6 +76,7 @@ def knn_in_zone(pos: torch.Tensor, cs: torch.Tensor, zone: torch.Tensor, k: int
 def _gather(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     """x (B, N, C), idx (B, N, k) -> (B, N, k, C)."""
     B, N, k = idx.shape
+    # Flatten the neighbour lists to (B, N k) rows, gather their features, regroup per node.
     return torch.gather(x, 1, idx.reshape(B, N * k, 1).expand(B, N * k, x.shape[-1])).view(
         B, N, k, x.shape[-1])
 

@@ -91,7 +91,7 @@ class AgentEncoder(nn.Module):
         else:
             p, head, v = hist[..., :2] / POS_SCALE_EGO, hist[..., 2:4], hist[..., 4:6] / VEL_SCALE
         x = torch.cat((p, head, v, valid), -1) * valid  # (B, A, H, 7)
-        x = torch.cat((x.flatten(2), size / 5.0, lane), -1)
+        x = torch.cat((x.flatten(2), size / 5.0, lane), -1)  # (B, A, H * C + 2 + LANE_DIM)
         return self.net(x) + self.cls(cls.clamp(0, self.cls.num_embeddings - 1))
 
 

@@ -400,7 +400,7 @@ class FUMP(nn.Module):
                                                    batch["agent_lead"][:, 0]),
                        self._route_ctx(batch)), -1)  # (B, H * 7 + 13)
         y = self.ad(torch.cat((x, self._state(batch)), -1)).view(B, cfg.modes, 3 * cfg.future + 1)
-        local = y[..., :-1].unflatten(-1, (cfg.future, 3))
+        local = y[..., :-1].unflatten(-1, (cfg.future, 3))  # (B, K, T, 3); y[..., -1]: scores
         local = torch.cat((local[..., :2] * TRAJ_SCALE, local[..., 2:]), -1)
         plan = self._plan_poses(local, batch, pos, cs, True)
         t = torch.arange(1, cfg.future + 1, dtype=hist.dtype) * cfg.step

@@ -83,8 +83,8 @@ def along_route(raw: torch.Tensor, ref: torch.Tensor, spacing: float) -> torch.T
     f = raw[..., 0] / spacing
     i = f.detach().floor().clamp(0, R - 2)
     w = (f - i)[..., None]  # outside [0, 1] past the ends: linear extrapolation
-    idx = i.long().reshape(B, K * T, 1).expand(-1, -1, 4)
-    p0 = torch.gather(ref, 1, idx).reshape(B, K, T, 4)
+    idx = i.long().reshape(B, K * T, 1).expand(-1, -1, 4)  # one reference row per (mode, step)
+    p0 = torch.gather(ref, 1, idx).reshape(B, K, T, 4)  # the points before and after s
     p1 = torch.gather(ref, 1, idx + 1).reshape(B, K, T, 4)
     pos = p0[..., :2] + w * (p1[..., :2] - p0[..., :2])
     wc = w.clamp(0.0, 1.0)

@@ -82,7 +82,7 @@ def candidate_endpoints(points: torch.Tensor, types: torch.Tensor, mask: torch.T
     ok = (seg_ok[..., None] & (disc[..., None] >= 0) & (t >= 0) & (t <= 1) & (pt[..., 0] >= 0)
           & away & (radius[:, None, None, None] > 1.0))
     B = points.shape[0]
-    return pt.reshape(B, -1, 2), ok.reshape(B, -1)
+    return pt.reshape(B, -1, 2), ok.reshape(B, -1)  # (B, M (P-1) 2, 2), (B, M (P-1) 2)
 
 
 def distribution_loss(endpoints: torch.Tensor, cand: torch.Tensor, cmask: torch.Tensor,

@@ -96,8 +96,9 @@ class MemoryQueue(nn.Module):
         if size == 0:
             return torch.zeros_like(plan), torch.zeros(lead, dtype=torch.bool, device=plan.device)
         mem = self.traj[:size]  # (C, T, 3)
-        flat = plan.reshape(-1, *plan.shape[-2:])
+        flat = plan.reshape(-1, *plan.shape[-2:])  # (n, T, 3): every plan of every sample
         d = torch.sqrt(((flat[:, None, :, :2] - mem[None, :, :, :2]) ** 2).sum(-1) + 1e-6)
         best = d.mean(-1).argmin(-1)  # (n,)
+        # The matched entries back in the plans' shape (..., T, 3).
         return mem[best].reshape(plan.shape), torch.ones(lead, dtype=torch.bool,
                                                          device=plan.device)

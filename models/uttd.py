@@ -34,7 +34,7 @@ class TrajectoryHead(nn.Module):
 
     def forward(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         raw = self.traj(q)
-        t = raw.unflatten(-1, (self.T, 3))
+        t = raw.unflatten(-1, (self.T, 3))  # (..., T, 3)
         t = torch.cat((t[..., :2] * TRAJ_SCALE, t[..., 2:]), -1)
         # The score reads the query and the trajectory it decoded (held fixed for scoring).
         return t, self.score(torch.cat((q, raw.detach()), -1)).squeeze(-1)
@@ -116,6 +116,7 @@ class CPTR(nn.Module):
         p = self.plan_in((plan.detach() / scale).flatten(-2))  # (B, K, D)
         onehot = nn.functional.one_hot(command.clamp(0, self.n_commands - 1), self.n_commands)
         c = self.cond(torch.cat((state, onehot.to(q.dtype)), -1))[:, None].expand(-1, K, -1)
+        # (B, K, T, 3) memory entries flattened to (B, K, 3 T) for their MLP -> (B, K, D).
         m = torch.where(mem_ok[..., None], self.mem_in((mem / scale).flatten(-2)), self.no_mem)
         x = q + self.fuse(torch.cat((q, p, c, m), -1))
         x = x[:, None]  # (B, 1, K, D): the ego is the only receiver

@@ -12,7 +12,7 @@ import numpy as np
 
 from sim.experts import Experts
 from sim.roads import LaneGraph, candidate_lanes  # noqa: F401 (re-exported)
-from sim.scenarios import Scenario, ScenarioConfig, graph_for
+from sim.scenarios import CATALOGUE, Scenario, ScenarioConfig, graph_for
 from sim.schema import COL, LOG_FIELDS  # noqa: F401 (re-exported)
 from sim.vehicle import CLASS_IDS
 from sim.world import World
@@ -346,8 +346,9 @@ def check_intent(log: EpisodeLog) -> dict:
     """Whether the ego did what its family is built for, measured from the logged geometry.
 
     Returns {"ok": bool, "label": episode label, "heading_change": rad, ...} with the
-    quantity each family is judged by: turns about +-90 deg, U-turns about 180 deg, a lane
-    change about one lane width across, a roundabout entered and left on the intended arms.
+    quantity each family is judged by, as its catalogue entry states it (sim.scenarios.Intent):
+    turns about +-90 deg, U-turns about 180 deg, a lane change about one lane width across,
+    a roundabout entered and left on the intended arms.
     """
     scn = log.scenario
     graph = graph_for(scn.map)
@@ -356,34 +357,23 @@ def check_intent(log: EpisodeLog) -> dict:
     label = classify(graph, xy, yaw, log.states[idx, 0, COL["speed"]], lanes[:, 0])
     dpsi = float(np.unwrap(yaw)[-1] - np.unwrap(yaw)[0])
     out: dict = {"family": scn.family, "label": label, "heading_change": dpsi}
-    fam = scn.family
-    if fam == "intersection_left":
-        out["ok"] = label == "turn_left" and abs(dpsi - math.pi / 2) < math.radians(20)
-    elif fam == "intersection_right":
-        out["ok"] = label == "turn_right" and abs(dpsi + math.pi / 2) < math.radians(20)
-    elif fam == "intersection_straight":
-        out["ok"] = abs(dpsi) < math.radians(15) and label in ("cruise", "stop_and_go")
-    elif fam == "uturn":
-        out["ok"] = label == "uturn" and abs(abs(dpsi) - math.pi) < math.radians(25)
-    elif fam == "lane_change":
+    want = CATALOGUE[scn.family].intent
+    if want is None:  # adversarial families are judged by collisions, not by a manoeuvre
+        out["ok"] = True
+        return out
+    ok = label in want.labels
+    if want.heading is not None:
+        turned = abs(dpsi) if want.abs_heading else dpsi
+        ok = ok and abs(turned - want.heading) < want.tolerance
+    if want.measure == "lane_shift":
         lane0 = graph.lanes[scn.spawns[0].lane]
         _, d = lane0.project(xy[[0, -1]])
         out["lateral_shift"] = float(d[-1] - d[0])
-        out["ok"] = label == "lane_change" and abs(abs(d[-1] - d[0]) - lane0.width) < 0.5
-    elif fam == "roundabout":
+        ok = ok and abs(abs(d[-1] - d[0]) - lane0.width) < 0.5
+    elif want.measure == "arms":
         on = [int(k) for k in lanes[:, 0] if k >= 0 and graph.lanes[int(k)].kind == "road"]
         arms = (graph.lanes[on[0]].arm, graph.lanes[on[-1]].arm) if on else (-1, -1)
         out["arms"], out["intended_arms"] = list(arms), list(scn.arms)
-        out["ok"] = label == "roundabout" and tuple(arms) == tuple(scn.arms)
-    elif fam == "merge":
-        out["ok"] = label == "merge"
-    elif fam == "overtake":
-        out["ok"] = label == "overtake"
-    elif fam == "follow":
-        out["ok"] = label == "stop_and_go"
-    elif fam == "cruise":
-        out["ok"] = label == "cruise"
-    else:  # adversarial families are judged by collisions, not by a manoeuvre
-        out["ok"] = True
-    out["ok"] = bool(out["ok"])
+        ok = ok and tuple(arms) == tuple(scn.arms)
+    out["ok"] = bool(ok)
     return out

@@ -199,10 +199,11 @@ _RANK = {"": 2, "straight": 1, "right": 1, "left": 0, "uturn": 0, "entry": 0, "e
 
 
 def conflict_table(graph: LaneGraph, threshold: float = 2.6) -> ConflictTable:
-    """The conflict table of ``graph`` (computed once and cached on the graph)."""
-    cached = getattr(graph, "_conflicts", None)
-    if cached is not None:
-        return cached
+    """The conflict table of ``graph``, computed once per threshold and kept in the
+    graph's cache of derived tables (LaneGraph.derived)."""
+    key = ("conflicts", float(threshold))
+    if key in graph.derived:
+        return graph.derived[key]
     n = len(graph.lanes)
     has = np.zeros((n, n), dtype=bool)
     s_in, s_out = np.zeros((n, n)), np.zeros((n, n))
@@ -228,7 +229,7 @@ def conflict_table(graph: LaneGraph, threshold: float = 2.6) -> ConflictTable:
                 s_in[a.id, b.id], s_out[a.id, b.id] = sa[close[0]], sa[close[-1]]
     rank = np.array([_RANK.get(ln.turn, 2) if ln.kind != "ramp" else 0 for ln in graph.lanes])
     table = ConflictTable(has, s_in, s_out, has.any(axis=1), rank)
-    graph._conflicts = table  # type: ignore[attr-defined]
+    graph.derived[key] = table
     return table
 
 

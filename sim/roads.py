@@ -284,6 +284,10 @@ class LaneGraph:
         margin = 5.0
         self.bounds = np.array([pts.min(0) - margin, pts.max(0) + margin])  # (2, 2) min, max
         self._raster = self._rasterise(config.raster_resolution)
+        self.derived: dict[tuple, object] = {}
+        """Tables computed once from this graph by other modules, keyed by (name, params):
+        the right-of-way conflict table (sim.experts.conflict_table). The graph never
+        changes after construction, so they never go stale."""
 
     def __len__(self) -> int:
         return len(self.lanes)

@@ -293,9 +293,30 @@ ABILITY_NAMES = ("merging", "overtaking", "emergency_brake", "give_way", "rounda
 
 
 @dataclass(frozen=True)
+class Intent:
+    """What an episode of a family must show, measured from its logged geometry
+    (sim.episode.check_intent): the ego's episode label is one of ``labels``; with
+    ``heading`` set, the heading change is within ``tolerance`` of it [rad] (its magnitude
+    with ``abs_heading``); ``measure`` adds one geometric check: ``"lane_shift"`` (moved
+    about one lane width across) or ``"arms"`` (left a roundabout on the intended arms)."""
+
+    labels: tuple[str, ...]
+    heading: float | None = None
+    tolerance: float = 0.0
+    abs_heading: bool = False
+    measure: str = ""
+
+    def __post_init__(self) -> None:
+        if self.measure not in ("", "lane_shift", "arms"):
+            raise ValueError(f"Intent.measure must be '', 'lane_shift' or 'arms', got "
+                             f"{self.measure!r}")
+
+
+@dataclass(frozen=True)
 class Family:
     """A scenario family, registered once: everything else (the default ego mix, the
-    adversarial and long-tail splits, the abilities) is derived from these."""
+    adversarial and long-tail splits, the abilities, the intent check) is derived from
+    these."""
 
     build: Callable[[np.random.Generator, ScenarioConfig], _Scene]
     weight: float
@@ -306,6 +327,9 @@ class Family:
     """A rare ego manoeuvre (the closed-loop long-tail split)."""
     abilities: tuple[str, ...] = ()
     """The abilities (ABILITY_NAMES) it tests."""
+    intent: Intent | None = None
+    """What its episodes must show; None: judged by collisions, not by a manoeuvre (the
+    adversarial families)."""
 
 
 CATALOGUE: dict[str, Family] = {}
@@ -314,15 +338,16 @@ FAMILIES: dict[str, Callable[[np.random.Generator, ScenarioConfig], _Scene]] = {
 
 
 def register(name: str, weight: float, *, adversarial: bool = False, long_tail: bool = False,
-             abilities: tuple[str, ...] = ()) -> Callable:
+             abilities: tuple[str, ...] = (), intent: Intent | None = None) -> Callable:
     """Register a family's scene builder with its properties (see Family)."""
     unknown = [a for a in abilities if a not in ABILITY_NAMES]
-    if unknown or weight < 0 or name in CATALOGUE:
+    if unknown or weight < 0 or name in CATALOGUE or (intent is None) != adversarial:
         raise ValueError(f"register({name!r}): unknown abilities {unknown}, a negative "
-                         f"weight or a second registration")
+                         f"weight, a second registration, or an intent missing (every "
+                         f"non-adversarial family needs one) or given to an adversarial one")
 
     def deco(fn: Callable[[np.random.Generator, ScenarioConfig], _Scene]) -> Callable:
-        CATALOGUE[name] = Family(fn, weight, adversarial, long_tail, tuple(abilities))
+        CATALOGUE[name] = Family(fn, weight, adversarial, long_tail, tuple(abilities), intent)
         FAMILIES[name] = fn
         return fn
     return deco
@@ -331,7 +356,7 @@ def register(name: str, weight: float, *, adversarial: bool = False, long_tail: 
 # --- families --------------------------------------------------------------------------------
 
 
-@register("cruise", 0.29)
+@register("cruise", 0.29, intent=Intent(("cruise",)))
 def cruise(rng: np.random.Generator, cfg: ScenarioConfig) -> _Scene:
     """The ego drives on along its lane; the map may be a highway, an intersection (ego
     straight through), a merge (ego on the main road), or a U-turn road or a roundabout that
@@ -386,7 +411,7 @@ def _slow_leader(scene: _Scene, lane: int, s0: float) -> None:
     scene.no_lane_change(lead)
 
 
-@register("follow", 0.20)
+@register("follow", 0.20, intent=Intent(("stop_and_go",)))
 def follow(rng: np.random.Generator, cfg: ScenarioConfig) -> _Scene:
     """Car following in stop-and-go traffic: the leader stops and goes on twice."""
     scene = _Scene("follow", "stop_and_go", _highway(rng, curve=False), rng, cfg)
@@ -409,7 +434,8 @@ def follow(rng: np.random.Generator, cfg: ScenarioConfig) -> _Scene:
     return scene
 
 
-@register("lane_change", 0.10, abilities=("overtaking",))
+@register("lane_change", 0.10, abilities=("overtaking",),
+          intent=Intent(("lane_change",), measure="lane_shift"))
 def lane_change(rng: np.random.Generator, cfg: ScenarioConfig) -> _Scene:
     """The ego changes to a neighbour lane when the gap allows (a navigation demand)."""
     scene = _Scene("lane_change", "lane_change", _highway(rng), rng, cfg)
@@ -428,7 +454,8 @@ def lane_change(rng: np.random.Generator, cfg: ScenarioConfig) -> _Scene:
     return scene
 
 
-@register("overtake", 0.04, long_tail=True, abilities=("overtaking",))
+@register("overtake", 0.04, long_tail=True, abilities=("overtaking",),
+          intent=Intent(("overtake",)))
 def overtake(rng: np.random.Generator, cfg: ScenarioConfig) -> _Scene:
     """A slow vehicle ahead in the ego's lane; the left lane is free: the ego passes it."""
     mcfg = MapConfig(family="straight", lanes_per_direction=2, length=600.0,
@@ -461,7 +488,7 @@ def _merge_others(scene: _Scene) -> None:
     scene.fill(_road_lanes(g))
 
 
-@register("merge", 0.03, long_tail=True, abilities=("merging",))
+@register("merge", 0.03, long_tail=True, abilities=("merging",), intent=Intent(("merge",)))
 def merge(rng: np.random.Generator, cfg: ScenarioConfig) -> _Scene:
     """The ego joins the main road from the on-ramp."""
     scene = _Scene("merge", "merge", MapConfig(family="merge", length=500.0,
@@ -518,25 +545,29 @@ def _intersection_scene(family: str, intent: str, turn: str, rng: np.random.Gene
     return scene
 
 
-@register("intersection_left", 0.035, long_tail=True, abilities=("give_way",))
+@register("intersection_left", 0.035, long_tail=True, abilities=("give_way",),
+          intent=Intent(("turn_left",), math.pi / 2, math.radians(20)))
 def intersection_left(rng: np.random.Generator, cfg: ScenarioConfig) -> _Scene:
     """The ego turns left at an uncontrolled four-way intersection, giving way."""
     return _intersection_scene("intersection_left", "turn_left", "left", rng, cfg)
 
 
-@register("intersection_right", 0.035, long_tail=True, abilities=("give_way",))
+@register("intersection_right", 0.035, long_tail=True, abilities=("give_way",),
+          intent=Intent(("turn_right",), -math.pi / 2, math.radians(20)))
 def intersection_right(rng: np.random.Generator, cfg: ScenarioConfig) -> _Scene:
     """The ego turns right at an uncontrolled four-way intersection."""
     return _intersection_scene("intersection_right", "turn_right", "right", rng, cfg)
 
 
-@register("intersection_straight", 0.08, abilities=("give_way",))
+@register("intersection_straight", 0.08, abilities=("give_way",),
+          intent=Intent(("cruise", "stop_and_go"), 0.0, math.radians(15)))
 def intersection_straight(rng: np.random.Generator, cfg: ScenarioConfig) -> _Scene:
     """The ego crosses an uncontrolled four-way intersection straight on."""
     return _intersection_scene("intersection_straight", "cruise", "straight", rng, cfg)
 
 
-@register("roundabout", 0.03, long_tail=True, abilities=("roundabout",))
+@register("roundabout", 0.03, long_tail=True, abilities=("roundabout",),
+          intent=Intent(("roundabout",), measure="arms"))
 def roundabout(rng: np.random.Generator, cfg: ScenarioConfig) -> _Scene:
     """The ego enters a roundabout, gives way to the ring, and leaves at another arm."""
     mcfg = MapConfig(family="roundabout", length=160.0,
@@ -589,7 +620,8 @@ def _uturn_others(scene: _Scene) -> None:
     scene.fill(_road_lanes(g), margin_end=60.0)
 
 
-@register("uturn", 0.02, long_tail=True, abilities=("uturn",))
+@register("uturn", 0.02, long_tail=True, abilities=("uturn",),
+          intent=Intent(("uturn",), math.pi, math.radians(25), abs_heading=True))
 def uturn(rng: np.random.Generator, cfg: ScenarioConfig) -> _Scene:
     """The ego turns back at the road's end through the U-turn bulb."""
     mcfg = MapConfig(family="uturn", length=250.0, lanes_per_direction=2)

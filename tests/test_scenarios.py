@@ -130,7 +130,7 @@ def test_family_indices_are_stable():
 
 def test_one_registration_gives_the_mix_the_splits_and_the_abilities():
     from experiments.eval_closed import SPLITS
-    from sim.scenarios import ABILITIES, CATALOGUE, DEFAULT_EGO_MIX, register
+    from sim.scenarios import ABILITIES, CATALOGUE, DEFAULT_EGO_MIX, Intent, register
 
     for name, fam in CATALOGUE.items():
         assert (name in DEFAULT_EGO_MIX) == (fam.weight > 0)
@@ -142,4 +142,10 @@ def test_one_registration_gives_the_mix_the_splits_and_the_abilities():
     with pytest.raises(ValueError, match="register"):
         register("cruise", 0.1)  # registered once only
     with pytest.raises(ValueError, match="abilities"):
-        register("teleport", 0.1, abilities=("flying",))
+        register("teleport", 0.1, abilities=("flying",), intent=Intent(("cruise",)))
+    # The intent check comes with the registration (sim.episode.check_intent reads it).
+    assert all((fam.intent is None) == fam.adversarial for fam in CATALOGUE.values())
+    with pytest.raises(ValueError, match="intent missing"):
+        register("drift", 0.1)
+    with pytest.raises(ValueError, match="measure"):
+        Intent(("cruise",), measure="wheelie")
