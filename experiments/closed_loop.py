@@ -143,9 +143,9 @@ class EpisodeResult:
     planner_failures: list[tuple[float, str]]
     tracker_fallbacks: int
     timings: dict[str, float]
-    time: np.ndarray
-    states: np.ndarray
-    size: np.ndarray
+    log: EpisodeLog
+    """The episode at the log rate, in the dataset's log type (sim.episode.EpisodeLog:
+    states, off-road flags, contacts, lanes, routes), up to the goal; the ego is vehicle 0."""
     goal_s: float
     start_frame: int
     plans: list[tuple[float, np.ndarray]] = field(default_factory=list)
@@ -161,6 +161,18 @@ class EpisodeResult:
     events: list[dict] = field(default_factory=list)
     """The scene's scripted events of the other vehicles: vehicle, kind, scheduled time and
     the time it fired [s] (None if it never did)."""
+
+    @property
+    def time(self) -> np.ndarray:
+        return self.log.time
+
+    @property
+    def states(self) -> np.ndarray:
+        return self.log.states
+
+    @property
+    def size(self) -> np.ndarray:
+        return self.log.size
 
     def summary(self) -> dict:
         """The JSON-able record of the episode (what ``eval-closed`` writes per episode)."""
@@ -201,9 +213,10 @@ def _replay_state(ref: EpisodeLog, t: float, idx: np.ndarray) -> tuple[np.ndarra
     w = f - i0
     a, b = ref.states[i0, idx], ref.states[i1, idx]
     lerp = lambda c: (1 - w) * a[:, c] + w * b[:, c]  # noqa: E731
-    yaw = a[:, 2] + w * np.arctan2(np.sin(b[:, 2] - a[:, 2]), np.cos(b[:, 2] - a[:, 2]))
-    vel = np.stack([lerp(3), lerp(4)], 1)
-    return np.stack([lerp(0), lerp(1)], 1), yaw, vel, lerp(8)
+    y0, y1 = a[:, COL["yaw"]], b[:, COL["yaw"]]
+    yaw = y0 + w * np.arctan2(np.sin(y1 - y0), np.cos(y1 - y0))
+    vel = np.stack([lerp(COL["vx"]), lerp(COL["vy"])], 1)
+    return np.stack([lerp(COL["x"]), lerp(COL["y"])], 1), yaw, vel, lerp(COL["yaw_rate"])
 
 
 def _place_on(world: World, ref: Reference, t: float) -> None:
@@ -327,6 +340,9 @@ def episode_steps(scn: Scenario, cfg: ClosedLoopConfig = ClosedLoopConfig(),
     frames = n_steps // every_log + 1
     states = np.zeros((frames, world.n, len(LOG_FIELDS)))
     valid = np.ones((frames, world.n), bool)
+    offroad = np.zeros((frames, world.n), bool)
+    lanes = np.zeros((frames, world.n), int)
+    contacts: list[tuple[int, int, int]] = []
     cls = np.array([CLASS_IDS[c] for c in scn.classes])
     hist = History(states, valid, world.size, cls, every_log * dt)
     others = np.arange(1, world.n)
@@ -350,6 +366,8 @@ def episode_steps(scn: Scenario, cfg: ClosedLoopConfig = ClosedLoopConfig(),
         if i % every_log == 0:
             f = i // every_log
             states[f] = state_row(st)
+            offroad[f] = world.offroad(st)
+            lanes[f] = experts.paths.current_lane()
             if i > i_warm and isinstance(tracker, MPCTracker) and tracker.last_solution:
                 predictions.append((t, tracker.last_solution["x"][:, :2].copy()))
             if (cfg.stop_at_goal and i > i_warm
@@ -432,6 +450,8 @@ def episode_steps(scn: Scenario, cfg: ClosedLoopConfig = ClosedLoopConfig(),
         if fault is not None:
             cmds[0] = fault(cmds[0])
         world.step(cmds)
+        for a, b in world.vehicle_contacts():  # seen at this step: the next log frame's
+            contacts.append(((i + every_log) // every_log, int(a), int(b)))
         st = world.state()
         timings["physics"] += clock() - t1
 
@@ -454,6 +474,14 @@ def episode_steps(scn: Scenario, cfg: ClosedLoopConfig = ClosedLoopConfig(),
     events = [{"vehicle": e.vehicle, "kind": e.kind, "time": e.time,
                "fired": None if math.isnan(e.fired_at) else round(float(e.fired_at), 3)}
               for e in experts.events if e.vehicle != 0]
+    log = EpisodeLog(
+        scenario=scn, time=times, states=states, size=world.size.copy(), cls=cls, valid=valid,
+        offroad=offroad[:last + 1], contacts=np.array(
+            [c for c in contacts if c[0] <= last], int).reshape(-1, 3),
+        lanes=lanes[:last + 1], routes=[list(r) for r in experts.paths.routes],
+        lane_changes=experts.lane_changes.copy(),
+        events=[(e.vehicle, e.kind, e.fired_at) for e in experts.events],
+        ego_routes=ego_routes)
     return EpisodeResult(scn.family, scn.seed, name, scores, failures, n_fallback,
-                         timings, times, states, world.size.copy(),
-                         goal_s, f0, plans, predictions, ego_routes, plan_dt, events)
+                         timings, log, goal_s, f0, plans, predictions, ego_routes, plan_dt,
+                         events)

@@ -55,13 +55,12 @@ from sim.dataset import (
     DatasetReader,
     episode_samples,
 )
-from sim.episode import EpisodeLog, run_episode
+from sim.episode import run_episode
 from sim.files import write_json_atomic
 from sim.metrics import route_arclength
 from sim.perception import route_polyline
 from sim.scenarios import FAMILY_NAMES, MANOEUVRES, graph_for, sample_scenario
 from sim.schema import COL
-from sim.vehicle import CLASS_IDS
 
 SCORE_KEYS = ("pdms", "nc", "dac", "ttc", "ep", "rc", "success")
 
@@ -165,14 +164,7 @@ def collect_scene(scn, policy: Planner, cl: ClosedLoopConfig, index: int, beta: 
     # come from the log's remaining seconds.
     res = run_closed_loop(scn, planner, replace(cl, stop_at_goal=False), reference=reference,
                           reference_progress=float(s_ref[-1] - s_ref[f0]))
-    n = res.states.shape[1]
-    log = EpisodeLog(scenario=scn, time=res.time, states=res.states, size=res.size,
-                     cls=np.array([CLASS_IDS[c] for c in scn.classes]),
-                     valid=np.ones(res.states.shape[:2], bool),
-                     offroad=np.zeros(res.states.shape[:2], bool),
-                     contacts=np.zeros((0, 3), int), lanes=np.full(res.states.shape[:2], -1),
-                     routes=reference.routes, lane_changes=np.zeros((n, 2), int),
-                     ego_routes=res.ego_routes)  # the routes the policy was given
+    log = res.log  # with the routes the policy was given (ego_routes)
     log_dt = 1.0 / sc.log_hz
     labels = {int(round(t / log_dt)): poses for t, poses in planner.labels.items()}
     record = {"scene": index, "family": scn.family, "seed": int(scn.seed),

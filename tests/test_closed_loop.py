@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 import torch
 
-from experiments.closed_loop import ClosedLoopConfig, run_closed_loop
+from experiments.closed_loop import ClosedLoopConfig, Control, run_closed_loop
 from experiments.eval_closed import SPLITS, EvalClosedConfig, make_planner, run_eval_closed
 from planners.base import ConstantVelocity, PlanContext, Planner, Trajectory
 from planners.rules import ExpertPlanner, LaneFollower, PDMClosed
-from sim.episode import run_episode
+from sim.episode import EpisodeLog, run_episode
 from sim.metrics import route_arclength, route_polyline
 from sim.perception import History, build_sample
 from sim.roads import MapConfig, build_map
@@ -357,6 +357,28 @@ def test_each_call_gets_a_frozen_context_without_the_experts_unless_privileged()
         ctx[0].pose[0] = 1.0
     with pytest.raises(ValueError, match="needs a PlanContext"):
         PDMClosed().plan({})
+
+
+class SteerLeft(Planner):
+    """Full left lock and throttle: leaves any road."""
+
+    name = "steer_left"
+    dt = 0.5
+
+    def plan(self, sample, context=None):
+        return Control(steer=0.5, accel=1.0)
+
+
+def test_the_closed_loop_writes_the_datasets_log_type():
+    """The closed loop's log is an EpisodeLog like a dataset episode's, with the off-road
+    flags and lanes recorded at every frame (DAgger builds its samples from it)."""
+    scn = sample_scenario(SHORT.scenario, 4, "cruise")
+    res = run_closed_loop(scn, SteerLeft(), SHORT)
+    log = res.log
+    assert isinstance(log, EpisodeLog) and log.states is res.states
+    assert log.offroad.shape == log.valid.shape == log.lanes.shape == log.states.shape[:2]
+    assert res.scores["dac"] < 1.0 and log.offroad[res.start_frame:, 0].any()
+    assert not log.offroad[: res.start_frame, 0].any()  # the ego too, before hand-over
 
 
 class RouteRecorder(Planner):
