@@ -41,13 +41,13 @@ from mpc.tracking import (
 from planners.base import ExpertSnapshot, PlanContext, Planner, Trajectory, unprivileged
 from sim.episode import (
     EpisodeLog,
-    candidate_lanes,
     make_experts,
     run_episode,
     state_row,
 )
 from sim.metrics import Rollout, route_arclength, score_rollout
 from sim.perception import History, NoiseConfig, SampleConfig, build_sample, route_polyline
+from sim.roads import candidate_lanes
 from sim.scenarios import Scenario, ScenarioConfig, graph_for
 from sim.schema import COL, LOG_FIELDS
 from sim.vehicle import CLASS_IDS, VEHICLE_CLASSES, ActuatorFault, VehiclePerturbation

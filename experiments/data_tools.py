@@ -12,7 +12,8 @@ import numpy as np
 from tqdm import tqdm
 
 from experiments.config import save_toml, write_atomic, write_json
-from sim.episode import check_intent, episode_labels, episode_quality, run_episode
+from sim.episode import run_episode
+from sim.labels import check_intent, episode_labels, episode_quality
 from sim.scenarios import ADVERSARIAL, FAMILIES, RARE_MANOEUVRES, ScenarioConfig, sample_scenario
 
 

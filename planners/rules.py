@@ -17,10 +17,17 @@ from dataclasses import dataclass
 import numpy as np
 
 from planners.base import PlanContext, Planner, Trajectory, require_context
-from sim.episode import comfort_flags
 from sim.experts import RoutePaths
 from sim.geometry import from_frame, polyline_project, to_frame, wrap_angle
-from sim.metrics import Rollout, contact_frames, drivable_frames, ego_progress, pdms, ttc_frames
+from sim.metrics import (
+    Rollout,
+    comfort_flags,
+    contact_frames,
+    drivable_frames,
+    ego_progress,
+    pdms,
+    ttc_frames,
+)
 from sim.vehicle import CLASS_NAMES, VEHICLE_CLASSES, rear_to_centre
 
 

@@ -19,10 +19,11 @@ import json
 
 import numpy as np
 
-from sim.episode import COL, EpisodeLog, classify, episode_labels, episode_quality, vehicle_lanes
+from sim.episode import EpisodeLog
+from sim.labels import classify, episode_labels, episode_quality, vehicle_lanes
 from sim.perception import History, NoiseConfig, SampleConfig, build_sample
 from sim.scenarios import FAMILY_NAMES, MANOEUVRES, graph_for
-from sim.schema import FORMAT_VERSION, META_KEYS, SAMPLE_KEYS  # noqa: F401 (re-exported)
+from sim.schema import COL, FORMAT_VERSION, META_KEYS, SAMPLE_KEYS  # noqa: F401 (re-exported)
 from sim.shards import (  # noqa: F401 (re-exported: the dataset's files)
     SPLITS,
     DatasetError,

@@ -13,7 +13,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from sim.episode import comfort_flags
 from sim.geometry import (
     box_corners,
     boxes_overlap,
@@ -23,6 +22,54 @@ from sim.geometry import (
 )
 from sim.perception import route_polyline
 from sim.roads import LaneGraph
+
+# --- comfort (METRICS.md bounds) ---------------------------------------------------------------
+
+COMFORT_BOUNDS = {"accel_long": (-4.05, 2.40), "accel_lat": 4.89, "jerk": 8.37,
+                  "jerk_long": 4.13, "yaw_rate": 0.95, "yaw_accel": 1.93}
+
+
+def comfort_flags(time: np.ndarray, xy: np.ndarray, yaw: np.ndarray,
+                  window: float = 0.7) -> dict[str, np.ndarray]:
+    """Per-frame comfort checks of trajectories (..., F), from their poses.
+
+    Derivatives by a Savitzky-Golay filter (window ``window`` s, order 2), as nuPlan
+    smooths ego states before its comfort metrics. xy (..., F, 2), yaw (..., F); returns
+    {metric: (..., F) bool within bounds} and "all".
+    """
+    from scipy.signal import savgol_filter
+
+    dt = float(np.median(np.diff(time)))
+    n = len(time)
+    w = int(round(window / dt)) | 1
+    if n < w + 2:
+        ok = np.ones(np.shape(yaw), dtype=bool)
+        return {k: ok for k in (*COMFORT_BOUNDS, "all")}
+
+    def deriv(x: np.ndarray, order: int) -> np.ndarray:
+        return savgol_filter(x, w, 3 if order > 1 else 2, deriv=order, delta=dt, mode="interp",
+                             axis=-1)
+
+    h = np.unwrap(yaw, axis=-1)
+    ax, ay = deriv(xy[..., 0], 2), deriv(xy[..., 1], 2)
+    c, s = np.cos(h), np.sin(h)
+    a_lon, a_lat = c * ax + s * ay, -s * ax + c * ay
+    jerk_lon = np.gradient(a_lon, dt, axis=-1)
+    jerk = np.hypot(np.gradient(ax, dt, axis=-1), np.gradient(ay, dt, axis=-1))
+    r = deriv(h, 1)
+    r_dot = deriv(h, 2)
+    lo, hi = COMFORT_BOUNDS["accel_long"]
+    flags = {
+        "accel_long": (a_lon > lo) & (a_lon < hi),
+        "accel_lat": np.abs(a_lat) < COMFORT_BOUNDS["accel_lat"],
+        "jerk": jerk < COMFORT_BOUNDS["jerk"],
+        "jerk_long": np.abs(jerk_lon) < COMFORT_BOUNDS["jerk_long"],
+        "yaw_rate": np.abs(r) < COMFORT_BOUNDS["yaw_rate"],
+        "yaw_accel": np.abs(r_dot) < COMFORT_BOUNDS["yaw_accel"],
+    }
+    flags["all"] = np.all(np.stack(list(flags.values())), axis=0)
+    return flags
+
 
 STOPPED = 0.05
 """Speed [m/s] at or below which a vehicle counts as stopped (collision fault)."""
@@ -269,7 +316,7 @@ def ego_progress(progress: float, reference: float) -> float:
 
 
 def comfort(r: Rollout) -> float:
-    """C: 1 if every comfort bound holds over the whole run (sim.episode.comfort_flags)."""
+    """C: 1 if every comfort bound holds over the whole run (comfort_flags)."""
     return float(comfort_flags(r.time, r.xy[:, 0], r.yaw[:, 0])["all"].all())
 
 

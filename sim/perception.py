@@ -263,7 +263,7 @@ def route_polyline(graph: LaneGraph, route: list[int]) -> np.ndarray:
 @dataclass
 class History:
     """States of N vehicles at the log rate; a logged episode or a closed loop's running
-    buffer. states: (F, N, C) with the columns of sim.episode.LOG_FIELDS; valid: (F, N)."""
+    buffer. states: (F, N, C) with the columns of sim.schema.LOG_FIELDS; valid: (F, N)."""
 
     states: np.ndarray
     valid: np.ndarray

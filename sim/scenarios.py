@@ -23,7 +23,7 @@ from sim.world import Spawn, WorldConfig
 
 MANOEUVRES = ("stationary", "cruise", "stop_and_go", "lane_change", "overtake", "merge",
               "turn_left", "turn_right", "uturn", "roundabout")
-"""Manoeuvre labels, as classified from logged geometry (see sim.episode.classify)."""
+"""Manoeuvre labels, as classified from logged geometry (see sim.labels.classify)."""
 RARE_MANOEUVRES = ("overtake", "merge", "turn_left", "turn_right", "uturn", "roundabout")
 
 def _default_mix() -> dict[str, float]:
@@ -295,7 +295,7 @@ ABILITY_NAMES = ("merging", "overtaking", "emergency_brake", "give_way", "rounda
 @dataclass(frozen=True)
 class Intent:
     """What an episode of a family must show, measured from its logged geometry
-    (sim.episode.check_intent): the ego's episode label is one of ``labels``; with
+    (sim.labels.check_intent): the ego's episode label is one of ``labels``; with
     ``heading`` set, the heading change is within ``tolerance`` of it [rad] (its magnitude
     with ``abs_heading``); ``measure`` adds one geometric check: ``"lane_shift"`` (moved
     about one lane width across) or ``"arms"`` (left a roundabout on the intended arms)."""

@@ -4,7 +4,9 @@ full figures come from `fump data quality`)."""
 import numpy as np
 import pytest
 
-from sim.episode import check_intent, classify, comfort_flags, episode_quality, run_episode
+from sim.episode import run_episode
+from sim.labels import check_intent, classify, episode_quality
+from sim.metrics import comfort_flags
 from sim.roads import MapConfig, build_map
 from sim.scenarios import (
     ADVERSARIAL,
@@ -143,7 +145,7 @@ def test_one_registration_gives_the_mix_the_splits_and_the_abilities():
         register("cruise", 0.1)  # registered once only
     with pytest.raises(ValueError, match="abilities"):
         register("teleport", 0.1, abilities=("flying",), intent=Intent(("cruise",)))
-    # The intent check comes with the registration (sim.episode.check_intent reads it).
+    # The intent check comes with the registration (sim.labels.check_intent reads it).
     assert all((fam.intent is None) == fam.adversarial for fam in CATALOGUE.values())
     with pytest.raises(ValueError, match="intent missing"):
         register("drift", 0.1)

@@ -1,0 +1,160 @@
+"""What each vehicle of a logged episode did, read from its geometry: the lane it was on,
+its manoeuvre label (cruise, turn, lane change, ...), the episode's collisions, off-road and
+comfort, and whether the ego did what its scenario family is built for (the family's
+Intent in the catalogue, sim.scenarios)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from sim.episode import EpisodeLog
+from sim.metrics import comfort_flags
+from sim.roads import LaneGraph, candidate_lanes
+from sim.scenarios import CATALOGUE, graph_for
+from sim.schema import COL
+
+# --- what each vehicle did -------------------------------------------------------------------
+
+
+def geometric_lanes(graph: LaneGraph, xy: np.ndarray, yaw: np.ndarray,
+                    candidates: list[int]) -> np.ndarray:
+    """(F,) lane each pose lies on, by projection onto ``candidates`` with heading agreement
+    (-1 where none fits)."""
+    lane, s, d = graph.project(xy, yaw, max_heading_error=math.radians(60), lanes=candidates)
+    widths = np.array([graph.lanes[max(i, 0)].width for i in lane])
+    lengths = np.array([graph.lanes[max(i, 0)].length for i in lane])
+    on = (np.abs(d) <= widths / 2 + 0.3) & (s >= -1.0) & (s <= lengths + 1.0)
+    return np.where(on & (lane >= 0), lane, -1)
+
+
+def classify(graph: LaneGraph, xy: np.ndarray, yaw: np.ndarray, speed: np.ndarray,
+             lanes: np.ndarray, turn_threshold: float = math.radians(60)) -> str:
+    """The manoeuvre of one vehicle over a stretch of log, from its geometry.
+
+    Args:
+        xy (F, 2), yaw (F,), speed (F,): logged poses and speeds.
+        lanes (F,): the lane it was geometrically on at each pose (-1 none), see
+            :func:`geometric_lanes`.
+        turn_threshold: net heading change that makes a turn.
+    """
+    path = float(np.sum(np.linalg.norm(np.diff(xy, axis=0), axis=1)))
+    if path < 2.0:
+        return "stationary"
+    dpsi = float(np.unwrap(yaw)[-1] - np.unwrap(yaw)[0])
+    on = lanes[lanes >= 0]
+    kinds = {graph.lanes[i].kind for i in on}
+    turns = {graph.lanes[i].turn for i in on}
+    if "ring" in kinds:
+        return "roundabout"
+    if "uturn" in turns or abs(dpsi) > math.radians(150):
+        return "uturn"
+    if dpsi > turn_threshold:
+        return "turn_left"
+    if dpsi < -turn_threshold:
+        return "turn_right"
+    merging = [int(i) for i in on if _merge_lane(graph, int(i))]
+    if merging and any(not _merge_lane(graph, int(i)) for i in on[on != -1]
+                       if graph.lanes[int(i)].kind == "road"):
+        return "merge"  # from the ramp side onto the main road within this stretch
+    sides = []
+    seq = [int(i) for i in on]
+    for a, b in zip(seq[:-1], seq[1:], strict=False):
+        if b == graph.lanes[a].left:
+            sides.append(1)
+        elif b == graph.lanes[a].right:
+            sides.append(-1)
+    if 1 in sides and -1 in sides and sides.index(1) < len(sides) - 1 - sides[::-1].index(-1):
+        return "overtake"
+    if sides:
+        return "lane_change"
+    if speed.max() - speed.min() > 3.0 and speed.min() < 0.35 * speed.max():
+        return "stop_and_go"
+    return "cruise"
+
+
+def _merge_lane(graph: LaneGraph, lane: int) -> bool:
+    """An on-ramp, its acceleration lane or its taper."""
+    ln = graph.lanes[lane]
+    return ln.kind == "ramp" or ln.turn == "merge" or any(
+        graph.lanes[p].kind == "ramp" for p in ln.predecessors)
+
+
+def vehicle_lanes(log: EpisodeLog, every: int = 5) -> tuple[np.ndarray, np.ndarray]:
+    """Geometric lane of every vehicle at every ``every``-th frame: (frames idx, (F', N)).
+
+    Computed once per log and rate (labels, intent checks and samples all read it).
+    """
+    if every in log.lanes_geo:
+        return log.lanes_geo[every]
+    graph = graph_for(log.scenario.map)
+    idx = np.arange(0, len(log.time), every)
+    out = np.full((len(idx), log.n), -1)
+    for i in range(log.n):
+        cand = candidate_lanes(graph, log.scenario.routes[i] + log.routes[i])
+        out[:, i] = geometric_lanes(graph, log.states[idx, i, :2],
+                                    log.states[idx, i, COL["yaw"]], cand)
+    log.lanes_geo[every] = (idx, out)
+    return idx, out
+
+
+def episode_labels(log: EpisodeLog) -> list[str]:
+    """Each vehicle's manoeuvre over the whole episode."""
+    graph = graph_for(log.scenario.map)
+    idx, lanes = vehicle_lanes(log)
+    return [classify(graph, log.states[idx, i, :2], log.states[idx, i, COL["yaw"]],
+                     log.states[idx, i, COL["speed"]], lanes[:, i]) for i in range(log.n)]
+
+
+def episode_quality(log: EpisodeLog) -> dict:
+    """Collisions, off-road and comfort of every vehicle of an episode."""
+    comfort = comfort_flags(log.time, log.states[..., :2].transpose(1, 0, 2),
+                            log.states[..., COL["yaw"]].T)["all"].T  # (F, N)
+    return {
+        "collision": bool(len(log.contacts) > 0),
+        "collision_pairs": sorted({(int(i), int(j)) for _, i, j in log.contacts}),
+        "offroad_vehicles": [int(i) for i in np.flatnonzero(log.offroad.any(axis=0))],
+        "comfort_fraction": float(comfort.mean()),
+        "comfort_fraction_ego": float(comfort[:, 0].mean()),
+    }
+
+
+# --- did the family produce its manoeuvre? ---------------------------------------------------
+
+
+def check_intent(log: EpisodeLog) -> dict:
+    """Whether the ego did what its family is built for, measured from the logged geometry.
+
+    Returns {"ok": bool, "label": episode label, "heading_change": rad, ...} with the
+    quantity each family is judged by, as its catalogue entry states it (sim.scenarios.Intent):
+    turns about +-90 deg, U-turns about 180 deg, a lane change about one lane width across,
+    a roundabout entered and left on the intended arms.
+    """
+    scn = log.scenario
+    graph = graph_for(scn.map)
+    idx, lanes = vehicle_lanes(log)
+    xy, yaw = log.states[idx, 0, :2], log.states[idx, 0, COL["yaw"]]
+    label = classify(graph, xy, yaw, log.states[idx, 0, COL["speed"]], lanes[:, 0])
+    dpsi = float(np.unwrap(yaw)[-1] - np.unwrap(yaw)[0])
+    out: dict = {"family": scn.family, "label": label, "heading_change": dpsi}
+    want = CATALOGUE[scn.family].intent
+    if want is None:  # adversarial families are judged by collisions, not by a manoeuvre
+        out["ok"] = True
+        return out
+    ok = label in want.labels
+    if want.heading is not None:
+        turned = abs(dpsi) if want.abs_heading else dpsi
+        ok = ok and abs(turned - want.heading) < want.tolerance
+    if want.measure == "lane_shift":
+        lane0 = graph.lanes[scn.spawns[0].lane]
+        _, d = lane0.project(xy[[0, -1]])
+        out["lateral_shift"] = float(d[-1] - d[0])
+        ok = ok and abs(abs(d[-1] - d[0]) - lane0.width) < 0.5
+    elif want.measure == "arms":
+        on = [int(k) for k in lanes[:, 0] if k >= 0 and graph.lanes[int(k)].kind == "road"]
+        arms = (graph.lanes[on[0]].arm, graph.lanes[on[-1]].arm) if on else (-1, -1)
+        out["arms"], out["intended_arms"] = list(arms), list(scn.arms)
+        ok = ok and tuple(arms) == tuple(scn.arms)
+    out["ok"] = bool(ok)
+    return out
