@@ -24,25 +24,77 @@ def _add_config_args(p: argparse.ArgumentParser) -> None:
 
 
 def _overrides(args: argparse.Namespace, **flags) -> list[str]:
-    """``--set`` overrides followed by the command's own flags that were given, as
-    ``field=<TOML literal>`` (strings and paths quoted, lists bracketed)."""
+    """``--set`` overrides, then the command's config-field flags that were given (see
+    :func:`_field`), then ``flags``, as ``field=<TOML literal>`` (strings and paths quoted,
+    lists bracketed)."""
     import json
 
     def literal(v) -> str:
         if isinstance(v, (list, tuple)):
             return "[" + ", ".join(literal(x) for x in v) + "]"
+        if isinstance(v, bool):
+            return "true" if v else "false"
         return json.dumps(str(v)) if isinstance(v, (str, Path)) else str(v)
 
-    return list(args.overrides) + [f"{k.replace('__', '.')}={literal(v)}"
-                                   for k, v in flags.items() if v is not None and v != []]
+    given = {k[len(FIELD):].replace("__", "."): v for k, v in vars(args).items()
+             if k.startswith(FIELD)}
+    given.update({k.replace("__", "."): v for k, v in flags.items()})
+    return list(args.overrides) + [f"{k}={literal(v)}" for k, v in given.items()
+                                   if v is not None and v != []]
+
+
+FIELD = "field__"
+"""Prefix of the argparse destinations of config-field flags."""
+_NUMBER = {"int": int, "float": float}
+DEMO, GENERATE = "experiments.demo:DemoConfig", "experiments.generate:GenerateConfig"
+
+
+def _field(p: argparse.ArgumentParser, flag: str, where: str, path: str, **kw) -> None:
+    """A flag that sets config field ``path`` (dotted) of the dataclass ``where``
+    (``"module:Class"``). Its type and its help come from the field's annotation and
+    docstring (experiments.config.field_source, read without importing the module); a
+    tuple field repeats the flag, a bool one is a switch. Left out, the field keeps the
+    config's value (``--config``, ``--set``, the preset)."""
+    import ast
+    import re
+
+    from experiments.config import field_source
+
+    ann, doc, default = field_source(where, path)
+    doc = re.sub(r":\w+:`([^`]*)`", r"\1", doc).replace("``", "")
+    kw.setdefault("help", doc)
+    try:  # a literal default (not a factory) is shown
+        value = ast.literal_eval(default)
+    except (ValueError, SyntaxError):
+        value = None
+    repeat = ann.startswith("tuple[")
+    if isinstance(value, tuple):
+        shown = ", ".join(map(str, value)) or "none"
+        kw["help"] += f" (repeat; config default: {shown})"
+    elif value is not None and default:
+        kw["help"] += f" (config default: {default})"
+    elif repeat:
+        kw["help"] += " (repeat)"
+    if ann != "bool":
+        kw.setdefault("metavar", flag.lstrip("-").replace("-", "_").upper())
+    if ann.startswith("tuple["):
+        kw.setdefault("action", "append")
+        kw.setdefault("type", _NUMBER.get(ann[6:-1].split(",")[0].strip(), str))
+    elif ann == "bool":
+        kw.setdefault("action", "store_const")
+        kw.setdefault("const", True)
+    else:
+        kw.setdefault("type", _NUMBER.get(ann, str))
+    if kw.get("action") == "append":
+        kw.setdefault("default", [])
+    p.add_argument(flag, dest=FIELD + path.replace(".", "__"), **kw)
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
     from experiments.config import load_config
     from experiments.demo import DemoConfig, run_demo
 
-    overrides = _overrides(args, map__family=args.family or None, vehicles=args.vehicles,
-                           seed=args.seed)
+    overrides = _overrides(args)
     cfg = load_config(DemoConfig, args.config, overrides)
     out = args.out or Path("runs") / f"demo-{cfg.map.family}-seed{cfg.seed}"
     summary = run_demo(cfg, out, progress=not args.quiet)
@@ -89,7 +141,7 @@ def cmd_generate(args: argparse.Namespace) -> int:
     from experiments.config import load_config
     from experiments.generate import GenerateConfig, generate
 
-    overrides = _overrides(args, scenes=args.scenes, seed=args.seed)
+    overrides = _overrides(args)
     cfg = load_config(GenerateConfig, args.config, overrides)
     out = args.out or Path("data") / f"demos-seed{cfg.seed}-n{cfg.scenes}"
     man = generate(cfg, out, workers=args.workers, progress=not args.quiet,
@@ -118,7 +170,7 @@ def cmd_data(args: argparse.Namespace) -> int:
     from experiments.config import load_config
     from experiments.data_tools import QualityConfig, quality_table, run_quality
 
-    overrides = _overrides(args, episodes=args.episodes)
+    overrides = _overrides(args)
     cfg = load_config(QualityConfig, args.config, overrides)
     out = args.out or Path("runs") / f"quality-{cfg.episodes}"
     res = run_quality(cfg, out, progress=not args.quiet)
@@ -132,8 +184,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     from experiments.config import load_config
     from experiments.train import TrainConfig, train
 
-    overrides = _overrides(args, model__variant=args.variant, data=args.data,
-                           steps=args.steps, seed=args.seed)
+    overrides = _overrides(args)
     cfg = load_config(TrainConfig, args.config, overrides)
     out = args.out or Path("runs") / f"train-{cfg.model.variant}-seed{cfg.seed}"
     s = train(cfg, out, progress=not args.quiet)
@@ -152,7 +203,7 @@ def cmd_eval_open(args: argparse.Namespace) -> int:
     from experiments.config import load_config
     from experiments.eval_open import EvalOpenConfig, markdown, run_eval_open
 
-    overrides = _overrides(args, data=args.data, checkpoints=args.checkpoints)
+    overrides = _overrides(args, checkpoints=args.checkpoints)
     cfg = load_config(EvalOpenConfig, args.config, overrides)
     out = args.out or Path("runs") / f"eval-open-{Path(cfg.data).name}-{cfg.split}"
     res = run_eval_open(cfg, out, progress=not args.quiet)
@@ -179,10 +230,7 @@ def cmd_eval_closed(args: argparse.Namespace) -> int:
     from experiments.config import load_config
     from experiments.eval_closed import EvalClosedConfig, markdown, run_eval_closed
 
-    overrides = _overrides(args, planners=args.planner, splits=args.scenarios,
-                           episodes=args.episodes, seed=args.seed,
-                           closed_loop__tracker=args.tracker, closed_loop__mode=args.mode,
-                           animate=args.animate)
+    overrides = _overrides(args)
     cfg = load_config(EvalClosedConfig, args.config, overrides)
     out = args.out or Path("runs") / f"eval-closed-seed{cfg.seed}-n{cfg.episodes}"
     res = run_eval_closed(cfg, out, workers=args.workers, progress=not args.quiet,
@@ -197,9 +245,7 @@ def cmd_robustness(args: argparse.Namespace) -> int:
     from experiments.config import load_config
     from experiments.robustness import RobustnessConfig, markdown, run_robustness
 
-    overrides = _overrides(args, planners=args.planner, noises=args.noise, levels=args.levels,
-                           splits=args.scenarios, episodes=args.episodes, data=args.data,
-                           open_scenes=args.open_scenes)
+    overrides = _overrides(args)
     cfg = load_config(RobustnessConfig, args.config, overrides)
     out = args.out or Path("runs") / f"robustness-n{cfg.episodes}"
     res = run_robustness(cfg, out, workers=args.workers, progress=not args.quiet)
@@ -222,10 +268,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     if args.config:
         top = tomllib.loads(Path(args.config).read_text())
         data = {**data, **top, "train": {**data.get("train", {}), **top.get("train", {})}}
-    overrides = _overrides(args, grid=args.grid, seeds=args.seeds, splits=args.scenarios,
-                           episodes=args.episodes)
-    if args.oracle:
-        overrides.append("oracle=true")
+    overrides = _overrides(args)
     cfg = from_dict(SweepConfig, apply_overrides(data, overrides))
     out = args.out or Path("runs") / "sweep"
     res = run_sweep(cfg, out, workers=args.workers, progress=not args.quiet)
@@ -249,9 +292,7 @@ def cmd_dagger(args: argparse.Namespace) -> int:
     from experiments.config import load_config, save_toml
     from experiments.dagger import DaggerConfig, markdown, run_dagger
 
-    overrides = _overrides(args, checkpoint=args.checkpoint, data=args.data, rounds=args.rounds,
-                           scenes=args.scenes, steps=args.steps, beta=args.beta,
-                           scenes_from=args.scenes_from)
+    overrides = _overrides(args)
     cfg = load_config(DaggerConfig, args.config, overrides)
     out = args.out or Path("runs") / f"dagger-{Path(cfg.checkpoint).parent.name}"
     res = run_dagger(cfg, out, workers=args.workers, progress=not args.quiet,
@@ -271,9 +312,7 @@ def cmd_study(args: argparse.Namespace) -> int:
 
     if args.preset not in PRESETS:
         raise ValueError(f"unknown preset {args.preset!r}; known: {sorted(PRESETS)}")
-    cfg = load_config(StudyConfig, args.config, _overrides(args, workers=args.workers,
-                                                            until=args.until,
-                                                            backend=args.backend,
+    cfg = load_config(StudyConfig, args.config, _overrides(args, backend=args.backend,
                                                             address=args.address),
                       base=PRESETS[args.preset])
     out = args.out or Path("runs") / f"study-{args.preset}"
@@ -290,10 +329,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("demo", help="drive a dozen vehicles on a procedural map, headless")
     _add_config_args(p)
-    p.add_argument("--family", default=None, help="map family (straight, curve, intersection, "
-                                                  "roundabout, merge, uturn)")
-    p.add_argument("--vehicles", type=int, default=None, help="vehicles in the scene")
-    p.add_argument("--seed", type=int, default=None, help="scene seed")
+    _field(p, "--family", DEMO, "map.family", help="map family (straight, curve, intersection, "
+                                                   "roundabout, merge, uturn)")
+    _field(p, "--vehicles", DEMO, "vehicles")
+    _field(p, "--seed", DEMO, "seed")
     p.add_argument("--out", type=Path, default=None, help="run folder")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_demo)
@@ -306,8 +345,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("generate", help="simulate expert scenes and write the demonstration "
                                         "dataset (resumable)")
     _add_config_args(p)
-    p.add_argument("--scenes", type=int, default=None, help="number of scenes")
-    p.add_argument("--seed", type=int, default=None, help="root seed")
+    _field(p, "--scenes", GENERATE, "scenes")
+    _field(p, "--seed", GENERATE, "seed")
     p.add_argument("--workers", type=int, default=1, help="worker processes")
     p.add_argument("--out", type=Path, default=None, help="dataset folder (rerun to resume)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -319,7 +358,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("action", choices=["stats", "quality"], help="what to compute")
     p.add_argument("dataset", type=Path, nargs="?", default=None, help="dataset folder (stats)")
     _add_config_args(p)
-    p.add_argument("--episodes", type=int, default=None, help="episodes per family (quality)")
+    _field(p, "--episodes", "experiments.data_tools:QualityConfig", "episodes")
     p.add_argument("--out", type=Path, default=None, help="output folder")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_data)
@@ -327,12 +366,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("train", help="train a model variant on a generated dataset "
                                      "(resumable: rerun with the same --out)")
     _add_config_args(p)
-    p.add_argument("--variant", default=None,
-                   help="ad_mlp, ego_only, ump, ump_ecsa or fump (default fump)")
-    p.add_argument("--data", type=Path, default=None, help="dataset folder")
-    p.add_argument("--steps", type=int, default=None, help="optimiser steps")
-    p.add_argument("--seed", type=int, default=None,
-                   help="training seed (initialisation and every step's draws)")
+    for flag, path in (("--variant", "model.variant"), ("--data", "data"), ("--steps", "steps"),
+                       ("--seed", "seed")):
+        _field(p, flag, "experiments.train:TrainConfig", path)
     p.add_argument("--out", type=Path, default=None, help="run folder")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_train)
@@ -341,7 +377,7 @@ def build_parser() -> argparse.ArgumentParser:
                                          "CEGR) of checkpoints and rule-based planners")
     _add_config_args(p)
     p.add_argument("checkpoints", nargs="*", type=Path, help="model checkpoints")
-    p.add_argument("--data", type=Path, default=None, help="dataset folder")
+    _field(p, "--data", "experiments.eval_open:EvalOpenConfig", "data")
     p.add_argument("--out", type=Path, default=None, help="output folder")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_eval_open)
@@ -360,17 +396,11 @@ def build_parser() -> argparse.ArgumentParser:
                                            "among expert traffic, PDMS / DS / success "
                                            "(resumable)")
     _add_config_args(p)
-    p.add_argument("--planner", action="append", default=[],
-                   help="expert, pdm_closed, idm, constant_velocity or a checkpoint (repeat)")
-    p.add_argument("--scenarios", action="append", default=[],
-                   help="split: held_out, long_tail, adversarial (repeat)")
-    p.add_argument("--episodes", type=int, default=None, help="scenes per family")
-    p.add_argument("--seed", type=int, default=None, help="root seed of the test scenes")
-    p.add_argument("--tracker", default=None,
-                   help="mpc, pure_pursuit, stanley or perfect (the ego placed on the plan)")
-    p.add_argument("--mode", default=None, help="reactive or log_replay")
-    p.add_argument("--animate", action="append", default=[],
-                   help="planner:family[:k] episode to draw as a GIF (repeat)")
+    for flag, path in (("--planner", "planners"), ("--scenarios", "splits"),
+                       ("--episodes", "episodes"), ("--seed", "seed"),
+                       ("--tracker", "closed_loop.tracker"), ("--mode", "closed_loop.mode"),
+                       ("--animate", "animate")):
+        _field(p, flag, "experiments.eval_closed:EvalClosedConfig", path)
     p.add_argument("--workers", type=int, default=1, help="worker processes")
     p.add_argument("--out", type=Path, default=None, help="run folder (rerun to resume)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -384,18 +414,10 @@ def build_parser() -> argparse.ArgumentParser:
                               "runs/v2/fump/last.pt --data data/v2-n400 --noise gaussian "
                               "--noise friction --workers 2")
     _add_config_args(p)
-    p.add_argument("--planner", action="append", default=[],
-                   help="expert, pdm_closed, idm, constant_velocity or a checkpoint (repeat)")
-    p.add_argument("--noise", action="append", default=[],
-                   help="a noise of experiments.robustness.NOISES (repeat; default: all)")
-    p.add_argument("--levels", type=int, default=None, help="severities per noise (1-3)")
-    p.add_argument("--scenarios", action="append", default=[],
-                   help="closed-loop split (the first is tabulated)")
-    p.add_argument("--episodes", type=int, default=None, help="closed-loop scenes per family")
-    p.add_argument("--data", type=Path, default=None,
-                   help="dataset whose test scenes the open-loop part rebuilds")
-    p.add_argument("--open-scenes", type=int, default=None,
-                   help="test scenes rebuilt for the open loop")
+    for flag, path in (("--planner", "planners"), ("--noise", "noises"), ("--levels", "levels"),
+                       ("--scenarios", "splits"), ("--episodes", "episodes"), ("--data", "data"),
+                       ("--open-scenes", "open_scenes")):
+        _field(p, flag, "experiments.robustness:RobustnessConfig", path)
     p.add_argument("--workers", type=int, default=1, help="worker processes")
     p.add_argument("--out", type=Path, default=None, help="run folder (rerun to resume)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -406,15 +428,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_config_args(p)
     p.add_argument("--train-config", default=None,
                    help="TOML of the recipe every cell starts from (a run's config.toml)")
-    p.add_argument("--grid", action="append", default=[],
-                   help="key=v1,v2 over TrainConfig fields, e.g. model.memory_gamma=0.2,0.4 "
-                        "(repeat)")
-    p.add_argument("--seeds", type=int, default=None, help="training seeds per cell")
-    p.add_argument("--scenarios", action="append", default=[],
-                   help="closed-loop split (the first is tabulated)")
-    p.add_argument("--episodes", type=int, default=None, help="closed-loop scenes per family")
-    p.add_argument("--oracle", action="store_true",
-                   help="also drive FUMP cells with the true ego state (vs STP)")
+    for flag, path in (("--grid", "grid"), ("--seeds", "seeds"), ("--scenarios", "splits"),
+                       ("--episodes", "episodes"), ("--oracle", "oracle")):
+        _field(p, flag, "experiments.sweep:SweepConfig", path)
     p.add_argument("--workers", type=int, default=1, help="closed-loop worker processes")
     p.add_argument("--out", type=Path, default=None, help="run folder (rerun to resume)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -434,15 +450,10 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("dagger", help="closed-loop data for a learned planner: drive, label "
                                       "with the privileged expert, fine-tune (resumable)")
     _add_config_args(p)
-    p.add_argument("--checkpoint", default=None, help="the policy to start from (best.pt)")
-    p.add_argument("--data", default=None, help="the expert dataset it was trained on")
-    p.add_argument("--rounds", type=int, default=None, help="collect + fine-tune rounds")
-    p.add_argument("--scenes", type=int, default=None, help="scenes driven per round")
-    p.add_argument("--steps", type=int, default=None, help="fine-tuning steps per round")
-    p.add_argument("--beta", type=float, default=None,
-                   help="share of replanning steps executing the expert's plan")
-    p.add_argument("--scenes-from", default=None,
-                   help="dataset (its train scenes, default) or new (new seeds each round)")
+    for flag, path in (("--checkpoint", "checkpoint"), ("--data", "data"), ("--rounds", "rounds"),
+                       ("--scenes", "scenes"), ("--steps", "steps"), ("--beta", "beta"),
+                       ("--scenes-from", "scenes_from")):
+        _field(p, flag, "experiments.dagger:DaggerConfig", path)
     p.add_argument("--workers", type=int, default=1, help="worker processes (collection)")
     p.add_argument("--out", type=Path, default=None, help="run folder (rerun to resume)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -454,10 +465,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_config_args(p)
     p.add_argument("--preset", default="quick", help="quick (~5 min here) or full (hours: "
                                                      "run it a stage at a time, --until)")
-    p.add_argument("--until", default=None,
-                   help="stop after this stage: data, train, eval_open, eval_closed, report")
-    p.add_argument("--workers", type=int, default=None, help="processes (generation, "
-                                                              "closed loop)")
+    _field(p, "--until", "experiments.study:StudyConfig", "until")
+    _field(p, "--workers", "experiments.study:StudyConfig", "workers")
     p.add_argument("--out", type=Path, default=None, help="run folder (rerun to resume)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     _add_backend_args(p)

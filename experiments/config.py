@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import tomllib
 import typing
@@ -194,3 +195,72 @@ def dumps_toml(data: dict) -> str:
     for k, v in tables:
         emit(k, v)
     return "\n".join(out).strip() + "\n"
+
+
+# -- config fields read from the source, for the command line ---------------------------------
+
+
+def field_source(where: str, path: str) -> tuple[str, str, str]:
+    """(annotation, docstring, default) of config field ``path`` (dotted through nested config
+    dataclasses) of the dataclass ``where`` = ``"module:Class"``, read from the source with
+    ``ast``: nothing is imported, so the CLI builds its flags without loading torch or
+    MuJoCo. A KeyError names a field that does not exist."""
+    module, cls = where.split(":")
+    *parents, name = path.split(".")
+    for part in parents:
+        ann = _class_fields(module, cls).get(part)
+        if ann is None:
+            raise KeyError(f"{where} has no field {part!r} (flag for {path!r})")
+        module, cls = _resolve(module, ann[0])
+    fields_ = _class_fields(module, cls)
+    if name not in fields_:
+        raise KeyError(f"{module}:{cls} has no field {name!r} (flag for {path!r})")
+    return fields_[name]
+
+
+@functools.cache
+def _module_ast(module: str):
+    import ast
+    import importlib.util
+
+    spec = importlib.util.find_spec(module)
+    if spec is None or spec.origin is None:
+        raise KeyError(f"no module {module!r}")
+    return ast.parse(Path(spec.origin).read_text())
+
+
+@functools.cache
+def _class_fields(module: str, cls: str) -> dict[str, tuple[str, str, str]]:
+    """{field: (annotation, docstring, default), as source text} of class ``cls`` of
+    ``module``."""
+    import ast
+
+    tree = _module_ast(module)
+    node = next((n for n in tree.body if isinstance(n, ast.ClassDef) and n.name == cls), None)
+    if node is None:
+        raise KeyError(f"{module} has no class {cls!r}")
+    out = {}
+    body = node.body
+    for i, stmt in enumerate(body):
+        if isinstance(stmt, ast.AnnAssign) and isinstance(stmt.target, ast.Name):
+            nxt = body[i + 1] if i + 1 < len(body) else None
+            doc = (nxt.value.value if isinstance(nxt, ast.Expr)
+                   and isinstance(nxt.value, ast.Constant)
+                   and isinstance(nxt.value.value, str) else "")
+            out[stmt.target.id] = (ast.unparse(stmt.annotation), " ".join(doc.split()),
+                                   "" if stmt.value is None else ast.unparse(stmt.value))
+    return out
+
+
+def _resolve(module: str, name: str) -> tuple[str, str]:
+    """Where the class ``name`` used in ``module`` is defined: (module, class)."""
+    import ast
+
+    tree = _module_ast(module)
+    if any(isinstance(n, ast.ClassDef) and n.name == name for n in tree.body):
+        return module, name
+    for n in tree.body:
+        if isinstance(n, ast.ImportFrom) and n.level == 0:
+            if any((a.asname or a.name) == name for a in n.names):
+                return n.module, name
+    raise KeyError(f"{module}: cannot find the class {name!r}")

@@ -50,6 +50,7 @@ class EvalClosedConfig:
     """Rule-based planner names (expert, pdm_closed, idm, constant_velocity) or model
     checkpoints (fump train's best.pt; ``best.pt+pdm``: its modes chosen by the PDM score)."""
     splits: tuple[str, ...] = ("held_out", "long_tail", "adversarial")
+    """Scenario splits driven: held_out, long_tail, adversarial (SPLITS)."""
     episodes: int = 2
     """Scenes per family."""
     seed: int = 7_000

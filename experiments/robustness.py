@@ -62,6 +62,7 @@ class RobustnessConfig:
     levels: int = 3
     """The first this many severities of each noise (1-3)."""
     splits: tuple[str, ...] = ("held_out",)
+    """Closed-loop splits (eval-closed's); the first is tabulated."""
     episodes: int = 1
     """Closed-loop scenes per family."""
     seed: int = 7_000

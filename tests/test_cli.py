@@ -2,6 +2,8 @@
 
 import json
 
+import pytest
+
 from experiments.cli import main
 
 
@@ -118,3 +120,31 @@ def test_study_presets_are_the_shipped_toml_files():
     assert PRESETS["quick"] == StudyConfig()  # the quick preset is the defaults, spelt out
     full = load_config(StudyConfig, CONFIG_DIR / "study-full.toml")
     assert full == PRESETS["full"] and full.train_seeds == 3 and len(full.variants) == 5
+
+
+def test_config_field_flags_come_from_the_dataclasses():
+    """A flag of a config field takes its type, help and default from the dataclass (read
+    from the source: building the parser imports neither torch nor MuJoCo) and sets that
+    field, nested ones included."""
+    import argparse
+    import subprocess
+    import sys
+
+    from experiments.cli import _field, _overrides, build_parser
+
+    args = build_parser().parse_args(["train", "--steps", "5", "--variant", "ego_only",
+                                      "--set", "lr=0.01"])
+    assert _overrides(args) == ["lr=0.01", 'model.variant="ego_only"', "steps=5"]
+    train = build_parser()._subparsers._group_actions[0].choices["train"]
+    helps = {a.option_strings[0]: a.help for a in train._actions if a.option_strings}
+    assert helps["--steps"] == "Optimiser steps. (config default: 2000)"
+    args = build_parser().parse_args(["eval-closed", "--planner", "idm", "--planner", "expert",
+                                      "--tracker", "stanley"])
+    assert _overrides(args) == ['planners=["idm", "expert"]', 'closed_loop.tracker="stanley"']
+    with pytest.raises(KeyError, match="no field 'stepz'"):
+        _field(argparse.ArgumentParser(), "--stepz", "experiments.train:TrainConfig", "stepz")
+    code = ("import sys; from experiments.cli import build_parser; build_parser(); "
+            "print(sorted(m for m in ('torch', 'mujoco') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True).stdout
+    assert out.strip() == "[]"
