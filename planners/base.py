@@ -4,7 +4,9 @@ Every planner -- learned or rule-based -- returns ``Trajectory`` poses (T, 3) = 
 the ego frame of the sample, at the planner's own step ``dt`` (0.5 s for every planner here,
 the sample's future step); the same metric code scores them all. ``plan_batch`` takes
 stacked samples (leading batch axis) and returns (B, T, 3); the default loops over
-``plan``, learned planners run one forward pass.
+``plan``, learned planners run one forward pass. In closed loop, ``plan(sample, context)``
+also gets a frozen :class:`PlanContext` per call (map, route, pose, time), with the live
+experts in it only for a planner whose class is ``privileged`` (the expert).
 """
 
 from __future__ import annotations
