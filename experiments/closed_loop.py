@@ -152,15 +152,18 @@ class EpisodeResult:
     """(time, (T + 1, 3) world poses from the current one)."""
     predictions: list[tuple[float, np.ndarray]] = field(default_factory=list)
     """(time, (N + 1, 2) the tracker's predicted positions), at the log frames."""
-    ego_routes: list[tuple[int, list[int]]] = field(default_factory=list)
-    """(first log frame, route) each time the planner was given another route (live_route),
-    in sim.episode.EpisodeLog's convention."""
     plan_dt: float = math.nan
     """The step of the planner's poses [s] (plans[i] holds the current pose, then one pose
     per step)."""
     events: list[dict] = field(default_factory=list)
     """The scene's scripted events of the other vehicles: vehicle, kind, scheduled time and
     the time it fired [s] (None if it never did)."""
+
+    @property
+    def ego_routes(self) -> list[tuple[int, list[int]]]:
+        """(first log frame, route) each time the planner was given another route
+        (live_route), in the log's convention."""
+        return self.log.ego_routes
 
     @property
     def time(self) -> np.ndarray:
@@ -483,5 +486,5 @@ def episode_steps(scn: Scenario, cfg: ClosedLoopConfig = ClosedLoopConfig(),
         events=[(e.vehicle, e.kind, e.fired_at) for e in experts.events],
         ego_routes=ego_routes)
     return EpisodeResult(scn.family, scn.seed, name, scores, failures, n_fallback,
-                         timings, log, goal_s, f0, plans, predictions, ego_routes, plan_dt,
+                         timings, log, goal_s, f0, plans, predictions, plan_dt,
                          events)

@@ -340,19 +340,19 @@ class FUMP(nn.Module):
                                     avel[b, i][:, None].expand(shape), el.pos[b], el.cs[b],
                                     el.vel[b])  # (R, N, REL_DIM)
             rel_ego = rel[i == 0][:, None]  # (B, 1, N, REL_DIM)
+            targets = (b, i)
         else:
             h = el.h[:, None]  # (B, 1, N, D): every node queries every node
             for layer in self.scene:
                 h = layer(h, h[:, 0], el.mask)
             el = Elements(h[:, 0] * el.mask[..., None], el.pos, el.cs, el.vel, el.mask, A)
-            rel = rel_ego = None
+            rel = rel_ego = targets = None
 
         # Stage 1 (JMTG): every agent, the ego included, through one decoder. With relative
         # encodings only the real agents are decoded (packed; padding gets zeros): the
         # per-pair encodings are the cost. Without, the dense layout is faster (fused
         # attention over keys shared by all receivers).
-        q, traj, score = self.motion(el.h[:, :A], el.h, el.mask, rel,
-                                     amask if cfg.ecsa else None)
+        q, traj, score = self.motion(el.h[:, :A], el.h, el.mask, rel, targets)
         motion = to_ego_frame(traj, apos, acs, cfg.ecsa)  # (B, A, K, T, 3)
         score = score.masked_fill(~amask[..., None], 0.0)
         if cfg.shared_decoder:

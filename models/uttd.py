@@ -51,22 +51,23 @@ class JMTG(nn.Module):
         self.head = TrajectoryHead(d, T)
 
     def forward(self, h_target: torch.Tensor, scene_h: torch.Tensor, scene_mask: torch.Tensor,
-                rel: torch.Tensor | None, target_mask: torch.Tensor | None = None
+                rel: torch.Tensor | None,
+                targets: tuple[torch.Tensor, torch.Tensor] | None = None
                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """h_target (B, I, D) targets; scene_h (B, N, D); scene_mask (B, N); rel (B, I, N, R),
-        or (R, N, R_dim) for the R targets of ``target_mask`` in batch order. Returns
+        or (R, N, R_dim) for the R ``targets`` in batch order. Returns
         queries (B, I, K, D), trajectories (B, I, K, T, 3) in each target's decoding frame,
         scores (B, I, K).
 
-        ``target_mask`` (B, I): only these targets are decoded (the others, padding, get
-        zeros). Each target's queries attend only to its own scene, so the R real targets
-        are packed into one batch of receivers (R, 1, K, D): the cost follows the agents a
-        batch has, not its padded size."""
+        ``targets`` (b, i), (R,) each: only these targets are decoded, in batch order (the
+        others, padding, get zeros). Each target's queries attend only to its own scene, so
+        the R real targets are packed into one batch of receivers (R, 1, K, D): the cost
+        follows the agents a batch has, not its padded size."""
         B, I, _ = h_target.shape
-        if target_mask is None:
+        if targets is None:
             q, rows = h_target[:, :, None] + self.modes[None, None], None  # (B, I, K, D)
         else:
-            b, i = torch.nonzero(target_mask, as_tuple=True)  # (R,), batch order
+            b, i = targets
             q = (h_target[b, i][:, None] + self.modes)[:, None]  # (R, 1, K, D)
             rows = b
             rel = None if rel is None else rel[:, None]  # (R, 1, N, R_dim)
@@ -75,7 +76,7 @@ class JMTG(nn.Module):
             q = cross(q, scene_h, scene_mask, rel, rows)
             q = self_(q, q, ones)
         traj, score = self.head(q)
-        if target_mask is None:
+        if targets is None:
             return q, traj, score
         return (_unpack(q[:, 0], b, i, B, I), _unpack(traj[:, 0], b, i, B, I),
                 _unpack(score[:, 0], b, i, B, I))
