@@ -39,17 +39,12 @@ from mpc.tracking import (
     TrackerState,
 )
 from planners.base import ExpertSnapshot, PlanContext, Planner, Trajectory, unprivileged
-from sim.episode import (
-    EpisodeLog,
-    make_experts,
-    run_episode,
-    state_row,
-)
+from sim.episode import EpisodeLog, Recorder, make_experts, rollout, run_episode
 from sim.metrics import Rollout, route_arclength, score_rollout
 from sim.perception import History, NoiseConfig, SampleConfig, build_sample, route_polyline
 from sim.roads import candidate_lanes
 from sim.scenarios import Scenario, ScenarioConfig, graph_for
-from sim.schema import COL, LOG_FIELDS
+from sim.schema import COL
 from sim.vehicle import CLASS_IDS, VEHICLE_CLASSES, ActuatorFault, VehiclePerturbation
 from sim.world import World
 
@@ -340,14 +335,9 @@ def episode_steps(scn: Scenario, cfg: ClosedLoopConfig = ClosedLoopConfig(),
     every_plan = int(round(1.0 / (cfg.replan_hz * dt)))
     n_steps = int(round(sc.duration / dt))
     i_warm = int(round(cfg.warmup / dt))
-    frames = n_steps // every_log + 1
-    states = np.zeros((frames, world.n, len(LOG_FIELDS)))
-    valid = np.ones((frames, world.n), bool)
-    offroad = np.zeros((frames, world.n), bool)
-    lanes = np.zeros((frames, world.n), int)
-    contacts: list[tuple[int, int, int]] = []
+    rec = Recorder(world, n_steps, every_log)
     cls = np.array([CLASS_IDS[c] for c in scn.classes])
-    hist = History(states, valid, world.size, cls, every_log * dt)
+    hist = History(rec.states, rec.valid, world.size, cls, every_log * dt)
     others = np.arange(1, world.n)
 
     live = list(route)  # the ego expert's route now (its lane changes switch it)
@@ -363,73 +353,69 @@ def episode_steps(scn: Scenario, cfg: ClosedLoopConfig = ClosedLoopConfig(),
     timings = dict.fromkeys(("physics", "traffic", "observation", "planner", "tracker",
                              "scoring"), 0.0)
     clock = time.perf_counter
-    last = frames - 1
-    for i in range(n_steps + 1):
+
+    def frame(i: int, st) -> bool:
+        """At a log frame: keep the MPC's prediction; stop once the ego reached the goal."""
+        if i > i_warm and isinstance(tracker, MPCTracker) and tracker.last_solution:
+            predictions.append((i * dt, tracker.last_solution["x"][:, :2].copy()))
+        return bool(cfg.stop_at_goal and i > i_warm
+                    and route_arclength(line, st.xy[:1], st.yaw[:1])[0] >= goal_s)
+
+    def plan(i: int, st):
+        """At a replanning step after the warm-up: the plan request and its answer."""
+        nonlocal live, reference_traj, control, agent_controls, plan_dt
+        if i < i_warm or (i - i_warm) % every_plan:
+            return
         t = i * dt
-        if i % every_log == 0:
-            f = i // every_log
-            states[f] = state_row(st)
-            offroad[f] = world.offroad(st)
-            lanes[f] = experts.paths.current_lane()
-            if i > i_warm and isinstance(tracker, MPCTracker) and tracker.last_solution:
-                predictions.append((t, tracker.last_solution["x"][:, :2].copy()))
-            if (cfg.stop_at_goal and i > i_warm
-                    and route_arclength(line, st.xy[:1], st.yaw[:1])[0] >= goal_s):
-                last = f
-                break
-        if i == n_steps:
-            break
-        driving = i >= i_warm
-        if driving and (i - i_warm) % every_plan == 0:
-            t0 = clock()
-            if cfg.live_route and list(experts.paths.routes[0]) != live:
-                live = list(experts.paths.routes[0])
-                ego_routes.append((i // every_log, list(live)))
-            sample = build_sample(hist, i // every_log, 0, graph, cfg.sample, route=live,
-                                  noise=cfg.noise, rng=noise_rng)
-            t1 = clock()
-            pose = np.array([st.xy[0, 0], st.xy[0, 1], st.yaw[0]])
-            ctx = PlanContext(graph=graph, route=live, pose=pose, time=t,
-                              privileged=ExpertSnapshot(experts, st))
-            others_obs = {j: build_sample(hist, i // every_log, j, graph, cfg.sample,
-                                          route=list(experts.paths.routes[j]))
-                          for j in agents}
-            answer = yield PlanRequest(sample, ctx, st, world.size, others_obs)
-            agent_controls = {}
-            if isinstance(answer, dict):  # the ego's answer and the other agents' controls
-                agent_controls = _agent_controls(answer, agents)
-                answer = answer.get(0, Control(0.0, 0.0))
-            control = None
-            try:
-                if isinstance(answer, Exception):
-                    raise answer
-                if isinstance(answer, Control):
-                    if not (math.isfinite(answer.steer) and math.isfinite(answer.accel)):
-                        raise ValueError(f"non-finite control {answer}")
-                    control, reference_traj = answer, None
-                else:
-                    if not isinstance(answer, Trajectory):
-                        raise TypeError(f"a plan request needs a Trajectory, a Control or "
-                                        f"an Exception, got {type(answer).__name__}")
-                    _check_plan(answer)
-                    reference_traj = Reference.from_plan(answer.poses, answer.dt, pose[:2],
-                                                         float(pose[2]), t,
-                                                         max(float(st.speed[0]), 0.0))
-                    plans.append((t, reference_traj.poses.copy()))
-                    plan_dt = float(answer.dt)
-            except Exception as e:  # noqa: BLE001 -- any planner error is a recorded failure
-                failures.append((t, f"{type(e).__name__}: {e}"))
-                reference_traj, control = None, None
-            timings["observation"] += t1 - t0
-            timings["planner"] += clock() - t1
         t0 = clock()
-        # Every vehicle's expert runs, the ego's too: its state (route progress, lane-change
-        # decisions) is what the privileged expert planner rolls forward; its command for
-        # the ego is replaced by the tracker's once the planner drives.
-        cmds = experts.commands(st)
+        if cfg.live_route and list(experts.paths.routes[0]) != live:
+            live = list(experts.paths.routes[0])
+            ego_routes.append((i // every_log, list(live)))
+        sample = build_sample(hist, i // every_log, 0, graph, cfg.sample, route=live,
+                              noise=cfg.noise, rng=noise_rng)
         t1 = clock()
-        timings["traffic"] += t1 - t0
-        if driving:
+        pose = np.array([st.xy[0, 0], st.xy[0, 1], st.yaw[0]])
+        ctx = PlanContext(graph=graph, route=live, pose=pose, time=t,
+                          privileged=ExpertSnapshot(experts, st))
+        others_obs = {j: build_sample(hist, i // every_log, j, graph, cfg.sample,
+                                      route=list(experts.paths.routes[j]))
+                      for j in agents}
+        answer = yield PlanRequest(sample, ctx, st, world.size, others_obs)
+        agent_controls = {}
+        if isinstance(answer, dict):  # the ego's answer and the other agents' controls
+            agent_controls = _agent_controls(answer, agents)
+            answer = answer.get(0, Control(0.0, 0.0))
+        control = None
+        try:
+            if isinstance(answer, Exception):
+                raise answer
+            if isinstance(answer, Control):
+                if not (math.isfinite(answer.steer) and math.isfinite(answer.accel)):
+                    raise ValueError(f"non-finite control {answer}")
+                control, reference_traj = answer, None
+            else:
+                if not isinstance(answer, Trajectory):
+                    raise TypeError(f"a plan request needs a Trajectory, a Control or "
+                                    f"an Exception, got {type(answer).__name__}")
+                _check_plan(answer)
+                reference_traj = Reference.from_plan(answer.poses, answer.dt, pose[:2],
+                                                     float(pose[2]), t,
+                                                     max(float(st.speed[0]), 0.0))
+                plans.append((t, reference_traj.poses.copy()))
+                plan_dt = float(answer.dt)
+        except Exception as e:  # noqa: BLE001 -- any planner error is a recorded failure
+            failures.append((t, f"{type(e).__name__}: {e}"))
+            reference_traj, control = None, None
+        timings["observation"] += t1 - t0
+        timings["planner"] += clock() - t1
+
+    def ego_command(i: int, st, cmds: np.ndarray) -> np.ndarray:
+        """Every vehicle's expert has run, the ego's too: its state (route progress,
+        lane-change decisions) is what the privileged expert planner rolls forward. Once
+        the planner drives, the tracker's command replaces the expert's for the ego."""
+        t0 = clock()
+        if i >= i_warm:
+            t = i * dt
             ts = TrackerState(x=float(st.xy[0, 0]), y=float(st.xy[0, 1]), yaw=float(st.yaw[0]),
                               v=float(st.speed[0]), steer=float(st.steer[0]),
                               accel=float(st.accel_body[0, 0]))
@@ -443,24 +429,22 @@ def episode_steps(scn: Scenario, cfg: ClosedLoopConfig = ClosedLoopConfig(),
             else:
                 cmd, _ = tracker.command(ts, reference_traj, t)
             cmds[0] = (0.0, 0.0) if cmd is None else (cmd.steer, cmd.accel)
-            t2 = clock()
-            timings["tracker"] += t2 - t1
+            timings["tracker"] += clock() - t0
             if cfg.mode == "log_replay":
                 world.place(others, *_replay_state(reference, t, others))
-            t1 = t2
         for j, c in agent_controls.items():  # agents driven from outside (PettingZoo)
             cmds[j] = (c.steer, c.accel)
         if fault is not None:
             cmds[0] = fault(cmds[0])
-        world.step(cmds)
-        for a, b in world.vehicle_contacts():  # seen at this step: the next log frame's
-            contacts.append(((i + every_log) // every_log, int(a), int(b)))
-        st = world.state()
-        timings["physics"] += clock() - t1
+        return cmds
+
+    frames = yield from rollout(world, experts, rec, st, n_steps, on_frame=frame, before=plan,
+                                override=ego_command, timings=timings)
+    last = frames - 1
 
     t0 = clock()
     f0 = i_warm // every_log
-    states, valid = states[:last + 1], valid[:last + 1]
+    states, valid = rec.states[:last + 1], rec.valid[:last + 1]
     times = np.arange(last + 1) * every_log * dt
     r = Rollout(time=times[f0:],
                 xy=states[f0:, :, :2], yaw=states[f0:, :, COL["yaw"]],
@@ -477,14 +461,7 @@ def episode_steps(scn: Scenario, cfg: ClosedLoopConfig = ClosedLoopConfig(),
     events = [{"vehicle": e.vehicle, "kind": e.kind, "time": e.time,
                "fired": None if math.isnan(e.fired_at) else round(float(e.fired_at), 3)}
               for e in experts.events if e.vehicle != 0]
-    log = EpisodeLog(
-        scenario=scn, time=times, states=states, size=world.size.copy(), cls=cls, valid=valid,
-        offroad=offroad[:last + 1], contacts=np.array(
-            [c for c in contacts if c[0] <= last], int).reshape(-1, 3),
-        lanes=lanes[:last + 1], routes=[list(r) for r in experts.paths.routes],
-        lane_changes=experts.lane_changes.copy(),
-        events=[(e.vehicle, e.kind, e.fired_at) for e in experts.events],
-        ego_routes=ego_routes)
+    log = rec.log(scn, experts, ego_routes, frames=last + 1)
     return EpisodeResult(scn.family, scn.seed, name, scores, failures, n_fallback,
                          timings, log, goal_s, f0, plans, predictions, plan_dt,
                          events)

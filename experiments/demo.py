@@ -14,8 +14,10 @@ import numpy as np
 from tqdm import tqdm
 
 from experiments.config import save_toml, to_dict, write_json
-from sim.experts import DriverDistribution, Experts, random_route
-from sim.roads import MapConfig, build_map
+from sim.episode import run_episode
+from sim.experts import random_route
+from sim.roads import MapConfig
+from sim.scenarios import Scenario, ScenarioConfig, graph_for
 from sim.world import World, WorldConfig, sample_spawns
 
 
@@ -44,44 +46,51 @@ def vehicle_classes(n: int) -> list[str]:
     return classes
 
 
-def run_demo(cfg: DemoConfig, out: Path, progress: bool = True) -> dict:
+def demo_scenario(cfg: DemoConfig) -> Scenario:
+    """The demo's scene: random spawns and routes on the map of ``cfg``."""
     rng = np.random.default_rng(cfg.seed)
-    graph = build_map(cfg.map)
+    graph = graph_for(cfg.map)
     classes = vehicle_classes(cfg.vehicles)
-    t0 = time.perf_counter()
-    world = World(graph, classes, cfg.world)
-    build_s = time.perf_counter() - t0
     spawns = sample_spawns(graph, classes, rng)
     routes = [random_route(graph, sp.lane, rng, min_length=cfg.duration * 25) for sp in spawns]
-    keeper = Experts(graph, routes, world.size, np.array([p.wheelbase for p in world.params]),
-                     DriverDistribution().sample(world.n, rng), cfg.world.dt_ctrl)
-    st = world.reset(spawns)
-    steps = int(round(cfg.duration / cfg.world.dt_ctrl))
-    log_every = max(int(round(1.0 / (cfg.log_hz * cfg.world.dt_ctrl))), 1)
-    log, contacts, offroad = [st.as_array()], [], np.zeros(world.n, dtype=int)
+    return Scenario(family="demo", intent="cruise", map=cfg.map, classes=classes,
+                    spawns=spawns, routes=routes, seed=cfg.seed)
+
+
+def run_demo(cfg: DemoConfig, out: Path, progress: bool = True) -> dict:
+    scn = demo_scenario(cfg)
+    graph = graph_for(cfg.map)
     t0 = time.perf_counter()
-    for k in tqdm(range(steps), desc="demo", unit="step", disable=not progress):
-        world.step(keeper.commands(st))
-        st = world.state()
-        for i, j in world.vehicle_contacts():
-            contacts.append((round(world.time, 3), int(i), int(j)))
-        if (k + 1) % log_every == 0:
-            log.append(st.as_array())
-            offroad += world.offroad(st)
+    world = World(graph, scn.classes, cfg.world)  # built once more to time it and to draw
+    build_s = time.perf_counter() - t0
+    sc = ScenarioConfig(duration=cfg.duration, log_hz=cfg.log_hz, world=cfg.world)
+    frames = int(round(cfg.duration * cfg.log_hz)) + 1
+    full: list[np.ndarray] = []  # every physics field, not only the log's columns
+    bar = tqdm(total=frames, desc="demo", unit="frame", disable=not progress)
+
+    def frame(i: int, st) -> None:
+        full.append(st.as_array())
+        bar.update()
+
+    t0 = time.perf_counter()
+    ep = run_episode(scn, sc, on_frame=frame)
     wall = time.perf_counter() - t0
-    log = np.stack(log)  # (T, N, 17)
+    bar.close()
+    log = np.stack(full)  # (T, N, 17)
     out.mkdir(parents=True, exist_ok=True)
     save_toml(out / "config.toml", cfg)
     np.save(out / "states.npy", log)
     _plot(graph, world, log, out / "topdown.png", cfg)
     dist = np.sum(np.linalg.norm(np.diff(log[:, :, :2], axis=0), axis=2), axis=0)
+    offroad = ep.offroad.sum(axis=0)
+    contacts = [(round(float(ep.time[f]), 3), int(i), int(j)) for f, i, j in ep.contacts]
     pairs = sorted({(i, j) for _, i, j in contacts})
     summary = {
         "config": to_dict(cfg),
         "vehicles": [{"id": i, "class": c, "distance_m": round(float(dist[i]), 2),
                       "mean_speed_mps": round(float(dist[i] / cfg.duration), 2),
-                      "offroad_log_steps": int(offroad[i]), "route_lanes": routes[i]}
-                     for i, c in enumerate(classes)],
+                      "offroad_log_steps": int(offroad[i]), "route_lanes": ep.routes[i]}
+                     for i, c in enumerate(scn.classes)],
         "contact_pairs": [list(p) for p in pairs],
         "first_contacts": [{"time": t, "pair": [i, j]} for t, i, j in contacts[:20]],
         "offroad_vehicles": int(np.sum(offroad > 0)),

@@ -19,6 +19,7 @@ import numpy as np
 from planners.base import PlanContext, Planner, Trajectory, require_context
 from sim.experts import RoutePaths
 from sim.geometry import from_frame, polyline_project, to_frame, wrap_angle
+from sim.idm import idm
 from sim.metrics import (
     Rollout,
     comfort_flags,
@@ -33,7 +34,7 @@ from sim.vehicle import CLASS_NAMES, VEHICLE_CLASSES, rear_to_centre
 
 @dataclass(frozen=True)
 class IDMParams:
-    """Longitudinal driver of the rule-based planners."""
+    """Longitudinal driver of the rule-based planners (the standard IDM, sim.idm.idm)."""
 
     max_accel: float = 1.5
     comfort_decel: float = 2.0
@@ -181,11 +182,7 @@ class PDMClosed(Planner):
             j = np.argmin(gap, axis=1) if gap.shape[1] else np.zeros(P, int)
             g = gap[np.arange(P), j] if gap.shape[1] else np.full(P, np.inf)
             dv = v - (lead_v[np.arange(P), k, j] if gap.shape[1] else 0.0)
-            s_star = p.min_gap + v * p.time_headway + v * dv / (2 * math.sqrt(
-                p.max_accel * p.comfort_decel))
-            inter = np.where(np.isfinite(g), (np.maximum(s_star, 0.0)
-                                              / np.maximum(g, 0.1)) ** 2, 0.0)
-            a = p.max_accel * (1 - (v / np.maximum(v0, 0.1)) ** 4 - inter)
+            a = idm(v, v0, g, dv, p.max_accel, p.comfort_decel, p.time_headway, p.min_gap)
             a = np.where(v0 < 0.1, np.minimum(a, -p.comfort_decel), a)
             a = np.clip(a, -p.max_decel, p.max_accel)
             v = np.maximum(v + a * self.sim_dt, 0.0)

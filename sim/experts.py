@@ -7,8 +7,9 @@ array operations over vehicles and vehicle pairs (no per-vehicle Python loop on 
   smoothly decaying lateral offset while a lane change is under way;
 - **speed**: the lane speed limit times a per-driver factor, capped ahead of curves by the
   speed from which comfortable braking reaches the curve speed ``sqrt(a_lat / kappa)``;
-- **car following**: IDM on the nearest vehicle whose footprint (now, or predicted 1 s
-  ahead from its lateral velocity) overlaps the band the vehicle sweeps along its path;
+- **car following**: IDM+ (sim.idm) on the nearest vehicle whose footprint (now, or
+  predicted 1 s ahead from its lateral velocity) overlaps the band the vehicle sweeps along
+  its path;
 - **right of way**: a static conflict table of the map's lanes (crossing and merging
   lanes); at each conflict one vehicle of the pair yields, decided by a strict order
   (committed, lane rank, arrival time, index) so that no pair waits for each other; the
@@ -32,6 +33,7 @@ from dataclasses import dataclass, field, fields
 import numpy as np
 
 from sim.geometry import polyline_arclength
+from sim.idm import idm_plus, interaction
 from sim.roads import LaneGraph
 from sim.vehicle import bicycle_step, rear_to_centre
 from sim.world import VehicleStates
@@ -405,13 +407,6 @@ class RoutePaths:
 # --- the experts ---------------------------------------------------------------------------
 
 
-def idm_interaction(v: np.ndarray, gap: np.ndarray, dv: np.ndarray, a: np.ndarray,
-                    b: np.ndarray, headway: np.ndarray, s0: np.ndarray) -> np.ndarray:
-    """IDM's interaction acceleration ``a (1 - (s*/s)^2)`` for gap s and closing speed dv."""
-    s_star = s0 + np.maximum(v * headway + v * dv / (2 * np.sqrt(a * b)), 0.0)
-    return a * (1 - (s_star / np.maximum(gap, 0.1)) ** 2)
-
-
 @dataclass
 class Relations:
     """Pairwise relations along every vehicle's path, [i, j] = vehicle j seen from i's path."""
@@ -579,8 +574,6 @@ class Experts:
         for i, ev in self.forced_lc.items():  # waiting for a gap: drop back to make one
             if self.time - ev.time > 1.5:
                 v0[i] *= 0.75
-        free = np.where(v <= v0, d.max_accel * (1 - (v / np.maximum(v0, 0.1)) ** 4),
-                        np.maximum(-d.comfort_decel, 1.0 * (v0 - v)))
         gap, dv = self._leader(rel, v)
         # The route end and the yield points act as stopped leaders.
         end_gap = self.paths.end - self.paths.progress() - self.length / 2
@@ -590,9 +583,8 @@ class Experts:
         use_stop = stop_gap < gap
         gap = np.where(use_stop, stop_gap, gap)
         dv = np.where(use_stop, v, dv)
-        inter = idm_interaction(v, gap, dv, d.max_accel, d.comfort_decel, d.time_headway,
-                                d.min_gap)
-        accel = np.minimum(free, inter)
+        accel = idm_plus(v, v0, gap, dv, d.max_accel, d.comfort_decel, d.time_headway,
+                         d.min_gap)
         braking = ~np.isnan(self.brake_to)
         if np.any(braking):
             done = braking & (v <= self.brake_to + 0.1)
@@ -730,8 +722,8 @@ class Experts:
         same = (np.abs(rel.lat) < w / 2) & rel.same_dir & rel.in_window & ~self._eye
 
         def idm(vv, gap, dv, who):
-            return idm_interaction(vv, gap, dv, d.max_accel[who], d.comfort_decel[who],
-                                   d.time_headway[who], d.min_gap[who])
+            return interaction(vv, gap, dv, d.max_accel[who], d.comfort_decel[who],
+                               d.time_headway[who], d.min_gap[who])
 
         def nearest(mask, g):
             g = np.where(mask, g, np.inf)

@@ -1,4 +1,4 @@
-"""Expert drivers: IDM, right of way, lane-change routes, conflict tables, events."""
+"""Expert drivers: car following, right of way, lane-change routes, conflict tables, events."""
 
 import math
 
@@ -11,7 +11,6 @@ from sim.experts import (
     ExpertConfig,
     Experts,
     conflict_table,
-    idm_interaction,
     parallel_route,
 )
 from sim.roads import MapConfig, build_map
@@ -37,14 +36,6 @@ def _run(graph, classes, spawns, routes, seconds, events=None, **fixed):
         contacts += len(world.vehicle_contacts())
         log.append(np.c_[st.xy, st.yaw, st.speed])
     return np.array(log), contacts, ex
-
-
-def test_idm_interaction_is_zero_at_the_equilibrium_gap():
-    v, T, s0, a, b = np.array(10.0), np.array(1.5), np.array(2.0), np.array(1.5), np.array(2.0)
-    gap = s0 + v * T  # closing speed 0
-    assert abs(float(idm_interaction(v, gap, np.array(0.0), a, b, T, s0))) < 1e-12
-    # Half the gap: (s*/s)^2 = 4 -> a (1 - 4)
-    assert float(idm_interaction(v, gap / 2, np.array(0.0), a, b, T, s0)) == pytest.approx(-3 * a)
 
 
 def test_follower_stops_behind_a_stopped_vehicle(long_straight):
