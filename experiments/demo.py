@@ -38,6 +38,11 @@ class DemoConfig:
     log_hz: float = 10.0
     """Logging rate [Hz]."""
 
+    def __post_init__(self) -> None:
+        # The demo is the scene rollout (sim.episode.run_episode): ScenarioConfig's range.
+        if not 5.0 <= self.duration <= 600.0:
+            raise ValueError(f"DemoConfig.duration must be in [5, 600] s, got {self.duration}")
+
 
 def vehicle_classes(n: int) -> list[str]:
     classes = ["car"] * n

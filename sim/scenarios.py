@@ -52,10 +52,8 @@ class ScenarioConfig:
     world: WorldConfig = WorldConfig(markings=False)
 
     def __post_init__(self) -> None:
-        # Whether the episode covers a sample's span or the closed loop's warm-up and goal
-        # is checked by GenerateConfig and ClosedLoopConfig; the demo runs short scenes.
-        if not (0.0 < self.duration <= 600.0):
-            raise ValueError(f"ScenarioConfig.duration must be in (0, 600] s, got "
+        if not (5.0 <= self.duration <= 600.0):
+            raise ValueError(f"ScenarioConfig.duration must be in [5, 600] s, got "
                              f"{self.duration}")
         ratio = 1.0 / (self.log_hz * self.world.dt_ctrl)
         if self.log_hz <= 0 or abs(ratio - round(ratio)) > 1e-9:

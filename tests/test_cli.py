@@ -10,7 +10,7 @@ from experiments.cli import main
 def test_demo_writes_png_json_and_config(tmp_path):
     out = tmp_path / "demo"
     rc = main(["demo", "--quiet", "--family", "intersection", "--vehicles", "4",
-               "--set", "duration=3.0", "--out", str(out)])
+               "--set", "duration=5.0", "--out", str(out)])
     assert rc == 0
     summary = json.loads((out / "summary.json").read_text())
     assert len(summary["vehicles"]) == 4 and summary["upright"]
@@ -22,6 +22,11 @@ def test_demo_bad_override_is_a_clear_error(tmp_path, capsys):
     rc = main(["demo", "--quiet", "--set", "map.colour=3", "--out", str(tmp_path / "x")])
     assert rc == 2
     assert "colour" in capsys.readouterr().err
+    # Shorter than a scene rollout allows: the demo's own field is named, nothing written.
+    rc = main(["demo", "--quiet", "--set", "duration=3.0", "--out", str(tmp_path / "y")])
+    assert rc == 2
+    assert "DemoConfig.duration" in capsys.readouterr().err
+    assert not (tmp_path / "y").exists()
 
 
 def test_study_runs_every_stage_end_to_end(tmp_path):
