@@ -345,6 +345,9 @@ def _train(cfg: TrainConfig, out: Path, progress: bool, stop_after: int | None, 
     out.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(cfg.threads)
     torch.use_deterministic_algorithms(True)
+    # Deterministic kernels, but without the NaN fill of every new tensor that comes with
+    # them (a debugging aid): it changes no result (weights bit-identical) and costs time.
+    torch.utils.deterministic.fill_uninitialized_memory = False
     train_split = Split(cfg.data, "train", cfg.extra_data, cfg.train_scenes)
     val_split = Split(cfg.data, "val")
     torch.manual_seed(cfg.seed)
