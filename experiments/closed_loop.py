@@ -299,8 +299,9 @@ def episode_steps(scn: Scenario, cfg: ClosedLoopConfig = ClosedLoopConfig(),
                   reference: EpisodeLog | None = None, reference_progress: float | None = None,
                   params: BicycleParams | None = None, name: str = "driver",
                   agents: tuple[int, ...] = ()):
-    """The one closed-loop simulation loop, as a generator (run_closed_loop and the
-    Gymnasium / PettingZoo environments drive it): it first yields the planner's
+    """One closed-loop episode, as a generator (run_closed_loop and the Gymnasium /
+    PettingZoo environments drive it) over the one simulation loop, sim.episode.rollout,
+    with the planner and the tracker as its hooks. It first yields the planner's
     PlanContext, then a :class:`PlanRequest` at every replanning step (``replan_hz``) and
     takes the answer by ``send``; it returns the EpisodeResult (StopIteration.value), under
     the driver's ``name``. ``agents``: other vehicles driven from outside too (the
