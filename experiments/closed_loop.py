@@ -441,12 +441,11 @@ def episode_steps(scn: Scenario, cfg: ClosedLoopConfig = ClosedLoopConfig(),
 
     frames = yield from rollout(world, experts, rec, st, n_steps, on_frame=frame, before=plan,
                                 override=ego_command, timings=timings)
-    last = frames - 1
 
     t0 = clock()
     f0 = i_warm // every_log
-    states, valid = rec.states[:last + 1], rec.valid[:last + 1]
-    times = np.arange(last + 1) * every_log * dt
+    log = rec.log(scn, experts, ego_routes, frames=frames)
+    states, valid, times = log.states, log.valid, log.time
     r = Rollout(time=times[f0:],
                 xy=states[f0:, :, :2], yaw=states[f0:, :, COL["yaw"]],
                 speed=states[f0:, :, COL["speed"]],
@@ -462,7 +461,6 @@ def episode_steps(scn: Scenario, cfg: ClosedLoopConfig = ClosedLoopConfig(),
     events = [{"vehicle": e.vehicle, "kind": e.kind, "time": e.time,
                "fired": None if math.isnan(e.fired_at) else round(float(e.fired_at), 3)}
               for e in experts.events if e.vehicle != 0]
-    log = rec.log(scn, experts, ego_routes, frames=last + 1)
     return EpisodeResult(scn.family, scn.seed, name, scores, failures, n_fallback,
                          timings, log, goal_s, f0, plans, predictions, plan_dt,
                          events)
