@@ -313,7 +313,8 @@ def findings_markdown(f: dict) -> list[str]:
     de = data_efficiency_markdown(f.get("data_efficiency", []), f["baseline"], f["treatment"])
     if not claims:
         return lines + ["No learned baseline and treatment with two or more training seeds "
-                        "each were evaluated, so no claim can be tested here.", ""]
+                        "each were evaluated, so no claim of the paper can be tested here.",
+                        "", *de, *([""] if de else [])]
     tested = [c for c in claims if c["p"] is not None]
     good = [c for c in tested if c["better"] and c["significant"]]
     bad = [c for c in tested if c["worse"] and c["significant"]]
@@ -470,8 +471,12 @@ def build_report(out: Path, eval_open: str | Path | None = None,
     out.mkdir(parents=True, exist_ok=True)
     eo, ec = load(eval_open), load(eval_closed)
     f = findings(eo, ec, baseline, treatment)
-    f["data_efficiency"] = [r for s in sweeps for r in data_efficiency(load(s), baseline,
-                                                                       treatment)]
+    from experiments.sweep import load_result, merge
+
+    # Sweeps over the same grid and test scenes are one study (e.g. one variant per sweep).
+    joined = merge([(str(s), load_result(s)) for s in sweeps])
+    f["data_efficiency"] = [r for res in joined for r in data_efficiency(res, baseline,
+                                                                         treatment)]
     sections = ["\n".join(ablation_markdown(eo, ec))]
     if eo:
         sections.append(demote(open_md(eo)))
@@ -487,10 +492,18 @@ def build_report(out: Path, eval_open: str | Path | None = None,
         rcfg = from_dict(RobustnessConfig, json.loads((rdir / "config.json").read_text()),
                          f"{rdir}/config.json")
         sections.append(demote(rob_md(res, rcfg)))
-    for s in sweeps:
+    for k, res in enumerate(joined, 1):
         from experiments.sweep import markdown as sweep_md
+        from experiments.sweep import plot as sweep_plot
 
-        sections.append(demote(sweep_md(load(s))))
+        png = f"sweep-{k}.png"
+        sweep_plot(res, out / png)
+        x_key = res["grid"][-1][0].split(".")[-1]
+        n = max((r["episodes"] // max(r["seeds"], 1) for r in res["rows"]), default=0)
+        sections.append(demote(sweep_md(res)) + "\n" + (
+            f"![Sweep over {x_key}: closed-loop success ({res['split']} split, n = {n} scenes "
+            f"per training seed) and final validation ego L2 [m] per cell; error bars: the "
+            f"table's 95 % t-intervals]({png})") + "\n")
     intro = intro or ["Built from: " + ", ".join(
         f"`{p}`" for p in (eval_open, eval_closed, robustness, *sweeps) if p) + "."]
     write_atomic(out / "report.md", render(title, intro, f, sections))

@@ -170,12 +170,60 @@ def run_sweep(cfg: SweepConfig, out: Path, workers: int = 1, progress: bool = Tr
                 row["per"][key] = vals  # per seed, or per scene for a single seed
             rows.append(row)
     res = {"grid": [list(g) for g in parse_grid(cfg.grid)], "split": cfg.splits[0],
+           "seed": cfg.seed, "episodes": cfg.episodes,
            "train_scenes": {c["name"]: summaries[c["name"]].get("train_scenes") for c in cs},
            "rows": rows}
     write_json(out / "sweep.json", res)
     write_atomic(out / "sweep.md", markdown(res))
     plot(res, out / "sweep.png")
     return res
+
+
+def load_result(path: str | Path) -> dict:
+    """A sweep's ``sweep.json`` (or its folder), with the test scenes' root seed and scenes
+    per family taken from the folder's ``config.json`` where the result predates them."""
+    p = Path(path)
+    folder, p = (p, p / "sweep.json") if p.is_dir() else (p.parent, p)
+    if not p.exists():
+        raise FileNotFoundError(f"sweep result {p} not found")
+    res = json.loads(p.read_text())
+    if ("seed" not in res or "episodes" not in res) and (folder / "config.json").exists():
+        saved = json.loads((folder / "config.json").read_text())
+        res.setdefault("seed", saved.get("seed"))
+        res.setdefault("episodes", saved.get("episodes"))
+    return res
+
+
+def merge(results: list[tuple[str, dict]]) -> list[dict]:
+    """Sweeps over the same grid keys, split and test scenes (root seed, scenes per family),
+    joined into one result each (in first-seen order), so that cells trained in separate
+    sweeps -- e.g. one variant per core -- share one table, plot and data-efficiency
+    comparison. ``results``: (source, sweep.json).
+    A cell (its values and ego state) found in two sources is an error naming both."""
+    groups: dict[tuple, dict] = {}
+    seen: dict[tuple, dict[str, str]] = {}
+    for src, res in results:
+        keys = tuple(k for k, _ in res["grid"])
+        gid = (keys, res["split"], res.get("seed"), res.get("episodes"))
+        if gid not in groups:
+            groups[gid] = {"grid": [[k, []] for k in keys], "split": res["split"],
+                           "seed": res.get("seed"), "episodes": res.get("episodes"),
+                           "train_scenes": {}, "rows": [], "sources": []}
+            seen[gid] = {}
+        g = groups[gid]
+        g["sources"].append(src)
+        for (_, vals), (_, more) in zip(g["grid"], res["grid"], strict=True):
+            vals += [v for v in more if v not in vals]
+        g["train_scenes"].update(res.get("train_scenes", {}))
+        for r in res["rows"]:
+            cell_id = json.dumps([r["values"], r["oracle"]], sort_keys=True)
+            if cell_id in seen[gid]:
+                raise ValueError(f"sweep cell {cell_name(r['values'])} (oracle={r['oracle']}) "
+                                 f"is in both {seen[gid][cell_id]} and {src}: give each cell "
+                                 f"once")
+            seen[gid][cell_id] = src
+            g["rows"].append(r)
+    return list(groups.values())
 
 
 def _pm(v: list, nd: int = 3) -> str:
@@ -192,8 +240,11 @@ def markdown(res: dict) -> str:
              "its training seeds, or over the scenes where it has one seed (the CI column "
              "says which). **val L2 avg** [m]: the final validation open-loop ego L2 of "
              "training; **PDMS** (0-1), **success** (0-1), **DAC** (0-1): closed loop "
-             "through the MPC in MuJoCo.", "",
-             "| " + " | ".join(k.split(".")[-1] for k in keys) + " | ego state | seeds | "
+             "through the MPC in MuJoCo.", ""]
+    if len(res.get("sources", [])) > 1:
+        lines += ["Cells joined from the sweeps " + ", ".join(f"`{s}`" for s in res["sources"])
+                  + " (the same grid keys, split and test scenes).", ""]
+    lines += ["| " + " | ".join(k.split(".")[-1] for k in keys) + " | ego state | seeds | "
              "train scenes | val L2 avg [m] | PDMS | success | DAC | CI over | episodes |",
              "|" + "---|" * (len(keys) + 9)]
     for r in res["rows"]:

@@ -144,3 +144,48 @@ def test_sweep_table_header_and_rows_have_the_same_columns():
                    "split": "held_out", "rows": [row]})
     table = [ln for ln in md.splitlines() if ln.startswith("|")]
     assert len({ln.count("|") for ln in table}) == 1, table
+
+
+def _sweep_row(variant, n, success):
+    mean = float(np.mean(success))
+    return {"values": {"model.variant": variant, "train_scenes": n}, "oracle": False,
+            "seeds": 1, "cells": [f"variant={variant}+train_scenes={n}"], "train_scenes": n,
+            "val_l2_avg": [0.4, math.nan], "episodes": len(success),
+            "pdms": [mean, 0.1, "scenes"], "success": [mean, 0.1, "scenes"],
+            "dac": [1.0, 0.0, "scenes"],
+            "per": {"success": list(success), "pdms": list(success), "dac": [1.0] * 20}}
+
+
+def test_sweeps_of_one_variant_each_join_into_one_data_efficiency_study(tmp_path):
+    from experiments.sweep import load_result, merge
+
+    def write(name, variant, rows, seed=7000):
+        d = tmp_path / name
+        d.mkdir()
+        res = {"grid": [["model.variant", [variant]], ["train_scenes", [50, 100]]],
+               "split": "held_out", "train_scenes": {}, "rows": rows}
+        (d / "sweep.json").write_text(json.dumps(res))
+        # An older sweep.json without the test scenes' seed: the folder's config has it.
+        (d / "config.json").write_text(json.dumps({"seed": seed, "episodes": 2}))
+        return d
+
+    ego = write("ego", "ego_only", [_sweep_row("ego_only", 50, [0.0] * 10 + [1.0] * 10),
+                                    _sweep_row("ego_only", 100, [1.0] * 19 + [0.0])])
+    fump = write("fump", "fump", [_sweep_row("fump", 50, [1.0] * 18 + [0.0] * 2),
+                                  _sweep_row("fump", 100, [1.0] * 20)])
+    joined = merge([(str(ego), load_result(ego)), (str(fump), load_result(fump))])
+    assert len(joined) == 1 and len(joined[0]["rows"]) == 4
+    assert joined[0]["grid"][0] == ["model.variant", ["ego_only", "fump"]]
+    f = build_report(tmp_path / "rep", sweeps=(ego, fump))
+    assert [r["train_scenes"] for r in f["data_efficiency"]] == [50, 100]
+    assert f["data_efficiency"][0]["success"]["significant"]
+    md = (tmp_path / "rep" / "report.md").read_text()
+    assert "50 training scenes" in md and "joined from the sweeps" in md
+    assert "nan" not in md.lower() and "](sweep-1.png)" in md
+    assert (tmp_path / "rep" / "sweep-1.png").stat().st_size > 5_000
+    # Other test scenes (another root seed): two studies, not one.
+    other = write("other", "fump", [_sweep_row("fump", 50, [1.0] * 20)], seed=7001)
+    assert len(merge([(str(p), load_result(p)) for p in (ego, other)])) == 2
+    # The same cell twice is refused, naming both sources.
+    with pytest.raises(ValueError, match="variant=fump.*is in both"):
+        merge([(str(fump), load_result(fump)), ("again", load_result(fump))])
