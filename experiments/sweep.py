@@ -286,6 +286,12 @@ def plot(res: dict, path: Path) -> None:
             ax.errorbar(pos, ys, yerr=es, marker="o", capsize=3, label=label)
             if not numeric:
                 ax.set_xticks(pos, [str(x) for x in xs])
+    if x_key == "train_scenes":  # scene counts usually double: a log axis spaces them
+        ticks = sorted({r["train_scenes"] for r in rows if r["train_scenes"]})
+        for ax in axes:
+            ax.set_xscale("log")
+            ax.set_xticks(ticks, [str(t) for t in ticks])
+            ax.minorticks_off()
     n = max((r["episodes"] // max(r["seeds"], 1) for r in rows), default=0)
     axes[0].set_ylabel("closed-loop success (0-1)")
     axes[0].set_ylim(-0.05, 1.05)
