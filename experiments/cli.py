@@ -280,8 +280,9 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 def cmd_report(args: argparse.Namespace) -> int:
     from experiments.report import build_report
 
-    if not (args.eval_open or args.eval_closed):
-        raise ValueError("give --eval-open and/or --eval-closed (finished run folders)")
+    if not (args.eval_open or args.eval_closed or args.robustness or args.sweep):
+        raise ValueError("give at least one of --eval-open, --eval-closed, --robustness, "
+                         "--sweep (finished run folders)")
     f = build_report(args.out, args.eval_open, args.eval_closed, args.robustness,
                      tuple(args.sweep))
     print(f"{len(f['claims'])} claim(s) tested; wrote {args.out}/report.md, findings.json")

@@ -263,24 +263,46 @@ def data_efficiency(sweep: dict, baseline: str = "ego_only", treatment: str = "f
 
 def data_efficiency_markdown(rows: list[dict], baseline: str = "ego_only",
                              treatment: str = "fump") -> list[str]:
+    """The data-efficiency finding: the answer, what the tests run over, then one line per
+    number of training scenes."""
     if not rows:
         return []
+    rows = sorted(rows, key=lambda r: r["train_scenes"])
+    tests = [(r["train_scenes"], name, r[name]) for r in rows for name in ("success", "pdms")
+             if r[name]["p"] is not None]
+    better = sorted({n for n, _, c in tests if c["significant"] and c["better"]})
+    worse = sorted({n for n, _, c in tests if c["significant"] and c["worse"]})
+    if better or worse:
+        def at(ns: list[int]) -> str:
+            return ", ".join(str(n) for n in ns)
+
+        parts = ([f"significantly better than `{baseline}` at {at(better)}"] if better else []
+                 ) + ([f"significantly worse at {at(worse)}"] if worse else [])
+        answer = (f"`{treatment}` is {' and '.join(parts)} training scenes (success or PDMS); "
+                  f"elsewhere the difference is not significant")
+    else:
+        answer = (f"at no number of training scenes is `{treatment}` significantly different "
+                  f"from `{baseline}` (success or PDMS)")
+    units = {r["unit"] for r in rows}
+    over = ("Welch t-tests over the test scenes of one training seed per cell, so "
+            "seed-to-seed variation is not in them" if units == {"scenes"} else
+            "Welch t-tests over the training seeds" if units == {"seeds"} else
+            "Welch t-tests over the training seeds, or over the scenes where a cell has one "
+            "seed")
     lines = [f"- **Data efficiency** (does learning from the others need fewer scenes?): "
-             f"closed-loop success `{baseline}` → `{treatment}` by number of training scenes:"]
-    def sig(c: dict, unit: str) -> str:
+             f"{answer}. {over}. Closed-loop success and PDMS, `{baseline}` → `{treatment}`:"]
+
+    def sig(c: dict) -> str:
         if c["p"] is None:
             return "no test"
-        word = "significant" if c["significant"] else "not significant"
-        return (f"{word}, p = {c['p']:.2f} over the scenes (one training seed: seed-to-seed "
-                f"variation is not in this test)" if unit == "scenes" else
-                f"{word}, p = {c['p']:.2f} over the seeds")
+        return f"{'significant' if c['significant'] else 'not significant'}, p = {c['p']:.2f}"
 
-    for r in sorted(rows, key=lambda r: r["train_scenes"]):
-        s, p = r["success"], r["pdms"]
+    for r in rows:
+        s_, p = r["success"], r["pdms"]
         lines.append(f"  - {r['train_scenes']} training scenes: success "
-                     f"{cell(s['base_mean'], 2)} → {cell(s['treat_mean'], 2)} "
-                     f"({sig(s, r['unit'])}); PDMS {cell(p['base_mean'])} → "
-                     f"{cell(p['treat_mean'])} ({sig(p, r['unit'])}); validation L2 avg "
+                     f"{cell(s_['base_mean'], 2)} → {cell(s_['treat_mean'], 2)} "
+                     f"({sig(s_)}); PDMS {cell(p['base_mean'])} → "
+                     f"{cell(p['treat_mean'])} ({sig(p)}); validation L2 avg "
                      f"{cell(r['val_l2'][0])} → {cell(r['val_l2'][1])} m.")
     return lines
 
@@ -314,7 +336,7 @@ def findings_markdown(f: dict) -> list[str]:
     if not claims:
         return lines + ["No learned baseline and treatment with two or more training seeds "
                         "each were evaluated, so no claim of the paper can be tested here.",
-                        "", *de, *([""] if de else [])]
+                        "", *de]
     tested = [c for c in claims if c["p"] is not None]
     good = [c for c in tested if c["better"] and c["significant"]]
     bad = [c for c in tested if c["worse"] and c["significant"]]
@@ -500,7 +522,7 @@ def build_report(out: Path, eval_open: str | Path | None = None,
         sweep_plot(res, out / png)
         x_key = res["grid"][-1][0].split(".")[-1]
         n = max((r["episodes"] // max(r["seeds"], 1) for r in res["rows"]), default=0)
-        sections.append(demote(sweep_md(res)) + "\n" + (
+        sections.append(demote(sweep_md(res)) + "\n\n" + (
             f"![Sweep over {x_key}: closed-loop success ({res['split']} split, n = {n} scenes "
             f"per training seed) and final validation ego L2 [m] per cell; error bars: the "
             f"table's 95 % t-intervals]({png})") + "\n")
