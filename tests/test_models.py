@@ -400,9 +400,11 @@ def test_each_variant_overfits_32_samples(variant):
     if variant == "ump_ecsa" and l2 >= 0.2:
         # Known defect, measured: on an AMD EPYC without AVX-512 (init seed 0) ump_ecsa fits
         # (best mode 0.096 m) but its scores pick the best mode on 47 % of the samples, so
-        # the scored plan is 0.302 m, after 800 steps and after 1200 alike; at init seed 1
-        # it is 0.096 m, and on the machines of earlier runs it passed. The mode scoring of
-        # ump_ecsa is rounding-sensitive; the fit check above still holds it.
+        # the scored plan is 0.302 m, after 800 steps and after 1200 alike; at init seeds 1
+        # and 2 it passes, and on the machines of earlier runs it passed. The cause is the
+        # mode-classification plateau of every variant (README, "The plan scorer learns
+        # late"): the scores stay uniform for most of training and escape at a chaotic step,
+        # here too late. The fit check above still holds it.
         pytest.xfail(f"ump_ecsa: scored plan {l2:.3f} m, best mode {fit:.3f} m (known: "
                      f"rounding-sensitive mode scores)")
     assert l2 < 0.2, f"{variant}: training ego L2 {l2:.3f} m after {OVERFIT_STEPS} steps"
