@@ -298,10 +298,10 @@ def data_efficiency_markdown(rows: list[dict], baseline: str = "ego_only",
         return f"{'significant' if c['significant'] else 'not significant'}, p = {c['p']:.2f}"
 
     for r in rows:
-        s_, p = r["success"], r["pdms"]
+        succ, p = r["success"], r["pdms"]
         lines.append(f"  - {r['train_scenes']} training scenes: success "
-                     f"{cell(s_['base_mean'], 2)} → {cell(s_['treat_mean'], 2)} "
-                     f"({sig(s_)}); PDMS {cell(p['base_mean'])} → "
+                     f"{cell(succ['base_mean'], 2)} → {cell(succ['treat_mean'], 2)} "
+                     f"({sig(succ)}); PDMS {cell(p['base_mean'])} → "
                      f"{cell(p['treat_mean'])} ({sig(p)}); validation L2 avg "
                      f"{cell(r['val_l2'][0])} → {cell(r['val_l2'][1])} m.")
     return lines
@@ -514,10 +514,10 @@ def build_report(out: Path, eval_open: str | Path | None = None,
         rcfg = from_dict(RobustnessConfig, json.loads((rdir / "config.json").read_text()),
                          f"{rdir}/config.json")
         sections.append(demote(rob_md(res, rcfg)))
-    for k, res in enumerate(joined, 1):
-        from experiments.sweep import markdown as sweep_md
-        from experiments.sweep import plot as sweep_plot
+    from experiments.sweep import markdown as sweep_md
+    from experiments.sweep import plot as sweep_plot
 
+    for k, res in enumerate(joined, 1):
         png = f"sweep-{k}.png"
         sweep_plot(res, out / png)
         x_key = res["grid"][-1][0].split(".")[-1]
