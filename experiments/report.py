@@ -516,12 +516,13 @@ def build_report(out: Path, eval_open: str | Path | None = None,
         sections.append(demote(rob_md(res, rcfg)))
     from experiments.sweep import markdown as sweep_md
     from experiments.sweep import plot as sweep_plot
+    from experiments.sweep import scenes_per_seed
 
     for k, res in enumerate(joined, 1):
         png = f"sweep-{k}.png"
         sweep_plot(res, out / png)
         x_key = res["grid"][-1][0].split(".")[-1]
-        n = max((r["episodes"] // max(r["seeds"], 1) for r in res["rows"]), default=0)
+        n = scenes_per_seed(res)
         sections.append(demote(sweep_md(res)) + "\n\n" + (
             f"![Sweep over {x_key}: closed-loop success ({res['split']} split, n = {n} scenes "
             f"per training seed) and final validation ego L2 [m] per cell; error bars: the "

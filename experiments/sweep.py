@@ -257,6 +257,12 @@ def markdown(res: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def scenes_per_seed(res: dict) -> int:
+    """The closed-loop scenes each training seed of a cell drove (the plot's and report's n)."""
+    return max((r["episodes"] // max(r["seeds"], 1) for r in res["rows"] if not r["oracle"]),
+               default=0)
+
+
 def plot(res: dict, path: Path) -> None:
     """Closed-loop success and validation L2 against the first grid key, one line per
     combination of the others (error bars: the table's intervals)."""
@@ -292,7 +298,7 @@ def plot(res: dict, path: Path) -> None:
             ax.set_xscale("log")
             ax.set_xticks(ticks, [str(t) for t in ticks])
             ax.minorticks_off()
-    n = max((r["episodes"] // max(r["seeds"], 1) for r in rows), default=0)
+    n = scenes_per_seed(res)
     axes[0].set_ylabel("closed-loop success (0-1)")
     axes[0].set_ylim(-0.05, 1.05)
     axes[1].set_ylabel("validation ego L2 avg [m]")

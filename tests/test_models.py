@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from models.fump import FUMP, VARIANTS, ModelConfig, build, ego_l2, load_model
-from models.losses import candidate_endpoints, wta_loss
+from models.losses import candidate_endpoints, mode_errors, wta_loss
 from models.memory import MemoryQueue
 from models.synthetic import synthetic_batch, transform_batch
 from sim.schema import SAMPLE
@@ -388,11 +388,9 @@ def test_each_variant_overfits_32_samples(variant):
         with torch.no_grad():
             out = model(data)
             l2 = float(np.nanmean(ego_l2(out, data).numpy()))
-            d = torch.linalg.vector_norm(out["plan"][..., :2]
-                                         - data["agent_fut"][:, 0, None, :, :2], dim=-1)
-            valid = data["agent_fut_valid"][:, 0].bool()[:, None]  # (B, 1, T)
-            per_mode = torch.where(valid, d, torch.nan).nanmean(-1)  # (B, K) mean L2 [m]
-            fit = float(per_mode.min(-1).values.nanmean())
+            valid = data["agent_fut_valid"][:, 0].bool()  # (B, T)
+            per_mode = mode_errors(out["plan"], data["agent_fut"][:, 0], valid)  # (B, K) [m]
+            fit = float(per_mode.min(-1).values[valid.any(-1)].mean())
     finally:
         torch.set_num_threads(threads)
     # The plan modes fit the targets: the best mode of every sample.
@@ -406,7 +404,7 @@ def test_each_variant_overfits_32_samples(variant):
         # late"): the scores stay uniform for most of training and escape at a chaotic step,
         # here too late. The fit check above still holds it.
         pytest.xfail(f"ump_ecsa: scored plan {l2:.3f} m, best mode {fit:.3f} m (known: "
-                     f"rounding-sensitive mode scores)")
+                     f"the mode-score plateau)")
     assert l2 < 0.2, f"{variant}: training ego L2 {l2:.3f} m after {OVERFIT_STEPS} steps"
 
 
