@@ -514,9 +514,9 @@ def build_report(out: Path, eval_open: str | Path | None = None,
         rcfg = from_dict(RobustnessConfig, json.loads((rdir / "config.json").read_text()),
                          f"{rdir}/config.json")
         sections.append(demote(rob_md(res, rcfg)))
+    from experiments.sweep import interval_text, scenes_per_seed
     from experiments.sweep import markdown as sweep_md
     from experiments.sweep import plot as sweep_plot
-    from experiments.sweep import scenes_per_seed
 
     for k, res in enumerate(joined, 1):
         png = f"sweep-{k}.png"
@@ -525,8 +525,8 @@ def build_report(out: Path, eval_open: str | Path | None = None,
         n = scenes_per_seed(res)
         sections.append(demote(sweep_md(res)) + "\n\n" + (
             f"![Sweep over {x_key}: closed-loop success ({res['split']} split, n = {n} scenes "
-            f"per training seed) and final validation ego L2 [m] per cell; error bars: the "
-            f"table's 95 % t-intervals]({png})") + "\n")
+            f"per training seed) and final validation ego L2 [m] per cell; error bars: "
+            f"{interval_text(res)}]({png})") + "\n")
     intro = intro or ["Built from: " + ", ".join(
         f"`{p}`" for p in (eval_open, eval_closed, robustness, *sweeps) if p) + "."]
     write_atomic(out / "report.md", render(title, intro, f, sections))

@@ -223,7 +223,36 @@ def merge(results: list[tuple[str, dict]]) -> list[dict]:
                                  f"once")
             seen[gid][cell_id] = src
             g["rows"].append(r)
+    for g in groups.values():
+        g["rows"].sort(key=lambda r, g=g: _row_order(g, r))
     return list(groups.values())
+
+
+def _row_order(res: dict, row: dict) -> tuple:
+    """A joined table's order: by each grid key's values in grid order, training scenes by
+    the number really used (0, all of them, last), the oracle rows after the model's."""
+    out = []
+    for k, vals in res["grid"]:
+        if k == "train_scenes":
+            out.append(row.get("train_scenes") or row["values"][k] or math.inf)
+        else:
+            out.append(vals.index(row["values"][k]))
+    return (*out, row["oracle"])
+
+
+def value_text(key: str, value) -> str:
+    """A grid value for a table: ``train_scenes = 0`` is every scene of the data."""
+    return "all" if key == "train_scenes" and value == 0 else str(value)
+
+
+def interval_text(res: dict) -> str:
+    """What the sweep's intervals run over: the seeds, the scenes, or both."""
+    units = {r["pdms"][2] for r in res["rows"] if not r["oracle"]}
+    if units == {"seeds"}:
+        return "95 % t-interval over the training seeds"
+    if units == {"scenes"}:
+        return "95 % t-interval over the scenes (one seed)"
+    return "95 % t-interval over the seeds, or the scenes where a cell has one seed"
 
 
 def _pm(v: list, nd: int = 3) -> str:
@@ -248,7 +277,7 @@ def markdown(res: dict) -> str:
              "train scenes | val L2 avg [m] | PDMS | success | DAC | CI over | episodes |",
              "|" + "---|" * (len(keys) + 9)]
     for r in res["rows"]:
-        vals = " | ".join(str(r["values"][k]) for k in keys)
+        vals = " | ".join(value_text(k, r["values"][k]) for k in keys)
         state = "true (oracle)" if r["oracle"] else "model's"
         lines.append(f"| {vals} | {state} | {r['seeds']} | {r.get('train_scenes') or '–'} | "
                      f"{_pm(r['val_l2_avg'])} | "
@@ -307,7 +336,7 @@ def plot(res: dict, path: Path) -> None:
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=7, loc="lower right")
     fig.suptitle(f"Sweep over {x_key.split('.')[-1]} ({res['split']}, {n} scenes per seed; "
-                 f"error bars: 95 % t-interval)", fontsize=9)
+                 f"error bars: {interval_text(res)})", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -156,6 +156,28 @@ def _sweep_row(variant, n, success):
             "per": {"success": list(success), "pdms": list(success), "dac": [1.0] * 20}}
 
 
+def test_a_joined_sweep_reads_in_grid_order_with_all_scenes_last(tmp_path):
+    from experiments.sweep import interval_text, markdown, merge
+
+    every = _sweep_row("fump", 0, [1.0] * 20)
+    every["train_scenes"] = 652  # train_scenes = 0: every scene of the data
+    two_seeds = _sweep_row("ego_only", 100, [1.0] * 20)
+    two_seeds.update(seeds=2, pdms=[0.8, 0.2, "seeds"])
+    grid = [["model.variant", ["fump"]], ["train_scenes", [0, 50]]]
+    fump = {"grid": grid, "split": "held_out", "seed": 7000, "episodes": 2,
+            "rows": [every, _sweep_row("fump", 50, [1.0] * 20)]}
+    ego = {"grid": [["model.variant", ["ego_only"]], ["train_scenes", [100]]],
+           "split": "held_out", "seed": 7000, "episodes": 2, "rows": [two_seeds]}
+    [joined] = merge([("fump", fump), ("ego", ego)])
+    order = [(r["values"]["model.variant"], r["train_scenes"]) for r in joined["rows"]]
+    assert order == [("fump", 50), ("fump", 652), ("ego_only", 100)]
+    table = [ln for ln in markdown(joined).splitlines() if ln.startswith("| fump")]
+    assert table[1].startswith("| fump | all | model's | 1 | 652 |"), table
+    assert interval_text(joined) == ("95 % t-interval over the seeds, or the scenes where a "
+                                     "cell has one seed")
+    assert interval_text(fump) == "95 % t-interval over the scenes (one seed)"
+
+
 def test_sweeps_of_one_variant_each_join_into_one_data_efficiency_study(tmp_path):
     from experiments.sweep import load_result, merge
 
