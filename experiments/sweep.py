@@ -229,8 +229,9 @@ def merge(results: list[tuple[str, dict]]) -> list[dict]:
 
 
 def _row_order(res: dict, row: dict) -> tuple:
-    """A joined table's order: by each grid key's values in grid order, training scenes by
-    the number really used (0, all of them, last), the oracle rows after the model's."""
+    """A joined table's order: by each grid key's values in grid order, except training
+    scenes, ordered by the number really used (so 0, all of them, sits at its count), the
+    oracle rows after the model's."""
     out = []
     for k, vals in res["grid"]:
         if k == "train_scenes":
