@@ -133,13 +133,9 @@ def run_sweep(cfg: SweepConfig, out: Path, workers: int = 1, progress: bool = Tr
                               seed=cfg.seed, closed_loop=cfg.closed_loop)
     run_eval_closed(ec_cfg, out / "closed", workers=cfg.workers_closed or workers,
                     progress=progress)
-    fams = set(SPLITS[cfg.splits[0]])
     records = [json.loads(p.read_text()) for p in sorted((out / "closed" / "episodes")
                                                        .glob("*.json"))]
-    by_spec = {}
-    for r in records:
-        if r["family"] in fams:
-            by_spec.setdefault(r["spec"], []).append(r)
+    by_spec = episodes_by_spec(records, set(SPLITS[cfg.splits[0]]))
     rows = []
     for oracle in (False, True) if cfg.oracle else (False,):
         for values in dict.fromkeys(json.dumps(c["values"], sort_keys=True) for c in cs):
@@ -177,6 +173,21 @@ def run_sweep(cfg: SweepConfig, out: Path, workers: int = 1, progress: bool = Tr
     write_atomic(out / "sweep.md", markdown(res))
     plot(res, out / "sweep.png")
     return res
+
+
+def episodes_by_spec(records: list[dict], families: set[str]) -> dict[str, list[dict]]:
+    """Episode records of the given families per planner spec, each scene (family, k) once.
+    A folder can hold one episode under two file names: adding a cell of the same variant
+    renames the labels (``fump`` becomes ``fump@<cell>``), and the episode is driven again
+    under its new name while the old file stays."""
+    out: dict[str, list[dict]] = {}
+    seen = set()
+    for r in records:
+        key = (r["spec"], r["family"], r["k"])
+        if r["family"] in families and key not in seen:
+            seen.add(key)
+            out.setdefault(r["spec"], []).append(r)
+    return out
 
 
 def load_result(path: str | Path) -> dict:

@@ -178,6 +178,22 @@ def test_a_joined_sweep_reads_in_grid_order_with_all_scenes_last(tmp_path):
     assert interval_text(fump) == "95 % t-interval over the scenes (one seed)"
 
 
+def test_a_sweep_counts_each_scene_once_when_an_episode_is_stored_under_two_names():
+    from experiments.sweep import episodes_by_spec
+
+    def ep(spec, family, k, pdms):
+        return {"spec": spec, "family": family, "k": k, "scores": {"pdms": pdms}}
+
+    # The seed-0 cell's episodes, first as "cruise-000-fump.json", then again as
+    # "cruise-000-fump@<cell>.json" after a second seed's cell joined the sweep.
+    records = [ep("a/last.pt", "cruise", 0, 0.9), ep("a/last.pt", "cruise", 1, 0.5),
+               ep("a/last.pt", "cruise", 0, 0.9), ep("b/last.pt", "cruise", 0, 0.7),
+               ep("a/last.pt", "uturn", 0, 0.1)]
+    by = episodes_by_spec(records, {"cruise"})
+    assert {k: [(r["k"], r["scores"]["pdms"]) for r in v] for k, v in by.items()} == {
+        "a/last.pt": [(0, 0.9), (1, 0.5)], "b/last.pt": [(0, 0.7)]}
+
+
 def test_sweeps_of_one_variant_each_join_into_one_data_efficiency_study(tmp_path):
     from experiments.sweep import load_result, merge
 
