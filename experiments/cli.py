@@ -250,8 +250,11 @@ def cmd_robustness(args: argparse.Namespace) -> int:
     out = args.out or Path("runs") / f"robustness-n{cfg.episodes}"
     res = run_robustness(cfg, out, workers=args.workers, progress=not args.quiet)
     print(markdown(res, cfg))
-    print(f"wrote {out}/robustness.json, robustness.md, robustness.png, config.toml, "
-          f"closed/<noise>-<level>/")
+    wrote = [f.name for f in (out / "robustness.json", out / "robustness.md",
+                              out / "robustness.png", out / "robustness-open.png",
+                              out / "config.toml") if f.exists()]
+    print(f"wrote {out}/: {', '.join(wrote)}"
+          + ("" if cfg.open_only else ", closed/<noise>-<level>/"))
     return 0
 
 
@@ -417,7 +420,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_config_args(p)
     for flag, path in (("--planner", "planners"), ("--noise", "noises"), ("--levels", "levels"),
                        ("--scenarios", "splits"), ("--episodes", "episodes"), ("--data", "data"),
-                       ("--open-scenes", "open_scenes")):
+                       ("--open-scenes", "open_scenes"), ("--open-only", "open_only")):
         _field(p, flag, "experiments.robustness:RobustnessConfig", path)
     p.add_argument("--workers", type=int, default=1, help="worker processes")
     p.add_argument("--out", type=Path, default=None, help="run folder (rerun to resume)")

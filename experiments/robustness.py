@@ -71,6 +71,9 @@ class RobustnessConfig:
     """Dataset whose test scenes the open-loop part rebuilds ("" = no open loop)."""
     open_scenes: int = 10
     """Test scenes rebuilt for the open loop."""
+    open_only: bool = False
+    """Open loop only, no closed-loop runs (needs data): minutes instead of hours, e.g. to
+    repeat the open-loop part over several training seeds."""
     closed_loop: ClosedLoopConfig = ClosedLoopConfig()
 
     def __post_init__(self) -> None:
@@ -82,6 +85,9 @@ class RobustnessConfig:
             raise ValueError(f"RobustnessConfig.levels must be 1-3, got {self.levels}")
         if self.open_scenes < 1 or self.episodes < 1:
             raise ValueError("RobustnessConfig.open_scenes and episodes must be >= 1")
+        if self.open_only and not self.data:
+            raise ValueError("RobustnessConfig.open_only needs data (the dataset whose test "
+                             "scenes the open loop rebuilds)")
 
 
 def conditions(cfg: RobustnessConfig) -> list[tuple[str, float | None]]:
@@ -239,6 +245,72 @@ def rce_table(res: dict, cfg: RobustnessConfig) -> dict:
     return out
 
 
+def over_seeds(rce: dict, baseline: str = "ego_only", treatment: str = "fump") -> dict:
+    """{part: {noise: {"variants": {variant: {"values": [mean RCE of each checkpoint],
+    "mean", "ci95", "n"}}, "compare": report.compare(...) or None}}}: the mean RCE over the
+    severities across the checkpoints of one variant (its training seeds; a planner's
+    variant is its display name before "@"), for the variants given by two or more
+    checkpoints, and the Welch comparison treatment vs baseline where both are (lower RCE is
+    better). Empty where no variant has two checkpoints."""
+    from experiments.report import compare
+
+    out: dict = {}
+    for part, table in rce.items():
+        rows = {}
+        for noise, by_planner in table.items():
+            groups: dict[str, list[float]] = {}
+            for name, r in by_planner.items():
+                if r["mean"] is not None and math.isfinite(r["mean"]):
+                    groups.setdefault(name.split("@")[0], []).append(float(r["mean"]))
+            variants = {v: dict(zip(("mean", "ci95"), t_interval(xs), strict=True),
+                                values=xs, n=len(xs))
+                        for v, xs in groups.items() if len(xs) >= 2}
+            if not variants:
+                continue
+            both = baseline in variants and treatment in variants
+            rows[noise] = {"variants": variants, "compare": compare(
+                variants[baseline]["values"], variants[treatment]["values"],
+                higher_is_better=False) if both else None}
+        if rows:
+            out[part] = rows
+    return out
+
+
+def over_seeds_markdown(seeds: dict, baseline: str = "ego_only",
+                        treatment: str = "fump") -> list[str]:
+    """The over_seeds tables, one per part; no lines when there is nothing to show."""
+    titles = {"closed/pdms": "closed-loop PDMS", "closed/success": "closed-loop success",
+              "open/l2_avg": "open-loop ego L2"}
+    lines: list[str] = []
+    for part, rows in seeds.items():
+        variants = list(dict.fromkeys(v for r in rows.values() for v in r["variants"]))
+        ns = {v: max(r["variants"][v]["n"] for r in rows.values() if v in r["variants"])
+              for v in variants}
+        compared = any(r["compare"] for r in rows.values())
+        head = [f"{v}, n = {ns[v]} [%]" for v in variants]
+        if compared:
+            head += [f"{treatment} − {baseline} [pp]", "p"]
+        lines += ["", f"## Over training seeds: {titles.get(part, part)}, mean RCE", "",
+                  "Each checkpoint's RCE averaged over the severities, then mean ± 95 % "
+                  "t-interval over the checkpoints of a variant (its training seeds, n). p: "
+                  f"Welch t-test of {treatment} against {baseline} over those per-seed "
+                  "values; lower RCE is better.", "",
+                  "| noise | " + " | ".join(head) + " |", "|---|" + "---|" * len(head)]
+        for noise, r in rows.items():
+            cells = []
+            for v in variants:
+                st = r["variants"].get(v)
+                cells.append("–" if st is None else
+                             f"{_cell(st['mean'])} ± {_cell(st['ci95']).lstrip('+')}")
+            if compared:
+                c = r["compare"]
+                cells += ["–", "–"] if c is None else [
+                    _cell(c["diff"]), "–" if c["p"] is None else
+                    f"{c['p']:.2f}" + (" (significant)" if c["significant"] else "")]
+            lines.append(f"| {noise} | " + " | ".join(cells) + " |")
+    return lines
+
+
 def _cell(v: float, nd: int = 1) -> str:
     return "–" if v is None or not math.isfinite(v) else f"{v:+.{nd}f}"
 
@@ -246,8 +318,10 @@ def _cell(v: float, nd: int = 1) -> str:
 def markdown(res: dict, cfg: RobustnessConfig) -> str:
     split = cfg.splits[0]
     lines = ["# Robustness (noise injection)", "",
-             f"Closed loop: {split} scenes, {cfg.episodes} per family, reactive traffic, "
-             f"{cfg.closed_loop.tracker} tracker; open loop: "
+             ("Closed loop: not run (open loop only); " if cfg.open_only else
+              f"Closed loop: {split} scenes, {cfg.episodes} per family, reactive traffic, "
+              f"{cfg.closed_loop.tracker} tracker; ")
+             + "open loop: "
              + (f"{cfg.open_scenes} test scenes of `{cfg.data}` rebuilt with the noise."
                 if cfg.data else "not run (no --data)."),
              "",
@@ -286,6 +360,7 @@ def markdown(res: dict, cfg: RobustnessConfig) -> str:
                 cells.append(" / ".join(_cell(v) for v in r["levels"])
                              + f" (mean {_cell(r['mean'])}{ci})")
             lines.append(f"| {noise} | " + " | ".join(cells) + " |")
+    lines += over_seeds_markdown(over_seeds(res["rce"]))
     clean = res.get("closed", {}).get("clean", {}).get(split, {})
     if clean:
         lines += ["", "## Clean closed loop (the reference of every RCE)", "",
@@ -296,47 +371,67 @@ def markdown(res: dict, cfg: RobustnessConfig) -> str:
     return "\n".join(lines) + "\n"
 
 
-def plot(res: dict, cfg: RobustnessConfig, path: Path) -> None:
-    """One panel per noise: closed-loop PDMS vs severity (clean at 0 on the x axis), one line
-    per planner, 95 % t-interval error bars over the scenes."""
+def plot(res: dict, cfg: RobustnessConfig, path: Path, part: str = "closed") -> None:
+    """One panel per noise: closed-loop PDMS (``part="closed"``) or open-loop ego L2
+    (``"open"``, perception noises only) vs severity, clean at 0 on the x axis (1 for the
+    x-scales), one line per planner, 95 % t-interval error bars over the scenes or
+    samples. Nothing is drawn when that part has no clean run."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     split = cfg.splits[0]
-    closed = res.get("closed", {})
-    if "clean" not in closed:
+    table = res.get(part, {})
+    if "clean" not in table:
         return
-    planners = list(closed["clean"][split])
-    cols = min(4, len(cfg.noises))
-    rows = math.ceil(len(cfg.noises) / cols)
+
+    def at(tag: str) -> dict:
+        t = table.get(tag, {})
+        return t.get(split, {}) if part == "closed" else t
+
+    key, ylabel = (("pdms", "closed-loop PDMS (0-1)") if part == "closed"
+                   else ("l2_avg", "open-loop ego L2 avg [m]"))
+    noises = [n for n in cfg.noises if part == "closed" or NOISES[n][0] == "perception"]
+    if not noises:
+        return
+    planners = list(at("clean"))
+    cols = min(4, len(noises))
+    rows = math.ceil(len(noises) / cols)
     fig, axes = plt.subplots(rows, cols, figsize=(3.6 * cols, 3.0 * rows), squeeze=False)
-    for ax, noise in zip(axes.flat, cfg.noises, strict=False):
+    for ax, noise in zip(axes.flat, noises, strict=False):
         lv = NOISES[noise][1][:cfg.levels]
         xs = [0.0 if noise not in ("friction", "mass") else 1.0, *lv]
         for k, p in enumerate(planners):
             ys, es = [], []
             for t in ["clean"] + [_tag(noise, x) for x in lv]:
-                m, h = closed.get(t, {}).get(split, {}).get(p, {}).get("pdms", [math.nan] * 2)
+                m, h = at(t).get(p, {}).get(key, [math.nan] * 2)
                 ys.append(m)
                 es.append(0.0 if not math.isfinite(h) else h)
             ax.errorbar(np.array(xs) + (k - len(planners) / 2) * 0.004 * (max(xs) - min(xs)),
                         ys, yerr=es, marker="o", ms=3, capsize=2, label=p)
         ax.set_title(noise)
         ax.set_xlabel(NOISES[noise][2])
-        ax.set_ylabel("closed-loop PDMS (0-1)")
-        ax.set_ylim(-0.05, 1.05)
+        ax.set_ylabel(ylabel)
+        if part == "closed":
+            ax.set_ylim(-0.05, 1.05)
+        else:
+            ax.set_ylim(bottom=0.0)
         ax.grid(alpha=0.3)
-    for ax in list(axes.flat)[len(cfg.noises):]:
+    for ax in list(axes.flat)[len(noises):]:
         ax.axis("off")
     handles, labels = axes.flat[0].get_legend_handles_labels()
-    n = closed["clean"][split][planners[0]]["n"]
-    fig.legend(handles, labels, loc="lower center", ncol=min(len(planners), 5),
-               bbox_to_anchor=(0.5, 0.0))
-    fig.suptitle(f"Closed-loop PDMS under noise ({split})\nn = {n} scenes per point; "
-                 f"error bars: 95 % t-interval; clean at 0 (1 for x-scales)", fontsize=9)
-    fig.tight_layout(rect=(0, 0.05 + 0.1 / rows, 1, 0.97))
+    n = at("clean")[planners[0]]["n"]
+    fig.legend(handles, labels, loc="lower center", ncol=min(len(planners), 4 if
+                                                                 part == "open" else 5),
+               bbox_to_anchor=(0.5, 0.0), fontsize=7 if part == "open" else None)
+    what = (f"Closed-loop PDMS under noise ({split})\nn = {n} scenes per point"
+            if part == "closed" else
+            f"Open-loop ego L2 under perception noise\nn = {n} samples per point")
+    fig.suptitle(f"{what}; error bars: 95 % t-interval; clean at 0 (1 for x-scales)",
+                 fontsize=9)
+    legend_rows = math.ceil(len(planners) / (4 if part == "open" else 5))
+    fig.tight_layout(rect=(0, (0.03 + 0.02 * legend_rows) + 0.1 / rows, 1, 0.97))
     fig.savefig(path, dpi=110, bbox_inches="tight")
     plt.close(fig)
 
@@ -348,11 +443,14 @@ def run_robustness(cfg: RobustnessConfig, out: Path, workers: int = 1,
     out.mkdir(parents=True, exist_ok=True)
     save_toml(out / "config.toml", cfg)
     write_json(out / "config.json", to_dict(cfg))
-    res: dict = {"closed": _closed(cfg, out, workers, progress)}
+    res: dict = {"closed": {} if cfg.open_only else _closed(cfg, out, workers, progress)}
     if cfg.data:
         res["open"] = _open(cfg, progress)
     res["rce"] = rce_table(res, cfg)
+    res["rce_seeds"] = over_seeds(res["rce"])
     write_json(out / "robustness.json", res)
     write_atomic(out / "robustness.md", markdown(res, cfg))
     plot(res, cfg, out / "robustness.png")
+    if "open" in res:
+        plot(res, cfg, out / "robustness-open.png", part="open")
     return res

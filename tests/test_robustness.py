@@ -99,3 +99,62 @@ def test_rce_interval_is_paired_and_brackets_the_point_value():
     assert math.isnan(rce_interval([0.0, 0.0], [[1.0, 1.0]])["mean"][0])
     nan_pair = rce_interval([1.0, math.nan, 1.0], [[0.5, 0.5, 0.5]])
     assert nan_pair["n"] == 2 and nan_pair["mean"][0] == pytest.approx(50.0)
+
+
+def test_open_only_study_over_two_training_seeds(tmp_path):
+    data = tmp_path / "data"
+    generate(GenerateConfig(scenes=4, scenes_per_shard=2, seed=5, split=(0.25, 0.25, 0.5),
+                            scenario=ScenarioConfig(duration=7.0)), data, progress=False)
+    ckpts = []
+    for seed in (0, 1):
+        tc = TrainConfig(data=str(data), steps=2, batch_size=4, warmup=1, log_every=1,
+                         val_every=2, seed=seed,
+                         model=ModelConfig(variant="ego_only", d_model=16, heads=2))
+        train(tc, tmp_path / f"m{seed}", progress=False)
+        ckpts.append(str(tmp_path / f"m{seed}" / "last.pt"))
+    with pytest.raises(ValueError, match="open_only needs data"):
+        RobustnessConfig(open_only=True)
+    cfg = RobustnessConfig(planners=("constant_velocity", *ckpts), noises=("blur", "friction"),
+                           levels=1, data=str(data), open_scenes=1, open_only=True)
+    res = run_robustness(cfg, tmp_path / "rob", progress=False)
+    assert res["closed"] == {} and not (tmp_path / "rob" / "closed").exists()
+    assert set(res["open"]) == {"clean", "blur-0.3"}
+    assert (tmp_path / "rob" / "robustness-open.png").exists()
+    assert not (tmp_path / "rob" / "robustness.png").exists()  # no closed loop to draw
+    # The two checkpoints are one variant's two training seeds: one row over them.
+    row = res["rce_seeds"]["open/l2_avg"]["blur"]
+    per = [r["mean"] for name, r in res["rce"]["open/l2_avg"]["blur"].items()
+           if name.startswith("ego_only")]
+    assert set(row["variants"]) == {"ego_only"} and row["variants"]["ego_only"]["n"] == 2
+    assert row["variants"]["ego_only"]["mean"] == pytest.approx(np.mean(per))
+    assert row["compare"] is None  # no fump to compare with
+    md = (tmp_path / "rob" / "robustness.md").read_text()
+    assert "Closed loop: not run" in md and "Over training seeds" in md
+    assert "nan" not in md.lower()
+
+
+def test_over_seeds_groups_checkpoints_by_variant_and_compares_them():
+    from experiments.robustness import over_seeds, over_seeds_markdown
+
+    def r(mean):
+        return {"mean": mean, "levels": [mean], "levels_ci": [[0, 0]], "mean_ci": [0, 0], "n": 5}
+
+    rce = {"open/l2_avg": {
+        "blur": {"constant_velocity": r(0.0), "ego_only@a/last": r(10.0),
+                 "ego_only@b/last": r(14.0), "ego_only@c/last": r(12.0),
+                 "fump@a/last": r(2.0), "fump@b/last": r(4.0), "fump@c/last": r(math.nan),
+                 "ump@a/last": r(7.0)},
+        "ghost": {"ego_only@a/last": r(1.0), "fump@a/last": r(1.0)}}}
+    seeds = over_seeds(rce)
+    assert set(seeds["open/l2_avg"]) == {"blur"}  # ghost: one checkpoint per variant
+    blur = seeds["open/l2_avg"]["blur"]
+    # constant velocity and ump have one checkpoint each; fump's nan one is left out.
+    assert set(blur["variants"]) == {"ego_only", "fump"}
+    assert blur["variants"]["ego_only"]["values"] == [10.0, 14.0, 12.0]
+    assert blur["variants"]["fump"]["n"] == 2 and blur["variants"]["fump"]["mean"] == 3.0
+    c = blur["compare"]
+    assert c["diff"] == pytest.approx(-9.0) and c["better"]  # lower RCE is better
+    assert c["p"] < 0.05 and c["significant"]
+    md = "\n".join(over_seeds_markdown(seeds))
+    assert "| blur | +12.0 ± " in md and "fump − ego_only [pp]" in md and "nan" not in md
+    assert over_seeds({"open/l2_avg": {"blur": {"ego_only@a/last": r(1.0)}}}) == {}
