@@ -283,12 +283,11 @@ def data_efficiency_markdown(rows: list[dict], baseline: str = "ego_only",
     else:
         answer = (f"at no number of training scenes is `{treatment}` significantly different "
                   f"from `{baseline}` (success or PDMS)")
+    from experiments.sweep import over_text
+
     units = {r["unit"] for r in rows}
-    over = ("Welch t-tests over the test scenes of one training seed per cell, so "
-            "seed-to-seed variation is not in them" if units == {"scenes"} else
-            "Welch t-tests over the training seeds" if units == {"seeds"} else
-            "Welch t-tests over the training seeds, or over the scenes where a cell has one "
-            "seed")
+    over = "Welch t-tests " + over_text(units) + (
+        ", so seed-to-seed variation is not in those" if "scenes" in units else "")
     lines = [f"- **Data efficiency** (does learning from the others need fewer scenes?): "
              f"{answer}. {over}. Closed-loop success and PDMS, `{baseline}` → `{treatment}`:"]
 

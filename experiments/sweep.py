@@ -257,14 +257,19 @@ def value_text(key: str, value) -> str:
     return "all" if key == "train_scenes" and value == 0 else str(value)
 
 
+def over_text(units: set[str]) -> str:
+    """What intervals or tests over cells of these units ("seeds", "scenes") run over."""
+    if units == {"seeds"}:
+        return "over the training seeds"
+    if units == {"scenes"}:
+        return "over the scenes of one training seed"
+    return "over the training seeds, or over the scenes where a cell has one seed"
+
+
 def interval_text(res: dict) -> str:
     """What the sweep's intervals run over: the seeds, the scenes, or both."""
-    units = {r["pdms"][2] for r in res["rows"] if not r["oracle"]}
-    if units == {"seeds"}:
-        return "95 % t-interval over the training seeds"
-    if units == {"scenes"}:
-        return "95 % t-interval over the scenes (one seed)"
-    return "95 % t-interval over the seeds, or the scenes where a cell has one seed"
+    return "95 % t-interval " + over_text({r["pdms"][2] for r in res["rows"]
+                                           if not r["oracle"]})
 
 
 def _pm(v: list, nd: int = 3) -> str:

@@ -173,9 +173,9 @@ def test_a_joined_sweep_reads_in_grid_order_with_all_scenes_last(tmp_path):
     assert order == [("fump", 50), ("fump", 652), ("ego_only", 100)]
     table = [ln for ln in markdown(joined).splitlines() if ln.startswith("| fump")]
     assert table[1].startswith("| fump | all | model's | 1 | 652 |"), table
-    assert interval_text(joined) == ("95 % t-interval over the seeds, or the scenes where a "
-                                     "cell has one seed")
-    assert interval_text(fump) == "95 % t-interval over the scenes (one seed)"
+    assert interval_text(joined) == ("95 % t-interval over the training seeds, or over the "
+                                     "scenes where a cell has one seed")
+    assert interval_text(fump) == "95 % t-interval over the scenes of one training seed"
 
 
 def test_a_sweep_counts_each_scene_once_when_an_episode_is_stored_under_two_names():
