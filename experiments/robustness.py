@@ -312,7 +312,11 @@ def over_seeds_markdown(seeds: dict, baseline: str = "ego_only",
 
 
 def _cell(v: float, nd: int = 1) -> str:
-    return "–" if v is None or not math.isfinite(v) else f"{v:+.{nd}f}"
+    """A signed number, "–" when missing; one that rounds to zero is written unsigned."""
+    if v is None or not math.isfinite(v):
+        return "–"
+    text = f"{v:+.{nd}f}"
+    return f"{0:.{nd}f}" if float(text) == 0 else text
 
 
 def markdown(res: dict, cfg: RobustnessConfig) -> str:
@@ -396,6 +400,9 @@ def plot(res: dict, cfg: RobustnessConfig, path: Path, part: str = "closed") -> 
     if not noises:
         return
     planners = list(at("clean"))
+    variants = list(dict.fromkeys(p.split("@")[0] for p in planners))
+    seen = {p: [q.split("@")[0] for q in planners[:i]].count(p.split("@")[0])
+            for i, p in enumerate(planners)}
     cols = min(4, len(noises))
     rows = math.ceil(len(noises) / cols)
     fig, axes = plt.subplots(rows, cols, figsize=(3.6 * cols, 3.0 * rows), squeeze=False)
@@ -408,8 +415,12 @@ def plot(res: dict, cfg: RobustnessConfig, path: Path, part: str = "closed") -> 
                 m, h = at(t).get(p, {}).get(key, [math.nan] * 2)
                 ys.append(m)
                 es.append(0.0 if not math.isfinite(h) else h)
+            # One colour per variant, one line style per checkpoint (training seed) of it.
+            v = p.split("@")[0]
             ax.errorbar(np.array(xs) + (k - len(planners) / 2) * 0.004 * (max(xs) - min(xs)),
-                        ys, yerr=es, marker="o", ms=3, capsize=2, label=p)
+                        ys, yerr=es, marker="o", ms=3, capsize=2, label=p,
+                        color=f"C{variants.index(v) % 10}",
+                        linestyle=("-", "--", ":", "-.")[seen[p] % 4])
         ax.set_title(noise)
         ax.set_xlabel(NOISES[noise][2])
         ax.set_ylabel(ylabel)
@@ -431,7 +442,7 @@ def plot(res: dict, cfg: RobustnessConfig, path: Path, part: str = "closed") -> 
     fig.suptitle(f"{what}; error bars: 95 % t-interval; clean at 0 (1 for x-scales)",
                  fontsize=9)
     legend_rows = math.ceil(len(planners) / (4 if part == "open" else 5))
-    fig.tight_layout(rect=(0, (0.03 + 0.02 * legend_rows) + 0.1 / rows, 1, 0.97))
+    fig.tight_layout(rect=(0, 0.025 * legend_rows + 0.06 / rows, 1, 0.97))
     fig.savefig(path, dpi=110, bbox_inches="tight")
     plt.close(fig)
 
