@@ -306,7 +306,7 @@ def over_seeds_markdown(seeds: dict, baseline: str = "ego_only",
                 c = r["compare"]
                 cells += ["–", "–"] if c is None else [
                     _cell(c["diff"]), "–" if c["p"] is None else
-                    f"{c['p']:.2f}" + (" (significant)" if c["significant"] else "")]
+                    f"{c['p']:.3f} (significant)" if c["significant"] else f"{c['p']:.2f}"]
             lines.append(f"| {noise} | " + " | ".join(cells) + " |")
     return lines
 

@@ -157,4 +157,5 @@ def test_over_seeds_groups_checkpoints_by_variant_and_compares_them():
     assert c["p"] < 0.05 and c["significant"]
     md = "\n".join(over_seeds_markdown(seeds))
     assert "| blur | +12.0 ± " in md and "fump − ego_only [pp]" in md and "nan" not in md
+    assert f"| {c['p']:.3f} (significant) |" in md
     assert over_seeds({"open/l2_avg": {"blur": {"ego_only@a/last": r(1.0)}}}) == {}
