@@ -433,16 +433,17 @@ def plot(res: dict, cfg: RobustnessConfig, path: Path, part: str = "closed") -> 
         ax.axis("off")
     handles, labels = axes.flat[0].get_legend_handles_labels()
     n = at("clean")[planners[0]]["n"]
-    fig.legend(handles, labels, loc="lower center", ncol=min(len(planners), 4 if
-                                                                 part == "open" else 5),
-               bbox_to_anchor=(0.5, 0.0), fontsize=7 if part == "open" else None)
     what = (f"Closed-loop PDMS under noise ({split})\nn = {n} scenes per point"
             if part == "closed" else
             f"Open-loop ego L2 under perception noise\nn = {n} samples per point")
     fig.suptitle(f"{what}; error bars: 95 % t-interval; clean at 0 (1 for x-scales)",
                  fontsize=9)
-    legend_rows = math.ceil(len(planners) / (4 if part == "open" else 5))
-    fig.tight_layout(rect=(0, 0.025 * legend_rows + 0.06 / rows, 1, 0.97))
+    fig.tight_layout(rect=(0, 0, 1, 0.97))
+    # Below the panels (the saved figure grows to hold it), as many columns as the names'
+    # length lets fit the figure's width.
+    ncol = max(1, min(len(planners), 5, int(40 * cols / max(map(len, labels)))))
+    fig.legend(handles, labels, loc="upper center", ncol=ncol, bbox_to_anchor=(0.5, 0.0),
+               fontsize=8)
     fig.savefig(path, dpi=110, bbox_inches="tight")
     plt.close(fig)
 
