@@ -144,6 +144,12 @@ def make_planner(spec: str, use_command: bool = True):
     return ScoredLearnedPlanner(learned) if "+pdm" in flags else learned
 
 
+def variant_of(name: str) -> str:
+    """The variant of a planner's display name (planner_names): ``fump@study400/fump`` is
+    ``fump``; a rule-based planner's name is its own."""
+    return name.split("@")[0]
+
+
 def planner_names(specs: list[str], planners: list) -> list[str]:
     """Unique display names: the variant, with the checkpoint's two parent folders where
     two share one (``fump@study400/fump``), and the checkpoint's file name where it is not
@@ -279,7 +285,7 @@ def seed_grouping(records: list[dict]) -> Callable[[dict], str]:
     training recipe (the training config without the seed) where one name has several;
     a rule-based planner's own name."""
     def base(r: dict) -> str:
-        name = r["planner"].split("@")[0]
+        name = variant_of(r["planner"])
         file = Path(r.get("spec") or "").stem
         return name if file in ("best", "") else f"{name} ({file})"
 

@@ -135,12 +135,14 @@ def _closed_group(table: dict, variant: str) -> str | None:
 def _closed_values(ec: dict, split: str, variant: str, key: str) -> tuple[list, str | None]:
     """Per-seed values of a variant (over_seeds), or -- a single training seed -- its
     per-scene values, the group name then marked "(per scene)"."""
+    from experiments.eval_closed import variant_of
+
     table = ec.get("over_seeds", {}).get(split, {})
     g = _closed_group(table, variant)
     if g:
         return table[g][key]["values"], g
     rows = {p: r for p, r in ec.get("splits", {}).get(split, {}).items()
-            if p.split("@")[0] == variant and "values" in r}
+            if variant_of(p) == variant and "values" in r}
     if len(rows) == 1:
         p, r = next(iter(rows.items()))
         return r["values"][key], f"{p} (per scene)"
@@ -149,8 +151,10 @@ def _closed_values(ec: dict, split: str, variant: str, key: str) -> tuple[list, 
 
 def _adv_values(ec: dict, variant: str, key: str = "per_seed", single: str = "avg"
                 ) -> tuple[list, str | None]:
+    from experiments.eval_closed import variant_of
+
     table = ec.get("adversarial_collisions", {}).get("table", {})
-    cands = {g: r for g, r in table.items() if g.split("@")[0].split(" ")[0] == variant
+    cands = {g: r for g, r in table.items() if variant_of(g).split(" ")[0] == variant
              and "all" in r}
     if not cands:
         return [], None

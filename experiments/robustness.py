@@ -27,6 +27,7 @@ import numpy as np
 
 from experiments.closed_loop import ClosedLoopConfig
 from experiments.config import save_toml, to_dict, write_json
+from experiments.eval_closed import variant_of
 from experiments.metrics import t_interval
 from sim.files import write_atomic
 from sim.perception import NoiseConfig
@@ -261,7 +262,7 @@ def over_seeds(rce: dict, baseline: str = "ego_only", treatment: str = "fump") -
             groups: dict[str, list[float]] = {}
             for name, r in by_planner.items():
                 if r["mean"] is not None and math.isfinite(r["mean"]):
-                    groups.setdefault(name.split("@")[0], []).append(float(r["mean"]))
+                    groups.setdefault(variant_of(name), []).append(float(r["mean"]))
             variants = {v: dict(zip(("mean", "ci95"), t_interval(xs), strict=True),
                                 values=xs, n=len(xs))
                         for v, xs in groups.items() if len(xs) >= 2}
@@ -400,9 +401,12 @@ def plot(res: dict, cfg: RobustnessConfig, path: Path, part: str = "closed") -> 
     if not noises:
         return
     planners = list(at("clean"))
-    variants = list(dict.fromkeys(p.split("@")[0] for p in planners))
-    seen = {p: [q.split("@")[0] for q in planners[:i]].count(p.split("@")[0])
-            for i, p in enumerate(planners)}
+    # One colour per variant, one line style per checkpoint (training seed) of it.
+    variants = list(dict.fromkeys(map(variant_of, planners)))
+    styles: dict[str, str] = {}
+    for p in planners:
+        earlier = sum(variant_of(q) == variant_of(p) for q in styles)
+        styles[p] = ("-", "--", ":", "-.")[earlier % 4]
     cols = min(4, len(noises))
     rows = math.ceil(len(noises) / cols)
     fig, axes = plt.subplots(rows, cols, figsize=(3.6 * cols, 3.0 * rows), squeeze=False)
@@ -415,12 +419,9 @@ def plot(res: dict, cfg: RobustnessConfig, path: Path, part: str = "closed") -> 
                 m, h = at(t).get(p, {}).get(key, [math.nan] * 2)
                 ys.append(m)
                 es.append(0.0 if not math.isfinite(h) else h)
-            # One colour per variant, one line style per checkpoint (training seed) of it.
-            v = p.split("@")[0]
             ax.errorbar(np.array(xs) + (k - len(planners) / 2) * 0.004 * (max(xs) - min(xs)),
                         ys, yerr=es, marker="o", ms=3, capsize=2, label=p,
-                        color=f"C{variants.index(v) % 10}",
-                        linestyle=("-", "--", ":", "-.")[seen[p] % 4])
+                        color=f"C{variants.index(variant_of(p)) % 10}", linestyle=styles[p])
         ax.set_title(noise)
         ax.set_xlabel(NOISES[noise][2])
         ax.set_ylabel(ylabel)
