@@ -309,6 +309,13 @@ def seed_grouping(records: list[dict]) -> Callable[[dict], str]:
     return group
 
 
+def group_of_variant(sizes: dict[str, int], variant: str) -> str | None:
+    """Of seed_grouping's groups (name: its number of seeds), the variant's with the most
+    seeds: ``fump (last)`` for ``fump``, never ``fump+pdm``'s; None if it has none."""
+    cands = [g for g in sizes if g.split(" ")[0] == variant]
+    return max(cands, key=lambda g: sizes[g]) if cands else None
+
+
 THREAT_WINDOW = 3.0
 """Plans emitted within this many seconds after a threat's onset are the adversarial
 table's plans [s]."""

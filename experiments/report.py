@@ -126,10 +126,9 @@ def compare(base, treat, higher_is_better: bool) -> dict:
 def _closed_group(table: dict, variant: str) -> str | None:
     """The over-seeds group of a variant in an eval-closed table (its name, possibly with the
     checkpoint file, e.g. "fump (last)"): the one with the most seeds."""
-    cands = [g for g in table if g.split(" ")[0] == variant]
-    if not cands:
-        return None
-    return max(cands, key=lambda g: len(table[g].get("seeds", [])))
+    from experiments.eval_closed import group_of_variant
+
+    return group_of_variant({g: len(r.get("seeds", [])) for g, r in table.items()}, variant)
 
 
 def _closed_values(ec: dict, split: str, variant: str, key: str) -> tuple[list, str | None]:

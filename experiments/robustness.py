@@ -246,32 +246,61 @@ def rce_table(res: dict, cfg: RobustnessConfig) -> dict:
     return out
 
 
-def over_seeds(rce: dict, baseline: str = "ego_only", treatment: str = "fump") -> dict:
-    """{part: {noise: {"variants": {variant: {"values": [mean RCE of each checkpoint],
-    "mean", "ci95", "n"}}, "compare": report.compare(...) or None}}}: the mean RCE over the
-    severities across the checkpoints of one variant (its training seeds; a planner's
-    variant is its display name before "@"), for the variants given by two or more
-    checkpoints, and the Welch comparison treatment vs baseline where both are (lower RCE is
-    better). Empty where no variant has two checkpoints."""
+def planner_info(cfg: RobustnessConfig) -> dict:
+    """{display name: {"spec", "train_seed", "recipe"}} of cfg's learned planners (their
+    checkpoints loaded once more; the names are eval-closed's and the open loop's): what
+    eval_closed.seed_grouping pools training seeds by."""
+    from experiments.eval_closed import make_planner, planner_names
+
+    specs = list(cfg.planners)
+    planners = [make_planner(s) for s in specs]
+    return {n: {"spec": s, "train_seed": p.seed, "recipe": getattr(p, "recipe", None)}
+            for n, s, p in zip(planner_names(specs, planners), specs, planners, strict=True)
+            if p.seed is not None}
+
+
+def over_seeds(rce: dict, planners: dict | None = None, baseline: str = "ego_only",
+               treatment: str = "fump") -> dict:
+    """{part: {noise: {"variants": {group: {"values": [mean RCE of each checkpoint], "mean",
+    "ci95", "n"}}, "compare": report.compare(...) or None}}}: the mean RCE over the
+    severities across one experiment's checkpoints (its training seeds), for the groups of
+    two or more, and the Welch comparison treatment vs baseline (each variant's group with
+    the most seeds) where both are; lower RCE is better. Checkpoints are grouped as
+    eval-closed pools seeds (eval_closed.seed_grouping: the variant, the checkpoint file
+    unless best.pt, the training recipe where one name has several) from ``planners``
+    (planner_info); a name it lacks (results written before it was kept) is grouped by its
+    variant alone. Empty where no group has two checkpoints."""
+    from experiments.eval_closed import group_of_variant, seed_grouping
     from experiments.report import compare
+
+    planners = planners or {}
+
+    def record(name: str) -> dict:
+        return {"planner": name, **planners.get(name, {
+            "train_seed": name if variant_of(name) != name else None})}
 
     out: dict = {}
     for part, table in rce.items():
         rows = {}
         for noise, by_planner in table.items():
+            records = [record(n) for n in by_planner]
+            group = seed_grouping(records)
             groups: dict[str, list[float]] = {}
-            for name, r in by_planner.items():
-                if r["mean"] is not None and math.isfinite(r["mean"]):
-                    groups.setdefault(variant_of(name), []).append(float(r["mean"]))
-            variants = {v: dict(zip(("mean", "ci95"), t_interval(xs), strict=True),
-                                values=xs, n=len(xs))
-                        for v, xs in groups.items() if len(xs) >= 2}
-            if not variants:
+            for rec in records:
+                r = by_planner[rec["planner"]]
+                if rec["train_seed"] is not None and r["mean"] is not None \
+                        and math.isfinite(r["mean"]):
+                    groups.setdefault(group(rec), []).append(float(r["mean"]))
+            stats = {g: dict(zip(("mean", "ci95"), t_interval(xs), strict=True),
+                             values=xs, n=len(xs))
+                     for g, xs in groups.items() if len(xs) >= 2}
+            if not stats:
                 continue
-            both = baseline in variants and treatment in variants
-            rows[noise] = {"variants": variants, "compare": compare(
-                variants[baseline]["values"], variants[treatment]["values"],
-                higher_is_better=False) if both else None}
+            sizes = {g: st["n"] for g, st in stats.items()}
+            b, t = group_of_variant(sizes, baseline), group_of_variant(sizes, treatment)
+            rows[noise] = {"variants": stats, "compare": compare(
+                stats[b]["values"], stats[t]["values"], higher_is_better=False,
+            ) | {"baseline": b, "treatment": t} if b and t else None}
         if rows:
             out[part] = rows
     return out
@@ -293,7 +322,8 @@ def over_seeds_markdown(seeds: dict, baseline: str = "ego_only",
             head += [f"{treatment} − {baseline} [pp]", "p"]
         lines += ["", f"## Over training seeds: {titles.get(part, part)}, mean RCE", "",
                   "Each checkpoint's RCE averaged over the severities, then mean ± 95 % "
-                  "t-interval over the checkpoints of a variant (its training seeds, n). p: "
+                  "t-interval over the checkpoints of one variant and training recipe (its "
+                  "training seeds, n). p: "
                   f"Welch t-test of {treatment} against {baseline} over those per-seed "
                   "values; lower RCE is better.", "",
                   "| noise | " + " | ".join(head) + " |", "|---|" + "---|" * len(head)]
@@ -365,7 +395,9 @@ def markdown(res: dict, cfg: RobustnessConfig) -> str:
                 cells.append(" / ".join(_cell(v) for v in r["levels"])
                              + f" (mean {_cell(r['mean'])}{ci})")
             lines.append(f"| {noise} | " + " | ".join(cells) + " |")
-    lines += over_seeds_markdown(over_seeds(res["rce"]))
+    # Results written before "rce_seeds" was kept are grouped again from their RCE table.
+    lines += over_seeds_markdown(res["rce_seeds"] if "rce_seeds" in res
+                                 else over_seeds(res["rce"]))
     clean = res.get("closed", {}).get("clean", {}).get(split, {})
     if clean:
         lines += ["", "## Clean closed loop (the reference of every RCE)", "",
@@ -460,7 +492,8 @@ def run_robustness(cfg: RobustnessConfig, out: Path, workers: int = 1,
     if cfg.data:
         res["open"] = _open(cfg, progress)
     res["rce"] = rce_table(res, cfg)
-    res["rce_seeds"] = over_seeds(res["rce"])
+    res["planners"] = planner_info(cfg)
+    res["rce_seeds"] = over_seeds(res["rce"], res["planners"])
     write_json(out / "robustness.json", res)
     write_atomic(out / "robustness.md", markdown(res, cfg))
     plot(res, cfg, out / "robustness.png")

@@ -121,12 +121,16 @@ def test_open_only_study_over_two_training_seeds(tmp_path):
     assert set(res["open"]) == {"clean", "blur-0.3"}
     assert (tmp_path / "rob" / "robustness-open.png").exists()
     assert not (tmp_path / "rob" / "robustness.png").exists()  # no closed loop to draw
-    # The two checkpoints are one variant's two training seeds: one row over them.
+    # The two checkpoints are one recipe's two training seeds: one row over them, named as
+    # eval-closed names its seed groups (the variant and the checkpoint file).
+    assert sorted(i["train_seed"] for i in res["planners"].values()) == [0, 1]
+    assert len({i["recipe"] for i in res["planners"].values()}) == 1
     row = res["rce_seeds"]["open/l2_avg"]["blur"]
     per = [r["mean"] for name, r in res["rce"]["open/l2_avg"]["blur"].items()
            if name.startswith("ego_only")]
-    assert set(row["variants"]) == {"ego_only"} and row["variants"]["ego_only"]["n"] == 2
-    assert row["variants"]["ego_only"]["mean"] == pytest.approx(np.mean(per))
+    assert set(row["variants"]) == {"ego_only (last)"}
+    assert row["variants"]["ego_only (last)"]["n"] == 2
+    assert row["variants"]["ego_only (last)"]["mean"] == pytest.approx(np.mean(per))
     assert row["compare"] is None  # no fump to compare with
     md = (tmp_path / "rob" / "robustness.md").read_text()
     assert "Closed loop: not run" in md and "Over training seeds" in md
@@ -159,3 +163,31 @@ def test_over_seeds_groups_checkpoints_by_variant_and_compares_them():
     assert "| blur | +12.0 ± " in md and "fump − ego_only [pp]" in md and "nan" not in md
     assert f"| {c['p']:.3f} (significant) |" in md
     assert over_seeds({"open/l2_avg": {"blur": {"ego_only@a/last": r(1.0)}}}) == {}
+
+
+def test_over_seeds_keeps_training_recipes_apart():
+    """Checkpoints of one variant from two recipes (say 100 and 200 training scenes) are two
+    experiments, not four seeds of one; the comparison takes each variant's largest group."""
+    from experiments.robustness import over_seeds
+
+    def r(mean):
+        return {"mean": mean, "levels": [mean], "levels_ci": [[0, 0]], "mean_ci": [0, 0], "n": 5}
+
+    means = {"ego_only@100/a/last": 10.0, "ego_only@100/b/last": 12.0,
+             "ego_only@200/a/last": 30.0, "ego_only@200/b/last": 32.0,
+             "ego_only@200/c/last": 31.0, "fump@200/a/last": 1.0, "fump@200/b/last": 3.0,
+             "constant_velocity": 5.0}
+    info = {n: {"spec": f"{n.split('@')[1]}.pt", "train_seed": k, "recipe": n.split("/")[0]}
+            for k, n in enumerate(means) if "@" in n}
+    rce = {"open/l2_avg": {"blur": {n: r(m) for n, m in means.items()}}}
+    blur = over_seeds(rce, info)["open/l2_avg"]["blur"]
+    assert set(blur["variants"]) == {"ego_only (last) [recipe 1 of 2: ego_only@100]",
+                                     "ego_only (last) [recipe 2 of 2: ego_only@200]",
+                                     "fump (last)"}
+    assert blur["variants"]["ego_only (last) [recipe 2 of 2: ego_only@200]"]["values"] == [
+        30.0, 32.0, 31.0]
+    c = blur["compare"]
+    assert c["baseline"].endswith("ego_only@200]") and c["treatment"] == "fump (last)"
+    assert c["diff"] == pytest.approx(2.0 - 31.0)
+    # Without the checkpoints' records (an older robustness.json) the variant alone groups.
+    assert over_seeds(rce)["open/l2_avg"]["blur"]["variants"]["ego_only"]["n"] == 5
