@@ -54,8 +54,10 @@ class LearnedPlanner(Planner):
             # The training recipe without what differs from seed to seed (the seed, and for
             # a fine-tune its start checkpoint and that policy's collected data): checkpoints
             # that share it are seeds of one experiment (eval_closed.over_seeds groups them).
-            train.pop("init", None)
-            train.pop("extra_data", None)
+            # A fine-tune stays apart from runs from scratch; extra data sets of a run from
+            # scratch are part of its recipe (more training scenes).
+            if train.get("init"):
+                train.update(init="(a fine-tune)", extra_data=[])
             # Fields at their default are left out, so a field added to TrainConfig later
             # does not split one recipe into two (older checkpoints lack it).
             from experiments.config import to_dict

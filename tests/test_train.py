@@ -271,6 +271,16 @@ def test_recipe_ignores_fields_at_their_default(tiny_data, tmp_path):
     ra = LearnedPlanner(str(tmp_path / "a" / "last.pt")).recipe
     assert LearnedPlanner(str(tmp_path / "old.pt")).recipe == ra
     assert LearnedPlanner(str(tmp_path / "b" / "last.pt")).recipe != ra
+    # Extra data sets make another recipe (more training scenes) -- unless the run is a
+    # fine-tune (init), whose start checkpoint and collected data differ from seed to seed;
+    # fine-tunes are not seeds of the run from scratch.
+    recipes = []
+    for extra, init in (((), ""), (("more",), ""), (("more",), "p0.pt"), (("other",), "p1.pt")):
+        tc = dict(ck["train_config"], extra_data=list(extra), init=init)
+        torch.save(dict(ck, train_config=tc), tmp_path / "x.pt")
+        recipes.append(LearnedPlanner(str(tmp_path / "x.pt")).recipe)
+    assert recipes[0] == ra and recipes[1] != ra and recipes[2] == recipes[3]
+    assert recipes[2] not in (ra, recipes[1])
     # ... and such a run resumes: the missing field is read at its default.
     import shutil
 
