@@ -329,15 +329,27 @@ def plot(res: dict, path: Path) -> None:
     fig, axes = plt.subplots(1, 2, figsize=(9, 3.4))
     if x_key == "train_scenes":  # the scenes really used (0 means all of them)
         numeric = True
-    for label, rs in lines.items():
+    clipped = False
+    for j, label in enumerate(lines):
+        rs = lines[label]
         xs = [r["train_scenes"] if x_key == "train_scenes" else r["values"][x_key] for r in rs]
-        pos = xs if numeric else list(range(len(xs)))
-        for ax, key, scale in ((axes[0], "success", 1.0), (axes[1], "val_l2_avg", 1.0)):
-            ys = [scale * r[key][0] for r in rs]
-            es = [0.0 if not math.isfinite(r[key][1]) else scale * r[key][1] for r in rs]
-            ax.errorbar(pos, ys, yerr=es, marker="o", capsize=3, label=label)
+        # The lines side by side at each x (by 3 % on the log axis), so that bars of one x
+        # do not hide each other; the ticks stay at the true values.
+        off = j - (len(lines) - 1) / 2
+        pos = ([x * 1.03 ** off for x in xs] if x_key == "train_scenes" else
+               [x + 0.01 * off * (max(xs_all) - min(xs_all) or 1) for x in xs] if numeric
+               else [k + 0.06 * off for k in range(len(xs))])
+        for ax, key, bounds in ((axes[0], "success", (0.0, 1.0)),
+                                (axes[1], "val_l2_avg", (0.0, math.inf))):
+            ys = [r[key][0] for r in rs]
+            es = [0.0 if not math.isfinite(r[key][1]) else r[key][1] for r in rs]
+            # A t-interval can pass a bounded metric's range (success above 1): cut there.
+            lo = [min(e, y - bounds[0]) for y, e in zip(ys, es, strict=True)]
+            hi = [min(e, bounds[1] - y) for y, e in zip(ys, es, strict=True)]
+            clipped |= any(a < e or b < e for a, b, e in zip(lo, hi, es, strict=True))
+            ax.errorbar(pos, ys, yerr=[lo, hi], marker="o", capsize=3, label=label)
             if not numeric:
-                ax.set_xticks(pos, [str(x) for x in xs])
+                ax.set_xticks(range(len(xs)), [str(x) for x in xs])
     if x_key == "train_scenes":  # scene counts usually double: a log axis spaces them
         ticks = sorted({r["train_scenes"] for r in rows if r["train_scenes"]})
         for ax in axes:
@@ -353,7 +365,8 @@ def plot(res: dict, path: Path) -> None:
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=7, loc="lower right")
     fig.suptitle(f"Sweep over {x_key.split('.')[-1]} ({res['split']}, {n} scenes per seed; "
-                 f"error bars: {interval_text(res)})", fontsize=9)
+                 f"error bars: {interval_text(res)}"
+                 + (", cut at the metric's range" if clipped else "") + ")", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
