@@ -131,11 +131,18 @@ def _closed(cfg: RobustnessConfig, out: Path, workers: int, progress: bool) -> d
         run_eval_closed(ec, out / "closed" / tag, workers=workers, progress=progress)
         records = [json.loads(p.read_text())
                    for p in sorted((out / "closed" / tag / "episodes").glob("*.json"))]
+        # The planners in the order given (episode files sort "-s1" before seed 0), then
+        # any the run folder holds besides (eval-closed's PDM-Closed reference).
+        order = {s: k for k, s in enumerate(cfg.planners)}
+        spec_of: dict[str, str | None] = {}
+        for r in records:
+            spec_of.setdefault(r["planner"], r.get("spec"))
+        names = sorted(spec_of, key=lambda n: order.get(spec_of[n], len(order)))
         res[tag] = {}
         for split in cfg.splits:
             fams = set(SPLITS[split])
             table = {}
-            for name in dict.fromkeys(r["planner"] for r in records):
+            for name in names:
                 rs = sorted((r for r in records if r["planner"] == name
                              and r["family"] in fams), key=lambda r: (r["family"], r["k"]))
                 vals = {"pdms": [r["scores"]["pdms"] for r in rs],

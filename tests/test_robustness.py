@@ -40,7 +40,7 @@ def test_miniature_robustness_study(tmp_path):
     train(tc, tmp_path / "m", progress=False)
     ckpt = str(tmp_path / "m" / "last.pt")
     cl = ClosedLoopConfig(scenario=ScenarioConfig(duration=8.0), goal_time=6.0)
-    cfg = RobustnessConfig(planners=("constant_velocity", ckpt), noises=("gaussian", "friction"),
+    cfg = RobustnessConfig(planners=(ckpt, "constant_velocity"), noises=("gaussian", "friction"),
                            levels=1, splits=("adversarial",), episodes=1, data=str(data),
                            open_scenes=1, closed_loop=cl)
     res = run_robustness(cfg, tmp_path / "rob", progress=False)
@@ -53,6 +53,10 @@ def test_miniature_robustness_study(tmp_path):
     # from the ego's own state, do not change at all.
     cv = res["rce"]["open/l2_avg"]["gaussian"]["constant_velocity"]
     assert cv["levels"] == [pytest.approx(0.0)]
+    # The tables list the planners as given (not as their episode files sort), then
+    # eval-closed's PDM-Closed reference.
+    assert list(res["closed"]["clean"]["adversarial"]) == [
+        "ego_only", "constant_velocity", "pdm_closed"]
     clean = res["closed"]["clean"]["adversarial"]["constant_velocity"]
     assert clean["n"] == 4 and 0.0 <= clean["pdms"][0] <= 1.0  # one scene per family
     md = (tmp_path / "rob" / "robustness.md").read_text()
