@@ -525,7 +525,7 @@ def plot(res: dict, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from experiments.metrics import t_interval
+    from experiments.metrics import bounded_yerr, t_interval
 
     splits = list(res["splits"])
     seeded = {s: res.get("over_seeds", {}).get(s, {}) for s in splits}
@@ -549,14 +549,17 @@ def plot(res: dict, path: Path) -> None:
     n = {s: max((r["episodes"] for r in res["splits"][s].values()), default=0) for s in splits}
     fig, axes = plt.subplots(1, 2, figsize=(13, 4.2))
     w = 0.8 / max(len(bars), 1)
+    clipped = False
     for ax, key, title in ((axes[0], "pdms", "PDMS (0-1)"),
                            (axes[1], "success", "success rate (0-1)")):
         for i, (label, cells) in enumerate(bars):
             x = np.arange(len(splits)) + (i - (len(bars) - 1) / 2) * w
             m = np.array([cells.get(s, {}).get(key, (np.nan, np.nan))[0] for s in splits])
             e = np.array([cells.get(s, {}).get(key, (np.nan, np.nan))[1] for s in splits])
-            bar = ax.bar(x, np.nan_to_num(m), w, yerr=np.where(np.isfinite(e), e, 0.0),
-                         capsize=2, label=label, error_kw={"lw": 0.8})
+            yerr, cut = bounded_yerr(m, e)
+            clipped |= cut
+            bar = ax.bar(x, np.nan_to_num(m), w, yerr=yerr, capsize=2, label=label,
+                         error_kw={"lw": 0.8})
             colour = bar.patches[0].get_facecolor()
             for xi, mi in zip(x, m, strict=True):
                 if not np.isfinite(mi):
@@ -570,7 +573,8 @@ def plot(res: dict, path: Path) -> None:
         ax.grid(axis="y", alpha=0.3)
     axes[1].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0))
     fig.suptitle("Closed loop through the MPC in MuJoCo; error bars: 95 % t-interval over the "
-                 "training seeds (pooled bars) or the scenes", fontsize=9)
+                 "training seeds (pooled bars) or the scenes"
+                 + (", cut at the metric's range (0-1)" if clipped else ""), fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)

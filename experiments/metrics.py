@@ -156,3 +156,16 @@ def t_interval(values) -> tuple[float, float]:
         return float(v[0]), math.nan
     return float(v.mean()), float(student.ppf(0.975, v.size - 1) * v.std(ddof=1)
                                   / math.sqrt(v.size))
+
+
+def bounded_yerr(means, halves, lo: float = 0.0, hi: float = 1.0) -> tuple[np.ndarray, bool]:
+    """Error bars (matplotlib's (2, N) ``yerr``) of symmetric half-widths cut where they pass
+    a metric's range [lo, hi] (a t-interval over three seeds of a success rate of 0.9 passes
+    1), and whether any was cut; a missing half-width (nan) draws no bar."""
+    m = np.asarray(means, float)
+    h = np.nan_to_num(np.asarray(halves, float), nan=0.0)
+    below = np.clip(np.minimum(h, m - lo), 0.0, None)
+    above = np.clip(np.minimum(h, hi - m), 0.0, None)
+    ok = np.isfinite(m)
+    cut = bool(np.any(ok & ((below < h) | (above < h))))
+    return np.where(ok, [below, above], 0.0), cut

@@ -28,7 +28,7 @@ import numpy as np
 from experiments.closed_loop import ClosedLoopConfig
 from experiments.config import save_toml, to_dict, write_json
 from experiments.eval_closed import variant_of
-from experiments.metrics import t_interval
+from experiments.metrics import bounded_yerr, t_interval
 from sim.files import write_atomic
 from sim.perception import NoiseConfig
 from sim.vehicle import VehiclePerturbation
@@ -449,6 +449,7 @@ def plot(res: dict, cfg: RobustnessConfig, path: Path, part: str = "closed") -> 
     cols = min(4, len(noises))
     rows = math.ceil(len(noises) / cols)
     fig, axes = plt.subplots(rows, cols, figsize=(3.6 * cols, 3.0 * rows), squeeze=False)
+    clipped = False
     for ax, noise in zip(axes.flat, noises, strict=False):
         lv = NOISES[noise][1][:cfg.levels]
         xs = [0.0 if noise not in ("friction", "mass") else 1.0, *lv]
@@ -457,9 +458,11 @@ def plot(res: dict, cfg: RobustnessConfig, path: Path, part: str = "closed") -> 
             for t in ["clean"] + [_tag(noise, x) for x in lv]:
                 m, h = at(t).get(p, {}).get(key, [math.nan] * 2)
                 ys.append(m)
-                es.append(0.0 if not math.isfinite(h) else h)
+                es.append(h)
+            yerr, cut = bounded_yerr(ys, es, hi=1.0 if part == "closed" else math.inf)
+            clipped |= cut
             ax.errorbar(np.array(xs) + (k - len(planners) / 2) * 0.004 * (max(xs) - min(xs)),
-                        ys, yerr=es, marker="o", ms=3, capsize=2, label=p,
+                        ys, yerr=yerr, marker="o", ms=3, capsize=2, label=p,
                         color=f"C{variants.index(variant_of(p)) % 10}", linestyle=styles[p])
         ax.set_title(noise)
         ax.set_xlabel(NOISES[noise][2])
@@ -476,7 +479,9 @@ def plot(res: dict, cfg: RobustnessConfig, path: Path, part: str = "closed") -> 
     what = (f"Closed-loop PDMS under noise ({split})\nn = {n} scenes per point"
             if part == "closed" else
             f"Open-loop ego L2 under perception noise\nn = {n} samples per point")
-    fig.suptitle(f"{what}; error bars: 95 % t-interval; clean at 0 (1 for x-scales)",
+    fig.suptitle(f"{what}; error bars: 95 % t-interval"
+                 + (" (cut at the metric's range)" if clipped else "")
+                 + "; clean at 0 (1 for x-scales)",
                  fontsize=9)
     fig.tight_layout(rect=(0, 0, 1, 0.97))
     # Below the panels (the saved figure grows to hold it), as many columns as the names'

@@ -317,6 +317,8 @@ def plot(res: dict, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from experiments.metrics import bounded_yerr
+
     keys = [k for k, _ in res["grid"]]
     x_key = keys[-1]
     rows = [r for r in res["rows"] if not r["oracle"]]
@@ -339,15 +341,11 @@ def plot(res: dict, path: Path) -> None:
         pos = ([x * 1.03 ** off for x in xs] if x_key == "train_scenes" else
                [x + 0.01 * off * (max(xs_all) - min(xs_all) or 1) for x in xs] if numeric
                else [k + 0.06 * off for k in range(len(xs))])
-        for ax, key, bounds in ((axes[0], "success", (0.0, 1.0)),
-                                (axes[1], "val_l2_avg", (0.0, math.inf))):
+        for ax, key, top in ((axes[0], "success", 1.0), (axes[1], "val_l2_avg", math.inf)):
             ys = [r[key][0] for r in rs]
-            es = [0.0 if not math.isfinite(r[key][1]) else r[key][1] for r in rs]
-            # A t-interval can pass a bounded metric's range (success above 1): cut there.
-            lo = [min(e, y - bounds[0]) for y, e in zip(ys, es, strict=True)]
-            hi = [min(e, bounds[1] - y) for y, e in zip(ys, es, strict=True)]
-            clipped |= any(a < e or b < e for a, b, e in zip(lo, hi, es, strict=True))
-            ax.errorbar(pos, ys, yerr=[lo, hi], marker="o", capsize=3, label=label)
+            yerr, cut = bounded_yerr(ys, [r[key][1] for r in rs], hi=top)
+            clipped |= cut
+            ax.errorbar(pos, ys, yerr=yerr, marker="o", capsize=3, label=label)
             if not numeric:
                 ax.set_xticks(range(len(xs)), [str(x) for x in xs])
     if x_key == "train_scenes":  # scene counts usually double: a log axis spaces them

@@ -199,3 +199,16 @@ def test_rce_and_t_interval_on_given_numbers():
     mean, half = t_interval([0.6, 0.8, 1.0])  # t(0.975, 2) = 4.303, std 0.2
     assert half == pytest.approx(4.303 * 0.2 / 3**0.5, rel=1e-3)
     assert math.isnan(t_interval([0.5])[1])
+
+
+def test_error_bars_are_cut_at_the_metric_range():
+    from experiments.metrics import bounded_yerr
+
+    yerr, cut = bounded_yerr([0.9, 0.5, 0.05, math.nan], [0.3, 0.1, math.nan, 0.2])
+    # 0.9 ± 0.3: down by 0.3, up only to 1; 0.5 ± 0.1 whole; nan half-width or mean: none.
+    assert yerr[0].tolist() == pytest.approx([0.3, 0.1, 0.0, 0.0])
+    assert yerr[1].tolist() == pytest.approx([0.1, 0.1, 0.0, 0.0])
+    assert cut
+    yerr, cut = bounded_yerr([0.3, 0.2], [0.25, 0.1], hi=math.inf)  # L2 [m]: no top
+    assert yerr.ravel().tolist() == pytest.approx([0.25, 0.1, 0.25, 0.1]) and not cut
+    assert bounded_yerr([0.1], [0.3], hi=math.inf)[0][:, 0].tolist() == pytest.approx([0.1, 0.3])
