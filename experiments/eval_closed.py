@@ -214,7 +214,8 @@ def _run_scene(task: tuple[str, int, tuple[str, ...], float | None]) -> list[dic
             ref_progress = r.scores["progress"]
         rec = r.summary()
         rec.update(k=k, reference_progress=ref_progress, train_seed=p.seed,
-                   recipe=getattr(p, "recipe", None), spec=spec,
+                   recipe=getattr(p, "recipe", None),
+                   recipe_fields=getattr(p, "recipe_fields", None), spec=spec,
                    predictions=[{"time": t, "xy": np.round(x, 2).tolist()}
                                 for t, x in r.predictions[::5]])
         out.append(rec)
@@ -282,29 +283,45 @@ SEED_KEYS = ("pdms", "success", "dac")
 def seed_grouping(records: list[dict]) -> Callable[[dict], str]:
     """The name of an episode's planner with its training seeds pooled: a learned planner's
     variant up to ``@`` (``+pdm`` kept apart), its checkpoint file unless best.pt, and its
-    training recipe (the training config without the seed) where one name has several;
-    a rule-based planner's own name."""
+    training recipe (the training config without the seed) where one name has several,
+    written as the fields that differ between them (``fump [train_scenes=100]``); a
+    rule-based planner's own name."""
     def base(r: dict) -> str:
         name = variant_of(r["planner"])
         file = Path(r.get("spec") or "").stem
         return name if file in ("best", "") else f"{name} ({file})"
 
     recipes: dict[str, list] = {}
+    fields: dict[str, dict | None] = {}
     for r in records:
         if r.get("train_seed") is None:
             continue
         recipes.setdefault(base(r), [])
         if r.get("recipe") is not None and r["recipe"] not in recipes[base(r)]:
             recipes[base(r)].append(r["recipe"])
+            fields[r["recipe"]] = r.get("recipe_fields")
 
-    def group(r: dict) -> str:  # recipes of one name told apart: "fump [recipe 2 of 2]"
+    def label(name: str, recipe: str) -> str:
+        """What sets the recipe apart from its name's others ("train_scenes=100"), or its
+        hash where a record predates the recipes' fields."""
+        rs = recipes[name]
+        fs = [fields.get(x) for x in rs]
+        if all(f is not None for f in fs):
+            keys = sorted({k for f in fs for k in f})
+            diff = [k for k in keys if len({json.dumps(f.get(k), sort_keys=True)
+                                            for f in fs}) > 1]
+            own = fields[recipe]
+            if diff:
+                return ", ".join(f"{k}={json.dumps(own.get(k), default=str)}" for k in diff)
+        return f"recipe {rs.index(recipe) + 1} of {len(rs)}: {recipe}"
+
+    def group(r: dict) -> str:  # recipes of one name told apart: "fump [train_scenes=100]"
         if r.get("train_seed") is None:
             return r["planner"]
-        rs = recipes[base(r)]
         # An episode without a recorded recipe (an older run) joins its name's only recipe.
-        if len(rs) <= 1 or r.get("recipe") is None:
+        if len(recipes[base(r)]) <= 1 or r.get("recipe") is None:
             return base(r)
-        return f"{base(r)} [recipe {rs.index(r['recipe']) + 1} of {len(rs)}: {r['recipe']}]"
+        return f"{base(r)} [{label(base(r), r['recipe'])}]"
 
     return group
 

@@ -254,14 +254,15 @@ def rce_table(res: dict, cfg: RobustnessConfig) -> dict:
 
 
 def planner_info(cfg: RobustnessConfig) -> dict:
-    """{display name: {"spec", "train_seed", "recipe"}} of cfg's learned planners (their
-    checkpoints loaded once more; the names are eval-closed's and the open loop's): what
-    eval_closed.seed_grouping pools training seeds by."""
+    """{display name: {"spec", "train_seed", "recipe", "recipe_fields"}} of cfg's learned
+    planners (their checkpoints loaded once more; the names are eval-closed's and the open
+    loop's): what eval_closed.seed_grouping pools training seeds by."""
     from experiments.eval_closed import make_planner, planner_names
 
     specs = list(cfg.planners)
     planners = [make_planner(s) for s in specs]
-    return {n: {"spec": s, "train_seed": p.seed, "recipe": getattr(p, "recipe", None)}
+    return {n: {"spec": s, "train_seed": p.seed, "recipe": getattr(p, "recipe", None),
+                "recipe_fields": getattr(p, "recipe_fields", None)}
             for n, s, p in zip(planner_names(specs, planners), specs, planners, strict=True)
             if p.seed is not None}
 

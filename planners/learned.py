@@ -71,6 +71,10 @@ class LearnedPlanner(Planner):
                                   if k not in dm or v != dm[k]}
             self.recipe = hashlib.sha1(json.dumps(train, sort_keys=True, default=str)
                                        .encode()).hexdigest()[:8] if train else None
+            # Its fields, dotted ("model.memory_gamma"), so that two recipes can be told
+            # apart by what differs between them (eval_closed.seed_grouping).
+            self.recipe_fields = {**{k: v for k, v in train.items() if k != "model"},
+                                  **{f"model.{k}": v for k, v in train.get("model", {}).items()}}
         self.model = model.eval()
         self.use_command = use_command
         self.name = self.model.cfg.variant
@@ -104,6 +108,7 @@ class ScoredLearnedPlanner(Planner):
         self.learned, self.scorer = learned, PDMClosed()
         self.name, self.seed, self.dt = f"{learned.name}+pdm", learned.seed, learned.dt
         self.recipe = getattr(learned, "recipe", None)
+        self.recipe_fields = getattr(learned, "recipe_fields", None)
 
     def reset(self) -> None:
         self.scorer.reset()

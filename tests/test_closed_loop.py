@@ -327,6 +327,15 @@ def test_over_seeds_keeps_recipes_and_checkpoint_files_apart():
     means = sorted(round(row["pdms"]["mean"], 3) for row in res.values())
     assert means == [0.3, 0.6, 0.95]
     assert "ego_only (last)" in res
+    assert "ego_only [recipe 1 of 2: aaa]" in res  # records without the recipes' fields
+    # With them, a recipe is named by what sets it apart from the name's other recipes.
+    fields = {"aaa": {"train_scenes": 100, "model.variant": "ego_only"},
+              "bbb": {"train_scenes": 200, "model.variant": "ego_only"}}
+    for r in records:
+        r["recipe_fields"] = fields[r["recipe"]]
+    res = over_seeds(records, EvalClosedConfig(splits=("held_out",)))["held_out"]
+    assert {"ego_only [train_scenes=100]", "ego_only [train_scenes=200]",
+            "ego_only (last)"} == set(res)
 
 
 class ContextRecorder(Planner):
