@@ -127,6 +127,22 @@ def test_study_presets_are_the_shipped_toml_files():
     assert full == PRESETS["full"] and full.train_seeds == 3 and len(full.variants) == 5
 
 
+def test_shipped_training_recipe_is_the_readme_command():
+    """experiments/configs/train-v2.toml, which the README's sweeps start from, is the config
+    its `fump train` command builds."""
+    from experiments.cli import _overrides, build_parser
+    from experiments.config import load_config
+    from experiments.study import CONFIG_DIR
+    from experiments.train import TrainConfig
+
+    args = build_parser().parse_args(["train", "--variant", "fump", "--data", "data/v2-n400",
+                                      "--steps", "3000", "--set", "select_every=500",
+                                      "--set", "select_scenes=10"])
+    shipped = load_config(TrainConfig, CONFIG_DIR / "train-v2.toml")
+    assert shipped == load_config(TrainConfig, None, _overrides(args))
+    assert shipped.steps == 3000 and shipped.model.variant == "fump"
+
+
 def test_config_field_flags_come_from_the_dataclasses():
     """A flag of a config field takes its type, help and default from the dataclass (read
     from the source: building the parser imports neither torch nor MuJoCo) and sets that
