@@ -284,8 +284,11 @@ def over_seeds(rce: dict, planners: dict | None = None, baseline: str = "ego_onl
     planners = planners or {}
 
     def record(name: str) -> dict:
-        return {"planner": name, **planners.get(name, {
-            "train_seed": name if variant_of(name) != name else None})}
+        if name in planners:
+            return {"planner": name, **planners[name]}
+        # No record kept: a name with "@" is one of a variant's several checkpoints, its
+        # seed unknown (any value but None marks a learned planner for seed_grouping).
+        return {"planner": name, "train_seed": "?" if variant_of(name) != name else None}
 
     out: dict = {}
     for part, table in rce.items():
@@ -306,9 +309,10 @@ def over_seeds(rce: dict, planners: dict | None = None, baseline: str = "ego_onl
                 continue
             sizes = {g: st["n"] for g, st in stats.items()}
             b, t = group_of_variant(sizes, baseline), group_of_variant(sizes, treatment)
-            rows[noise] = {"variants": stats, "compare": compare(
-                stats[b]["values"], stats[t]["values"], higher_is_better=False,
-            ) | {"baseline": b, "treatment": t} if b and t else None}
+            both = b is not None and t is not None
+            rows[noise] = {"variants": stats, "compare": (
+                compare(stats[b]["values"], stats[t]["values"], higher_is_better=False)
+                | {"baseline": b, "treatment": t}) if both else None}
         if rows:
             out[part] = rows
     return out

@@ -332,8 +332,7 @@ def plot(res: dict, path: Path) -> None:
     if x_key == "train_scenes":  # the scenes really used (0 means all of them)
         numeric = True
     clipped = False
-    for j, label in enumerate(lines):
-        rs = lines[label]
+    for j, (label, rs) in enumerate(lines.items()):
         xs = [r["train_scenes"] if x_key == "train_scenes" else r["values"][x_key] for r in rs]
         # The lines side by side at each x (by 3 % on the log axis), so that bars of one x
         # do not hide each other; the ticks stay at the true values.
