@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections import Counter
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -290,15 +291,16 @@ def over_seeds(rce: dict, planners: dict | None = None, baseline: str = "ego_onl
         # seed unknown (any value but None marks a learned planner for seed_grouping).
         return {"planner": name, "train_seed": "?" if variant_of(name) != name else None}
 
+    # One grouping over every planner of the run, so a group has one name in every table.
+    records = {n: record(n) for table in rce.values() for by in table.values() for n in by}
+    group = seed_grouping(list(records.values()))
     out: dict = {}
     for part, table in rce.items():
         rows = {}
         for noise, by_planner in table.items():
-            records = [record(n) for n in by_planner]
-            group = seed_grouping(records)
             groups: dict[str, list[float]] = {}
-            for rec in records:
-                r = by_planner[rec["planner"]]
+            for name, r in by_planner.items():
+                rec = records[name]
                 if rec["train_seed"] is not None and r["mean"] is not None \
                         and math.isfinite(r["mean"]):
                     groups.setdefault(group(rec), []).append(float(r["mean"]))
@@ -448,9 +450,10 @@ def plot(res: dict, cfg: RobustnessConfig, path: Path, part: str = "closed") -> 
     # One colour per variant, one line style per checkpoint (training seed) of it.
     variants = list(dict.fromkeys(map(variant_of, planners)))
     styles: dict[str, str] = {}
+    drawn = Counter()
     for p in planners:
-        earlier = sum(variant_of(q) == variant_of(p) for q in styles)
-        styles[p] = ("-", "--", ":", "-.")[earlier % 4]
+        styles[p] = ("-", "--", ":", "-.")[drawn[variant_of(p)] % 4]
+        drawn[variant_of(p)] += 1
     cols = min(4, len(noises))
     rows = math.ceil(len(noises) / cols)
     fig, axes = plt.subplots(rows, cols, figsize=(3.6 * cols, 3.0 * rows), squeeze=False)
