@@ -18,6 +18,7 @@ import time
 import torch
 from torch import nn
 
+from models.device import autocast, device_name, resolve_device, to_device
 from models.fump import FUMP, VARIANTS, ModelConfig
 from models.synthetic import synthetic_batch
 
@@ -25,13 +26,22 @@ TARGET_MS = 15.0
 """Issue target: FUMP <= 15 ms per scene at batch 1 on one core."""
 
 
-def _latency(fn, calls: int) -> tuple[float, float]:
+def _sync(device: torch.device) -> None:
+    """Wait for the device's queued work (a GPU's kernels run asynchronously)."""
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def _latency(fn, calls: int, device: torch.device | None = None) -> tuple[float, float]:
+    device = device or torch.device("cpu")
     for _ in range(20):
         fn()
+    _sync(device)
     ts = []
     for _ in range(calls):
         t0 = time.perf_counter()
         fn()
+        _sync(device)
         ts.append(time.perf_counter() - t0)
     ts.sort()
     return statistics.median(ts) * 1e3, ts[int(0.9 * (len(ts) - 1))] * 1e3
@@ -44,67 +54,84 @@ def _ref_train(layer: nn.Module, tokens: torch.Tensor, steps: int) -> float:
     opt = torch.optim.AdamW(layer.parameters(), lr=1e-4)
 
     def step():
-        loss = layer(tokens).square().mean()
+        with autocast(tokens.device):
+            loss = layer(tokens).float().square().mean()
         opt.zero_grad()
         loss.backward()
         opt.step()
 
     step()
+    _sync(tokens.device)
     t0 = time.perf_counter()
     for _ in range(steps):
         step()
+    _sync(tokens.device)
     layer.eval()
     return steps * tokens.shape[0] / (time.perf_counter() - t0)
 
 
+def train_samples_per_s(model: FUMP, batch: dict[str, torch.Tensor], steps: int) -> float:
+    """Samples per second of ``steps`` training steps (forward + loss + backward + AdamW)
+    of ``model`` on ``batch`` (on the model's device, under its autocast), after one
+    warm-up step."""
+    device = next(model.parameters()).device
+    model.train()
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
+    g = torch.Generator().manual_seed(0)
+
+    def step():
+        with autocast(device):
+            out = model(batch, g)
+            loss, _ = model.loss(batch, out, g)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+
+    step()
+    _sync(device)
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        step()
+    _sync(device)
+    model.eval()
+    return steps * batch["agent_hist"].shape[0] / (time.perf_counter() - t0)
+
+
 def bench_models(calls: int = 200, train_steps: int = 10, variants=VARIANTS,
-                 cfg: ModelConfig | None = None) -> dict:
+                 cfg: ModelConfig | None = None, device: str = "cpu") -> dict:
+    dev = resolve_device(device)
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
         cfg = cfg or ModelConfig()
-        scene = synthetic_batch(1, 32, 64, seed=0, min_agents=32)
+        scene = to_device(synthetic_batch(1, 32, 64, seed=0, min_agents=32), dev)
         ref = nn.TransformerEncoderLayer(cfg.d_model, cfg.heads, 2 * cfg.d_model,
-                                         batch_first=True).eval()
-        tokens = torch.randn(1, 32 + 64, cfg.d_model)
-        with torch.inference_mode():
-            ref_ms, _ = _latency(lambda: ref(tokens), calls)
-        batch = synthetic_batch(32, 16, 64, seed=1)
+                                         batch_first=True).eval().to(dev)
+        tokens = torch.randn(1, 32 + 64, cfg.d_model).to(dev)
+        with torch.inference_mode(), autocast(dev):
+            ref_ms, _ = _latency(lambda: ref(tokens), calls, dev)
+        batch = to_device(synthetic_batch(32, 16, 64, seed=1), dev)
         ref_sps = _ref_train(ref, tokens.expand(32, -1, -1).contiguous(), train_steps)
         rows = []
         for v in variants:
             torch.manual_seed(0)
-            model = FUMP(ModelConfig(**{**cfg.to_dict(), "variant": v})).eval()
-            with torch.inference_mode():
-                med, p90 = _latency(lambda m=model: m(scene), calls)
-            model.train()
-            opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
-            g = torch.Generator().manual_seed(0)
-
-            def step(m=model, o=opt, g=g):
-                out = m(batch, g)
-                loss, _ = m.loss(batch, out, g)
-                o.zero_grad()
-                loss.backward()
-                o.step()
-
-            step()
-            t0 = time.perf_counter()
-            for _ in range(train_steps):
-                step()
-            sps = train_steps * 32 / (time.perf_counter() - t0)
+            model = FUMP(ModelConfig(**{**cfg.to_dict(), "variant": v})).eval().to(dev)
+            with torch.inference_mode(), autocast(dev):
+                med, p90 = _latency(lambda m=model: m(scene), calls, dev)
+            sps = train_samples_per_s(model, batch, train_steps)
             rows.append({"variant": v, "parameters": sum(p.numel() for p in model.parameters()),
                          "latency_ms": med, "latency_p90_ms": p90, "ratio_to_ref": med / ref_ms,
                          "train_samples_per_s": sps, "train_cost_to_ref": ref_sps / sps})
         return {"reference_ms": ref_ms, "reference_train_samples_per_s": ref_sps, "rows": rows,
-                "calls": calls}
+                "calls": calls, "device": device_name(dev)}
     finally:
         torch.set_num_threads(threads)
 
 
-def main(calls: int = 200) -> dict:
-    res = bench_models(calls=calls)
-    print(f"Model benchmark: batch 1, A = 32, M = 64, one thread, median of {res['calls']} "
+def main(calls: int = 200, device: str = "cpu") -> dict:
+    res = bench_models(calls=calls, device=device)
+    print(f"Model benchmark on {res['device']}: batch 1, A = 32, M = 64, one thread, median "
+          f"of {res['calls']} "
           f"calls; reference TransformerEncoderLayer(64, 4) on 96 tokens: "
           f"{res['reference_ms']:.3f} ms; training it: "
           f"{res['reference_train_samples_per_s']:.0f} samples/s")

@@ -119,7 +119,12 @@ def cmd_bench(args: argparse.Namespace) -> int:
     if args.target == "model":
         from experiments import bench_models
 
-        bench_models.main(calls=max(int(args.seconds * 100), 200))
+        bench_models.main(calls=max(int(args.seconds * 100), 200), device=args.device or "cpu")
+        return 0
+    if args.target == "gpu":
+        from experiments import bench_gpu
+
+        bench_gpu.main(device=args.device or "auto", seconds=args.seconds)
         return 0
     from experiments import bench
 
@@ -216,7 +221,8 @@ def cmd_probe(args: argparse.Namespace) -> int:
     from experiments.probe import ProbeConfig, markdown, run_probe
 
     cfg = ProbeConfig(checkpoints=tuple(str(c) for c in args.checkpoints), data=str(args.data),
-                      samples=args.samples, shift=args.shift, yaw_rate=args.yaw_rate)
+                      samples=args.samples, shift=args.shift, yaw_rate=args.yaw_rate,
+                      device=args.device)
     if not cfg.checkpoints:
         raise ValueError("probe: give at least one checkpoint")
     out = args.out or Path("runs") / "probe"
@@ -371,7 +377,7 @@ def build_parser() -> argparse.ArgumentParser:
                                      "(resumable: rerun with the same --out)")
     _add_config_args(p)
     for flag, path in (("--variant", "model.variant"), ("--data", "data"), ("--steps", "steps"),
-                       ("--seed", "seed")):
+                       ("--seed", "seed"), ("--device", "device")):
         _field(p, flag, "experiments.train:TrainConfig", path)
     p.add_argument("--out", type=Path, default=None, help="run folder")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -382,6 +388,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_config_args(p)
     p.add_argument("checkpoints", nargs="*", type=Path, help="model checkpoints")
     _field(p, "--data", "experiments.eval_open:EvalOpenConfig", "data")
+    _field(p, "--device", "experiments.eval_open:EvalOpenConfig", "device")
     p.add_argument("--out", type=Path, default=None, help="output folder")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_eval_open)
@@ -393,6 +400,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--samples", type=int, default=256, help="validation samples probed")
     p.add_argument("--shift", type=float, default=0.5, help="lateral shift [m]")
     p.add_argument("--yaw-rate", type=float, default=0.05, help="yaw-rate bump [rad/s]")
+    p.add_argument("--device", default="cpu", choices=["auto", "cpu", "cuda"],
+                   help="where the models run (models.device)")
     p.add_argument("--out", type=Path, default=None, help="output folder")
     p.set_defaults(func=cmd_probe)
 
@@ -403,7 +412,7 @@ def build_parser() -> argparse.ArgumentParser:
     for flag, path in (("--planner", "planners"), ("--scenarios", "splits"),
                        ("--episodes", "episodes"), ("--seed", "seed"),
                        ("--tracker", "closed_loop.tracker"), ("--mode", "closed_loop.mode"),
-                       ("--animate", "animate")):
+                       ("--animate", "animate"), ("--device", "device")):
         _field(p, flag, "experiments.eval_closed:EvalClosedConfig", path)
     p.add_argument("--workers", type=int, default=1, help="worker processes")
     p.add_argument("--out", type=Path, default=None, help="run folder (rerun to resume)")
@@ -456,7 +465,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_config_args(p)
     for flag, path in (("--checkpoint", "checkpoint"), ("--data", "data"), ("--rounds", "rounds"),
                        ("--scenes", "scenes"), ("--steps", "steps"), ("--beta", "beta"),
-                       ("--scenes-from", "scenes_from")):
+                       ("--scenes-from", "scenes_from"), ("--device", "device")):
         _field(p, flag, "experiments.dagger:DaggerConfig", path)
     p.add_argument("--workers", type=int, default=1, help="worker processes (collection)")
     p.add_argument("--out", type=Path, default=None, help="run folder (rerun to resume)")
@@ -477,8 +486,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_study)
 
     p = sub.add_parser("bench", help="benchmarks that print ratios to a same-run reference")
-    p.add_argument("target", choices=["sim", "mpc", "generate", "model", "closed", "env"],
-                   help="what to benchmark")
+    p.add_argument("target", choices=["sim", "mpc", "generate", "model", "closed", "env", "gpu"],
+                   help="what to benchmark (gpu: training and planning on the device beside "
+                        "the CPU, under 10 min)")
+    p.add_argument("--device", default=None, choices=["auto", "cpu", "cuda"],
+                   help="model: where the models run (default cpu); gpu: the device measured "
+                        "beside the CPU (default auto)")
     p.add_argument("--checkpoint", default=None, help="closed: a FUMP checkpoint (default: "
                                                       "untrained weights, same cost)")
     p.add_argument("--seconds", type=float, default=2.0, help="wall time per measurement")

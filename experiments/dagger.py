@@ -48,6 +48,7 @@ from experiments.config import (
     write_json,
 )
 from experiments.generate import SHARD_ENTRY, GenerateConfig, _done, shard_counts, write_shard
+from models.device import DEVICES
 from planners.base import PlanContext, Planner, Trajectory, unprivileged
 from planners.rules import ExpertPlanner
 from sim.dataset import (
@@ -99,6 +100,9 @@ class DaggerConfig:
     """Tracker of the collection episodes (mpc, pure_pursuit, stanley)."""
     use_command: bool = True
     """The policy picks the best-scored mode that agrees with the navigation command."""
+    device: str = "cpu"
+    """Where the policy drives and fine-tunes: auto (CUDA where a GPU is visible, else the
+    CPU), cpu or cuda (bf16 autocast; models.device)."""
 
     def __post_init__(self) -> None:
         if not self.checkpoint:
@@ -112,6 +116,9 @@ class DaggerConfig:
             raise ValueError(f"DaggerConfig.lr must be > 0, got {self.lr}")
         if self.warmup < 0:
             raise ValueError(f"DaggerConfig.warmup must be >= 0, got {self.warmup}")
+        if self.device not in DEVICES:
+            raise ValueError(f"DaggerConfig.device must be one of {DEVICES}, got "
+                             f"{self.device!r}")
         if self.scenes_from not in ("dataset", "new"):
             raise ValueError(f"DaggerConfig.scenes_from must be 'dataset' or 'new', got "
                              f"{self.scenes_from!r}")
@@ -188,16 +195,17 @@ def collect_scene(scn, policy: Planner, cl: ClosedLoopConfig, index: int, beta: 
 _WORKER: dict = {}
 
 
-def _init_worker(policy_path: str, use_command: bool) -> None:
+def _init_worker(policy_path: str, use_command: bool, device: str = "cpu") -> None:
     import torch
 
     from experiments.eval_closed import make_planner
 
-    if _WORKER.get("path") == policy_path and _WORKER.get("use_command") == use_command:
+    if (_WORKER.get("path"), _WORKER.get("use_command"), _WORKER.get("device")) == (
+            policy_path, use_command, device):
         return  # this process has the policy already
     torch.set_num_threads(1)
-    _WORKER["use_command"] = use_command
-    _WORKER.update(policy=make_planner(policy_path, use_command), path=policy_path)
+    _WORKER.update(use_command=use_command, device=device,
+                   policy=make_planner(policy_path, use_command, device), path=policy_path)
 
 
 def _collect_shard(task: tuple) -> tuple[int, dict]:
@@ -262,7 +270,7 @@ def collect(cfg: DaggerConfig, r: int, policy: str, out: Path, workers: int = 1,
     from experiments.tasks import run_tasks
 
     for k, rec in run_tasks(_collect_shard, todo, workers, init=_init_worker,
-                            initargs=(policy, cfg.use_command), backend=backend,
+                            initargs=(policy, cfg.use_command, cfg.device), backend=backend,
                             address=address,
                             describe=lambda t: f"DAgger round {t[2]} shard {t[3]} (scene "
                                                f"seeds {[sd for _, sd in t[4]]})"):
@@ -318,7 +326,7 @@ def round_train_config(cfg: DaggerConfig, policy: str, data_dirs: list[str]):
     val_every = log_every * max(1, cfg.steps // 4 // log_every)  # checkpoints to resume from
     return replace(base, data=cfg.data, extra_data=tuple(data_dirs), init=str(policy),
                    steps=cfg.steps, lr=cfg.lr, warmup=cfg.warmup, log_every=log_every,
-                   val_every=val_every)
+                   val_every=val_every, device=cfg.device)
 
 
 def run_dagger(cfg: DaggerConfig, out: Path, workers: int = 1, progress: bool = True,

@@ -28,6 +28,7 @@ import numpy as np
 
 from experiments.closed_loop import ClosedLoopConfig, EpisodeResult, run_closed_loop
 from experiments.config import check_resume, default_dict, save_toml, to_dict, write_json
+from models.device import DEVICES
 from sim.files import write_atomic
 from sim.metrics import event_onset
 from sim.scenarios import ABILITIES, ADVERSARIAL, FAMILIES, FAMILY_NAMES, LONG_TAIL, sample_scenario
@@ -57,6 +58,9 @@ class EvalClosedConfig:
     """Root seed of the test scenes."""
     use_command: bool = True
     """Learned planners pick the best-scored mode that agrees with the navigation command."""
+    device: str = "cpu"
+    """Where the learned planners run (physics and MPC stay on the CPU): auto (CUDA where a
+    GPU is visible, else the CPU), cpu or cuda (bf16 autocast; models.device)."""
     closed_loop: ClosedLoopConfig = ClosedLoopConfig()
     animate: tuple[str, ...] = ()
     """Episodes drawn as GIFs, as "planner:family[:k]" (k = 0 when left out)."""
@@ -73,6 +77,9 @@ class EvalClosedConfig:
             if s not in SPLITS:
                 raise ValueError(f"EvalClosedConfig.splits: unknown split {s!r}; known: "
                                  f"{sorted(SPLITS)}")
+        if self.device not in DEVICES:
+            raise ValueError(f"EvalClosedConfig.device must be one of {DEVICES}, got "
+                             f"{self.device!r}")
         if not 1 <= self.episodes <= 10_000:
             raise ValueError(f"EvalClosedConfig.episodes must be >= 1, got {self.episodes}")
         for a in self.animate:
@@ -111,8 +118,8 @@ def split_spec(spec: str) -> tuple[str, tuple[str, ...]]:
         spec = spec.removesuffix(hit)
 
 
-def make_planner(spec: str, use_command: bool = True):
-    """A planner from its name or checkpoint path."""
+def make_planner(spec: str, use_command: bool = True, device: str = "cpu"):
+    """A planner from its name or checkpoint path; a learned one runs on ``device``."""
     from planners.base import ConstantVelocity
 
     if spec == "expert":
@@ -134,7 +141,7 @@ def make_planner(spec: str, use_command: bool = True):
     path, flags = split_spec(spec)
     if not Path(path).is_file():
         raise FileNotFoundError(f"checkpoint {path} not found")
-    learned = LearnedPlanner(path, use_command=use_command,
+    learned = LearnedPlanner(path, use_command=use_command, device=device,
                              overrides={"stp_at_eval": False} if "+oracle" in flags else None)
     if "+oracle" in flags:
         if not learned.model.cfg.uttd:
@@ -187,7 +194,7 @@ def _init_worker(cfg: EvalClosedConfig) -> None:
 
     torch.set_num_threads(1)
     specs = list(dict.fromkeys([REFERENCE, *cfg.planners]))
-    planners = [make_planner(s, cfg.use_command) for s in specs]
+    planners = [make_planner(s, cfg.use_command, cfg.device) for s in specs]
     names = planner_names(specs, planners)
     for p, n in zip(planners, names, strict=True):
         p.name = n

@@ -54,6 +54,9 @@ class EvalOpenConfig:
     the dense cruise mass into many small leaf clusters)."""
     batch_size: int = 64
     """Samples per forward pass."""
+    device: str = "cpu"
+    """Where the model runs: auto (CUDA where a GPU is visible, else the CPU), cpu or cuda
+    (bf16 autocast; models.device)."""
 
     def __post_init__(self) -> None:
         if self.lt_clusters < 1 or self.optics_min_samples < 2 or self.batch_size < 1:
@@ -103,7 +106,8 @@ def evaluate_planners(cfg: EvalOpenConfig, planners: list[Planner] | None = None
     arrays = {k: np.asarray(v) for k, v in arrays.items()}
     n = len(reader)
     if planners is None:
-        planners = [ConstantVelocity()] + [LearnedPlanner(p, cfg.use_command)
+        planners = [ConstantVelocity()] + [LearnedPlanner(p, cfg.use_command,
+                                                          device=cfg.device)
                                            for p in cfg.checkpoints]
     lt, lt_info = long_tail_split(arrays["agent_fut"][:, 0], arrays["agent_fut_valid"][:, 0],
                                   cfg.lt_clusters, cfg.optics_min_samples, cfg.optics_eps)

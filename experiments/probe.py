@@ -40,6 +40,9 @@ class ProbeConfig:
     """Lateral shift of the ego [m]."""
     yaw_rate: float = 0.05
     """Yaw-rate bump [rad/s]."""
+    device: str = "cpu"
+    """Where the model runs: auto (CUDA where a GPU is visible, else the CPU), cpu or cuda
+    (bf16 autocast; models.device)."""
 
 
 def _plans(planner: LearnedPlanner, batch: dict[str, torch.Tensor]) -> np.ndarray:
@@ -81,7 +84,7 @@ def run_probe(cfg: ProbeConfig, out: Path) -> dict:
     batch = to_tensors({k: np.stack([reader[i][k] for i in idx]) for k in reader[0]})
     res = {}
     for ck in cfg.checkpoints:
-        planner = LearnedPlanner(ck)
+        planner = LearnedPlanner(ck, device=cfg.device)
         with torch.no_grad():
             res[ck] = probe(planner, batch, cfg.shift, cfg.yaw_rate) | {
                 "variant": planner.name}

@@ -33,6 +33,7 @@ from experiments.config import check_resume, save_toml, to_dict, write_atomic, w
 from experiments.metrics import motion_metrics, plan_l2
 from models.augment import perturb_ego
 from models.data import to_tensors
+from models.device import DEVICES, autocast, device_name, resolve_device, to_device
 from models.fump import CHECKPOINT_FORMAT, FUMP, ModelConfig, best_plan, load_checkpoint
 from models.parallel import BatchGenerator, mean_over_processes, world
 from sim.dataset import SAMPLE_KEYS, DatasetReader
@@ -82,6 +83,9 @@ class TrainConfig:
     """Validation batches (0: the whole validation split)."""
     threads: int = 1
     """torch threads (small models run fastest on one)."""
+    device: str = "cpu"
+    """Where the model trains: auto (CUDA where a GPU is visible, else the CPU), cpu or cuda
+    (bf16 autocast; models.device)."""
     perturb: float = 0.5
     """Share of training samples whose ego is perturbed and recovers to the expert path
     (models.augment; for closed loop). 0 trains on the expert samples as they are."""
@@ -109,6 +113,8 @@ class TrainConfig:
         if self.val_every % self.log_every:
             raise ValueError(f"TrainConfig.val_every ({self.val_every}) must be a multiple of "
                              f"log_every ({self.log_every})")
+        if self.device not in DEVICES:
+            raise ValueError(f"TrainConfig.device must be one of {DEVICES}, got {self.device!r}")
         if not (self.lr > 0 and math.isfinite(self.lr)):
             raise ValueError(f"TrainConfig.lr must be > 0, got {self.lr}")
         if self.select_every < 0 or (self.select_every and self.select_every % self.val_every):
@@ -149,9 +155,10 @@ class Split:
     """One dataset split held in memory as tensors."""
 
     def __init__(self, root: str | Path, split: str, extra: tuple[str, ...] = (),
-                 scenes: int = 0):
+                 scenes: int = 0, device: torch.device | str = "cpu"):
         """``scenes`` > 0: only the samples of the first that many scenes (by scene index)
-        of ``root``'s split (the extra folders are kept whole)."""
+        of ``root``'s split (the extra folders are kept whole). The tensors are held on
+        ``device`` (a GPU holds the whole split: no copy per step)."""
         parts = []
         for r in (root, *extra):
             reader = DatasetReader(r, split)
@@ -168,10 +175,12 @@ class Split:
             self.scenes = getattr(self, "scenes", 0) + len(np.unique(a.pop("scene")))
             parts.append(a)
         arrays = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
-        self.tensors = to_tensors(arrays)
+        self.device = torch.device(device)
+        self.tensors = to_device(to_tensors(arrays), self.device)
         self.n = len(arrays["agent_hist"])
 
     def batch(self, idx: torch.Tensor) -> dict[str, torch.Tensor]:
+        idx = idx.to(self.device)
         return {k: v[idx] for k, v in self.tensors.items()}
 
 
@@ -190,24 +199,30 @@ def batch_indices(n: int, batch_size: int, seed: int, step: int) -> torch.Tensor
 @torch.no_grad()
 def evaluate(model: FUMP, split: Split, batch_size: int = 64, max_batches: int = 0
              ) -> dict[str, float]:
-    """Open-loop validation metrics (experiments.metrics) of the highest-scored plan."""
+    """Open-loop validation metrics (experiments.metrics) of the highest-scored plan (the
+    model on the split's device, under its autocast)."""
     model.eval()
+
+    def np_(x: torch.Tensor) -> np.ndarray:
+        return (x.float() if x.is_floating_point() else x).cpu().numpy()
+
     plans, gts, valids, motions, mgts, mvalids, speed_err = [], [], [], [], [], [], []
     n = split.n
     for b, i in enumerate(range(0, n, batch_size)):
         if max_batches and b >= max_batches:
             break
         batch = split.batch(torch.arange(i, min(i + batch_size, n)))
-        out = model(batch)
-        plans.append(best_plan(out).numpy())
-        gts.append(batch["agent_fut"][:, 0].numpy())
-        valids.append(batch["agent_fut_valid"][:, 0].numpy())
+        with autocast(split.device):
+            out = model(batch)
+        plans.append(np_(best_plan(out)))
+        gts.append(np_(batch["agent_fut"][:, 0]))
+        valids.append(np_(batch["agent_fut_valid"][:, 0]))
         others = batch["agent_mask"].clone()
         others[:, 0] = False
-        motions.append(out["motion"][others].numpy())
-        mgts.append(batch["agent_fut"][others].numpy())
-        mvalids.append(batch["agent_fut_valid"][others].numpy())
-        speed_err.append((out["state"][:, 0] - batch["ego_state"][:, 0]).abs().numpy())
+        motions.append(np_(out["motion"][others]))
+        mgts.append(np_(batch["agent_fut"][others]))
+        mvalids.append(np_(batch["agent_fut_valid"][others]))
+        speed_err.append(np_((out["state"][:, 0].float() - batch["ego_state"][:, 0]).abs()))
     res = plan_l2(np.concatenate(plans), np.concatenate(gts), np.concatenate(valids))
     res.update(motion_metrics(np.concatenate(motions), np.concatenate(mgts),
                               np.concatenate(mvalids)))
@@ -218,13 +233,25 @@ def evaluate(model: FUMP, split: Split, batch_size: int = 64, max_batches: int =
 def save_checkpoint(path: Path, model: FUMP, opt: torch.optim.Optimizer, cfg: TrainConfig,
                     step: int, rows: list[dict], best: float, best_cl: float = -math.inf
                     ) -> None:
-    """Atomic: the previous checkpoint stays whole until the new one is complete."""
+    """Atomic: the previous checkpoint stays whole until the new one is complete. Every
+    tensor is stored on the CPU, so a checkpoint trained on a GPU loads anywhere."""
     buf = io.BytesIO()
     torch.save({"format": CHECKPOINT_FORMAT, "model_config": model.cfg.to_dict(),
-                "train_config": to_dict(cfg), "model": model.state_dict(),
-                "optimizer": opt.state_dict(), "step": step, "rows": rows, "best": best,
+                "train_config": to_dict(cfg), "model": _on_cpu(model.state_dict()),
+                "optimizer": _on_cpu(opt.state_dict()), "step": step, "rows": rows, "best": best,
                 "best_cl": best_cl}, buf)
     write_atomic(path, buf.getvalue())
+
+
+def _on_cpu(obj):
+    """A (nested) state dict with every tensor on the CPU."""
+    if isinstance(obj, torch.Tensor):
+        return obj.detach().cpu()
+    if isinstance(obj, dict):
+        return {k: _on_cpu(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return type(obj)(_on_cpu(v) for v in obj)
+    return obj
 
 
 def init_weights(model: FUMP, path: str | Path) -> None:
@@ -339,21 +366,32 @@ def _train(cfg: TrainConfig, out: Path, progress: bool, stop_after: int | None, 
     if cfg.batch_size % size:
         raise ValueError(f"TrainConfig.batch_size ({cfg.batch_size}) must be a multiple of the "
                          f"number of processes ({size})")
+    device = resolve_device(cfg.device)  # a missing GPU is refused before any work
+    if device.type == "cuda" and size > 1:
+        raise ValueError("TrainConfig.device: DDP runs on the CPU (gloo); train on a GPU in "
+                         "one process")
     lead = rank == 0  # the process that validates, selects and writes
     local = cfg.batch_size // size
     rows_of_rank = slice(rank * local, (rank + 1) * local)
     out.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(cfg.threads)
-    torch.use_deterministic_algorithms(True)
+    if device.type == "cuda":
+        # Deterministic where CUDA has such kernels (cuBLAS needs its workspace fixed),
+        # a warning where it has none: bf16 training is not bit-reproducible anyway.
+        os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
+        torch.use_deterministic_algorithms(True, warn_only=True)
+    else:
+        torch.use_deterministic_algorithms(True)
     # Deterministic kernels, but without the NaN fill of every new tensor that comes with
     # them (a debugging aid): it changes no result (weights bit-identical) and costs time.
     torch.utils.deterministic.fill_uninitialized_memory = False
-    train_split = Split(cfg.data, "train", cfg.extra_data, cfg.train_scenes)
-    val_split = Split(cfg.data, "val")
+    train_split = Split(cfg.data, "train", cfg.extra_data, cfg.train_scenes, device)
+    val_split = Split(cfg.data, "val", device=device)
     torch.manual_seed(cfg.seed)
-    model = FUMP(cfg.model)
+    model = FUMP(cfg.model)  # initialised on the CPU: the same weights on every device
     if cfg.init:
         init_weights(model, cfg.init)
+    model.to(device)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     rows: list[dict] = []
     start, best, best_cl = 0, math.inf, -math.inf
@@ -403,8 +441,9 @@ def _train(cfg: TrainConfig, out: Path, progress: bool, stop_after: int | None, 
         if cfg.perturb > 0:
             batch = perturb_ego(batch, gen, cfg.perturb, cfg.perturb_offset, cfg.perturb_yaw,
                                 cfg.perturb_recover)
-        result = forward(batch, gen)
-        loss, parts = model.loss(batch, result, gen)
+        with autocast(device):
+            result = forward(batch, gen)
+            loss, parts = model.loss(batch, result, gen)
         opt.zero_grad(set_to_none=True)
         loss.backward()  # DDP: the gradients are averaged over the processes here
         torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.clip)
@@ -458,7 +497,7 @@ def _train(cfg: TrainConfig, out: Path, progress: bool, stop_after: int | None, 
                "val_samples": val_split.n,
                "final": {k: v for k, v in (rows[-1] if rows else {}).items()},
                "best_select_pdms": best_cl if cfg.select_every else None,
-               "threads": cfg.threads, "processes": size}
+               "threads": cfg.threads, "processes": size, "device": device_name(device)}
     if lead:
         write_csv(out / "metrics.csv", rows)
         plot_curves(out / "loss_curve.png", rows, f"{cfg.model.variant} on {cfg.data}")

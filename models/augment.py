@@ -34,9 +34,10 @@ def perturb_ego(batch: dict[str, torch.Tensor], generator: Generator, p: float =
                 step: float = 0.5) -> dict[str, torch.Tensor]:
     """A copy of ``batch`` with the ego of some samples perturbed (see the module doc)."""
     B = batch["agent_hist"].shape[0]
-    on = rand(generator, B) < p
-    dy = (rand(generator, B) * 2 - 1) * offset * on
-    dpsi = (rand(generator, B) * 2 - 1) * yaw * on
+    dev = batch["agent_hist"].device
+    on = rand(generator, B, device=dev) < p
+    dy = (rand(generator, B, device=dev) * 2 - 1) * offset * on
+    dpsi = (rand(generator, B, device=dev) * 2 - 1) * yaw * on
     if not bool(on.any()):
         return batch
     return move_ego(batch, dy, dpsi, recover, step)
@@ -76,7 +77,7 @@ def move_ego(batch: dict[str, torch.Tensor], dy: torch.Tensor, dpsi: torch.Tenso
     moved_xy = to_p(fut[..., :2], 2)
     moved_yaw = fut[..., 2] - dpsi.view(B, 1, 1)  # (B, A, T): per sample, every agent, step
     T = fut.shape[2]
-    t = torch.arange(1, T + 1, dtype=fut.dtype) * step
+    t = torch.arange(1, T + 1, dtype=fut.dtype, device=fut.device) * step
     x = torch.clamp(t / recover, 0.0, 1.0)
     w = (x * x * (3 - 2 * x)).view(1, T, 1)  # 0 -> 1: from "as before" to the expert path
     ego_xy = w * moved_xy[:, 0] + (1 - w) * fut[:, 0, :, :2]

@@ -273,7 +273,7 @@ class FUMP(nn.Module):
             out["agent_hist"] = hist
         if self.training and cfg.state_dropout > 0 and "ego_state" in batch:
             s = batch["ego_state"]
-            drop = rand(generator, s.shape[0]) < cfg.state_dropout
+            drop = rand(generator, s.shape[0], device=s.device) < cfg.state_dropout
             keep = torch.ones_like(s)
             keep[:, list(DROPPED_STATE)] = (~drop).to(s.dtype)[:, None]
             out["ego_state"] = s * keep
@@ -370,7 +370,7 @@ class FUMP(nn.Module):
             if self.training or not cfg.stp_at_eval:
                 state = self._state(batch)
                 if self.training and cfg.state_mask_p > 0:
-                    keep = rand(generator, B, 1) >= cfg.state_mask_p
+                    keep = rand(generator, B, 1, device=state.device) >= cfg.state_mask_p
                     state = state * keep.to(state.dtype)
             else:
                 state = state_pred.detach()
@@ -403,16 +403,17 @@ class FUMP(nn.Module):
         local = y[..., :-1].unflatten(-1, (cfg.future, 3))  # (B, K, T, 3); y[..., -1]: scores
         local = torch.cat((local[..., :2] * TRAJ_SCALE, local[..., 2:]), -1)
         plan = self._plan_poses(local, batch, pos, cs, True)
-        t = torch.arange(1, cfg.future + 1, dtype=hist.dtype) * cfg.step
+        t = torch.arange(1, cfg.future + 1, dtype=hist.dtype, device=hist.device) * cfg.step
         cv = pos[:, :, None] + vel[:, :, None] * t[None, None, :, None]  # (B, A, T, 2)
         motion = cv[:, :, None].expand(B, A, cfg.modes, cfg.future, 2)
         yaw = torch.atan2(cs[..., 1], cs[..., 0])[:, :, None, None, None].expand(
             B, A, cfg.modes, cfg.future, 1)
         state_pred = self.stp(x)
-        scale = torch.tensor(STATE_SCALE, dtype=x.dtype)
+        scale = torch.tensor(STATE_SCALE, dtype=x.dtype, device=x.device)
         return {"plan": plan, "plan_scores": y[..., -1], "plan1": plan, "plan1_scores": y[..., -1],
                 "motion": motion, "motion_full": torch.cat((motion, yaw), -1),
-                "motion_scores": torch.zeros(B, A, cfg.modes), "state_norm": state_pred,
+                "motion_scores": torch.zeros(B, A, cfg.modes, device=hist.device),
+                "state_norm": state_pred,
                 "state": state_pred * scale}
 
     # -- losses -------------------------------------------------------------------------------
@@ -481,7 +482,7 @@ class FUMP(nn.Module):
 def best_plan(out: dict[str, torch.Tensor]) -> torch.Tensor:
     """The highest-scored plan (B, T, 3)."""
     k = out["plan_scores"].argmax(-1)
-    return out["plan"][torch.arange(k.shape[0]), k]
+    return out["plan"][torch.arange(k.shape[0], device=k.device), k]
 
 
 def ego_l2(out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor]) -> torch.Tensor:

@@ -41,24 +41,30 @@ class BatchGenerator:
     total: int
     start: int = 0
 
-    def rand(self, n: int, *shape: int) -> torch.Tensor:
+    def rand(self, n: int, *shape: int, device: torch.device | str | None = None
+             ) -> torch.Tensor:
         """Uniform [0, 1) draws (n, *shape) for this process's n samples (the global batch's
-        rows ``start : start + n`` of one (total, *shape) draw)."""
+        rows ``start : start + n`` of one (total, *shape) draw), drawn on the CPU and moved
+        to ``device``."""
         if self.start + n > self.total:
             raise ValueError(f"BatchGenerator: rows {self.start}:{self.start + n} of a "
                              f"{self.total}-sample batch")
-        return torch.rand(self.total, *shape, generator=self.generator)[self.start:self.start + n]
+        draw = torch.rand(self.total, *shape, generator=self.generator)
+        return draw[self.start:self.start + n].to(device or "cpu")
 
 
 Generator = torch.Generator | BatchGenerator | None
 
 
-def rand(generator: Generator, n: int, *shape: int) -> torch.Tensor:
+def rand(generator: Generator, n: int, *shape: int,
+         device: torch.device | str | None = None) -> torch.Tensor:
     """Per-sample uniform draws (n, *shape): a plain generator draws n rows, a
-    :class:`BatchGenerator` this process's rows of the global batch."""
+    :class:`BatchGenerator` this process's rows of the global batch. The draws are made on
+    the CPU (the generators are CPU generators) and moved to ``device``: the same numbers
+    on every device."""
     if isinstance(generator, BatchGenerator):
-        return generator.rand(n, *shape)
-    return torch.rand(n, *shape, generator=generator)
+        return generator.rand(n, *shape, device=device)
+    return torch.rand(n, *shape, generator=generator).to(device or "cpu")
 
 
 def base(generator: Generator) -> torch.Generator | None:

@@ -11,6 +11,7 @@ import numpy as np
 import torch
 
 from models.data import to_tensors
+from models.device import autocast, resolve_device, to_device
 from models.fump import FUMP, load_checkpoint
 from planners.base import PlanContext, Planner, Trajectory
 from planners.rules import PDMClosed
@@ -42,11 +43,20 @@ def select_mode(plans: np.ndarray, scores: np.ndarray, command: np.ndarray | Non
 
 
 class LearnedPlanner(Planner):
-    """Runs a trained variant on samples; ``use_command`` turns command-aware selection on."""
+    """Runs a trained variant on samples; ``use_command`` turns command-aware selection on.
+    ``device`` (models.device: auto, cpu, cuda) is where the model runs; None: a
+    checkpoint on the CPU, a model object where it is. The samples go there and the outputs
+    come back to the CPU as float32 numpy arrays."""
 
     def __init__(self, model: FUMP | str | Path, use_command: bool = True,
-                 overrides: dict | None = None):
+                 overrides: dict | None = None, device: str | None = None):
         """``overrides``: model config fields that leave the weights alone (stp_at_eval)."""
+        if device is not None:
+            self.device = resolve_device(device)
+        elif isinstance(model, (str, Path)):
+            self.device = torch.device("cpu")
+        else:
+            self.device = next(model.parameters()).device
         if isinstance(model, (str, Path)):
             model, meta = load_checkpoint(model, **(overrides or {}))
             train = dict(meta.get("train_config", {}))
@@ -75,15 +85,18 @@ class LearnedPlanner(Planner):
             # apart by what differs between them (eval_closed.seed_grouping).
             self.recipe_fields = {**{k: v for k, v in train.items() if k != "model"},
                                   **{f"model.{k}": v for k, v in train.get("model", {}).items()}}
-        self.model = model.eval()
+        self.model = model.eval().to(self.device)
         self.use_command = use_command
         self.name = self.model.cfg.variant
         self.dt = float(self.model.cfg.step)
 
     @torch.no_grad()
     def outputs(self, samples: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-        batch = to_tensors(samples)
-        return {k: v.numpy() for k, v in self.model(batch).items()}
+        batch = to_device(to_tensors(samples), self.device)
+        with autocast(self.device):
+            out = self.model(batch)
+        return {k: (v.float() if v.is_floating_point() else v).cpu().numpy()
+                for k, v in out.items()}
 
     def plan_with_outputs(self, samples: dict[str, np.ndarray]
                           ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
