@@ -298,6 +298,16 @@ def cmd_report(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_guard(args: argparse.Namespace) -> int:
+    from experiments.guard import GuardConfig, markdown, run_guard
+
+    res = run_guard(args.reference, args.candidate, args.out,
+                    GuardConfig(pdms_margin=args.pdms_margin, success_margin=args.success_margin))
+    print(markdown(res))
+    print(f"wrote {args.out}/guard.json, guard.md")
+    return 0 if res["passed"] else 1
+
+
 def cmd_dagger(args: argparse.Namespace) -> int:
     from experiments.config import load_config, save_toml
     from experiments.dagger import DaggerConfig, markdown, run_dagger
@@ -460,6 +470,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, default=Path("runs/report"), help="report folder")
     p.set_defaults(func=cmd_report)
 
+    p = sub.add_parser("guard", help="closed-loop guard of a training recipe: a candidate's "
+                                     "eval-closed run against a reference recipe's on the "
+                                     "same scenes, per variant over the training seeds")
+    p.add_argument("--reference", type=Path, required=True,
+                   help="eval-closed run folder of the reference recipe's checkpoints")
+    p.add_argument("--candidate", type=Path, required=True,
+                   help="eval-closed run folder of the candidate recipe's checkpoints")
+    p.add_argument("--pdms-margin", type=float, default=0.03,
+                   help="the candidate's mean PDMS may be this much below the reference's")
+    p.add_argument("--success-margin", type=float, default=0.05,
+                   help="the candidate's mean success may be this much below the reference's")
+    p.add_argument("--out", type=Path, default=Path("runs/guard"), help="output folder")
+    p.set_defaults(func=cmd_guard)
+
     p = sub.add_parser("dagger", help="closed-loop data for a learned planner: drive, label "
                                       "with the privileged expert, fine-tune (resumable)")
     _add_config_args(p)
@@ -537,6 +561,8 @@ EXAMPLES = {
              "--episodes 3 --out runs/sweep",
     "report": "fump report --eval-open runs/eval-open --eval-closed runs/closed --out "
               "runs/report",
+    "guard": "fump guard --reference runs/closed-v2 --candidate runs/closed-v3 --out "
+             "runs/guard-v3",
     "dagger": "fump dagger --checkpoint runs/fump/last.pt --data data/demos --rounds 3 "
               "--out runs/dagger-fump",
     "study": "fump study --preset quick",

@@ -1,0 +1,174 @@
+"""``fump guard``: does a faster training recipe still drive as well as the one it replaces?
+
+Two finished ``eval-closed`` runs on the same scenes (the same seed root, episodes, splits
+and closed-loop config), one holding the reference recipe's checkpoints, one the candidate
+recipe's, each variant with several training seeds. Per variant (learned planners pooled
+over their seeds by eval_closed.seed_grouping) the candidate passes when
+
+- its mean PDMS over the seeds is at least the reference's minus ``pdms_margin`` (0.03),
+- its mean success at least the reference's minus ``success_margin`` (0.05),
+- and none of its seeds is below the reference's worst seed, in PDMS and in success.
+
+Beside the verdict: each seed's PDMS / success / DAC, and the paired difference per scene
+(candidate minus reference, each side first averaged over its seeds) with its 95 %
+t-interval over the scenes. Three seeds cannot give a statistical non-inferiority bound
+when one seed's spread is ~0.1 PDMS; this is the practical guard of the throughput issue.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from experiments.config import write_json
+from experiments.metrics import t_interval
+from sim.files import write_atomic
+
+KEYS = ("pdms", "success", "dac")
+SCENE_KEYS = ("seed", "episodes", "splits", "closed_loop", "use_command", "device")
+"""What must agree between the two runs for their scenes and episodes to be comparable."""
+
+
+@dataclass(frozen=True)
+class GuardConfig:
+    pdms_margin: float = 0.03
+    success_margin: float = 0.05
+
+    def __post_init__(self) -> None:
+        if self.pdms_margin < 0 or self.success_margin < 0:
+            raise ValueError("GuardConfig: the margins must be >= 0")
+
+
+def per_seed_scene(records: list[dict]) -> dict[str, dict[int, dict[tuple, dict]]]:
+    """Learned planners' episodes as {variant: {train seed: {(family, k): scores}}} (the
+    variant of the planner's name; rule-based planners and records without a seed are left
+    out). A variant with two recipes in one run is refused: the guard compares one recipe
+    per run."""
+    from experiments.eval_closed import seed_grouping, variant_of
+
+    group = seed_grouping(records)
+    out: dict[str, dict[int, dict[tuple, dict]]] = {}
+    groups: dict[str, str] = {}
+    for r in records:
+        if r.get("train_seed") is None:
+            continue
+        v = variant_of(r["planner"])
+        g = group(r)
+        if groups.setdefault(v, g) != g:
+            raise ValueError(f"{v}: two recipes in one run ({groups[v]!r}, {g!r}); give each "
+                             f"recipe its own eval-closed run")
+        cell = out.setdefault(v, {}).setdefault(int(r["train_seed"]), {})
+        cell[(r["family"], int(r["k"]))] = {k: float(r["scores"][k]) for k in KEYS}
+    return out
+
+
+def compare(reference: dict[int, dict[tuple, dict]], candidate: dict[int, dict[tuple, dict]],
+            cfg: GuardConfig = GuardConfig()) -> dict:
+    """The guard for one variant: {seed: {scene: scores}} of each recipe (module docstring).
+    Every seed of both recipes must have driven the same scenes."""
+    scenes = sorted(next(iter(reference.values())))
+    for name, side in (("reference", reference), ("candidate", candidate)):
+        for seed, cells in side.items():
+            if sorted(cells) != scenes:
+                raise ValueError(f"guard: the {name} recipe's seed {seed} drove other scenes "
+                                 f"than the reference's seed {next(iter(reference))}")
+    out: dict = {"scenes": len(scenes), "reference_seeds": sorted(reference),
+                 "candidate_seeds": sorted(candidate), "per_seed": {}, "mean": {},
+                 "paired": {}, "checks": {}}
+    for side, data in (("reference", reference), ("candidate", candidate)):
+        out["per_seed"][side] = {
+            k: [float(np.mean([data[s][sc][k] for sc in scenes])) for s in sorted(data)]
+            for k in KEYS}
+        out["mean"][side] = {k: float(np.mean(out["per_seed"][side][k])) for k in KEYS}
+    for k in KEYS:
+        # Per scene: each recipe's mean over its seeds, then candidate minus reference.
+        d = [np.mean([candidate[s][sc][k] for s in candidate])
+             - np.mean([reference[s][sc][k] for s in reference]) for sc in scenes]
+        mean, half = t_interval(d)
+        out["paired"][k] = {"mean": mean, "ci95": half, "per_scene": [float(x) for x in d]}
+    checks = out["checks"]
+    for k, margin in (("pdms", cfg.pdms_margin), ("success", cfg.success_margin)):
+        ref_mean, cand_mean = out["mean"]["reference"][k], out["mean"]["candidate"][k]
+        checks[f"{k}_mean"] = {"candidate": cand_mean, "bound": ref_mean - margin,
+                               "ok": bool(cand_mean >= ref_mean - margin - 1e-12)}
+        worst = min(out["per_seed"]["reference"][k])
+        cand_worst = min(out["per_seed"]["candidate"][k])
+        checks[f"{k}_worst_seed"] = {"candidate": cand_worst, "bound": worst,
+                                     "ok": bool(cand_worst >= worst - 1e-12)}
+    out["passed"] = all(c["ok"] for c in checks.values())
+    return out
+
+
+def _records(run: Path) -> tuple[dict, list[dict]]:
+    cfg_path = run / "config.json"
+    if not cfg_path.is_file():
+        raise FileNotFoundError(f"{run}: not a finished eval-closed run (no config.json)")
+    eps = sorted((run / "episodes").glob("*.json"))
+    if not eps:
+        raise ValueError(f"{run}: no episodes")
+    return json.loads(cfg_path.read_text()), [json.loads(p.read_text()) for p in eps]
+
+
+def run_guard(reference: Path, candidate: Path, out: Path,
+              cfg: GuardConfig = GuardConfig()) -> dict:
+    """Compare the two runs' learned planners variant by variant; write guard.json and
+    guard.md to ``out``."""
+    (ref_cfg, ref_recs), (cand_cfg, cand_recs) = _records(Path(reference)), _records(
+        Path(candidate))
+    for k in SCENE_KEYS:
+        if ref_cfg.get(k) != cand_cfg.get(k):
+            raise ValueError(f"guard: the runs differ in {k!r} ({ref_cfg.get(k)!r} vs "
+                             f"{cand_cfg.get(k)!r}): their episodes are not on the same "
+                             f"scenes under the same conditions")
+    ref, cand = per_seed_scene(ref_recs), per_seed_scene(cand_recs)
+    common = [v for v in ref if v in cand]
+    if not common:
+        raise ValueError(f"guard: no learned variant in both runs (reference {sorted(ref)}, "
+                         f"candidate {sorted(cand)})")
+    res = {"reference": str(reference), "candidate": str(candidate),
+           "margins": {"pdms": cfg.pdms_margin, "success": cfg.success_margin},
+           "split": "dev", "scene_root": ref_cfg.get("seed"),
+           "variants": {v: compare(ref[v], cand[v], cfg) for v in common}}
+    res["passed"] = all(r["passed"] for r in res["variants"].values())
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    write_json(out / "guard.json", res)
+    write_atomic(out / "guard.md", markdown(res))
+    return res
+
+
+def markdown(res: dict) -> str:
+    m = res["margins"]
+    lines = ["# Recipe guard (closed loop)", "",
+             f"Reference: `{res['reference']}`; candidate: `{res['candidate']}`; scene root "
+             f"{res['scene_root']} ({res['split']}). The candidate passes a variant when its "
+             f"mean PDMS is at least the reference's − {m['pdms']:g}, its mean success at "
+             f"least the reference's − {m['success']:g}, and its worst seed is not below the "
+             "reference's worst seed (PDMS and success). Paired: per scene, the candidate's "
+             "mean over its seeds minus the reference's, mean ± 95 % t-interval over the "
+             "scenes.", "",
+             "| variant | recipe | seeds | PDMS per seed | success per seed | DAC per seed | "
+             "mean PDMS | mean success | mean DAC |", "|---|---|---|---|---|---|---|---|---|"]
+    for v, r in res["variants"].items():
+        for side in ("reference", "candidate"):
+            ps, mn = r["per_seed"][side], r["mean"][side]
+            lines.append(f"| {v} | {side} | {', '.join(map(str, r[side + '_seeds']))} | "
+                         + " | ".join(", ".join(f"{x:.3f}" for x in ps[k]) for k in KEYS)
+                         + " | " + " | ".join(f"{mn[k]:.3f}" for k in KEYS) + " |")
+    lines += ["", "| variant | scenes | paired Δ PDMS | paired Δ success | paired Δ DAC | "
+              "PDMS mean | PDMS worst seed | success mean | success worst seed | verdict |",
+              "|---|---|---|---|---|---|---|---|---|---|"]
+    for v, r in res["variants"].items():
+        p, c = r["paired"], r["checks"]
+        cell = lambda name: (f"{c[name]['candidate']:.3f} ≥ {c[name]['bound']:.3f} "  # noqa: E731
+                             f"{'✓' if c[name]['ok'] else '✗'}")
+        lines.append(f"| {v} | {r['scenes']} | "
+                     + " | ".join(f"{p[k]['mean']:+.3f} ± {p[k]['ci95']:.3f}" for k in KEYS)
+                     + f" | {cell('pdms_mean')} | {cell('pdms_worst_seed')} | "
+                       f"{cell('success_mean')} | {cell('success_worst_seed')} | "
+                       f"{'passed' if r['passed'] else 'failed'} |")
+    lines += ["", f"Overall: {'passed' if res['passed'] else 'failed'}.", ""]
+    return "\n".join(lines)
