@@ -68,7 +68,11 @@ def bench_sim(seconds: float = 2.0, counts: tuple[int, ...] = (1, 8, 16, 32)) ->
 
 def bench_mpc() -> None:
     """Per-step cost of the RTI MPC (N = 30) against IPOPT's warm-started NMPC, both driving
-    the tracking suite in closed loop on MuJoCo, and the suite's errors of every tracker."""
+    the tracking suite in closed loop on MuJoCo, and the suite's errors of every tracker;
+    the RTI MPC also with its linearisation on CasADi's virtual machine (the uncompiled
+    reference, same numbers) and its step's ratio to OSQP's own solve time."""
+    from dataclasses import replace
+
     from experiments.tracking_suite import manoeuvres, run_manoeuvre, suite_world
     from mpc.model import BicycleParams
     from mpc.tracking import MPCConfig, MPCTracker, NMPCTracker, PurePursuitTracker, StanleyTracker
@@ -78,7 +82,9 @@ def bench_mpc() -> None:
     # IPOPT twice: at the tolerance the tests check the QP against (1e-8), and at OSQP's own
     # (cfg.eps), the fairer speed comparison.
     loose = f"NMPC (IPOPT, tol {cfg.eps:g})"
+    vm = "MPC (OSQP, RTI, CasADi VM)"
     trackers = {"MPC (OSQP, RTI)": MPCTracker(params, cfg),
+                vm: MPCTracker(params, replace(cfg, compiled=False)),
                 "NMPC (IPOPT)": NMPCTracker(params, cfg),
                 loose: NMPCTracker(params, cfg, {"ipopt.tol": cfg.eps}),
                 "pure pursuit + PID": PurePursuitTracker(params),
@@ -95,18 +101,22 @@ def bench_mpc() -> None:
           "median |")
     print("|---|---|---|---|---|---|")
     med = {}
-    for name in ("MPC (OSQP, RTI)", "NMPC (IPOPT)", loose):
+    for name in ("MPC (OSQP, RTI)", vm, "NMPC (IPOPT)", loose):
         st = timings[name]
         t = np.array([s.solve_time for s in st]) * 1e3
         sv = np.array([s.solver_time for s in st]) * 1e3
         it = np.array([s.iterations for s in st])
         med[name] = np.median(t)
+        med[name + " solver"] = np.median(sv)
         print(f"| {name} | {len(t)} | {np.median(t):.3f} | {np.percentile(t, 99):.3f} | "
               f"{np.median(sv):.3f} | {np.median(it):.0f} |")
     rti = med["MPC (OSQP, RTI)"]
     print(f"ratio IPOPT / RTI-MPC (median): {med['NMPC (IPOPT)'] / rti:.1f}x at tol 1e-8, "
           f"{med[loose] / rti:.1f}x at tol {cfg.eps:g}")
-    print("targets: median <= 0.6 ms, p99 <= 2 ms, >= 8x faster than IPOPT\n")
+    for name in ("MPC (OSQP, RTI)", vm):
+        print(f"{name}: step / OSQP solve alone (median) {med[name] / med[name + ' solver']:.2f}x")
+    print("targets: median <= 0.6 ms, p99 <= 2 ms, >= 8x faster than IPOPT, step <= 1.5x the "
+          "solve alone\n")
     print("Tracking suite, RMS lateral [m] / heading [rad] / speed [m/s]:")
     names = [r.name for r in results["MPC (OSQP, RTI)"]]
     print("| manoeuvre | " + " | ".join(trackers) + " |")

@@ -13,13 +13,20 @@ steering angle and the realised acceleration as states:
 ``dynamic`` swaps in a dynamic bicycle with linear tyres (states px, py, yaw, vx, vy, r,
 delta, a); it matches the kinematic one at low lateral acceleration and is an option for
 studies at the handling limit. Both are discretised with RK4 and exported with their
-Jacobians as CasADi Functions mapped over the horizon.
+Jacobians as CasADi Functions mapped over the horizon. The mapped linearisation, which the
+RTI MPC evaluates at every control step, is compiled to C once per machine
+(:func:`compiled`; the same numbers as CasADi's virtual machine, ~9x faster).
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
+import os
+import shutil
+import subprocess
+import tempfile
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
@@ -164,15 +171,17 @@ class DiscreteModel:
     b_pattern: np.ndarray
     """(nx, nu) bool: the structural non-zeros of B = dF/du."""
 
-    def evaluator(self):
+    def evaluator(self, compile: bool = True):
         """A low-overhead evaluation of :attr:`linearised` through CasADi's FunctionBuffer:
         ``f(xs (N, nx), us (N, nu)) -> (N, nx*nx + nx*nu + nx)`` row per step (the
         column-major (nx, N) inputs are the row-major (N, nx) arrays). The returned array
-        is reused by the next call."""
-        N = self.linearised.size2_in(0)
+        is reused by the next call. ``compile``: through the C build of :func:`compiled`
+        (the same numbers), else CasADi's virtual machine."""
+        fn = compiled(self.linearised) if compile else self.linearised
+        N = fn.size2_in(0)
         xb, ub = np.zeros(N * self.nx), np.zeros(N * self.nu)
-        out = np.zeros((N, self.linearised.size1_out(0)))
-        buf, run = self.linearised.buffer()
+        out = np.zeros((N, fn.size1_out(0)))
+        buf, run = fn.buffer()
         buf.set_arg(0, memoryview(xb))
         buf.set_arg(1, memoryview(ub))
         buf.set_res(0, memoryview(out.reshape(-1)))
@@ -228,6 +237,54 @@ def discretise(params: BicycleParams, dt: float, horizon: int,
         ca.reshape(A.T, -1, 1), ca.reshape(B.T, -1, 1), c)))])
     return DiscreteModel(nx=nx, nu=2, dt=dt, step=F, linearised=lin.map(horizon),
                          a_pattern=pattern(A), b_pattern=pattern(B))
+
+
+CACHE_ENV = "FUMP_CACHE"
+"""Environment variable of the cache folder of compiled CasADi functions (default
+``~/.cache/fump-physics``)."""
+_COMPILED: dict[str, ca.Function] = {}
+
+
+def cache_dir() -> Path:
+    return Path(os.environ.get(CACHE_ENV) or Path.home() / ".cache" / "fump-physics")
+
+
+def compiled(fn: ca.Function) -> ca.Function:
+    """``fn`` generated as C, compiled with the system's C compiler (``cc``, ``-O2``, no
+    fast-math: the same double arithmetic as CasADi's virtual machine, checked in the tests)
+    and loaded as a CasADi external; cached per process and on disk by the hash of the C
+    source, so a machine compiles each function once (~0.3 s). Without a C compiler, or if
+    compiling fails, ``fn`` itself (the virtual machine: same numbers, slower)."""
+    cc = shutil.which(os.environ.get("CC", "cc")) or shutil.which("gcc")
+    if cc is None:
+        return fn
+    with tempfile.TemporaryDirectory() as tmp:
+        gen = ca.CodeGenerator("f.c", {"with_header": False})
+        gen.add(fn)
+        gen.generate(tmp + os.sep)
+        source = (Path(tmp) / "f.c").read_bytes()
+    key = hashlib.sha1(source + ca.__version__.encode()).hexdigest()[:16]
+    if key in _COMPILED:
+        return _COMPILED[key]
+    lib = cache_dir() / f"{fn.name()}-{key}.so"
+    try:
+        if not lib.exists():
+            lib.parent.mkdir(parents=True, exist_ok=True)
+            src = lib.with_suffix(f".{os.getpid()}.c")
+            part = lib.with_suffix(f".{os.getpid()}.part")
+            src.write_bytes(source)
+            try:
+                subprocess.run([cc, "-O2", "-fPIC", "-shared", str(src), "-o", str(part)],
+                               check=True, capture_output=True, timeout=120)
+                os.replace(part, lib)  # atomic: another process sees all of it or nothing
+            finally:
+                src.unlink(missing_ok=True)
+                part.unlink(missing_ok=True)
+        ext = ca.external(fn.name(), str(lib))
+    except (OSError, subprocess.SubprocessError, RuntimeError):
+        return fn
+    _COMPILED[key] = ext
+    return ext
 
 
 def pattern(m: ca.SX) -> np.ndarray:

@@ -163,6 +163,9 @@ class MPCConfig:
     similar magnitude anyway (same iteration counts over the tracking suite with 0 or 10)."""
     kind: str = "kinematic"
     """Model: kinematic or dynamic bicycle."""
+    compiled: bool = True
+    """Evaluate the linearisation through its C build (mpc.model.compiled: the same numbers,
+    ~9x faster); False: CasADi's virtual machine (the benchmark's reference row)."""
 
     def __post_init__(self) -> None:
         if self.horizon < 2:
@@ -399,7 +402,7 @@ class MPCTracker(Tracker):
         self.model: DiscreteModel = discretise(params, cfg.dt, cfg.horizon, cfg.kind)
         self.nx, self.nu, self.N = self.model.nx, 2, cfg.horizon
         self.qp = TrackingQP(params, cfg, self.nx, self.model.a_pattern, self.model.b_pattern)
-        self._linearise = self.model.evaluator()
+        self._linearise = self.model.evaluator(cfg.compiled)
         self.solver = osqp.OSQP()
         settings = dict(eps_abs=cfg.eps, eps_rel=cfg.eps, max_iter=cfg.max_iter,
                         warm_starting=True, polishing=False, verbose=False,

@@ -250,3 +250,26 @@ def test_reference_from_a_plan_starts_at_the_ego_state():
     assert abs(np.arctan2(fv[1], fv[0]) - yaw0) > 0.02 or abs(np.hypot(*fv) - v0) > 0.5
     with pytest.raises(ValueError, match="start_speed"):
         Reference.from_plan(plan, 0.5, np.zeros(2), 0.0, 0.0, speed=float("nan"))
+
+
+def test_the_compiled_linearisation_gives_the_virtual_machines_numbers(tmp_path, monkeypatch):
+    """mpc.model.compiled: the C build of the mapped linearisation returns exactly what
+    CasADi's virtual machine does (both models, random states and inputs); without a C
+    compiler the function itself is used."""
+    import mpc.model as mm
+
+    monkeypatch.setenv(mm.CACHE_ENV, str(tmp_path))
+    monkeypatch.setattr(mm, "_COMPILED", {})
+    rng = np.random.default_rng(3)
+    for kind in ("kinematic", "dynamic"):
+        m = mm.discretise(BicycleParams.load(), 0.1, 8, kind)
+        fast = mm.compiled(m.linearised)
+        assert fast is not m.linearised and list(tmp_path.glob("*.so"))
+        X, U = rng.normal(size=(m.nx, 8)), rng.normal(size=(2, 8))
+        assert np.array_equal(np.asarray(m.linearised(X, U)), np.asarray(fast(X, U)))
+        ev = m.evaluator()  # the MPC's buffer evaluation goes through the compiled one
+        assert np.array_equal(ev(X.T.copy(), U.T.copy()),
+                              np.asarray(m.linearised(X, U)).T)
+    monkeypatch.setattr(mm.shutil, "which", lambda name: None)
+    m = mm.discretise(BicycleParams.load(), 0.1, 8)
+    assert mm.compiled(m.linearised) is m.linearised
