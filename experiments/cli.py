@@ -121,6 +121,11 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
         bench_models.main(calls=max(int(args.seconds * 100), 200), device=args.device or "cpu")
         return 0
+    if args.target == "batching":
+        from experiments import bench_batching
+
+        bench_batching.main()
+        return 0
     if args.target == "gpu":
         from experiments import bench_gpu
 
@@ -510,9 +515,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_study)
 
     p = sub.add_parser("bench", help="benchmarks that print ratios to a same-run reference")
-    p.add_argument("target", choices=["sim", "mpc", "generate", "model", "closed", "env", "gpu"],
+    p.add_argument("target", choices=["sim", "mpc", "generate", "model", "closed", "env", "gpu",
+                                        "batching"],
                    help="what to benchmark (gpu: training and planning on the device beside "
-                        "the CPU, under 10 min)")
+                        "the CPU, under 10 min; batching: whether one batched forward can "
+                        "plan several closed-loop episodes)")
     p.add_argument("--device", default=None, choices=["auto", "cpu", "cuda"],
                    help="model: where the models run (default cpu); gpu: the device measured "
                         "beside the CPU (default auto)")

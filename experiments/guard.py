@@ -161,14 +161,16 @@ def markdown(res: dict) -> str:
     lines += ["", "| variant | scenes | paired Δ PDMS | paired Δ success | paired Δ DAC | "
               "PDMS mean | PDMS worst seed | success mean | success worst seed | verdict |",
               "|---|---|---|---|---|---|---|---|---|---|"]
+    def cell(check: dict) -> str:
+        return (f"{check['candidate']:.3f} ≥ {check['bound']:.3f} "
+                f"{'✓' if check['ok'] else '✗'}")
+
     for v, r in res["variants"].items():
         p, c = r["paired"], r["checks"]
-        cell = lambda name: (f"{c[name]['candidate']:.3f} ≥ {c[name]['bound']:.3f} "  # noqa: E731
-                             f"{'✓' if c[name]['ok'] else '✗'}")
         lines.append(f"| {v} | {r['scenes']} | "
                      + " | ".join(f"{p[k]['mean']:+.3f} ± {p[k]['ci95']:.3f}" for k in KEYS)
-                     + f" | {cell('pdms_mean')} | {cell('pdms_worst_seed')} | "
-                       f"{cell('success_mean')} | {cell('success_worst_seed')} | "
+                     + f" | {cell(c['pdms_mean'])} | {cell(c['pdms_worst_seed'])} | "
+                       f"{cell(c['success_mean'])} | {cell(c['success_worst_seed'])} | "
                        f"{'passed' if r['passed'] else 'failed'} |")
     lines += ["", f"Overall: {'passed' if res['passed'] else 'failed'}.", ""]
     return "\n".join(lines)

@@ -94,3 +94,14 @@ def test_gpu_benchmark_runs_on_the_cpu():
     assert rows["fump"]["real_time_factor"] > 0 and 0 < rows["fump"]["planner_share"] < 1
     md = markdown(res)
     assert "no GPU visible" in md and "| cpu | fump |" in md
+
+
+def test_batching_benchmark_measures_the_batch_difference():
+    """fump bench batching's first part on two real closed-loop samples: the rows are there
+    and the difference is small (torch's CPU kernels are not batch-invariant, so it need not
+    be zero, but it is far below a millimetre)."""
+    from experiments.bench_batching import batch_invariance
+
+    (row,) = batch_invariance(batch=2, variants=("ego_only",))
+    assert row["variant"] == "ego_only" and row["ms_per_sample_1"] > 0
+    assert 0 <= row["max_abs_diff"]["plan"] < 1e-4
