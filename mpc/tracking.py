@@ -367,19 +367,35 @@ def full_p(P_upper: sp.csc_matrix) -> sp.csc_matrix:
     return (P_upper + sp.triu(P_upper, 1).T).tocsc()
 
 
+def _clip(x: float, lo: float, hi: float) -> float:
+    """``np.clip`` of one number, exactly (NaN stays NaN), without numpy's call overhead
+    (the RTI step calls it three times)."""
+    return float(min(max(x, lo), hi))
+
+
 def model_state(params: BicycleParams, nx: int, st: TrackerState) -> np.ndarray:
     """The model's state vector (kinematic: 6, dynamic: 8) of a tracker state."""
-    steer = float(np.clip(st.steer, -params.max_steer, params.max_steer))
+    steer = _clip(st.steer, -params.max_steer, params.max_steer)
     if nx == 6:
         return np.array([st.x, st.y, st.yaw, st.v, steer, st.accel])
     return np.array([st.x, st.y, st.yaw, st.v, 0.0, st.v * math.tan(steer) / params.wheelbase,
                      steer, st.accel])
 
 
+_STEPS: dict[int, np.ndarray] = {}
+
+
+def _steps(n: int) -> np.ndarray:
+    """np.arange(n) as floats, made once per n."""
+    if n not in _STEPS:
+        _STEPS[n] = np.arange(n, dtype=float)
+    return _STEPS[n]
+
+
 def reference_states(reference: Reference, t: float, yaw0: float, N: int, dt: float,
                      nx: int) -> np.ndarray:
     """(N+1, nx) reference states from t on: x, y, yaw, speed set, the rest zero."""
-    r = reference.sample(t + dt * np.arange(N + 1))  # (N+1, 4)
+    r = reference.sample(t + dt * _steps(N + 1))  # (N+1, 4)
     # The reference yaw on the branch nearest the vehicle's own yaw.
     r[:, 2] += 2 * np.pi * np.round((yaw0 - r[0, 2]) / (2 * np.pi))
     xr = np.zeros((N + 1, nx))
@@ -489,9 +505,9 @@ class MPCTracker(Tracker):
     def _to_command(self, steer0: float, u0: np.ndarray) -> Command:
         """The steering angle reached after one control period, and the accel command."""
         p = self.params
-        steer = float(np.clip(steer0 + u0[1] * self.cfg.dt_ctrl, -p.max_steer, p.max_steer))
+        steer = _clip(float(steer0 + u0[1] * self.cfg.dt_ctrl), -p.max_steer, p.max_steer)
         self.last_steer = steer
-        return Command(steer, float(np.clip(u0[0], p.min_accel, p.max_accel)))
+        return Command(steer, _clip(float(u0[0]), p.min_accel, p.max_accel))
 
     def _fallback(self, state: TrackerState, t: float, reason: str) -> tuple[Command, Status]:
         """The previous solution shifted to now while it lasts, then a comfortable stop."""
