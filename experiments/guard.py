@@ -25,9 +25,13 @@ import numpy as np
 
 from experiments.config import write_json
 from experiments.metrics import t_interval
+from experiments.stats import components, detectable, paired_bootstrap, seeds_needed
 from sim.files import write_atomic
 
 KEYS = ("pdms", "success", "dac")
+TARGET_EFFECT = {"pdms": 0.027, "success": 0.05}
+"""Differences the power line asks about: the paper's +2.7 PDMS points, +5 points of
+success."""
 SCENE_KEYS = ("seed", "episodes", "splits", "closed_loop", "use_command", "device")
 """What must agree between the two runs for their scenes and episodes to be comparable."""
 
@@ -89,6 +93,18 @@ def compare(reference: dict[int, dict[tuple, dict]], candidate: dict[int, dict[t
              - np.mean([reference[s][sc][k] for s in reference]) for sc in scenes]
         mean, half = t_interval(d)
         out["paired"][k] = {"mean": mean, "ci95": half, "per_scene": [float(x) for x in d]}
+        # Seeds and scenes both as sources of variation: the two-level bootstrap, and what
+        # this design (its seeds and scenes) could detect at 80 % power.
+        ra = np.array([[reference[s][sc][k] for sc in scenes] for s in sorted(reference)])
+        ca = np.array([[candidate[s][sc][k] for sc in scenes] for s in sorted(candidate)])
+        out["paired"][k]["bootstrap"] = paired_bootstrap(ra, ca)
+        comp = components(ra, ca)
+        seeds = min(len(reference), len(candidate))
+        out["paired"][k]["power"] = {
+            "components": comp, "detectable": detectable(comp, seeds, len(scenes)),
+            **({"target": TARGET_EFFECT[k],
+                "seeds_needed": seeds_needed(comp, TARGET_EFFECT[k], len(scenes))}
+               if k in TARGET_EFFECT else {})}
     checks = out["checks"]
     for k, margin in (("pdms", cfg.pdms_margin), ("success", cfg.success_margin)):
         ref_mean, cand_mean = out["mean"]["reference"][k], out["mean"]["candidate"][k]
@@ -172,5 +188,21 @@ def markdown(res: dict) -> str:
                      + f" | {cell(c['pdms_mean'])} | {cell(c['pdms_worst_seed'])} | "
                        f"{cell(c['success_mean'])} | {cell(c['success_worst_seed'])} | "
                        f"{'passed' if r['passed'] else 'failed'} |")
+    lines += ["", "Over seeds and scenes (two-level bootstrap: scenes resampled for both recipes, "
+              "then each recipe's seeds; 10,000 draws) and what the design could detect (two-"
+              "sided, α = 0.05, 80 % power, from the variance components of these runs):", "",
+              "| variant | metric | Δ (candidate − reference) | 95 % bootstrap interval | p | "
+              "detectable difference | seeds per variant for the target at these scenes |",
+              "|---|---|---|---|---|---|---|"]
+    for v, r in res["variants"].items():
+        for k in KEYS:
+            b, pw = r["paired"][k]["bootstrap"], r["paired"][k]["power"]
+            need = "–"
+            if "target" in pw:
+                need = (f"{pw['seeds_needed']} for {pw['target']:g}" if pw["seeds_needed"]
+                        else f"> 1000 for {pw['target']:g}")
+            lines.append(f"| {v} | {k} | {b['diff']:+.3f} | [{b['ci95'][0]:+.3f}, "
+                         f"{b['ci95'][1]:+.3f}] | {b['p']:.3f} | {pw['detectable']:.3f} | "
+                         f"{need} |")
     lines += ["", f"Overall: {'passed' if res['passed'] else 'failed'}.", ""]
     return "\n".join(lines)

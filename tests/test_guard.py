@@ -44,6 +44,10 @@ def test_a_recipe_within_the_margins_passes_with_the_paired_differences():
     assert per == pytest.approx([0.0, -1 / 30, -1 / 30, 0.0])
     assert r["paired"]["pdms"]["mean"] == pytest.approx(-1 / 60)
     assert r["paired"]["dac"]["mean"] == 0.0
+    # The same difference over seeds and scenes (the bootstrap's observed value), and a
+    # detectable difference for this 3 x 4 design.
+    assert r["paired"]["pdms"]["bootstrap"]["diff"] == pytest.approx(-1 / 60)
+    assert r["paired"]["pdms"]["power"]["detectable"] > 0
 
 
 def test_a_worse_mean_or_a_worse_worst_seed_fails():

@@ -1,0 +1,133 @@
+"""Statistics for comparisons over training seeds and scenes.
+
+A closed-loop comparison of two variants has two sources of variation: the training seed
+(each variant's seeds are its own) and the scene (both variants drive the same scenes, so
+the comparison is paired by scene). The helpers here:
+
+- :func:`holm`: Holm's step-down correction of a family of p-values, and
+  :func:`expected_by_chance`, the number of p < alpha a family of true nulls gives;
+- :func:`paired_bootstrap`: the difference of the means (candidate − reference) with a
+  two-level bootstrap (scenes resampled once for both sides, then each side's seeds), its
+  95 % percentile interval and a two-sided p-value;
+- :func:`components` and :func:`detectable`: variance components of the paired difference
+  (seed, seed × scene, scene × variant) from the outcomes at hand, and the smallest
+  difference a design of S seeds per variant and N scenes detects at a given power, or the
+  seeds it needs for a given difference.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+
+def holm(pvalues) -> list[float | None]:
+    """Holm-adjusted p-values in the given order (None: no test, left out of the family and
+    kept None). The adjusted p of the i-th smallest of m is max over j <= i of
+    min(1, (m − j + 1) p_(j))."""
+    idx = [i for i, p in enumerate(pvalues) if p is not None]
+    m = len(idx)
+    out: list[float | None] = [None] * len(pvalues)
+    running = 0.0
+    for rank, i in enumerate(sorted(idx, key=lambda i: pvalues[i])):
+        running = max(running, min(1.0, (m - rank) * float(pvalues[i])))
+        out[i] = running
+    return out
+
+
+def expected_by_chance(tests: int, alpha: float = 0.05) -> float:
+    """How many of ``tests`` true null hypotheses come out below ``alpha``, on average."""
+    return tests * alpha
+
+
+def _as_matrix(x, name: str) -> np.ndarray:
+    a = np.asarray(x, float)
+    if a.ndim != 2 or a.shape[0] < 1 or a.shape[1] < 1:
+        raise ValueError(f"{name} must be (seeds, scenes), got shape {a.shape}")
+    return a
+
+
+def paired_bootstrap(reference, candidate, n_boot: int = 10_000, seed: int = 0) -> dict:
+    """reference (S_r, N), candidate (S_c, N): each seed's outcome on the same N scenes.
+    Returns the observed difference of the grand means (candidate − reference), its 95 %
+    percentile interval and a two-sided p-value (twice the smaller tail of the bootstrap
+    differences at 0, at least 1 / n_boot; 1 when every bootstrap difference is 0)."""
+    a, b = _as_matrix(reference, "reference"), _as_matrix(candidate, "candidate")
+    if a.shape[1] != b.shape[1]:
+        raise ValueError(f"paired_bootstrap: {a.shape[1]} vs {b.shape[1]} scenes")
+    rng = np.random.default_rng(seed)
+    n = a.shape[1]
+    scenes = rng.integers(0, n, size=(n_boot, n))
+    ra = rng.integers(0, a.shape[0], size=(n_boot, a.shape[0]))
+    rb = rng.integers(0, b.shape[0], size=(n_boot, b.shape[0]))
+    # Mean over the resampled seeds of the mean over the resampled scenes, per side.
+    ma = a[:, scenes].mean(-1)  # (S_r, n_boot): each seed on each draw's scenes
+    mb = b[:, scenes].mean(-1)
+    da = np.take_along_axis(ma.T, ra, 1).mean(1)
+    db = np.take_along_axis(mb.T, rb, 1).mean(1)
+    d = db - da
+    obs = float(b.mean() - a.mean())
+    lo, hi = np.percentile(d, [2.5, 97.5])
+    if np.all(d == 0):
+        p = 1.0
+    else:
+        p = float(min(1.0, max(2 * min((d <= 0).mean(), (d >= 0).mean()), 1.0 / n_boot)))
+    return {"diff": obs, "ci95": [float(lo), float(hi)], "p": p, "n_boot": n_boot,
+            "seeds": [int(a.shape[0]), int(b.shape[0])], "scenes": int(n)}
+
+
+def _two_way(x: np.ndarray) -> tuple[float, float, float]:
+    """Seed, scene and residual variance of a (S, N) table without replication (two-way
+    random effects, method of moments, negative estimates set to 0)."""
+    S, N = x.shape
+    resid = x - x.mean(1, keepdims=True) - x.mean(0, keepdims=True) + x.mean()
+    ms_res = float((resid ** 2).sum() / max((S - 1) * (N - 1), 1)) if S > 1 and N > 1 else 0.0
+    ms_seed = float(N * x.mean(1).var(ddof=1)) if S > 1 else 0.0
+    ms_scene = float(S * x.mean(0).var(ddof=1)) if N > 1 else 0.0
+    return (max((ms_seed - ms_res) / N, 0.0), max((ms_scene - ms_res) / S, 0.0), ms_res)
+
+
+def components(reference, candidate) -> dict:
+    """Variance components of the paired comparison: each side's seed variance and
+    seed × scene residual (:func:`_two_way`), each side's scene variance (for the record;
+    it cancels in the paired difference where the scenes act alike on both), and the
+    scene × variant variance: the spread of the per-scene differences of the seed means
+    beyond what the residuals explain."""
+    a, b = _as_matrix(reference, "reference"), _as_matrix(candidate, "candidate")
+    sa, ca, ra = _two_way(a)
+    sb, cb, rb = _two_way(b)
+    d = b.mean(0) - a.mean(0)
+    sxv = 0.0
+    if d.size > 1:
+        sxv = max(float(d.var(ddof=1)) - ra / a.shape[0] - rb / b.shape[0], 0.0)
+    return {"seed": [sa, sb], "scene": [ca, cb], "residual": [ra, rb], "scene_x_variant": sxv}
+
+
+def diff_variance(comp: dict, seeds: int, scenes: int) -> float:
+    """Variance of the difference of the two grand means at ``seeds`` per variant and
+    ``scenes`` shared scenes."""
+    return ((comp["seed"][0] + comp["seed"][1]) / seeds
+            + (comp["residual"][0] + comp["residual"][1]) / (seeds * scenes)
+            + comp["scene_x_variant"] / scenes)
+
+
+def detectable(comp: dict, seeds: int, scenes: int, alpha: float = 0.05,
+               power: float = 0.8) -> float:
+    """The smallest true difference a two-sided test at ``alpha`` detects with probability
+    ``power`` (normal approximation) at this many seeds per variant and scenes."""
+    from scipy.stats import norm
+
+    z = norm.ppf(1 - alpha / 2) + norm.ppf(power)
+    return float(z * math.sqrt(diff_variance(comp, seeds, scenes)))
+
+
+def seeds_needed(comp: dict, delta: float, scenes: int, alpha: float = 0.05,
+                 power: float = 0.8, most: int = 1000) -> int | None:
+    """The fewest seeds per variant at which :func:`detectable` is at most ``delta`` on
+    ``scenes`` scenes; None if more than ``most`` (or never, when the scene terms alone
+    exceed it)."""
+    for s in range(2, most + 1):
+        if detectable(comp, s, scenes, alpha, power) <= delta:
+            return s
+    return None
