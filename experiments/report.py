@@ -35,8 +35,8 @@ GLOSSARY = {
                 "futures (rare manoeuvres)",
     "CEGR": "motion-data efficiency (the paper's): relative gain over the ego-only model, "
             "discounted by the share of the extra (other-vehicle) demonstrations used [%]",
-    "PDMS": "predictive driver model score (NAVSIM), 0-1: NC × DAC × DDC × (weighted mean of "
-            "TTC, EP, C, LK)",
+    "PDMS": "predictive driver model score (NAVSIM v1), 0-1: NC × DAC × (5 TTC + 5 EP + "
+            "2 C) / 12",
     "NC": "no at-fault collision (1, 0.5 for a static object, 0)",
     "DAC": "drivable-area compliance (1 if the ego box stays on the road)",
     "DDC": "driving-direction compliance (1, 0.5 or 0 by the distance driven against traffic)",
@@ -94,14 +94,15 @@ def compare(base, treat, higher_is_better: bool) -> dict:
     """Welch comparison of per-seed values of a baseline and a treatment: means, the
     difference (treatment − baseline) with its 95 % Welch t-interval, the two-sided p-value,
     the relative change [%] (signed so that positive is better) and whether it is
-    significant (p < 0.05). Fewer than two values on a side: no test (p None)."""
+    significant (p < 0.05). Fewer than two values on a side, or no spread on either side
+    (a t-test has no variance to test against): no test (p None, ``reason`` says which)."""
     from scipy import stats
 
     a, b = np.asarray(base, float), np.asarray(treat, float)
     out = {"base_mean": float(a.mean()) if a.size else math.nan,
            "treat_mean": float(b.mean()) if b.size else math.nan,
            "n_base": int(a.size), "n_treat": int(b.size), "p": None, "ci95": None,
-           "significant": False}
+           "significant": False, "reason": None}
     out["diff"] = out["treat_mean"] - out["base_mean"]
     sign = 1.0 if higher_is_better else -1.0
     out["rel_change"] = (sign * out["diff"] / abs(out["base_mean"]) * 100.0
@@ -111,15 +112,18 @@ def compare(base, treat, higher_is_better: bool) -> dict:
     if a.size >= 2 and b.size >= 2:
         va, vb = a.var(ddof=1) / a.size, b.var(ddof=1) / b.size
         se = math.sqrt(va + vb)
-        if se > 0:
+        # Equal values on both sides (their float variance may still be ~1e-33): no spread.
+        if se > 0 and (np.ptp(a) > 0 or np.ptp(b) > 0):
             df = (va + vb) ** 2 / (va ** 2 / (a.size - 1) + vb ** 2 / (b.size - 1))
             half = float(stats.t.ppf(0.975, df) * se)
             out["ci95"] = [out["diff"] - half, out["diff"] + half]
             out["p"] = float(stats.ttest_ind(b, a, equal_var=False).pvalue)
-        else:  # no spread at all: the difference is exact
+            out["significant"] = out["p"] < 0.05
+        else:  # no spread on either side: nothing to test the difference against
             out["ci95"] = [out["diff"], out["diff"]]
-            out["p"] = 0.0 if out["diff"] else 1.0
-        out["significant"] = out["p"] < 0.05
+            out["reason"] = "no spread on either side"
+    else:
+        out["reason"] = "fewer than two values on a side"
     return out
 
 
@@ -212,9 +216,15 @@ def findings(eo: dict | None, ec: dict | None, baseline: str = "ego_only",
             continue
         if not a or not b:
             continue
+        c = compare(a, b, higher)
+        if ("(per scene)" in str(ga)) != ("(per scene)" in str(gb)):
+            # One side's values are per training seed, the other's per scene (a single
+            # seed): not one unit, so no test.
+            c.update(p=None, ci95=None, significant=False,
+                     reason="per-seed values against per-scene values (one side has a single "
+                            "training seed)")
         rows.append({"key": key, "title": title, "unit": unit, "higher_is_better": higher,
-                     "baseline": ga, "treatment": gb, "paper": PAPER[key],
-                     **compare(a, b, higher)})
+                     "baseline": ga, "treatment": gb, "paper": PAPER[key], **c})
     order = []
     for key, title, src, split, metric, higher in (
             ("pdms", "Closed-loop PDMS, held-out", "closed", "held_out", "pdms", True),
@@ -321,7 +331,7 @@ def rel_text(c: dict, direction: str) -> str:
 
 def _sig(c: dict) -> str:
     if c["p"] is None:
-        return "no test (one value a side: a single training seed)"
+        return f"no test ({c.get('reason') or 'one value a side: a single training seed'})"
     if "(per scene)" in str(c.get("baseline")):
         return (f"{'significant' if c['significant'] else 'not significant'} over the scenes "
                 f"(Welch t-test, p = {c['p']:.3f}; one training seed, so seed-to-seed "

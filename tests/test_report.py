@@ -43,6 +43,24 @@ def test_compare_is_a_welch_test_with_signed_relative_change():
     n = compare([0.8, 0.9, 0.7], [0.85, 0.75, 0.9], higher_is_better=True)
     assert not n["significant"] and n["p"] > 0.05
     assert compare([0.8], [0.9], True)["p"] is None
+    # No spread on either side: nothing to test the difference against, so no test (it was
+    # p = 0, "significant").
+    z = compare([0.8, 0.8, 0.8], [0.9, 0.9, 0.9], True)
+    assert z["p"] is None and not z["significant"] and z["reason"] == "no spread on either side"
+
+
+def test_per_seed_values_against_per_scene_values_are_not_tested():
+    """Three ego_only seeds against a one-seed fump (per-scene values) are two units: the
+    claim is listed without a test (it was Welch over mixed units, "significant")."""
+    ec = _ec([0.78, 0.80, 0.79], [0.88, 0.90, 0.89], [0.1, 0.12, 0.11], [0.09, 0.13, 0.1])
+    del ec["over_seeds"]["held_out"]["fump (last)"]
+    ec["splits"] = {"held_out": {"fump": {"values": {"pdms": [0.9, 0.95, 0.85, 0.92] * 5,
+                                                     "success": [1.0, 1.0, 0.0, 1.0] * 5}}}}
+    by = {c["key"]: c for c in findings(None, ec)["claims"]}
+    assert by["pdms"]["treatment"] == "fump (per scene)" and by["pdms"]["p"] is None
+    assert "per-seed values against per-scene values" in by["pdms"]["reason"]
+    md = "\n".join(findings_markdown(findings(None, ec)))
+    assert "no test (per-seed values against per-scene values" in md
 
 
 def test_findings_say_what_is_and_is_not_significant_and_render_without_nan(tmp_path):
