@@ -7,9 +7,11 @@ runs without running anything again.
 
 Statistics (METRICS.md, Statistics): a comparison of two planners uses their per-seed values
 (each seed's mean over the scenes or samples); the difference of the means gets a Welch
-t-interval and a Welch t-test. "Significant" means p < 0.05 at that test; with three seeds a
-real but small difference is often not significant, and the report says so rather than
-calling it a gain.
+t-interval and a Welch t-test. Each table of tests is one family, corrected with Holm's
+step-down method (experiments.stats.holm): "significant" means a Holm-adjusted p < 0.05,
+and every table says how many of its tests would come out below 0.05 by chance alone. With
+three seeds a real but small difference is often not detected, and the report says "no
+difference detected" rather than calling it a gain or a loss.
 """
 
 from __future__ import annotations
@@ -125,6 +127,32 @@ def compare(base, treat, higher_is_better: bool) -> dict:
     else:
         out["reason"] = "fewer than two values on a side"
     return out
+
+
+ALPHA = 0.05
+
+
+def correct_family(tests: list[dict]) -> dict:
+    """Holm's correction over one family of comparisons (compare's dicts, in place): each
+    tested one gets ``p_holm`` and ``significant`` = p_holm < ALPHA; returns the family's
+    count, how many would be below ALPHA by chance alone, and how many are significant
+    before and after the correction."""
+    from experiments.stats import expected_by_chance, holm
+
+    tested = [c for c in tests if c.get("p") is not None]
+    for c, q in zip(tested, holm([c["p"] for c in tested]), strict=True):
+        c["p_holm"] = q
+        c["significant"] = q < ALPHA
+    return {"tests": len(tested), "expected_by_chance": expected_by_chance(len(tested), ALPHA),
+            "raw_below": sum(c["p"] < ALPHA for c in tested),
+            "significant": sum(c["significant"] for c in tested)}
+
+
+def chance_line(fam: dict) -> str:
+    """The line under a table of tests."""
+    return (f"{fam['tests']} test(s) in this family: {fam['expected_by_chance']:.2f} would "
+            f"have p < {ALPHA:g} by chance alone if no difference existed; {fam['raw_below']} "
+            f"have p < {ALPHA:g}, {fam['significant']} after Holm's correction.")
 
 
 def _closed_group(table: dict, variant: str) -> str | None:
@@ -246,8 +274,9 @@ def findings(eo: dict | None, ec: dict | None, baseline: str = "ego_only",
                                                                        strict=True))
         order.append({"key": key, "title": title, "variants": names, "means": means,
                       "seeds": [len(vals[v]) for v in names], "monotone": mono,
-                      "steps": steps})
-    return {"baseline": baseline, "treatment": treatment, "claims": rows, "ablation": order}
+                      "steps": steps, "family": correct_family(steps)})
+    return {"baseline": baseline, "treatment": treatment, "claims": rows, "ablation": order,
+            "family": correct_family(rows)}
 
 
 def data_efficiency(sweep: dict, baseline: str = "ego_only", treatment: str = "fump"
@@ -271,6 +300,7 @@ def data_efficiency(sweep: dict, baseline: str = "ego_only", treatment: str = "f
                     "success": compare(a["per"]["success"], b["per"]["success"], True),
                     "pdms": compare(a["per"]["pdms"], b["per"]["pdms"], True),
                     "val_l2": [a["val_l2_avg"][0], b["val_l2_avg"][0]]})
+    correct_family([r[k] for r in out for k in ("success", "pdms")])  # one family: the table
     return out
 
 
@@ -292,10 +322,10 @@ def data_efficiency_markdown(rows: list[dict], baseline: str = "ego_only",
         parts = ([f"significantly better than `{baseline}` at {at(better)}"] if better else []
                  ) + ([f"significantly worse at {at(worse)}"] if worse else [])
         answer = (f"`{treatment}` is {' and '.join(parts)} training scenes (success or PDMS); "
-                  f"elsewhere the difference is not significant")
+                  f"elsewhere no difference detected")
     else:
-        answer = (f"at no number of training scenes is `{treatment}` significantly different "
-                  f"from `{baseline}` (success or PDMS)")
+        answer = (f"at no number of training scenes is a difference between `{treatment}` and "
+                  f"`{baseline}` detected (success or PDMS, after Holm's correction)")
     from experiments.sweep import over_text
 
     units = {r["unit"] for r in rows}
@@ -307,7 +337,8 @@ def data_efficiency_markdown(rows: list[dict], baseline: str = "ego_only",
     def sig(c: dict) -> str:
         if c["p"] is None:
             return "no test"
-        return f"{'significant' if c['significant'] else 'not significant'}, p = {c['p']:.2f}"
+        return (f"{'significant' if c['significant'] else 'no difference detected'}, p = "
+                f"{c['p']:.2f}, Holm {c['p_holm']:.2f}")
 
     for r in rows:
         succ, p = r["success"], r["pdms"]
@@ -316,6 +347,10 @@ def data_efficiency_markdown(rows: list[dict], baseline: str = "ego_only",
                      f"({sig(succ)}); PDMS {cell(p['base_mean'])} → "
                      f"{cell(p['treat_mean'])} ({sig(p)}); validation L2 avg "
                      f"{cell(r['val_l2'][0])} → {cell(r['val_l2'][1])} m.")
+    fam = {"tests": len(tests), "expected_by_chance": len(tests) * ALPHA,
+           "raw_below": sum(c["p"] < ALPHA for _, _, c in tests),
+           "significant": sum(c["significant"] for _, _, c in tests)}
+    lines.append(f"  - {chance_line(fam)}")
     return lines
 
 
@@ -332,12 +367,14 @@ def rel_text(c: dict, direction: str) -> str:
 def _sig(c: dict) -> str:
     if c["p"] is None:
         return f"no test ({c.get('reason') or 'one value a side: a single training seed'})"
+    holm = f", Holm-adjusted {c['p_holm']:.3f}" if c.get("p_holm") is not None else ""
     if "(per scene)" in str(c.get("baseline")):
-        return (f"{'significant' if c['significant'] else 'not significant'} over the scenes "
-                f"(Welch t-test, p = {c['p']:.3f}; one training seed, so seed-to-seed "
-                f"variation is not in this test)")
-    return (f"significant (Welch t-test, p = {c['p']:.3f})" if c["significant"] else
-            f"not significant (p = {c['p']:.2f}): within seed-to-seed variation")
+        return (f"{'significant' if c['significant'] else 'no difference detected'} over the "
+                f"scenes (Welch t-test, p = {c['p']:.3f}{holm}; one training seed, so "
+                f"seed-to-seed variation is not in this test)")
+    return (f"significant (Welch t-test, p = {c['p']:.3f}{holm})" if c["significant"] else
+            f"no difference detected (p = {c['p']:.2f}{holm}): within seed-to-seed "
+            f"variation")
 
 
 def findings_markdown(f: dict) -> list[str]:
@@ -372,6 +409,8 @@ def findings_markdown(f: dict) -> list[str]:
         return "better" if c["better"] else "worse" if c["worse"] else "no change"
 
     def paper_side(c: dict) -> str:
+        if not c["significant"]:  # a non-significant result supports no direction
+            return "not told apart from no difference"
         return ("in the same direction" if c["better"] else "in the opposite direction"
                 if c["worse"] else "nil (the two are equal)")
 
@@ -391,22 +430,26 @@ def findings_markdown(f: dict) -> list[str]:
                      f"here in the means; {steps}.")
     lines += de
     lines += ["", "| claim | unit | baseline | treatment | change [%] | difference, 95 % CI "
-              "| p | significant | paper's direction | ours |", "|---|---|---|---|---|---|---|"
-              "---|---|---|"]
+              "| p | Holm p | significant (Holm) | paper's direction | ours |",
+              "|---|---|---|---|---|---|---|---|---|---|---|"]
     for c in claims:
         ci = "–" if c["ci95"] is None else f"[{cell(c['ci95'][0])}, {cell(c['ci95'][1])}]"
         n_unit = "scenes" if "(per scene)" in str(c["baseline"]) else "seeds"
-        ours = "same" if c["better"] else "opposite" if c["worse"] else "no change"
+        ours = ("no difference detected" if not c["significant"] else "same" if c["better"]
+                else "opposite" if c["worse"] else "no change")
         lines.append(f"| {c['title']} | {c['unit']} | {cell(c['base_mean'])} "
                      f"(n = {c['n_base']} {n_unit}) | {cell(c['treat_mean'])} (n = "
                      f"{c['n_treat']}) | {cell(c['rel_change'], 1)} | {ci} | "
-                     f"{cell(c['p'], 3)} | {'yes' if c['significant'] else 'no'} | "
+                     f"{cell(c['p'], 3)} | {cell(c.get('p_holm'), 3)} | "
+                     f"{'yes' if c['significant'] else 'no'} | "
                      f"{c['paper']} | {ours} |")
-    return lines + ["", "Change: relative to the baseline, positive = better (lower L2 or "
+    fam = f.get("family") or correct_family(claims)
+    return lines + ["", chance_line(fam), "",
+                    "Change: relative to the baseline, positive = better (lower L2 or "
                     "collision rate, higher PDMS or success). p: two-sided Welch t-test on "
                     "the per-seed values (per-scene values where there is one seed); \"–\": "
-                    "fewer than two values on a side. Each claim is "
-                    "tested on its own, with no correction for testing several. The paper's "
+                    "no test (fewer than two values on a side, no spread, or mixed units). "
+                    "The claims are one family, corrected with Holm's method. The paper's "
                     "exact figures were not available offline; its direction is given.", ""]
 
 

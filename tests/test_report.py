@@ -75,6 +75,11 @@ def test_findings_say_what_is_and_is_not_significant_and_render_without_nan(tmp_
     md = "\n".join(findings_markdown(f))
     assert "significantly better on 2 of 4" in md  # PDMS and success; not the collisions
     assert "within seed-to-seed variation" in md and "nan" not in md.lower()
+    # One family of tests, Holm-corrected, with the count expected by chance under it.
+    # (4 claims, 3 tested: the adversarial episodes have one value per side.)
+    tested = [c for c in f["claims"] if c["p"] is not None]
+    assert f["family"]["tests"] == 3 and all(c["p_holm"] >= c["p"] for c in tested)
+    assert "3 test(s) in this family: 0.15 would have p < 0.05 by chance alone" in md
     # The whole report from result files: Findings first, a glossary, no nan or raw dicts.
     (tmp_path / "ec").mkdir()
     (tmp_path / "ec" / "eval_closed.json").write_text(json.dumps(ec))
