@@ -10,6 +10,19 @@ def long_straight():
     return build_map(MapConfig(family="straight", length=1000.0, lanes_per_direction=2))
 
 
+@pytest.fixture(scope="session")
+def tiny_data(tmp_path_factory):
+    """Four short scenes, half train and half validation (a real generated dataset, shared
+    by the training, device and guard tests)."""
+    from experiments.generate import GenerateConfig, generate
+    from sim.scenarios import ScenarioConfig
+
+    out = tmp_path_factory.mktemp("tiny") / "data"
+    generate(GenerateConfig(scenes=4, scenes_per_shard=2, seed=2, split=(0.5, 0.5, 0.0),
+                            scenario=ScenarioConfig(duration=7.0)), out, progress=False)
+    return out
+
+
 @pytest.fixture
 def rng():
     return np.random.default_rng(1234)

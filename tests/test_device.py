@@ -9,23 +9,13 @@ import torch
 from experiments.bench_gpu import bench_gpu, markdown
 from experiments.cli import main
 from experiments.eval_closed import EvalClosedConfig
-from experiments.generate import GenerateConfig, generate
 from experiments.train import TrainConfig, train
 from models.device import resolve_device
 from models.fump import ModelConfig, load_checkpoint
 from planners.learned import LearnedPlanner
 from sim.dataset import SAMPLE_KEYS, DatasetReader
-from sim.scenarios import ScenarioConfig
 
 NO_GPU = not torch.cuda.is_available()
-
-
-@pytest.fixture(scope="module")
-def tiny_data(tmp_path_factory):
-    out = tmp_path_factory.mktemp("device") / "data"
-    generate(GenerateConfig(scenes=4, scenes_per_shard=2, seed=2, split=(0.5, 0.5, 0.0),
-                            scenario=ScenarioConfig(duration=7.0)), out, progress=False)
-    return out
 
 
 def test_device_names_are_checked_and_auto_falls_back_to_the_cpu():

@@ -98,17 +98,11 @@ def test_run_guard_reads_two_runs_and_refuses_other_scenes(tmp_path):
         run_guard(tmp_path / "old", tmp_path / "other", tmp_path / "out2")
 
 
-def test_selection_rounds_leave_last_pt_unchanged(tmp_path):
+def test_selection_rounds_leave_last_pt_unchanged(tiny_data, tmp_path):
     """The v3 recipe drops closed-loop selection (select_every) because the studies
     evaluate last.pt: selection drives the model in eval mode and changes none of its
     weights, memory or random draws."""
-    from experiments.generate import GenerateConfig, generate
-    from sim.scenarios import ScenarioConfig
-
-    data = tmp_path / "data"
-    generate(GenerateConfig(scenes=4, scenes_per_shard=2, seed=2, split=(0.5, 0.5, 0.0),
-                            scenario=ScenarioConfig(duration=7.0)), data, progress=False)
-    base = dict(data=str(data), steps=4, batch_size=4, warmup=1, log_every=2, val_every=2,
+    base = dict(data=str(tiny_data), steps=4, batch_size=4, warmup=1, log_every=2, val_every=2,
                 select_scenes=1, model=ModelConfig(variant="fump", d_model=16, heads=2,
                                                    memory_capacity=50))
     train(TrainConfig(**base, select_every=2), tmp_path / "sel", progress=False)

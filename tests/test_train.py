@@ -21,15 +21,6 @@ from models.parallel import BatchGenerator, rand
 from sim.scenarios import ScenarioConfig
 
 
-@pytest.fixture(scope="module")
-def tiny_data(tmp_path_factory):
-    """Four short scenes, half train and half validation."""
-    out = tmp_path_factory.mktemp("train") / "data"
-    generate(GenerateConfig(scenes=4, scenes_per_shard=2, seed=2, split=(0.5, 0.5, 0.0),
-                            scenario=ScenarioConfig(duration=7.0)), out, progress=False)
-    return out
-
-
 def tiny_cfg(data, **kw):
     model = ModelConfig(variant=kw.pop("variant", "fump"), d_model=16, heads=2,
                         memory_capacity=50)
