@@ -145,4 +145,98 @@ def main(calls: int = 200, device: str = "cpu") -> dict:
     fump = next(r for r in res["rows"] if r["variant"] == "fump")
     print(f"target: fump <= {TARGET_MS:.0f} ms -> {fump['latency_ms']:.2f} ms "
           f"({'met' if fump['latency_ms'] <= TARGET_MS else 'NOT met'})")
+    if resolve_device(device).type == "cpu":  # fump train's path: one CPU thread
+        ttd = time_to_driver()
+        print()
+        print(time_to_driver_markdown(ttd))
+        res["time_to_driver"] = ttd
     return res
+
+
+RECIPES = ("train-v2", "train-v3")
+"""The shipped recipes compared by :func:`time_to_driver` (experiments/configs/)."""
+
+
+def time_to_driver(recipes=RECIPES, variants=("ego_only", "fump"), steps: int = 6,
+                   train_samples: int = 9920, val_samples: int = 1240) -> dict:
+    """The wall time from ``fump train`` to its last checkpoint, per recipe and variant,
+    projected from costs measured in this run on real samples (a small dataset generated
+    here): a training step at the recipe's batch size (recovery perturbation on), the
+    validation forward per sample, and one closed-loop selection episode (the selection
+    rounds' unit). ``train_samples`` / ``val_samples``: the dataset the projection is for
+    (default: ``data/v2-n400``'s split). One thread, like ``fump train``."""
+    import tempfile
+    from pathlib import Path
+
+    from experiments.config import load_config
+    from experiments.generate import GenerateConfig, generate
+    from experiments.selection import ClosedLoopSelector
+    from experiments.train import Split, TrainConfig, evaluate
+    from models.augment import perturb_ego
+    from models.parallel import BatchGenerator
+    from sim.scenarios import ScenarioConfig
+
+    configs = {r: load_config(TrainConfig, Path(__file__).parent / "configs" / f"{r}.toml")
+               for r in recipes}
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    rows = []
+    try:
+        with tempfile.TemporaryDirectory() as tmp:
+            data = Path(tmp) / "data"
+            generate(GenerateConfig(scenes=4, scenes_per_shard=4, seed=4242,
+                                    split=(1.0, 0.0, 0.0),
+                                    scenario=ScenarioConfig(duration=10.0)), data,
+                     progress=False)
+            split = Split(data, "train")  # validation's forward costs the same per sample
+            selector = ClosedLoopSelector(data, 1)
+            for v in variants:
+                cost: dict[str, dict[int, float]] = {"step": {}}
+                torch.manual_seed(0)
+                model = FUMP(ModelConfig(**{**configs[recipes[0]].model.__dict__,
+                                            "variant": v}))
+                for bs in sorted({c.batch_size for c in configs.values()}):
+                    idx = torch.arange(bs) % split.n
+                    batch = perturb_ego(split.batch(idx), BatchGenerator(
+                        torch.Generator().manual_seed(0), bs), 0.5, 1.0, 0.1, 1.5)
+                    cost["step"][bs] = bs / train_samples_per_s(model, batch, steps)
+                t0 = time.perf_counter()
+                evaluate(model, split)
+                val_per_sample = (time.perf_counter() - t0) / split.n
+                selector(model)  # the references once, as a run computes them once
+                t0 = time.perf_counter()
+                selector(model)
+                episode = time.perf_counter() - t0
+                for r, c in configs.items():
+                    vals = c.steps // c.val_every
+                    rounds = c.steps // c.select_every if c.select_every else 0
+                    parts = {"train": c.steps * cost["step"][c.batch_size],
+                             "validation": vals * val_samples * val_per_sample,
+                             "selection": rounds * c.select_scenes * episode}
+                    rows.append({"recipe": r, "variant": v, "steps": c.steps,
+                                 "batch_size": c.batch_size, "select_rounds": rounds,
+                                 "parts_s": parts, "total_s": sum(parts.values())})
+    finally:
+        torch.set_num_threads(threads)
+    base = {r["variant"]: r["total_s"] for r in rows if r["recipe"] == recipes[0]}
+    for r in rows:
+        r["speedup_vs_" + recipes[0]] = base[r["variant"]] / r["total_s"]
+    return {"recipes": list(recipes), "rows": rows, "train_samples": train_samples,
+            "val_samples": val_samples}
+
+
+def time_to_driver_markdown(res: dict) -> str:
+    ref = res["recipes"][0]
+    lines = [f"Time to a driver (projected from costs measured in this run, one thread; "
+             f"{res['train_samples']:,} training / {res['val_samples']:,} validation "
+             "samples):", "",
+             "| recipe | variant | steps × batch | selection rounds | training [min] | "
+             f"validation [min] | selection [min] | total [min] | × faster than {ref} |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for r in res["rows"]:
+        p = r["parts_s"]
+        lines.append(f"| {r['recipe']} | {r['variant']} | {r['steps']} × {r['batch_size']} | "
+                     f"{r['select_rounds']} | {p['train'] / 60:.1f} | "
+                     f"{p['validation'] / 60:.1f} | {p['selection'] / 60:.1f} | "
+                     f"{r['total_s'] / 60:.1f} | {r['speedup_vs_' + ref]:.2f} |")
+    return "\n".join(lines)

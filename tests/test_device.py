@@ -95,3 +95,18 @@ def test_batching_benchmark_measures_the_batch_difference():
     (row,) = batch_invariance(batch=2, variants=("ego_only",))
     assert row["variant"] == "ego_only" and row["ms_per_sample_1"] > 0
     assert 0 <= row["max_abs_diff"]["plan"] < 1e-4
+
+
+def test_time_to_driver_projects_each_shipped_recipe():
+    """bench model's time to a driver: each recipe's parts from costs measured here; v3 (a
+    third of the steps, no selection rounds) comes out faster than v2."""
+    from experiments.bench_models import time_to_driver, time_to_driver_markdown
+
+    res = time_to_driver(variants=("ego_only",), steps=1)
+    rows = {r["recipe"]: r for r in res["rows"]}
+    assert set(rows) == {"train-v2", "train-v3"}
+    assert rows["train-v2"]["select_rounds"] == 6 and rows["train-v3"]["select_rounds"] == 0
+    assert rows["train-v3"]["parts_s"]["selection"] == 0.0
+    assert all(v > 0 for v in rows["train-v2"]["parts_s"].values())
+    assert rows["train-v3"]["speedup_vs_train-v2"] > 2.5
+    assert "| train-v3 | ego_only | 1000 × 32 | 0 |" in time_to_driver_markdown(res)
