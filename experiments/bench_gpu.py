@@ -17,7 +17,6 @@ tested that way. Sized to finish in under 10 minutes on a 2-core machine.
 
 from __future__ import annotations
 
-import statistics
 import tempfile
 import time
 from pathlib import Path
@@ -25,39 +24,18 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from experiments.bench_models import _sync, train_samples_per_s
-from models.augment import perturb_ego
+from experiments.bench_models import _latency, real_batch, small_dataset, train_samples_per_s
 from models.device import autocast, device_name, resolve_device
 from models.fump import FUMP, ModelConfig
-from models.parallel import BatchGenerator
 
 VARIANTS = ("ego_only", "fump")
 CLOSED_FAMILIES = ("cruise", "roundabout")
 
 
-def _dataset(root: Path, scenes: int, duration: float) -> Path:
-    from experiments.generate import GenerateConfig, generate
-    from sim.scenarios import ScenarioConfig
-
-    cfg = GenerateConfig(scenes=scenes, scenes_per_shard=scenes, seed=4242,
-                         split=(1.0, 0.0, 0.0), scenario=ScenarioConfig(duration=duration))
-    generate(cfg, root, progress=False)
-    return root
-
-
 def _latency_ms(model: FUMP, batch: dict, calls: int) -> float:
     dev = next(model.parameters()).device
     with torch.inference_mode(), autocast(dev):
-        for _ in range(3):
-            model(batch)
-        _sync(dev)
-        ts = []
-        for _ in range(calls):
-            t0 = time.perf_counter()
-            model(batch)
-            _sync(dev)
-            ts.append(time.perf_counter() - t0)
-    return statistics.median(ts) * 1e3
+        return _latency(lambda: model(batch), calls, dev)[0]
 
 
 def _closed_loop(model: FUMP, device: torch.device, duration: float) -> dict:
@@ -90,7 +68,7 @@ def bench_gpu(device: str = "auto", scenes: int = 4, duration: float = 20.0,
     rows = []
     try:
         with tempfile.TemporaryDirectory() as tmp:
-            data = _dataset(Path(tmp) / "data", scenes, duration)
+            data = small_dataset(Path(tmp) / "data", scenes, duration)
             for d in devices:
                 train = Split(data, "train", device=d)
                 for variant in VARIANTS:
@@ -99,10 +77,8 @@ def bench_gpu(device: str = "auto", scenes: int = 4, duration: float = 20.0,
                     row = {"device": device_name(d), "variant": variant}
                     sizes = (32, 256) if d.type == "cuda" else (32,)
                     for bs in sizes:
-                        idx = torch.arange(bs) % train.n
-                        batch = perturb_ego(train.batch(idx), BatchGenerator(
-                            torch.Generator().manual_seed(0), bs), 0.5, 1.0, 0.1, 1.5)
-                        row[f"train_sps_{bs}"] = train_samples_per_s(model, batch, train_steps)
+                        row[f"train_sps_{bs}"] = train_samples_per_s(
+                            model, real_batch(train, bs), train_steps)
                     model.eval()
                     for bs in (1, 64):
                         row[f"latency_ms_{bs}"] = _latency_ms(

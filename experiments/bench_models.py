@@ -153,6 +153,28 @@ def main(calls: int = 200, device: str = "cpu") -> dict:
     return res
 
 
+def small_dataset(root, scenes: int = 4, duration: float = 10.0):
+    """A few generated scenes, all in the train split: real samples for the benchmarks."""
+    from experiments.generate import GenerateConfig, generate
+    from sim.scenarios import ScenarioConfig
+
+    generate(GenerateConfig(scenes=scenes, scenes_per_shard=scenes, seed=4242,
+                            split=(1.0, 0.0, 0.0), scenario=ScenarioConfig(duration=duration)),
+             root, progress=False)
+    return root
+
+
+def real_batch(split, batch_size: int) -> dict[str, torch.Tensor]:
+    """``batch_size`` samples of a train Split (cycled) with the recipes' recovery
+    perturbation applied, as a training step sees them."""
+    from models.augment import perturb_ego
+    from models.parallel import BatchGenerator
+
+    idx = torch.arange(batch_size) % split.n
+    return perturb_ego(split.batch(idx), BatchGenerator(torch.Generator().manual_seed(0),
+                                                        batch_size), 0.5, 1.0, 0.1, 1.5)
+
+
 RECIPES = ("train-v2", "train-v3")
 """The shipped recipes compared by :func:`time_to_driver` (experiments/configs/)."""
 
@@ -169,12 +191,8 @@ def time_to_driver(recipes=RECIPES, variants=("ego_only", "fump"), steps: int = 
     from pathlib import Path
 
     from experiments.config import load_config
-    from experiments.generate import GenerateConfig, generate
     from experiments.selection import ClosedLoopSelector
     from experiments.train import Split, TrainConfig, evaluate
-    from models.augment import perturb_ego
-    from models.parallel import BatchGenerator
-    from sim.scenarios import ScenarioConfig
 
     configs = {r: load_config(TrainConfig, Path(__file__).parent / "configs" / f"{r}.toml")
                for r in recipes}
@@ -183,11 +201,7 @@ def time_to_driver(recipes=RECIPES, variants=("ego_only", "fump"), steps: int = 
     rows = []
     try:
         with tempfile.TemporaryDirectory() as tmp:
-            data = Path(tmp) / "data"
-            generate(GenerateConfig(scenes=4, scenes_per_shard=4, seed=4242,
-                                    split=(1.0, 0.0, 0.0),
-                                    scenario=ScenarioConfig(duration=10.0)), data,
-                     progress=False)
+            data = small_dataset(Path(tmp) / "data")
             split = Split(data, "train")  # validation's forward costs the same per sample
             selector = ClosedLoopSelector(data, 1)
             for v in variants:
@@ -196,10 +210,8 @@ def time_to_driver(recipes=RECIPES, variants=("ego_only", "fump"), steps: int = 
                 model = FUMP(ModelConfig(**{**configs[recipes[0]].model.__dict__,
                                             "variant": v}))
                 for bs in sorted({c.batch_size for c in configs.values()}):
-                    idx = torch.arange(bs) % split.n
-                    batch = perturb_ego(split.batch(idx), BatchGenerator(
-                        torch.Generator().manual_seed(0), bs), 0.5, 1.0, 0.1, 1.5)
-                    cost["step"][bs] = bs / train_samples_per_s(model, batch, steps)
+                    cost["step"][bs] = bs / train_samples_per_s(model, real_batch(split, bs),
+                                                                steps)
                 t0 = time.perf_counter()
                 evaluate(model, split)
                 val_per_sample = (time.perf_counter() - t0) / split.n
