@@ -8,7 +8,7 @@ PY     := $(VENV)/bin/python
 # TORCH_SPEC to the torch you want (e.g. `make setup TORCH_SPEC=torch`).
 TORCH_SPEC ?= torch==2.13.0
 
-.PHONY: setup run test lint bench clean
+.PHONY: setup run test lint bench docs clean
 
 setup: $(VENV)/.installed
 
@@ -30,6 +30,9 @@ lint: setup
 
 bench: setup
 	$(VENV)/bin/fump bench sim
+
+docs: setup  # docs/cli.md from the parser (tests/test_docs.py checks it)
+	$(PY) -m experiments.cli_reference
 
 clean:
 	rm -rf $(VENV) *.egg-info .pytest_cache

@@ -551,7 +551,7 @@ class _Formatter(argparse.RawDescriptionHelpFormatter):
 
 
 EXAMPLES = {
-    "demo": "fump demo --family intersection --vehicles 12 --seed 3 --out runs/my-demo",
+    "demo": "fump demo --family intersection --vehicles 12 --seed 3 --out runs/demo-intersection",
     "sysid": "fump sysid --vehicle car",
     "generate": "fump generate --scenes 200 --workers 2 --out data/demos",
     "data": "fump data stats data/demos",

@@ -8,7 +8,7 @@ never from a dataset's seeds); the scenes are grouped into the splits of the iss
 - ``adversarial``: cut-ins, hard brakes ahead, blind-spot intrusions, lane weaves.
 
 A scene is one task: its reference run, then PDM-Closed (whose progress is every
-planner's EP reference on that scene, METRICS.md), then each planner. Tasks run in a
+planner's EP reference on that scene, docs/metrics.md), then each planner. Tasks run in a
 process pool; every episode depends only on its scene seed (and torch runs one thread per
 process), so the results are the same with any number of workers. Each episode is written
 to ``episodes/<family>-<k>-<planner>.json`` as it finishes; a rerun on the same folder
@@ -461,7 +461,7 @@ def over_seeds(records: list[dict], cfg: EvalClosedConfig) -> dict:
     """Per split, for every learned planner evaluated with >= 2 training seeds (its name up to
     ``@``, ``+pdm`` kept apart, the checkpoint file unless best.pt, and its training recipe:
     the training config without the seed): the per-seed means, their mean and 95 %
-    t-interval half-width (METRICS.md, Statistics)."""
+    t-interval half-width (docs/metrics.md, Statistics)."""
     from experiments.metrics import t_interval
 
     out: dict = {}

@@ -1,4 +1,4 @@
-"""``fump eval-open``: open-loop tables of planners on a dataset split (METRICS.md).
+"""``fump eval-open``: open-loop tables of planners on a dataset split (docs/metrics.md).
 
 Every planner is scored by the same code (experiments.metrics): planning L2 and collision
 rate at 1 / 2 / 3 s and their average, in both conventions (mean up to t, value at t);
@@ -186,7 +186,7 @@ def _get(row: dict, key: str):
 
 def over_seeds(rows: list[dict]) -> dict:
     """Mean and 95 % t-interval half-width over the training seeds of each planner that
-    has more than one (METRICS.md, Statistics)."""
+    has more than one (docs/metrics.md, Statistics)."""
     out: dict = {}
     for name in dict.fromkeys(r["planner"] for r in rows):
         group = [r for r in rows if r["planner"] == name]

@@ -1,4 +1,4 @@
-"""Open-loop metrics (METRICS.md): planning L2 and motion minADE / minFDE / miss rate.
+"""Open-loop metrics (docs/metrics.md): planning L2 and motion minADE / minFDE / miss rate.
 
 One implementation scores every model and planner. Arrays are numpy; trajectories are
 (N, T, >=2) at 0.5 s steps in the sample's ego frame.
@@ -73,7 +73,7 @@ def plan_collisions(plan: np.ndarray, gt_ego: np.ndarray, ego_size: np.ndarray,
 
     plan, gt_ego (N, T, 3); ego_size (N, 2); agents_fut (N, A, T, 3), agents_valid (N, A, T),
     agents_size (N, A, 2) -- the other agents only. Returns (collide (N, T), counted (N, T)):
-    a step counts only where the expert's own box does not collide there (METRICS.md)."""
+    a step counts only where the expert's own box does not collide there (docs/metrics.md)."""
     L, W = ego_size[:, None, None, 0], ego_size[:, None, None, 1]
     al, aw = agents_size[:, :, None, 0], agents_size[:, :, None, 1]
     theirs = box_corners(agents_fut[..., :2], agents_fut[..., 2], al, aw)  # (N, A, T, 4, 2)
@@ -105,7 +105,7 @@ def cegr(acc: float, acc_base: float, d_ego: int, d_agent: int) -> float:
 
 
 def rce(clean: float, noisy: float, higher_is_better: bool = True) -> float:
-    """Relative corruption error [%] (METRICS.md, Robustness): the relative degradation from
+    """Relative corruption error [%] (docs/metrics.md, Robustness): the relative degradation from
     the clean to the noisy metric, positive when the noise made it worse."""
     if not (math.isfinite(clean) and math.isfinite(noisy)) or clean == 0:
         raise ValueError(f"RCE needs finite metrics and a non-zero clean one, got {clean}, "
@@ -145,7 +145,7 @@ def rce_interval(clean, noisy_levels, higher_is_better: bool = True, n_boot: int
 
 
 def t_interval(values) -> tuple[float, float]:
-    """Mean and 95 % Student-t half-width of per-seed means (METRICS.md, Statistics); the
+    """Mean and 95 % Student-t half-width of per-seed means (docs/metrics.md, Statistics); the
     half-width is nan for a single value."""
     from scipy.stats import t as student
 

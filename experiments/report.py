@@ -5,7 +5,7 @@ glossary of every abbreviation, and the stage tables under one heading scheme.
 ``eval-closed``, ``robustness`` and ``sweep`` write, so a report can be rebuilt from finished
 runs without running anything again.
 
-Statistics (METRICS.md, Statistics): a comparison of two planners uses their per-seed values
+Statistics (docs/metrics.md, Statistics): a comparison of two planners uses their per-seed values
 (each seed's mean over the scenes or samples); the difference of the means gets a Welch
 t-interval and a Welch t-test. Each table of tests is one family, corrected with Holm's
 step-down method (experiments.stats.holm): "significant" means a Holm-adjusted p < 0.05,

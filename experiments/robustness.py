@@ -1,5 +1,5 @@
 """``fump robustness``: noise-injection study, every planner under perception and physics
-noises at stated severities, open and closed loop, with RCE (METRICS.md, Robustness).
+noises at stated severities, open and closed loop, with RCE (docs/metrics.md, Robustness).
 
 - **Closed loop**: for each noise and severity, ``eval-closed`` on the same test scenes
   (its own resumable run folder, ``closed/<noise>-<level>/``; ``closed/clean/`` once).
@@ -374,8 +374,8 @@ def markdown(res: dict, cfg: RobustnessConfig) -> str:
              + (f"{cfg.open_scenes} test scenes of `{cfg.data}` rebuilt with the noise."
                 if cfg.data else "not run (no --data)."),
              "",
-             "**RCE** (relative corruption error, METRICS.md) = (clean − noisy) / clean × 100 % "
-             "for PDMS and success, (noisy − clean) / clean × 100 % for L2: positive is a "
+             "**RCE** (relative corruption error, docs/metrics.md) = (clean − noisy) / clean "
+             "× 100 % for PDMS and success, (noisy − clean) / clean × 100 % for L2: positive is a "
              "degradation. **PDMS**: NAVSIM's predictive driver model score (0–1). "
              "**L2**: mean ego plan error over 0.5–3 s [m]. Cells: RCE [%] at the severities "
              "in order, then their mean with its 95 % paired bootstrap interval over the "

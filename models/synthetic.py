@@ -1,4 +1,4 @@
-"""Synthetic samples in the DESIGN.md format, for tests and benchmarks (no simulator needed).
+"""Synthetic samples in the docs/design.md format, for tests and benchmarks (no simulator needed).
 
 Every vehicle moves at constant speed and yaw rate (CTRV), so its future follows from its
 history and a model can fit it; the map is a set of straight and curved polylines. The

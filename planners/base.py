@@ -1,4 +1,4 @@
-"""The planner interface: a sample in (DESIGN.md "The sample"), a trajectory out.
+"""The planner interface: a sample in (docs/design.md "The sample"), a trajectory out.
 
 Every planner -- learned or rule-based -- returns ``Trajectory`` poses (T, 3) = x, y, yaw in
 the ego frame of the sample, at the planner's own step ``dt`` (0.5 s for every planner here,

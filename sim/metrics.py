@@ -1,4 +1,4 @@
-"""Closed-loop metrics from a rollout (METRICS.md): NAVSIM's PDM score and its sub-scores
+"""Closed-loop metrics from a rollout (docs/metrics.md): NAVSIM's PDM score and its sub-scores
 (NC, DAC, TTC, EP, C, and EPDMS' LK and DDC), Bench2Drive's route completion, driving score
 and success. One implementation scores every planner, the expert included.
 
@@ -23,7 +23,7 @@ from sim.geometry import (
 from sim.perception import route_polyline
 from sim.roads import LaneGraph
 
-# --- comfort (METRICS.md bounds) ---------------------------------------------------------------
+# --- comfort (docs/metrics.md bounds) -------------------------------------------------------
 
 COMFORT_BOUNDS = {"accel_long": (-4.05, 2.40), "accel_lat": 4.89, "jerk": 8.37,
                   "jerk_long": 4.13, "yaw_rate": 0.95, "yaw_accel": 1.93}
@@ -169,7 +169,7 @@ def contact_frames(graph: LaneGraph, r: Rollout
                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Frame-wise ego contacts: ``hit`` (F, N) the ego's box overlaps vehicle j, ``kind``
     (F, N) an index into :data:`KINDS` (by where j's centre lies around the ego's box) and
-    ``at_fault`` (F, N) whether the ego would be at fault there (METRICS.md, NC)."""
+    ``at_fault`` (F, N) whether the ego would be at fault there (docs/metrics.md, NC)."""
     corners = r.corners()
     hit = boxes_overlap(corners[:, :1], corners) & r.valid & r.valid[:, :1]  # (F, N)
     hit[:, 0] = False
@@ -189,7 +189,7 @@ def contact_frames(graph: LaneGraph, r: Rollout
 
 def collisions(graph: LaneGraph, r: Rollout) -> list[dict]:
     """Collision events of the ego (first frame of each contact with another vehicle), each
-    with its kind (front / rear / lateral) and whether the ego is at fault (METRICS.md, NC)."""
+    with its kind (front / rear / lateral) and whether the ego is at fault (docs/metrics.md, NC)."""
     hit, kind, at_fault = contact_frames(graph, r)
     start = hit & ~np.concatenate((np.zeros_like(hit[:1]), hit[:-1]))
     return [{"frame": int(f), "time": float(r.time[f]), "other": int(j),
@@ -222,7 +222,7 @@ def plan_collisions(plans: list[tuple[float, np.ndarray]], plan_dt: float, time:
                     horizons: tuple[float, ...] = COLLISION_HORIZONS) -> np.ndarray:
     """(P, H) whether each plan, its ego box moved along the planned poses, overlaps another
     vehicle's box as it really was at that time within each horizon -- the plan collision
-    rate of UniAD / SparseDrive / FUMP (METRICS.md), against the closed loop's realised
+    rate of UniAD / SparseDrive / FUMP (docs/metrics.md), against the closed loop's realised
     futures of the others.
 
     Args:

@@ -1,4 +1,4 @@
-"""World state -> the observation a model sees (DESIGN.md, "The sample"), with noise models.
+"""World state -> the observation a model sees (docs/design.md, "The sample"), with noise models.
 
 :func:`build_sample` reads a state history at the log rate (10 Hz) and writes one sample in
 the ego frame at ``frame``. The dataset builder calls it on logged episodes and the

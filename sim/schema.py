@@ -1,4 +1,4 @@
-"""The sample schema, format v2: what a model sees at one planning instant (DESIGN.md).
+"""The sample schema, format v2: what a model sees at one planning instant (docs/design.md).
 
 This module is the one home of the sample format. The sample builder (sim.perception), the
 dataset writer and reader (sim.dataset, sim.shards) and the models (models.data) all import
@@ -94,7 +94,7 @@ SAMPLE = {
                          "true states of all agents: privileged, never a model input for "
                          "non-ego agents"),
 }
-"""The sample arrays (DESIGN.md "The sample")."""
+"""The sample arrays (docs/design.md "The sample")."""
 
 META = {
     "scene": Field((), "int32", "-", "scene index in its dataset"),

@@ -127,19 +127,30 @@ def test_study_presets_are_the_shipped_toml_files():
     assert full == PRESETS["full"] and full.train_seeds == 3 and len(full.variants) == 5
 
 
-def test_shipped_training_recipe_is_the_readme_command():
-    """experiments/configs/train-v2.toml, which the README's sweeps start from, is the config
-    its `fump train` command builds."""
+def test_shipped_training_recipe_is_the_command_it_documents():
+    """experiments/configs/train-v2.toml, which the studies and sweeps start from, is the
+    config that the `fump train` command written in its own header builds (read from the
+    file, so editing either one alone fails here)."""
+    import shlex
+
     from experiments.cli import _overrides, build_parser
     from experiments.config import load_config
     from experiments.study import CONFIG_DIR
     from experiments.train import TrainConfig
 
-    args = build_parser().parse_args(["train", "--variant", "fump", "--data", "data/v2-n400",
-                                      "--steps", "3000", "--set", "select_every=500",
-                                      "--set", "select_scenes=10"])
-    shipped = load_config(TrainConfig, CONFIG_DIR / "train-v2.toml")
-    assert shipped == load_config(TrainConfig, None, _overrides(args))
+    path = CONFIG_DIR / "train-v2.toml"
+    header = [line[1:].strip() for line in path.read_text().splitlines()
+              if line.startswith("#")]
+    start = next(i for i, line in enumerate(header) if line.startswith("fump train"))
+    command = ""
+    for line in header[start:]:
+        command += " " + line.removesuffix("\\").strip()
+        if not line.endswith("\\"):
+            break
+    argv = shlex.split(command)[1:]
+    assert argv[0] == "train" and "--steps" in argv
+    shipped = load_config(TrainConfig, path)
+    assert shipped == load_config(TrainConfig, None, _overrides(build_parser().parse_args(argv)))
     assert shipped.steps == 3000 and shipped.model.variant == "fump"
 
 
