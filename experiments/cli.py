@@ -149,16 +149,24 @@ def cmd_sysid(args: argparse.Namespace) -> int:
 
 def cmd_generate(args: argparse.Namespace) -> int:
     from experiments.config import load_config
-    from experiments.generate import GenerateConfig, generate
+    from experiments.generate import (
+        GenerateConfig,
+        check_splits,
+        default_out,
+        generate,
+        split_counts_text,
+    )
 
     overrides = _overrides(args)
     cfg = load_config(GenerateConfig, args.config, overrides)
-    out = args.out or Path("data") / f"demos-seed{cfg.seed}-n{cfg.scenes}"
+    check_splits(cfg)  # before any simulation: a split without scenes cannot train
+    out = args.out or default_out(cfg)
     man = generate(cfg, out, workers=args.workers, progress=not args.quiet,
                    backend=args.backend, address=args.address)
     c = man["counts"]
     print(f"wrote {out}: {c['scenes']} scenes, {c['samples']} samples, D_ego {c['d_ego']}, "
           f"D_agent {c['d_agent']} ({c['d_agent'] / max(c['d_ego'], 1):.1f} : 1)")
+    print(f"splits: {split_counts_text(man)}")
     if c.get("d_ego_recovery") or c.get("d_agent_recovery"):
         print(f"recovery windows (a disturbance in the history): D_ego {c['d_ego_recovery']}, "
               f"D_agent {c['d_agent_recovery']} "

@@ -34,7 +34,7 @@ from sim.scenarios import MANOEUVRES, RARE_MANOEUVRES
 class EvalOpenConfig:
     """What is evaluated and how the LT split is built."""
 
-    data: str = "data/demos-seed0-n120"
+    data: str = "data/demos-seed0-n200"
     """Dataset folder."""
     split: str = "val"
     """Split to score (the LT split is built on it)."""

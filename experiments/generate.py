@@ -20,17 +20,16 @@ from tqdm import tqdm
 from experiments.config import check_resume, default_dict, to_dict
 from sim.dataset import (
     FORMAT_VERSION,
-    SPLITS,
     episode_samples,
     pack_scenes,
     scene_record,
-    scene_split,
     write_arrays,
 )
 from sim.episode import Disturbances, run_episode
 from sim.files import sha256_file, write_json_atomic
 from sim.perception import SampleConfig
 from sim.scenarios import FAMILY_NAMES, MANOEUVRES, ScenarioConfig, sample_scenario, scene_seed
+from sim.shards import scenes_for_every_split, split_scenes
 
 
 @dataclass(frozen=True)
@@ -200,10 +199,40 @@ def generate(cfg: GenerateConfig, out: Path, workers: int = 1, progress: bool = 
     return write_manifest(cfg, out, [records[k] for k in range(cfg.n_shards)])
 
 
+def default_out(cfg: GenerateConfig) -> Path:
+    """``fump generate``'s folder without ``--out``; the default config's is the ``data``
+    default of ``fump train``, ``eval-open`` and ``probe`` (tested)."""
+    return Path("data") / f"demos-seed{cfg.seed}-n{cfg.scenes}"
+
+
+def check_splits(cfg: GenerateConfig) -> dict[str, list[int]]:
+    """The scenes of every split, or a ValueError saying how many scenes the seed needs when
+    a split with a positive fraction would get none (training needs its val split)."""
+    splits = split_scenes(cfg.seed, cfg.scenes, cfg.split)
+    empty = [s for s, f in zip(splits, cfg.split, strict=True) if f > 0 and not splits[s]]
+    if empty:
+        need = scenes_for_every_split(cfg.seed, cfg.split)
+        raise ValueError(f"GenerateConfig: {cfg.scenes} scenes at seed {cfg.seed} put no scene "
+                         f"in the {' and '.join(empty)} split (split {list(cfg.split)}): "
+                         f"generate at least {need} scenes, or give that split a fraction of 0")
+    return splits
+
+
+def split_counts_text(manifest: dict) -> str:
+    """'train 160, val 21, test 19 scenes (5000, 650, 590 samples)' of a manifest."""
+    splits = manifest["splits"]
+    per_scene = {}
+    for sh in manifest["shards"]:
+        first = sh["scenes"][0]
+        for j, n in enumerate(sh["scene_samples"]):
+            per_scene[first + j] = n
+    scenes = ", ".join(f"{s} {len(v)}" for s, v in splits.items())
+    samples = ", ".join(str(sum(per_scene.get(i, 0) for i in v)) for v in splits.values())
+    return f"{scenes} scenes ({samples} samples)"
+
+
 def write_manifest(cfg: GenerateConfig, out: Path, shards: list[dict]) -> dict:
-    splits = {s: [] for s in SPLITS}
-    for i in range(cfg.scenes):
-        splits[scene_split(cfg.seed, i, cfg.split)].append(i)
+    splits = split_scenes(cfg.seed, cfg.scenes, cfg.split)
     manifest = {
         "format_version": FORMAT_VERSION,
         "generator": to_dict(cfg),

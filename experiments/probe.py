@@ -33,7 +33,7 @@ from sim.shards import DatasetReader
 @dataclass(frozen=True)
 class ProbeConfig:
     checkpoints: tuple[str, ...] = ()
-    data: str = "data/demos"
+    data: str = "data/demos-seed0-n200"
     samples: int = 256
     """Validation samples probed (the first ones of the split)."""
     shift: float = 0.5

@@ -197,7 +197,7 @@ def run_study(cfg: StudyConfig, out: Path, progress: bool = True) -> dict:
     from experiments.eval_closed import run_eval_closed
     from experiments.eval_open import EvalOpenConfig, run_eval_open
     from experiments.eval_open import markdown as open_md
-    from experiments.generate import generate
+    from experiments.generate import check_splits, generate
     from experiments.report import ablation_markdown, cell, demote, findings, render
 
     out = Path(out)
@@ -216,6 +216,7 @@ def run_study(cfg: StudyConfig, out: Path, progress: bool = True) -> dict:
     gen = GenerateConfig(scenes=cfg.scenes, seed=cfg.seed, split=cfg.split,
                          scenario=cfg.closed_loop.scenario,
                          scenes_per_shard=max(1, min(10, cfg.scenes // (2 * cfg.workers))))
+    check_splits(gen)
     man = generate(gen, data, workers=cfg.workers, progress=progress, backend=cfg.backend,
                    address=cfg.address or None)
     stats = run_stats(data, out / "data-stats")

@@ -50,7 +50,7 @@ SELECT_KEYS = ("pdms", "dac", "success")
 class TrainConfig:
     """Everything a training run depends on (saved with it)."""
 
-    data: str = "data/demos-seed0-n120"
+    data: str = "data/demos-seed0-n200"
     """Dataset folder (fump generate); validation is on its val split."""
     extra_data: tuple[str, ...] = ()
     """More dataset folders whose train splits join the training set (the closed-loop

@@ -72,6 +72,27 @@ def scene_split(root_seed: int, scene: int, fractions: tuple[float, float, float
     return SPLITS[int(np.searchsorted(edges, u, side="right"))] if u < edges[-1] else "test"
 
 
+def split_scenes(root_seed: int, scenes: int, fractions: tuple[float, float, float]
+                 ) -> dict[str, list[int]]:
+    """The scene indices of every split (``scene_split`` of each scene)."""
+    out: dict[str, list[int]] = {s: [] for s in SPLITS}
+    for i in range(scenes):
+        out[scene_split(root_seed, i, fractions)].append(i)
+    return out
+
+
+def scenes_for_every_split(root_seed: int, fractions: tuple[float, float, float],
+                           limit: int = 100_000) -> int:
+    """The smallest scene count that puts at least one scene in every split with a positive
+    fraction (the splits are fixed per scene by the seed, so a larger dataset keeps them)."""
+    need = {s for s, f in zip(SPLITS, fractions, strict=True) if f > 0}
+    for i in range(limit):
+        need.discard(scene_split(root_seed, i, fractions))
+        if not need:
+            return i + 1
+    raise ValueError(f"no {limit} scenes of seed {root_seed} fill the splits {fractions}")
+
+
 # --- reading ---------------------------------------------------------------------------------
 
 

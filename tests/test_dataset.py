@@ -261,3 +261,56 @@ def test_disturbances_are_deterministic_and_their_windows_are_not_labels():
     assert smp["agent_recovering"].any()
     with pytest.raises(ValueError, match="Disturbances.rate"):
         Disturbances(rate=-1.0)
+
+
+def test_every_split_needs_a_scene_and_the_count_needed_is_the_smallest():
+    """A split with a positive fraction and no scene cannot train (no validation samples):
+    the check says how many scenes the seed needs, and that count is the smallest."""
+    from experiments.generate import GenerateConfig, check_splits
+    from sim.shards import scenes_for_every_split, split_scenes
+
+    for seed in (0, 1, 7):
+        n = scenes_for_every_split(seed, (0.8, 0.1, 0.1))
+        assert all(split_scenes(seed, n, (0.8, 0.1, 0.1)).values())
+        assert not all(split_scenes(seed, n - 1, (0.8, 0.1, 0.1)).values())
+        check_splits(GenerateConfig(scenes=n, seed=seed))
+        with pytest.raises(ValueError, match=f"at least {n} scenes"):
+            check_splits(GenerateConfig(scenes=n - 1, seed=seed))
+    # a fraction of 0 asks for no scene
+    assert scenes_for_every_split(0, (1.0, 0.0, 0.0)) == 1
+
+
+def test_generate_refuses_too_few_scenes_before_simulating(tmp_path, capsys):
+    from experiments.cli import main
+    from sim.shards import scenes_for_every_split
+
+    n = scenes_for_every_split(0, (0.8, 0.1, 0.1))
+    out = tmp_path / "few"
+    assert main(["generate", "--quiet", "--set", "scenes=3", "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "split" in err[0] and f"at least {n} scenes" in err[0]
+    assert not out.exists()
+
+
+def test_split_counts_are_printed_from_the_manifest(small):
+    from experiments.generate import split_counts_text
+
+    man = json.loads((small / "manifest.json").read_text())
+    text = split_counts_text(man)
+    per_split = {s: len(v) for s, v in man["splits"].items()}
+    assert text.startswith(", ".join(f"{s} {n}" for s, n in per_split.items()) + " scenes")
+    samples = [int(x) for x in text.split("(")[1].split(" samples")[0].split(", ")]
+    assert sum(samples) == man["counts"]["samples"]
+    assert samples == [len(DatasetReader(small, s)) for s in per_split]
+
+
+def test_the_default_data_folders_meet():
+    """`fump generate` without --out writes where `fump train`, `eval-open` and `probe`
+    look without --data."""
+    from experiments.eval_open import EvalOpenConfig
+    from experiments.generate import GenerateConfig, default_out
+    from experiments.probe import ProbeConfig
+    from experiments.train import TrainConfig
+
+    default = str(default_out(GenerateConfig()))
+    assert TrainConfig().data == EvalOpenConfig().data == ProbeConfig().data == default
