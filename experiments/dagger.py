@@ -316,7 +316,7 @@ def round_train_config(cfg: DaggerConfig, policy: str, data_dirs: list[str]):
     augmentation) with the aggregated data, its weights as the start, and the round's
     schedule."""
     from experiments.train import TrainConfig
-    from models.fump import load_checkpoint
+    from models.checkpoint import load_checkpoint
 
     _, meta = load_checkpoint(policy)
     if "train_config" not in meta:

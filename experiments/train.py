@@ -32,9 +32,10 @@ import torch
 from experiments.config import check_resume, save_toml, to_dict, write_atomic, write_json
 from experiments.metrics import motion_metrics, plan_l2
 from models.augment import perturb_ego
+from models.checkpoint import load_checkpoint, read_checkpoint, save_checkpoint
 from models.data import to_tensors
 from models.device import DEVICES, autocast, device_name, resolve_device, to_device
-from models.fump import CHECKPOINT_FORMAT, FUMP, ModelConfig, best_plan, load_checkpoint
+from models.fump import FUMP, ModelConfig, best_plan
 from models.parallel import BatchGenerator, mean_over_processes, world
 from sim.dataset import SAMPLE_KEYS, DatasetReader
 
@@ -230,30 +231,6 @@ def evaluate(model: FUMP, split: Split, batch_size: int = 64, max_batches: int =
     return res
 
 
-def save_checkpoint(path: Path, model: FUMP, opt: torch.optim.Optimizer, cfg: TrainConfig,
-                    step: int, rows: list[dict], best: float, best_cl: float = -math.inf
-                    ) -> None:
-    """Atomic: the previous checkpoint stays whole until the new one is complete. Every
-    tensor is stored on the CPU, so a checkpoint trained on a GPU loads anywhere."""
-    buf = io.BytesIO()
-    torch.save({"format": CHECKPOINT_FORMAT, "model_config": model.cfg.to_dict(),
-                "train_config": to_dict(cfg), "model": _on_cpu(model.state_dict()),
-                "optimizer": _on_cpu(opt.state_dict()), "step": step, "rows": rows, "best": best,
-                "best_cl": best_cl}, buf)
-    write_atomic(path, buf.getvalue())
-
-
-def _on_cpu(obj):
-    """A (nested) state dict with every tensor on the CPU."""
-    if isinstance(obj, torch.Tensor):
-        return obj.detach().cpu()
-    if isinstance(obj, dict):
-        return {k: _on_cpu(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return type(obj)(_on_cpu(v) for v in obj)
-    return obj
-
-
 def init_weights(model: FUMP, path: str | Path) -> None:
     """Load a checkpoint's weights (and memory buffers) into ``model``; its model config
     must be the model's."""
@@ -401,7 +378,7 @@ def _train(cfg: TrainConfig, out: Path, progress: bool, stop_after: int | None, 
         selector = ClosedLoopSelector(cfg.data, cfg.select_scenes)
     last = out / "last.pt"
     if last.exists():
-        ck = torch.load(last, map_location="cpu", weights_only=True)
+        ck = read_checkpoint(last)
         check_resume(with_defaults(ck.get("train_config", {})), to_dict(cfg), str(last),
                      fix="use another --out or the same config")
         model.load_state_dict(ck["model"])
@@ -467,13 +444,15 @@ def _train(cfg: TrainConfig, out: Path, progress: bool, stop_after: int | None, 
                     row.update({f"select/{k}": float(cl[k]) for k in SELECT_KEYS})
                 rows.append(row)
                 l2_name = "best_l2.pt" if cfg.select_every else "best.pt"
+                paths = []
                 if val.get("l2_avg", math.inf) < best:
                     best = val["l2_avg"]
-                    save_checkpoint(out / l2_name, model, opt, cfg, s, rows, best, best_cl)
+                    paths.append(out / l2_name)
                 if selecting and row["select/pdms"] > best_cl:
                     best_cl = row["select/pdms"]
-                    save_checkpoint(out / "best.pt", model, opt, cfg, s, rows, best, best_cl)
-                save_checkpoint(last, model, opt, cfg, s, rows, best, best_cl)
+                    paths.append(out / "best.pt")
+                for path in (*paths, last):  # each with this step's best values
+                    save_checkpoint(path, model, opt, to_dict(cfg), s, rows, best, best_cl)
                 write_csv(out / "metrics.csv", rows)
             else:
                 rows.append(row)

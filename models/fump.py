@@ -18,7 +18,7 @@ masked in training (p = 0.0625) and replaced by the STP prediction at evaluation
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import asdict, dataclass, fields
 from typing import Any
 
 import torch
@@ -67,8 +67,6 @@ SAMPLE_INPUTS = ("agent_hist", "agent_size", "agent_class", "agent_mask", "agent
 DROPPED_STATE = (1, 2, 3)
 """ego_state entries that state dropout zeroes: longitudinal accel, yaw rate, steering."""
 N_COMMANDS = 3
-CHECKPOINT_FORMAT = 1
-"""Version of the checkpoint layout (experiments.train.save_checkpoint)."""
 STATE_DIM = 4
 
 
@@ -500,27 +498,3 @@ def build(cfg: ModelConfig | dict) -> FUMP:
             raise ValueError(f"model config has unknown fields {unknown}")
         cfg = ModelConfig(**cfg)
     return FUMP(cfg)
-
-
-def load_model(path, map_location: str = "cpu", **overrides: Any) -> FUMP:
-    """Rebuild a model from a checkpoint (``torch.load(weights_only=True)``), in eval mode.
-    ``overrides`` change config fields that do not alter parameters (e.g. stp_at_eval)."""
-    return load_checkpoint(path, map_location, **overrides)[0]
-
-
-def load_checkpoint(path, map_location: str = "cpu", **overrides: Any) -> tuple[FUMP, dict]:
-    """:func:`load_model`, and the checkpoint's other entries (train_config, step, ...)."""
-    ck = torch.load(path, map_location=map_location, weights_only=True)
-    if not isinstance(ck, dict) or "model_config" not in ck or "model" not in ck:
-        raise ValueError(f"{path}: not a FUMP checkpoint (needs model_config and model)")
-    if ck.get("format", CHECKPOINT_FORMAT) != CHECKPOINT_FORMAT:
-        raise ValueError(f"{path}: checkpoint format {ck.get('format')}, this code reads "
-                         f"{CHECKPOINT_FORMAT}")
-    model = build(replace(build(ck["model_config"]).cfg, **overrides))
-    try:
-        model.load_state_dict(ck["model"])
-    except RuntimeError as e:
-        raise ValueError(f"{path}: weights do not fit its {model.cfg.variant} config: "
-                         f"{str(e).splitlines()[0]}") from e
-    meta = {k: v for k, v in ck.items() if k not in ("model", "optimizer")}
-    return model.eval(), meta

@@ -10,9 +10,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from models.checkpoint import load_checkpoint
 from models.data import to_tensors
 from models.device import autocast, resolve_device, to_device
-from models.fump import FUMP, load_checkpoint
+from models.fump import FUMP
 from planners.base import PlanContext, Planner, Trajectory
 from planners.rules import PDMClosed
 from sim.perception import COMMANDS

@@ -10,8 +10,9 @@ from experiments.bench_gpu import bench_gpu, markdown
 from experiments.cli import main
 from experiments.eval_closed import EvalClosedConfig
 from experiments.train import TrainConfig, train
+from models.checkpoint import load_checkpoint
 from models.device import resolve_device
-from models.fump import ModelConfig, load_checkpoint
+from models.fump import ModelConfig
 from planners.learned import LearnedPlanner
 from sim.dataset import SAMPLE_KEYS, DatasetReader
 

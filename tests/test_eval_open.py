@@ -5,6 +5,8 @@ import json
 import math
 
 import numpy as np
+from pathlib import Path
+
 import pytest
 import torch
 
@@ -12,7 +14,8 @@ from experiments.eval_open import EvalOpenConfig, long_tail_split, over_seeds, r
 from experiments.generate import GenerateConfig, generate
 from experiments.metrics import cegr, collision_rates, plan_collisions, rce, t_interval
 from experiments.train import TrainConfig, train
-from models.fump import ModelConfig, load_model
+from models.checkpoint import load_model
+from models.fump import ModelConfig
 from planners.base import ConstantVelocity, Trajectory
 from planners.learned import LearnedPlanner, select_mode
 from sim.geometry import box_corners, boxes_overlap
@@ -173,6 +176,32 @@ def test_learned_planner_and_bad_checkpoints(trained, tmp_path):
     torch.save({"weights": 1}, tmp_path / "junk.pt")
     with pytest.raises(ValueError, match="not a FUMP checkpoint"):
         load_model(tmp_path / "junk.pt")
+
+
+def test_corrupt_truncated_or_empty_checkpoints_are_one_line_and_leave_nothing(
+        trained, tmp_path, capsys, monkeypatch):
+    """Defect 2: a broken checkpoint file is a one-line error naming it (exit 2, no torch
+    traceback, no weights_only=False advice), and the run folder the command created is
+    removed."""
+    from experiments.cli import main
+
+    data, ckpts = trained
+    whole = Path(ckpts[1]).read_bytes()
+    broken = {"empty.pt": b"", "truncated.pt": whole[: len(whole) // 2],
+              "text.pt": b"not a checkpoint at all\n", "flipped.pt": whole[:100] + b"\0" * 64
+              + whole[164:]}
+    monkeypatch.chdir(tmp_path)
+    for name, content in broken.items():
+        (tmp_path / name).write_bytes(content)
+        with pytest.raises(ValueError, match=name):
+            load_model(tmp_path / name)
+        out = tmp_path / "runs" / f"closed-{name}"
+        code = main(["eval-closed", "--planner", str(tmp_path / name), "--scenarios",
+                     "adversarial", "--episodes", "1", "--quiet", "--out", str(out)])
+        err = capsys.readouterr().err.strip().splitlines()
+        assert code == 2 and len(err) == 1 and name in err[0], (name, err)
+        assert "weights_only" not in err[0] and "Traceback" not in err[0]
+        assert not out.exists(), f"{name}: {sorted(p.name for p in out.rglob('*'))}"
 
 
 def test_box_prefilter_agrees_with_the_separating_axis_test():

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 import torch
 
-from models.fump import FUMP, VARIANTS, ModelConfig, build, ego_l2, load_model
+from models.checkpoint import load_model
+from models.fump import FUMP, VARIANTS, ModelConfig, build, ego_l2
 from models.losses import candidate_endpoints, mode_errors, wta_loss
 from models.memory import MemoryQueue
 from models.synthetic import synthetic_batch, transform_batch

@@ -16,7 +16,8 @@ from experiments.config import save_toml
 from experiments.generate import GenerateConfig, generate
 from experiments.metrics import motion_metrics, plan_l2
 from experiments.train import TrainConfig, _train, batch_indices, lr_at, train
-from models.fump import ModelConfig, load_model
+from models.checkpoint import load_model
+from models.fump import ModelConfig
 from models.parallel import BatchGenerator, rand
 from sim.scenarios import ScenarioConfig
 
