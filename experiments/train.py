@@ -22,6 +22,9 @@ import io
 import json
 import math
 import os
+import signal
+import sys
+import threading
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -305,6 +308,38 @@ def _tensorboard(out: Path):
     return SummaryWriter(str(out / "tb"))
 
 
+class StopRequest:
+    """The first Ctrl-C (SIGINT) of a training run asks it to stop after the step under way
+    and save ``last.pt``; a second one interrupts at once. Only the main thread can take
+    signals; elsewhere Ctrl-C interrupts at once, as without this."""
+
+    def __init__(self) -> None:
+        self.asked = False
+        self._old = None
+
+    def _handler(self, signum, frame) -> None:
+        if self.asked:
+            raise KeyboardInterrupt
+        self.asked = True
+
+    def __enter__(self) -> StopRequest:
+        if threading.current_thread() is threading.main_thread():
+            self._old = signal.signal(signal.SIGINT, self._handler)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._old is not None:
+            signal.signal(signal.SIGINT, self._old)
+
+    def agreed(self, size: int) -> bool:
+        """Whether any process was asked to stop (all of them stop at the same step)."""
+        if size == 1:
+            return self.asked
+        flag = torch.tensor([float(self.asked)])
+        torch.distributed.all_reduce(flag)
+        return bool(flag.item() > 0)
+
+
 @contextlib.contextmanager
 def process_group():
     """Join the DDP process group that ``torchrun`` describes (WORLD_SIZE > 1 in the
@@ -385,10 +420,16 @@ def _train(cfg: TrainConfig, out: Path, progress: bool, stop_after: int | None, 
         opt.load_state_dict(ck["optimizer"])
         start, rows, best = int(ck["step"]), list(ck["rows"]), float(ck["best"])
         best_cl = float(ck.get("best_cl", -math.inf))
+        pending = {k: list(v) for k, v in ck.get("pending", {}).items()}
+    else:
+        pending = {}
     if lead:
         save_toml(out / "config.toml", cfg)
     n_params = sum(p.numel() for p in model.parameters())
     if start >= cfg.steps and (out / "summary.json").exists():  # finished: read, not redone
+        if lead:
+            print(f"{out}: already finished ({cfg.steps} steps), nothing to train",
+                  file=sys.stderr)
         stored = json.loads((out / "summary.json").read_text())
         stored.setdefault("train_scenes", train_split.scenes)
         return stored
@@ -403,70 +444,83 @@ def _train(cfg: TrainConfig, out: Path, progress: bool, stop_after: int | None, 
 
         bar = tqdm(total=cfg.steps, initial=start, desc=f"train {cfg.model.variant}",
                    unit="step", dynamic_ncols=True)
+    if start and lead:
+        print(f"{out}: resuming from step {start} of {cfg.steps} (last.pt)", file=sys.stderr)
     tb = _tensorboard(out) if lead else None
-    acc: dict[str, list[float]] = {}
-    t0, done = time.perf_counter(), 0
-    for step in range(start, cfg.steps):
-        if stop_after is not None and done >= stop_after:
-            break
-        model.train()
-        for g in opt.param_groups:
-            g["lr"] = lr_at(cfg, step)
-        gen = BatchGenerator(step_generator(cfg.seed, step), cfg.batch_size, rows_of_rank.start)
-        idx = batch_indices(train_split.n, cfg.batch_size, cfg.seed, step)[rows_of_rank]
-        batch = train_split.batch(idx)
-        if cfg.perturb > 0:
-            batch = perturb_ego(batch, gen, cfg.perturb, cfg.perturb_offset, cfg.perturb_yaw,
-                                cfg.perturb_recover)
-        with autocast(device):
-            result = forward(batch, gen)
-            loss, parts = model.loss(batch, result, gen)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()  # DDP: the gradients are averaged over the processes here
-        torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.clip)
-        opt.step()
-        parts = mean_over_processes(parts)
-        done += 1
-        for k, v in parts.items():
-            acc.setdefault(k, []).append(v)
-        s = step + 1
-        if s % cfg.log_every == 0 or s == cfg.steps:
-            row = {"step": s, "lr": lr_at(cfg, step)}
-            row.update({f"train/{k}": float(np.mean(v)) for k, v in acc.items()})
-            acc = {}
-            if (s % cfg.val_every == 0 or s == cfg.steps) and lead:
-                val = evaluate(model, val_split, max_batches=cfg.val_batches)
-                row.update({f"val/{k}": v for k, v in val.items() if k in VAL_KEYS})
-                selecting = bool(cfg.select_every) and (s % cfg.select_every == 0
-                                                        or s == cfg.steps)
-                if selecting:
-                    cl = selector(model)
-                    row.update({f"select/{k}": float(cl[k]) for k in SELECT_KEYS})
-                rows.append(row)
-                l2_name = "best_l2.pt" if cfg.select_every else "best.pt"
-                paths = []
-                if val.get("l2_avg", math.inf) < best:
-                    best = val["l2_avg"]
-                    paths.append(out / l2_name)
-                if selecting and row["select/pdms"] > best_cl:
-                    best_cl = row["select/pdms"]
-                    paths.append(out / "best.pt")
-                for path in (*paths, last):  # each with this step's best values
-                    save_checkpoint(path, model, opt, to_dict(cfg), s, rows, best, best_cl)
-                write_csv(out / "metrics.csv", rows)
-            else:
-                rows.append(row)
-            if tb is not None:
-                for k, v in row.items():
-                    if k != "step":
-                        tb.add_scalar(k, v, s)
-        if bar is not None:
-            bar.update(1)
-            bar.set_postfix(loss=f"{parts['loss']:.3f}", plan=f"{parts['loss_plan']:.3f}")
+    acc: dict[str, list[float]] = pending
+    t0, done, interrupted = time.perf_counter(), 0, False
+    with StopRequest() as stop:
+        for step in range(start, cfg.steps):
+            if stop_after is not None and done >= stop_after:
+                break
+            if stop.agreed(size):
+                interrupted = True
+                break
+            model.train()
+            for g in opt.param_groups:
+                g["lr"] = lr_at(cfg, step)
+            gen = BatchGenerator(step_generator(cfg.seed, step), cfg.batch_size, rows_of_rank.start)
+            idx = batch_indices(train_split.n, cfg.batch_size, cfg.seed, step)[rows_of_rank]
+            batch = train_split.batch(idx)
+            if cfg.perturb > 0:
+                batch = perturb_ego(batch, gen, cfg.perturb, cfg.perturb_offset, cfg.perturb_yaw,
+                                    cfg.perturb_recover)
+            with autocast(device):
+                result = forward(batch, gen)
+                loss, parts = model.loss(batch, result, gen)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()  # DDP: the gradients are averaged over the processes here
+            torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.clip)
+            opt.step()
+            parts = mean_over_processes(parts)
+            done += 1
+            for k, v in parts.items():
+                acc.setdefault(k, []).append(v)
+            s = step + 1
+            if s % cfg.log_every == 0 or s == cfg.steps:
+                row = {"step": s, "lr": lr_at(cfg, step)}
+                row.update({f"train/{k}": float(np.mean(v)) for k, v in acc.items()})
+                acc = {}
+                if (s % cfg.val_every == 0 or s == cfg.steps) and lead:
+                    val = evaluate(model, val_split, max_batches=cfg.val_batches)
+                    row.update({f"val/{k}": v for k, v in val.items() if k in VAL_KEYS})
+                    selecting = bool(cfg.select_every) and (s % cfg.select_every == 0
+                                                            or s == cfg.steps)
+                    if selecting:
+                        cl = selector(model)
+                        row.update({f"select/{k}": float(cl[k]) for k in SELECT_KEYS})
+                    rows.append(row)
+                    l2_name = "best_l2.pt" if cfg.select_every else "best.pt"
+                    paths = []
+                    if val.get("l2_avg", math.inf) < best:
+                        best = val["l2_avg"]
+                        paths.append(out / l2_name)
+                    if selecting and row["select/pdms"] > best_cl:
+                        best_cl = row["select/pdms"]
+                        paths.append(out / "best.pt")
+                    for path in (*paths, last):  # each with this step's best values
+                        save_checkpoint(path, model, opt, to_dict(cfg), s, rows, best, best_cl)
+                    write_csv(out / "metrics.csv", rows)
+                else:
+                    rows.append(row)
+                if tb is not None:
+                    for k, v in row.items():
+                        if k != "step":
+                            tb.add_scalar(k, v, s)
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(loss=f"{parts['loss']:.3f}", plan=f"{parts['loss_plan']:.3f}")
     if bar is not None:
         bar.close()
     if tb is not None:
         tb.close()
+    if interrupted:
+        if lead:  # the steps since the last checkpoint are kept, with their losses
+            save_checkpoint(last, model, opt, to_dict(cfg), start + done, rows, best, best_cl,
+                            pending=acc)
+            write_csv(out / "metrics.csv", rows)
+            print(f"{out}: interrupted, saved last.pt at step {start + done}", file=sys.stderr)
+        raise KeyboardInterrupt
     wall = time.perf_counter() - t0
     summary = {"variant": cfg.model.variant, "steps_done": rows[-1]["step"] if rows else 0,
                "finished": bool(rows) and rows[-1]["step"] == cfg.steps,

@@ -3,7 +3,9 @@
 A checkpoint is one ``torch.save`` dict: ``format`` (CHECKPOINT_FORMAT), ``model_config``
 (a ModelConfig as a dict), ``train_config`` (the recipe as a dict), ``model`` and
 ``optimizer`` state dicts stored as CPU tensors (so a checkpoint trained on a GPU loads
-anywhere), ``step``, ``rows`` (the metrics so far), ``best`` and ``best_cl``. It is written
+anywhere), ``step``, ``rows`` (the metrics so far), ``best``, ``best_cl`` and ``pending``
+(the training losses of the steps since the last logged row, saved by an interrupted run
+so that its resumed loss curve is the uninterrupted one). It is written
 atomically (the previous one stays whole until the new one is complete) and read with
 ``torch.load(weights_only=True)``: nothing is unpickled beyond tensors and plain types.
 """
@@ -39,13 +41,14 @@ def on_cpu(obj):
 
 def save_checkpoint(path: Path, model: FUMP, opt: torch.optim.Optimizer,
                     train_config: dict[str, Any], step: int, rows: list[dict], best: float,
-                    best_cl: float = -math.inf) -> None:
+                    best_cl: float = -math.inf, pending: dict[str, list[float]] | None = None
+                    ) -> None:
     """Write a checkpoint atomically (module docstring)."""
     buf = io.BytesIO()
     torch.save({"format": CHECKPOINT_FORMAT, "model_config": model.cfg.to_dict(),
                 "train_config": train_config, "model": on_cpu(model.state_dict()),
                 "optimizer": on_cpu(opt.state_dict()), "step": step, "rows": rows,
-                "best": best, "best_cl": best_cl}, buf)
+                "best": best, "best_cl": best_cl, "pending": pending or {}}, buf)
     write_atomic(path, buf.getvalue())
 
 

@@ -299,3 +299,40 @@ def test_resume_check_fills_fields_added_since_and_names_the_differing_ones():
         check_resume(old, changed, "run", defaults=d)
     check_resume(dict(d, planners=["x"]), d, "run", ignore=("planners",))
     assert "checkpoint" in default_dict(DaggerConfig)  # no instance (it needs a checkpoint)
+
+
+def test_ctrl_c_saves_the_steps_done_and_a_rerun_resumes_exactly(tiny_data, tmp_path,
+                                                                  monkeypatch, capsys):
+    """Defect 4: Ctrl-C (SIGINT) at step 3, before any checkpoint step, stops after that
+    step and saves last.pt at step 3; the rerun says where it resumes and ends with the
+    uninterrupted run's weights and loss curve; a third run says it has finished."""
+    import signal
+
+    import experiments.train as tr
+
+    cfg = tiny_cfg(tiny_data)
+    train(cfg, tmp_path / "full", progress=False)
+    lr_at = tr.lr_at
+
+    def ctrl_c_at_step_2(c, step):
+        if step == 2:  # during the third step
+            signal.raise_signal(signal.SIGINT)
+        return lr_at(c, step)
+
+    monkeypatch.setattr(tr, "lr_at", ctrl_c_at_step_2)
+    part = tmp_path / "part"
+    with pytest.raises(KeyboardInterrupt):
+        train(cfg, part, progress=False)
+    assert "saved last.pt at step 3" in capsys.readouterr().err
+    assert torch.load(part / "last.pt", weights_only=True)["step"] == 3
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # restored
+    monkeypatch.setattr(tr, "lr_at", lr_at)
+    assert train(cfg, part, progress=False)["finished"]
+    assert "resuming from step 3 of 8" in capsys.readouterr().err
+    assert read_csv(tmp_path / "full" / "metrics.csv") == read_csv(part / "metrics.csv")
+    a = torch.load(tmp_path / "full" / "last.pt", weights_only=True)
+    b = torch.load(part / "last.pt", weights_only=True)
+    for k, v in a["model"].items():
+        assert torch.equal(v, b["model"][k]), k
+    train(cfg, part, progress=False)
+    assert "already finished" in capsys.readouterr().err
