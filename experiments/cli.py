@@ -141,9 +141,11 @@ def cmd_sysid(args: argparse.Namespace) -> int:
 
     from experiments import sysid
 
-    result = sysid.main(args.vehicle, args.out)
+    out = args.out or sysid.default_out(args.vehicle)
+    result = sysid.main(args.vehicle, out)
     print(json.dumps(result["fit"], indent=2))
-    print(f"wrote {args.out or 'mpc/params/' + args.vehicle + '.json'}")
+    print(f"wrote {out} (the MPC reads mpc/params/{args.vehicle}.json: pass it as --out to "
+          f"replace it)")
     return 0
 
 
@@ -372,7 +374,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("sysid", help="identify the MPC model's parameters from MuJoCo runs")
     p.add_argument("--vehicle", default="car", help="vehicle class")
-    p.add_argument("--out", type=Path, default=None, help="output JSON (default mpc/params/)")
+    p.add_argument("--out", type=Path, default=None,
+                   help="output JSON (default runs/sysid/<vehicle>.json; the MPC's own "
+                        "parameters are mpc/params/<vehicle>.json)")
     p.set_defaults(func=cmd_sysid)
 
     p = sub.add_parser("generate", help="simulate expert scenes and write the demonstration "
@@ -610,12 +614,23 @@ def _remove_new_empty_runs(before: set[Path], args: argparse.Namespace) -> None:
             shutil.rmtree(p)
 
 
+def _check_out(args: argparse.Namespace) -> None:
+    """A run or dataset folder given as --out must not be an existing file (sysid's --out is
+    its one JSON file)."""
+    out = getattr(args, "out", None)
+    if out is not None and args.command != "sysid" and Path(out).exists() \
+            and not Path(out).is_dir():
+        raise ValueError(f"--out {out} is an existing file, not a folder: give a folder "
+                         f"(new or one of this command's to resume)")
+
+
 def main(argv: list[str] | None = None) -> int:
     from experiments.tasks import TaskError
 
     args = build_parser().parse_args(argv)
     before = _entries(args)
     try:
+        _check_out(args)
         return args.func(args)
     except (ValueError, FileNotFoundError) as e:  # bad input: one line naming it, no traceback
         print(f"fump {args.command}: error: {e}", file=sys.stderr)

@@ -6,7 +6,9 @@ Excitations on a single car through the low-level controller (what the MPC comma
 - acceleration steps: the first-order lag from commanded to realised acceleration, and the
   largest accelerations reached;
 - a full-lock steering step: the steering rate and angle limits.
-The fitted values and their fit quality are written to ``mpc/params/{class}.json``.
+The fitted values and their fit quality are written to ``runs/sysid/{class}.json``; the MPC
+reads ``mpc/params/{class}.json``, which only an explicit ``--out mpc/params/{class}.json``
+replaces.
 """
 
 from __future__ import annotations
@@ -19,7 +21,7 @@ import numpy as np
 from scipy.optimize import minimize_scalar
 
 from experiments.config import write_json
-from mpc.model import PARAMS_DIR, BicycleParams
+from mpc.model import BicycleParams
 from sim.roads import MapConfig, build_map
 from sim.vehicle import VEHICLE_CLASSES, bicycle_yaw_rate, rear_to_centre
 from sim.world import World, WorldConfig
@@ -120,8 +122,15 @@ def identify(cls: str = "car") -> dict:
     }
 
 
+def default_out(cls: str) -> Path:
+    """Where ``fump sysid`` writes without ``--out``: a run folder, never the package."""
+    return Path("runs") / "sysid" / f"{cls}.json"
+
+
 def main(cls: str = "car", out: Path | None = None) -> dict:
+    out = Path(out) if out else default_out(cls)
+    if out.is_dir():
+        raise ValueError(f"--out {out} is a folder; sysid writes one JSON file")
     result = identify(cls)
-    out = out or PARAMS_DIR / f"{cls}.json"
     write_json(out, result)
     return result

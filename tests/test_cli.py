@@ -1,6 +1,7 @@
 """End-to-end smoke tests of the command line with tiny settings."""
 
 import json
+from pathlib import Path
 
 import pytest
 
@@ -180,3 +181,34 @@ def test_config_field_flags_come_from_the_dataclasses():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True).stdout
     assert out.strip() == "[]"
+
+
+@pytest.mark.parametrize("argv", [["demo"], ["generate", "--set", "scenes=30"],
+                                  ["train", "--variant", "ego_only"],
+                                  ["eval-closed", "--planner", "idm"], ["study"]],
+                         ids=lambda a: a[0])
+def test_out_naming_an_existing_file_is_one_line_and_leaves_it(argv, tmp_path, capsys,
+                                                              monkeypatch):
+    """Defect 3: --out pointing at an existing file is refused before any work (exit 2, one
+    line naming it), and the file is left as it was."""
+    from experiments.cli import main
+
+    monkeypatch.chdir(tmp_path)
+    target = tmp_path / "notes.txt"
+    target.write_text("keep me\n")
+    assert main([*argv, "--out", str(target), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "notes.txt" in err[0] and "existing file" in err[0]
+    assert target.read_text() == "keep me\n"
+    assert not (tmp_path / "runs").exists()
+
+
+def test_sysid_never_writes_into_the_package_by_default():
+    """Defect 7 (sysid): without --out the fit goes to a run folder; the MPC's own
+    mpc/params/<vehicle>.json changes only when it is named."""
+    from experiments.sysid import default_out
+    from mpc.model import PARAMS_DIR
+
+    out = default_out("car")
+    assert out == Path("runs/sysid/car.json")
+    assert not out.resolve().is_relative_to(PARAMS_DIR.resolve())

@@ -3,10 +3,9 @@ command-aware mode selection, the LT split, and fump eval-open end to end."""
 
 import json
 import math
-
-import numpy as np
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
