@@ -590,7 +590,7 @@ EXAMPLES = {
 """One example per subcommand, shown under its --help."""
 
 
-CONFIG_FILES = {"config.toml", "config.json"}
+CONFIG_FILES = {"config.toml", "config.json", "provenance.json"}
 
 
 def _entries(args: argparse.Namespace) -> set[Path]:
@@ -631,7 +631,13 @@ def main(argv: list[str] | None = None) -> int:
     before = _entries(args)
     try:
         _check_out(args)
-        return args.func(args)
+        code = args.func(args)
+        out = getattr(args, "out", None)
+        if code == 0 and out is not None and Path(out).is_dir():
+            from experiments.config import write_provenance
+
+            write_provenance(out)  # the commit and package versions of the run
+        return code
     except (ValueError, FileNotFoundError) as e:  # bad input: one line naming it, no traceback
         print(f"fump {args.command}: error: {e}", file=sys.stderr)
         _remove_new_empty_runs(before, args)

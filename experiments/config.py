@@ -102,17 +102,22 @@ def _merge(base: dict, top: dict) -> dict:
 
 def load_config(cls: type[T], path: str | Path | None = None,
                 overrides: list[str] | None = None, base: Any = None) -> T:
-    """Defaults of ``cls`` (or the config ``base``, e.g. a preset), updated by the TOML
-    file at ``path``, then by ``overrides``."""
+    """Defaults of ``cls`` (or the config ``base``, e.g. a preset), updated by the config
+    file at ``path`` (TOML, or the JSON a run folder stores: every saved config is accepted
+    back), then by ``overrides``."""
     data: dict = to_dict(base) if base is not None else {}
     if path is not None:
         path = Path(path)
         if not path.is_file():
             raise ValueError(f"config file {path} does not exist")
         try:
-            data = _merge(data, tomllib.loads(path.read_text()))
-        except tomllib.TOMLDecodeError as e:
+            text = path.read_text()
+            loaded = json.loads(text) if path.suffix == ".json" else tomllib.loads(text)
+        except (tomllib.TOMLDecodeError, json.JSONDecodeError, UnicodeDecodeError) as e:
             raise ValueError(f"config file {path}: {e}") from e
+        if not isinstance(loaded, dict):
+            raise ValueError(f"config file {path}: expected a table of fields")
+        data = _merge(data, loaded)
     data = apply_overrides(data, overrides or [])
     return from_dict(cls, data)
 
@@ -164,9 +169,55 @@ def _json_default(o: Any) -> Any:
     return str(o)
 
 
+ROOT = Path(__file__).resolve().parents[1]
+PACKAGES = ("fump-physics", "mujoco", "dm-control", "torch", "casadi", "osqp", "numpy")
+"""The packages whose versions a run records (mujoco's version changes results)."""
+
+
+@functools.cache
+def provenance() -> dict[str, Any]:
+    """What produced a run: the project's git commit (and whether the work tree had
+    uncommitted changes to tracked files), Python's and the key packages' versions."""
+    import importlib.metadata
+    import platform
+    import subprocess
+
+    def git(*a: str) -> str | None:
+        try:
+            r = subprocess.run(["git", "-C", str(ROOT), *a], capture_output=True, text=True,
+                               timeout=10)
+        except (OSError, subprocess.SubprocessError):
+            return None
+        return r.stdout.strip() if r.returncode == 0 else None
+
+    versions = {"python": platform.python_version()}
+    for name in PACKAGES:
+        try:
+            versions[name] = importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:
+            versions[name] = None
+    status = git("status", "--porcelain", "--untracked-files=no")
+    return {"commit": git("rev-parse", "HEAD"), "dirty": bool(status) if status is not None
+            else None, "versions": versions}
+
+
+def provenance_comment() -> str:
+    """``provenance()`` as TOML comment lines (a saved config stays loadable by --config)."""
+    p = provenance()
+    v = ", ".join(f"{k} {x}" for k, x in p["versions"].items() if x)
+    commit = (p["commit"] or "unknown") + (" (uncommitted changes)" if p["dirty"] else "")
+    return f"# written at commit {commit}\n# with {v}\n"
+
+
 def save_toml(path: str | Path, cfg: Any) -> None:
-    """Save a resolved (nested) dataclass config as TOML."""
-    write_atomic(path, dumps_toml(to_dict(cfg)))
+    """Save a resolved (nested) dataclass config as TOML, headed by the commit and package
+    versions that wrote it (as comments: ``--config`` reads the file back)."""
+    write_atomic(path, provenance_comment() + dumps_toml(to_dict(cfg)))
+
+
+def write_provenance(folder: str | Path) -> None:
+    """``provenance.json`` in a run folder: the commit and versions of the run."""
+    write_json(Path(folder) / "provenance.json", provenance())
 
 
 def dumps_toml(data: dict) -> str:

@@ -182,6 +182,12 @@ def test_eval_closed_is_worker_count_independent(tmp_path):
     assert adv["families"] == ["cut_in", "hard_brake", "blind_spot", "lane_weave"]
     assert set(adv["table"]) == {"idm", "constant_velocity", "fump"}
     assert "Adversarial collisions" in md
+    # Defect 5: both saved configs are accepted back by --config and are the run's config.
+    from experiments.config import load_config
+
+    for name in ("config.json", "config.toml"):
+        assert load_config(EvalClosedConfig, tmp_path / "w1" / name) == cfg, name
+    assert "# written at commit" in (tmp_path / "w1" / "config.toml").read_text()
     # Resume: a rerun finds every episode done; another config is refused.
     again = run_eval_closed(cfg, tmp_path / "w1", workers=1, progress=False)
     assert again["splits"] == one["splits"]

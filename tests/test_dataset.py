@@ -314,3 +314,10 @@ def test_the_default_data_folders_meet():
 
     default = str(default_out(GenerateConfig()))
     assert TrainConfig().data == EvalOpenConfig().data == ProbeConfig().data == default
+
+
+def test_a_datasets_saved_config_is_accepted_back(small):
+    """Defect 5: generate's config.json is a --config file that gives the same dataset."""
+    from experiments.config import load_config
+
+    assert load_config(GenerateConfig, small / "config.json") == SHORT

@@ -336,3 +336,27 @@ def test_ctrl_c_saves_the_steps_done_and_a_rerun_resumes_exactly(tiny_data, tmp_
         assert torch.equal(v, b["model"][k]), k
     train(cfg, part, progress=False)
     assert "already finished" in capsys.readouterr().err
+
+
+def test_a_run_records_its_commit_and_versions_and_its_config_loads_back(tiny_data, tmp_path):
+    """Defect 5: config.toml is headed by the commit and package versions (mujoco's changes
+    results) and loads back as the run's config; the CLI writes provenance.json beside it."""
+    import json
+
+    from experiments.cli import main
+    from experiments.config import load_config, provenance
+
+    out = tmp_path / "run"
+    assert main(["train", "--quiet", "--data", str(tiny_data), "--variant", "ego_only",
+                 "--steps", "2", "--set", "batch_size=4", "--set", "log_every=1",
+                 "--set", "val_every=2", "--set", "model.d_model=16", "--set", "model.heads=2",
+                 "--out", str(out)]) == 0
+    text = (out / "config.toml").read_text()
+    p = provenance()
+    assert p["versions"]["mujoco"] and p["versions"]["torch"]
+    assert f"mujoco {p['versions']['mujoco']}" in text and "written at commit" in text
+    cfg = load_config(TrainConfig, out / "config.toml")
+    assert cfg.steps == 2 and cfg.model.variant == "ego_only"
+    assert json.loads((out / "provenance.json").read_text()) == json.loads(json.dumps(p))
+    if p["commit"] is not None:
+        assert len(p["commit"]) == 40
