@@ -600,18 +600,42 @@ def _entries(args: argparse.Namespace) -> set[Path]:
     return {p for r in roots if r.is_dir() for p in r.iterdir()}
 
 
+def _absent_roots(args: argparse.Namespace) -> set[Path]:
+    """The highest missing folders a command may create: runs/ and --out's first missing
+    ancestor (a command that fails removes them again when it leaves nothing in them)."""
+    out = getattr(args, "out", None)
+    found = set()
+    for p in [Path("runs")] + ([Path(out)] if out else []):
+        top = None
+        for q in [p, *p.parents]:
+            if str(q) in ("", ".") or q.exists():
+                break
+            top = q
+        if top is not None:
+            found.add(top)
+    return found
+
+
 def _only_configs(folder: Path) -> bool:
     return all(p.is_dir() or p.name in CONFIG_FILES for p in folder.rglob("*"))
 
 
-def _remove_new_empty_runs(before: set[Path], args: argparse.Namespace) -> None:
+def _remove_new_empty_runs(before: set[Path], absent: set[Path],
+                           args: argparse.Namespace) -> None:
     """After a user error: remove the run folders this command created that hold nothing
-    but its config files (a folder with any result in it is kept, so nothing is lost)."""
+    but its config files (a folder with any result in it is kept, so nothing is lost), and
+    the missing parents it created for them (runs/, --out's)."""
     import shutil
 
-    for p in _entries(args) - before:
+    for p in sorted(_entries(args) - before) + sorted(absent):
         if p.is_dir() and not p.is_symlink() and _only_configs(p):
             shutil.rmtree(p)
+
+
+def _check_workers(args: argparse.Namespace) -> None:
+    workers = getattr(args, "workers", None)
+    if workers is not None and workers < 1:
+        raise ValueError(f"--workers must be >= 1, got {workers}")
 
 
 def _check_out(args: argparse.Namespace) -> None:
@@ -628,9 +652,10 @@ def main(argv: list[str] | None = None) -> int:
     from experiments.tasks import TaskError
 
     args = build_parser().parse_args(argv)
-    before = _entries(args)
+    before, absent = _entries(args), _absent_roots(args)
     try:
         _check_out(args)
+        _check_workers(args)
         code = args.func(args)
         out = getattr(args, "out", None)
         if code == 0 and out is not None and Path(out).is_dir():
@@ -640,7 +665,7 @@ def main(argv: list[str] | None = None) -> int:
         return code
     except (ValueError, FileNotFoundError) as e:  # bad input: one line naming it, no traceback
         print(f"fump {args.command}: error: {e}", file=sys.stderr)
-        _remove_new_empty_runs(before, args)
+        _remove_new_empty_runs(before, absent, args)
         return 2
     except TaskError as e:  # a task raised: it is named; what finished before is kept
         print(f"fump {args.command}: error: {e}; the finished work is kept, rerun the same "

@@ -86,6 +86,12 @@ class EvalClosedConfig:
             parts = a.split(":")
             if len(parts) not in (2, 3) or parts[1] not in FAMILIES:
                 raise ValueError(f"EvalClosedConfig.animate: {a!r} is not planner:family[:k]")
+            if parts[1] not in self.families:
+                raise ValueError(f"EvalClosedConfig.animate: {a!r}: family {parts[1]!r} is in "
+                                 f"none of the splits {list(self.splits)}")
+            if len(parts) == 3 and not (parts[2].isdigit() and int(parts[2]) < self.episodes):
+                raise ValueError(f"EvalClosedConfig.animate: {a!r}: k must be an episode "
+                                 f"index below episodes = {self.episodes}")
 
     @property
     def families(self) -> list[str]:
@@ -635,6 +641,10 @@ def run_eval_closed(cfg: EvalClosedConfig, out: Path, workers: int = 1,
     # Names are resolved once here (checkpoints are read to know their variants).
     _init_worker(cfg)
     names = [p.name for p in _WORKER["planners"]]
+    for spec in cfg.animate:  # before any episode: a name no planner has fails at once
+        if spec.split(":")[0] not in names:
+            raise ValueError(f"animate {spec!r}: no planner of this run is called "
+                             f"{spec.split(':')[0]!r}; the run's planners: {names}")
     tasks = [(f, k) for f in cfg.families for k in range(cfg.episodes)]
     todo = []  # per scene the planners without a stored episode (a planner added to a run
     for f, k in tasks:  # runs on the scenes alone; the others are kept)

@@ -212,3 +212,36 @@ def test_sysid_never_writes_into_the_package_by_default():
     out = default_out("car")
     assert out == Path("runs/sysid/car.json")
     assert not out.resolve().is_relative_to(PARAMS_DIR.resolve())
+
+
+def test_animate_workers_and_leftover_folders_fail_at_the_start(tmp_path, capsys,
+                                                               monkeypatch):
+    """Defect 6: --animate naming no planner of the run, a family outside the splits or an
+    episode index out of range, and --workers below 1, are one-line errors before any
+    episode; a failing command leaves neither runs/ nor --out's missing parents behind."""
+    import time
+
+    from experiments.cli import main
+
+    monkeypatch.chdir(tmp_path)
+    cases = [
+        (["eval-closed", "--planner", "idm", "--scenarios", "adversarial", "--episodes", "1",
+          "--animate", "fump:cut_in"], "no planner of this run"),
+        (["eval-closed", "--planner", "idm", "--scenarios", "adversarial",
+          "--animate", "idm:uturn"], "in none of the splits"),
+        (["eval-closed", "--planner", "idm", "--scenarios", "adversarial", "--episodes", "1",
+          "--animate", "idm:cut_in:3"], "episode index"),
+        (["eval-closed", "--planner", "idm", "--workers", "0"], "--workers must be >= 1"),
+        (["generate", "--workers", "-2", "--set", "scenes=30"], "--workers must be >= 1"),
+        (["eval-closed", "--planner", str(tmp_path / "missing.pt")], "missing.pt"),
+    ]
+    for argv, message in cases:
+        t0 = time.perf_counter()
+        assert main([*argv, "--quiet"]) == 2, argv
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and message in err[0], (argv, err)
+        assert time.perf_counter() - t0 < 60, argv  # refused at the start, not after episodes
+        assert not (tmp_path / "runs").exists(), argv
+    assert main(["eval-closed", "--planner", str(tmp_path / "missing.pt"), "--out",
+                 str(tmp_path / "new" / "deeper" / "ev")]) == 2
+    assert not (tmp_path / "new").exists()
