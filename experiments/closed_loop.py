@@ -372,13 +372,14 @@ def episode_steps(scn: Scenario, cfg: ClosedLoopConfig = ClosedLoopConfig(),
         if cfg.live_route and list(experts.paths.routes[0]) != live:
             live = list(experts.paths.routes[0])
             ego_routes.append((i // every_log, list(live)))
-        sample = build_sample(hist, i // every_log, 0, graph, cfg.sample, route=live,
+        seen = hist.upto(i // every_log)  # what has been driven: no future in the samples
+        sample = build_sample(seen, i // every_log, 0, graph, cfg.sample, route=live,
                               noise=cfg.noise, rng=noise_rng)
         t1 = clock()
         pose = np.array([st.xy[0, 0], st.xy[0, 1], st.yaw[0]])
         ctx = PlanContext(graph=graph, route=live, pose=pose, time=t,
                           privileged=ExpertSnapshot(experts, st))
-        others_obs = {j: build_sample(hist, i // every_log, j, graph, cfg.sample,
+        others_obs = {j: build_sample(seen, i // every_log, j, graph, cfg.sample,
                                       route=list(experts.paths.routes[j]))
                       for j in agents}
         answer = yield PlanRequest(sample, ctx, st, world.size, others_obs)

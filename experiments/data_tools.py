@@ -223,6 +223,12 @@ def plot_gallery(root: Path, path: Path, n: int = 12) -> None:
     plt.close(fig)
 
 
+def legend_label(manoeuvre: str, drawn: int, total: int) -> str:
+    """'turn_left (4,512)', or '(300 drawn of 4,512)' where the plot draws fewer."""
+    count = f"{total:,}" if drawn == total else f"{drawn:,} drawn of {total:,}"
+    return f"{manoeuvre} ({count})"
+
+
 def plot_ego_futures(root: Path, path: Path, max_per_label: int = 300) -> None:
     """Ego future trajectories (ego frame) overlaid, coloured by the sample's manoeuvre."""
     import matplotlib.pyplot as plt
@@ -238,24 +244,29 @@ def plot_ego_futures(root: Path, path: Path, max_per_label: int = 300) -> None:
         for k, m in enumerate(MANOEUVRES):
             if who == "ego":
                 sel = np.flatnonzero((a["agent_label"][:, 0] == k)
-                                     & a["agent_fut_valid"][:, 0].all(1))[:max_per_label]
-                trajs = a["agent_fut"][sel, 0, :, :2]
+                                     & a["agent_fut_valid"][:, 0].all(1))
+                total = len(sel)
+                trajs = a["agent_fut"][sel[:max_per_label], 0, :, :2]
             else:
                 s_i, a_i = np.nonzero((a["agent_label"][:, 1:] == k)
                                       & a["agent_fut_valid"][:, 1:].all(2))
+                total = len(s_i)
                 s_i, a_i = s_i[:max_per_label], a_i[:max_per_label] + 1
                 trajs = _own_frame(a["agent_fut"][s_i, a_i, :, :2], a["agent_hist"][s_i, a_i, -1])
             for t in trajs:
                 ax.plot(np.r_[0, t[:, 0]], np.r_[0, t[:, 1]], color=_COLORS[m], lw=0.6,
                         alpha=0.5)
-            if len(trajs):
-                ax.plot([], [], color=_COLORS[m], label=f"{m} ({len(trajs)})")
+            if total:
+                ax.plot([], [], color=_COLORS[m], label=legend_label(m, len(trajs), total))
         ax.set_title(title)
         ax.set_xlabel("x [m] (forward)")
         ax.set_ylabel("y [m] (left)")
         ax.set_aspect("equal")
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=7, loc="upper left")
+        ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.2), ncol=3,
+                  frameon=False)
+    fig.suptitle(f"Futures by manoeuvre: at most {max_per_label} drawn per manoeuvre, the "
+                 f"legend counts all")
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)

@@ -108,22 +108,57 @@ def run_demo(cfg: DemoConfig, out: Path, progress: bool = True) -> dict:
     return summary
 
 
+ZOOM_M = 70.0
+"""Side of the zoomed panel [m]: cars about 40 px long, ids readable."""
+
+
+def zoom_centre(xy: np.ndarray, side: float = ZOOM_M) -> np.ndarray:
+    """The final position whose side × side square holds the most final positions (ties: the
+    lower index), so the zoomed panel shows the densest part of the scene."""
+    inside = (np.abs(xy[:, None, :] - xy[None, :, :]) <= side / 2 - 5).all(-1).sum(1)
+    return xy[int(np.argmax(inside))]
+
+
 def _plot(graph, world, log, path: Path, cfg: DemoConfig) -> None:
-    from sim.topdown import draw_map, draw_vehicles, figure_for
-
-    fig, ax = figure_for(graph)
-    draw_map(ax, graph)
-    colors = [f"C{i % 10}" for i in range(world.n)]
-    for i in range(world.n):
-        ax.plot(log[:, i, 0], log[:, i, 1], color=colors[i], lw=1.2, alpha=0.9)
-    last = log[-1]
-    draw_vehicles(ax, last[:, :2], last[:, 2], world.size, colors,
-                  labels=[str(i) for i in range(world.n)])
-    ax.set_title(f"{cfg.map.family}: {world.n} vehicles, {cfg.duration:.0f} s, seed {cfg.seed}")
-    ax.set_xlabel("x [m]")
-    ax.set_ylabel("y [m]")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
     import matplotlib.pyplot as plt
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch, Rectangle
 
+    from sim.topdown import draw_map, draw_vehicles
+
+    colors = [f"C{i % 10}" for i in range(world.n)]
+    last = log[-1]
+    fig, (whole, zoom) = plt.subplots(1, 2, figsize=(14, 7.2),
+                                      gridspec_kw={"width_ratios": [1, 1]})
+    c = zoom_centre(last[:, :2])
+    half = ZOOM_M / 2
+    for ax in (whole, zoom):
+        draw_map(ax, graph, show_centerlines=ax is zoom)
+        for i in range(world.n):
+            ax.plot(log[:, i, 0], log[:, i, 1], color=colors[i], lw=1.4, alpha=0.9)
+            ax.plot(log[0, i, 0], log[0, i, 1], "o", ms=4, mfc="white", mec=colors[i],
+                    zorder=6)
+    whole.scatter(last[:, 0], last[:, 1], s=30, c=colors, edgecolors="black", zorder=7)
+    for i in range(world.n):
+        whole.annotate(str(i), last[i, :2], xytext=(4, 4), textcoords="offset points",
+                       fontsize=8, weight="bold", color="black", zorder=8)
+    whole.add_patch(Rectangle(c - half, ZOOM_M, ZOOM_M, fill=False, ec="white", lw=1.2,
+                              ls="--", zorder=8))
+    whole.set_title("whole map: paths, final positions (id)")
+    draw_vehicles(zoom, last[:, :2], last[:, 2], world.size, colors,
+                  labels=[str(i) for i in range(world.n)], fontsize=9)
+    zoom.set_xlim(c[0] - half, c[0] + half)
+    zoom.set_ylim(c[1] - half, c[1] + half)
+    zoom.set_title(f"zoom ({ZOOM_M:.0f} m): final poses at t = {cfg.duration:.0f} s")
+    for ax in (whole, zoom):
+        ax.set_xlabel("x [m]")
+        ax.set_ylabel("y [m]")
+    handles = [Line2D([], [], color="C0", lw=1.4, label=f"path over {cfg.duration:.0f} s"),
+               Line2D([], [], marker="o", ls="", mfc="white", mec="C0", label="start"),
+               Patch(fc="C0", ec="black", label="final pose (id; tick: heading)")]
+    fig.legend(handles=handles, loc="lower center", ncol=3, fontsize=9, frameon=False)
+    fig.suptitle(f"{cfg.map.family}: {world.n} vehicles, {cfg.duration:.0f} s, seed "
+                 f"{cfg.seed} (colour = vehicle)")
+    fig.tight_layout(rect=(0, 0.05, 1, 0.95))
+    fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -271,6 +271,11 @@ class History:
     cls: np.ndarray
     dt: float
 
+    def upto(self, frame: int) -> History:
+        """The frames up to ``frame`` (views, no copy): a running buffer's later rows are not
+        yet driven, so a sample built from this has no future (agent_fut_valid all False)."""
+        return History(self.states[:frame + 1], self.valid[:frame + 1], self.size, self.cls,
+                       self.dt)
 
 
 

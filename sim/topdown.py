@@ -41,7 +41,8 @@ def draw_map(ax: plt.Axes, graph: LaneGraph, show_centerlines: bool = True,
 
 
 def draw_vehicles(ax: plt.Axes, xy: np.ndarray, yaw: np.ndarray, size: np.ndarray,
-                  colors: list | None = None, labels: list[str] | None = None) -> None:
+                  colors: list | None = None, labels: list[str] | None = None,
+                  fontsize: float = 5) -> None:
     """Boxes (N,) with a heading tick; size (N, 2) length, width."""
     corners = box_corners(xy, yaw, size[:, 0], size[:, 1])
     for i, c in enumerate(corners):
@@ -50,8 +51,8 @@ def draw_vehicles(ax: plt.Axes, xy: np.ndarray, yaw: np.ndarray, size: np.ndarra
         front = (c[0] + c[3]) / 2
         ax.plot([xy[i, 0], front[0]], [xy[i, 1], front[1]], color="black", lw=0.6, zorder=6)
         if labels is not None:
-            ax.text(xy[i, 0], xy[i, 1], labels[i], fontsize=5, ha="center", va="center",
-                    zorder=7, color="white")
+            ax.text(xy[i, 0], xy[i, 1], labels[i], fontsize=fontsize, ha="center",
+                    va="center", zorder=7, color="white", weight="bold", clip_on=True)
 
 
 def figure_for(graph: LaneGraph, width_in: float = 10.0) -> tuple[plt.Figure, plt.Axes]:

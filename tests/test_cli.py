@@ -245,3 +245,18 @@ def test_animate_workers_and_leftover_folders_fail_at_the_start(tmp_path, capsys
     assert main(["eval-closed", "--planner", str(tmp_path / "missing.pt"), "--out",
                  str(tmp_path / "new" / "deeper" / "ev")]) == 2
     assert not (tmp_path / "new").exists()
+
+
+def test_pictures_say_what_they_draw():
+    """Defect 8: the data-stats legend counts every future, not only the drawn ones; the
+    demo's zoomed panel centres on the densest group of final positions."""
+    import numpy as np
+
+    from experiments.data_tools import legend_label
+    from experiments.demo import ZOOM_M, zoom_centre
+
+    assert legend_label("turn_left", 300, 4512) == "turn_left (300 drawn of 4,512)"
+    assert legend_label("uturn", 117, 117) == "uturn (117)"
+    xy = np.array([[200.0, 0.0], [0.0, 0.0], [10.0, 5.0], [-12.0, 3.0], [-150.0, 40.0]])
+    assert np.array_equal(zoom_centre(xy), [0.0, 0.0])
+    assert (np.abs(xy[1:4] - zoom_centre(xy)) < ZOOM_M / 2).all()

@@ -53,8 +53,12 @@ def test_plan_actions_are_tracked_and_progress_is_rewarded():
     obs, r, term, trunc, info = env.step(keep_lane)
     assert r > 0.2 and not term  # 0.1 per metre: about a second of driving
     while not (term or trunc):
+        # The closed loop has no future yet: nothing in the observation is a valid future.
+        assert not obs["agent_fut_valid"].any() and not obs["agent_fut"].any()
         obs, r, term, trunc, info = env.step(keep_lane)
-    assert info["end"] in ("goal", "time limit", "collision", "off-road")
+    # Straight ahead at its own speed on this cruise scene reaches the goal cleanly.
+    assert info["end"] == "goal" and term and not trunc
+    assert info["scores"]["success"] and info["scores"]["pdms"] > 0.9
 
 
 def test_bad_actions_are_refused_and_leave_the_episode_running():
