@@ -38,7 +38,14 @@ from mpc.tracking import (
     Tracker,
     TrackerState,
 )
-from planners.base import ExpertSnapshot, PlanContext, Planner, Trajectory, unprivileged
+from planners.base import (
+    ExpertSnapshot,
+    PlanContext,
+    Planner,
+    PlanningFailure,
+    Trajectory,
+    unprivileged,
+)
 from sim.episode import EpisodeLog, Recorder, make_experts, rollout, run_episode
 from sim.metrics import Rollout, route_arclength, score_rollout
 from sim.perception import History, NoiseConfig, SampleConfig, build_sample, route_polyline
@@ -198,7 +205,7 @@ def _check_plan(traj: Trajectory) -> None:
     """A plan the tracker can follow: at least two poses (a cubic spline through the current
     pose and them); non-finite poses are refused by Trajectory itself."""
     if len(traj.poses) < 2:
-        raise ValueError(f"plan too short: {len(traj.poses)} pose(s), need at least 2")
+        raise PlanningFailure(f"plan too short: {len(traj.poses)} pose(s), need at least 2")
 
 
 def _replay_state(ref: EpisodeLog, t: float, idx: np.ndarray) -> tuple[np.ndarray, ...]:
@@ -253,6 +260,11 @@ class PlanRequest:
     other than the ego (episode_steps' ``agents``)."""
 
 
+class PlannerError(RuntimeError):
+    """A planner raised something other than a PlanningFailure: the run stops, naming the
+    planner and the scene (a programming error is not a driving result)."""
+
+
 def run_closed_loop(scn: Scenario, planner: Planner, cfg: ClosedLoopConfig = ClosedLoopConfig(),
                     reference: EpisodeLog | None = None,
                     reference_progress: float | None = None,
@@ -272,8 +284,12 @@ def run_closed_loop(scn: Scenario, planner: Planner, cfg: ClosedLoopConfig = Clo
             req = steps.send(answer)
             try:
                 answer = planner.plan(req.sample, unprivileged(planner, req.context))
-            except Exception as e:  # noqa: BLE001 -- any planner error is a recorded failure
+            except PlanningFailure as e:  # declared: the episode records it and goes on
                 answer = e
+            except Exception as e:  # a bug in the planner must not read as bad driving
+                raise PlannerError(f"planner {planner.name} raised {type(e).__name__} on "
+                                   f"scene {scn.family} (seed {scn.seed}) at t = "
+                                   f"{req.context.time:.1f} s: {e}") from e
     except StopIteration as done:
         return done.value
 
@@ -393,7 +409,7 @@ def episode_steps(scn: Scenario, cfg: ClosedLoopConfig = ClosedLoopConfig(),
                 raise answer
             if isinstance(answer, Control):
                 if not (math.isfinite(answer.steer) and math.isfinite(answer.accel)):
-                    raise ValueError(f"non-finite control {answer}")
+                    raise PlanningFailure(f"non-finite control {answer}")
                 control, reference_traj = answer, None
             else:
                 if not isinstance(answer, Trajectory):
@@ -405,7 +421,7 @@ def episode_steps(scn: Scenario, cfg: ClosedLoopConfig = ClosedLoopConfig(),
                                                      max(float(st.speed[0]), 0.0))
                 plans.append((t, reference_traj.poses.copy()))
                 plan_dt = float(answer.dt)
-        except Exception as e:  # noqa: BLE001 -- any planner error is a recorded failure
+        except PlanningFailure as e:  # declared: recorded and scored; anything else raises
             failures.append((t, f"{type(e).__name__}: {e}"))
             reference_traj, control = None, None
         timings["observation"] += t1 - t0

@@ -81,7 +81,9 @@ def along_route(raw: torch.Tensor, ref: torch.Tensor, spacing: float) -> torch.T
     B, K, T, _ = raw.shape
     R = ref.shape[1]
     f = raw[..., 0] / spacing
-    i = f.detach().floor().clamp(0, R - 2)
+    # A non-finite s (a diverged model) reads row 0 and stays non-finite in the output (a
+    # non-finite plan, which the planner declares a failure) instead of indexing garbage.
+    i = torch.nan_to_num(f.detach(), nan=0.0).floor().clamp(0, R - 2)
     w = (f - i)[..., None]  # outside [0, 1] past the ends: linear extrapolation
     idx = i.long().reshape(B, K * T, 1).expand(-1, -1, 4)  # one reference row per (mode, step)
     p0 = torch.gather(ref, 1, idx).reshape(B, K, T, 4)  # the points before and after s

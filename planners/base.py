@@ -23,6 +23,12 @@ if TYPE_CHECKING:  # types only: planners/ reads the simulator's objects, never 
     from sim.world import VehicleStates
 
 
+class PlanningFailure(ValueError):
+    """A planner's declared failure to plan at one instant (a non-finite or too short plan,
+    no feasible proposal). The closed loop records it as a planner failure and the ego
+    brakes until a later plan succeeds; any other exception is a bug and stops the run."""
+
+
 @dataclass(frozen=True)
 class Trajectory:
     """Planned ego poses in the sample's ego frame."""
@@ -37,7 +43,7 @@ class Trajectory:
         if p.ndim != 2 or p.shape[1] != 3 or p.shape[0] < 1:
             raise ValueError(f"Trajectory.poses must be (T, 3), got {p.shape}")
         if not np.isfinite(p).all():
-            raise ValueError("Trajectory.poses has non-finite values")
+            raise PlanningFailure("Trajectory.poses has non-finite values")
         if not self.dt > 0:
             raise ValueError(f"Trajectory.dt must be > 0, got {self.dt}")
         object.__setattr__(self, "poses", p)

@@ -92,6 +92,33 @@ def test_planner_failure_falls_back_to_a_safe_stop():
     assert np.all(np.isfinite(r.states))
 
 
+class Buggy(Planner):
+    """Drives, then hits a programming error (a KeyError) on its third call."""
+
+    name = "buggy"
+
+    def __init__(self):
+        self.calls = 0
+
+    def plan(self, sample, context=None):
+        self.calls += 1
+        if self.calls == 3:
+            return sample["no such key"]
+        return ConstantVelocity().plan(sample)
+
+
+def test_a_planner_bug_stops_the_run_naming_planner_and_scene():
+    """Defect 9: only declared PlanningFailures are scored; a KeyError in a planner stops
+    the run with the planner, the scene and the time named, instead of reading as bad
+    driving."""
+    from experiments.closed_loop import PlannerError
+
+    scn = sample_scenario(SHORT.scenario, 6, "cruise")
+    with pytest.raises(PlannerError, match=r"planner buggy raised KeyError on scene cruise "
+                                           r"\(seed \d+\) at t = \d+\.\d s"):
+        run_closed_loop(scn, Buggy(), SHORT)
+
+
 def test_rule_planners_stop_behind_a_stopped_car():
     """On a straight road with a stopped car 30 m ahead in the ego's lane, the IDM lane
     follower and PDM-Closed plan to slow down without reaching it."""
