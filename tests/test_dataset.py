@@ -80,7 +80,12 @@ def test_interrupted_generation_resumes_to_the_same_dataset(small, tmp_path):
     (out / "shard-00001.npz.x1.tmp").write_bytes(b"torn")  # a write cut short
     with pytest.raises(DatasetError, match="did not finish|no manifest"):
         DatasetReader(out)
+    built = {p.name: p.stat().st_mtime_ns for p in out.glob("shard-*.npz")}
+    assert len(built) == 1
     generate(SHORT, out, progress=False)
+    # Only the missing shards were built: the one already there was not rewritten.
+    assert all((out / n).stat().st_mtime_ns == t for n, t in built.items())
+    assert len(list(out.glob("shard-*.npz"))) == SHORT.n_shards > len(built)
     assert _checksums(out) == _checksums(small)
     assert not list(out.glob("*.tmp"))
     assert json.loads((out / "manifest.json").read_text())["counts"] == json.loads(

@@ -53,6 +53,12 @@ def test_override_drives_the_ego_and_on_frame_stops_the_episode():
     log = rec.log(scn, experts, [], frames=frames)
     assert isinstance(log, EpisodeLog) and log.states.shape[0] == 21
     assert np.all(log.contacts[:, 0] < 21) if len(log.contacts) else True
+    # The truncation itself, on contacts put on both sides of the cut (this braking scene
+    # has none of its own): the later one is dropped, the earlier one kept.
+    rec.contacts += [(5, 0, 1), (30, 0, 2)]
+    cut = rec.log(scn, experts, [], frames=frames)
+    assert [tuple(c) for c in cut.contacts.tolist()][-1:] == [(5, 0, 1)]
+    assert len(rec.log(scn, experts, []).contacts) == len(cut.contacts) + 1
     ref = run_episode(scn, CFG)
     # The braked ego is slower than its expert was; the first frame is the same.
     assert log.col("speed")[0, 0] == ref.col("speed")[0, 0]

@@ -149,7 +149,14 @@ def test_eval_open_end_to_end(trained, tmp_path):
         assert r["n"] + r["skipped"] == res["samples"] and np.isfinite(r["l2_avg"])
     fump = res["rows"][2]
     assert fump["motion"]["min_ade"] > 0 and "all/l2_avg" in fump["cegr"]
-    assert res["rows"][1]["cegr"]["all/l2_avg"] == pytest.approx(0.0)
+    ego = res["rows"][1]
+    assert ego["cegr"]["all/l2_avg"] == pytest.approx(0.0)  # the baseline against itself
+    # fump's CEGR is the formula on its and the baseline's L2 and the dataset's counts, and
+    # its sign follows which of the two plans better.
+    want = cegr(fump["l2_avg"], ego["l2_avg"], res["d_ego"], res["d_agent"])
+    assert fump["cegr"]["all/l2_avg"] == pytest.approx(want)
+    assert fump["l2_avg"] != ego["l2_avg"] and res["d_agent"] > res["d_ego"] > 0
+    assert (fump["cegr"]["all/l2_avg"] > 0) == (fump["l2_avg"] < ego["l2_avg"])
     saved = json.loads((tmp_path / "ev" / "eval_open.json").read_text())
     assert saved["samples"] == res["samples"]
     assert "| fump |" in (tmp_path / "ev" / "eval_open.md").read_text()

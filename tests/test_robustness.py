@@ -67,8 +67,9 @@ def test_miniature_robustness_study(tmp_path):
     # Resuming finds every episode done and gives the same numbers.
     again = run_robustness(cfg, tmp_path / "rob", progress=False)
     assert again["closed"] == res["closed"]
-    assert np.isfinite(again["rce"]["closed/pdms"]["friction"]["constant_velocity"]["mean"]) or \
-        clean["pdms"][0] == 0
+    # RCE divides by the clean score: defined exactly where the clean PDMS is above 0.
+    friction = again["rce"]["closed/pdms"]["friction"]["constant_velocity"]["mean"]
+    assert bool(np.isfinite(friction)) == (clean["pdms"][0] > 0)
     # The noise draws are seeded by the scene: two workers give the same numbers (the
     # perception noise's conditions, closed loop only, to keep the test short).
     from dataclasses import replace
@@ -78,11 +79,15 @@ def test_miniature_robustness_study(tmp_path):
     assert two["closed"] == {k: res["closed"][k] for k in ("clean", "gaussian-0.25")}
     assert two["rce"]["closed/pdms"]["gaussian"] == res["rce"]["closed/pdms"]["gaussian"]
     # The RCE cells carry paired bootstrap intervals around their point values.
+    checked = 0
     for part in ("closed/pdms", "open/l2_avg"):
         for rows in res["rce"][part].values():
             for r in rows.values():
                 lo, hi = r["mean_ci"]
-                assert not np.isfinite(r["mean"]) or lo - 1e-9 <= r["mean"] <= hi + 1e-9
+                if np.isfinite(r["mean"]):
+                    assert lo - 1e-9 <= r["mean"] <= hi + 1e-9
+                    checked += 1
+    assert checked >= 2  # the open-loop cells at least (constant velocity's is 0 %)
 
 
 def test_rce_interval_is_paired_and_brackets_the_point_value():

@@ -79,8 +79,13 @@ def test_generation_is_byte_identical_on_ray_and_resumes(ray_cluster, tmp_path):
     generate(cfg, tmp_path / "ray", workers=2, progress=False, backend="ray")
     assert _digest(tmp_path / "local") == _digest(tmp_path / "ray") and len(
         _digest(tmp_path / "ray")) == 2
-    # Resume on Ray: only the missing shard is built again, the same bytes.
+    # Resume on Ray: only the missing shard is built again, the same bytes; the shard that
+    # was there is not rewritten (its file time is unchanged).
+    kept = tmp_path / "ray" / "shard-00000.npz"
+    before = kept.stat().st_mtime_ns
     (tmp_path / "ray" / "shard-00001.npz").unlink()
     (tmp_path / "ray" / "shard-00001.json").unlink()
     generate(cfg, tmp_path / "ray", workers=2, progress=False, backend="ray")
     assert _digest(tmp_path / "local") == _digest(tmp_path / "ray")
+    assert kept.stat().st_mtime_ns == before
+    assert (tmp_path / "ray" / "shard-00001.npz").stat().st_mtime_ns > before
