@@ -143,7 +143,7 @@ def dataset_stats(root: Path) -> dict:
 
 
 def stats_markdown(st: dict) -> str:
-    from experiments.report import cell
+    from experiments.tables import cell
 
     lines = [f"# Dataset {st['root']}", "",
              f"{st['scenes']} scenes, {st['samples']} samples "

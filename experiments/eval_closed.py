@@ -28,6 +28,7 @@ import numpy as np
 
 from experiments.closed_loop import ClosedLoopConfig, EpisodeResult, run_closed_loop
 from experiments.config import check_resume, default_dict, save_toml, to_dict, write_json
+from experiments.recipes import recipe_identity
 from models.device import DEVICES
 from sim.files import write_atomic
 from sim.metrics import event_onset
@@ -226,9 +227,9 @@ def _run_scene(task: tuple[str, int, tuple[str, ...], float | None]) -> list[dic
         if p.name == REFERENCE and ref_progress is None:  # its own EP is 1 by definition
             ref_progress = r.scores["progress"]
         rec = r.summary()
+        recipe, recipe_fields = recipe_identity(getattr(p, "train_config", None))
         rec.update(k=k, reference_progress=ref_progress, train_seed=p.seed,
-                   recipe=getattr(p, "recipe", None),
-                   recipe_fields=getattr(p, "recipe_fields", None), spec=spec,
+                   recipe=recipe, recipe_fields=recipe_fields, spec=spec,
                    predictions=[{"time": t, "xy": np.round(x, 2).tolist()}
                                 for t, x in r.predictions[::5]])
         out.append(rec)

@@ -24,6 +24,7 @@ from experiments.metrics import (
     plan_l2,
     t_interval,
 )
+from experiments.tables import cell, row_value
 from planners.base import ConstantVelocity, Planner
 from planners.learned import LearnedPlanner
 from sim.dataset import SAMPLE_KEYS, DatasetReader
@@ -85,7 +86,7 @@ def long_tail_split(fut: np.ndarray, valid: np.ndarray, k: int, min_samples: int
                 "cluster_sizes": sorted(sizes.tolist()), "kept": [int(x) for x in keep]}
 
 
-def _score(plans: np.ndarray, arrays: dict[str, np.ndarray], idx: np.ndarray | None = None
+def score_plans(plans: np.ndarray, arrays: dict[str, np.ndarray], idx: np.ndarray | None = None
            ) -> dict[str, float]:
     sel = slice(None) if idx is None else idx
     fut, valid = arrays["agent_fut"][sel], arrays["agent_fut_valid"][sel]
@@ -132,7 +133,7 @@ def evaluate_planners(cfg: EvalOpenConfig, planners: list[Planner] | None = None
                 motion.append(out["motion"])
         plans_a = np.concatenate(plans)
         row: dict = {"planner": p.name, "seed": p.seed,
-                     **_score(plans_a, arrays)}
+                     **score_plans(plans_a, arrays)}
         if motion:
             m = np.concatenate(motion)
             others = arrays["agent_mask"].copy()
@@ -143,12 +144,12 @@ def evaluate_planners(cfg: EvalOpenConfig, planners: list[Planner] | None = None
         for lab in np.unique(ego_label):
             if lab < 0:
                 continue
-            r = _score(plans_a, arrays, np.flatnonzero(ego_label == lab))
+            r = score_plans(plans_a, arrays, np.flatnonzero(ego_label == lab))
             row["by_manoeuvre"][MANOEUVRES[lab]] = {k: r.get(k) for k in ("n", "l2_avg",
                                                                           "col_avg")}
         rare = np.flatnonzero(np.isin(ego_label, [MANOEUVRES.index(m) for m in RARE_MANOEUVRES]))
-        row["rare"] = _score(plans_a, arrays, rare) if len(rare) else {"n": 0}
-        row["lt"] = _score(plans_a, arrays, lt) if len(lt) else {"n": 0}
+        row["rare"] = score_plans(plans_a, arrays, rare) if len(rare) else {"n": 0}
+        row["lt"] = score_plans(plans_a, arrays, lt) if len(lt) else {"n": 0}
         rows.append(row)
 
     counts = reader.manifest["counts"]
@@ -174,16 +175,6 @@ SEED_KEYS = ("l2_avg", "col_avg", "rare/l2_avg", "lt/l2_avg", "motion/min_ade",
 """Metrics aggregated over training seeds (``part/metric`` reads a nested table)."""
 
 
-def _get(row: dict, key: str):
-    v = row
-    parts = key.split("/")
-    if parts[0] == "cegr":
-        return row.get("cegr", {}).get("/".join(parts[1:]))
-    for p in parts:
-        v = v.get(p) if isinstance(v, dict) else None
-    return v
-
-
 def over_seeds(rows: list[dict]) -> dict:
     """Mean and 95 % t-interval half-width over the training seeds of each planner that
     has more than one (docs/metrics.md, Statistics)."""
@@ -194,7 +185,7 @@ def over_seeds(rows: list[dict]) -> dict:
             continue
         stats = {"n_seeds": len(group), "seeds": [r["seed"] for r in group]}
         for key in SEED_KEYS:
-            vals = np.array([v for v in (_get(r, key) for r in group) if v is not None], float)
+            vals = np.array([v for v in (row_value(r, key) for r in group) if v is not None], float)
             if len(vals) >= 2:
                 mean, half = t_interval(vals)
                 stats[key] = {"mean": mean, "ci95": half, "values": vals.tolist()}
@@ -203,7 +194,6 @@ def over_seeds(rows: list[dict]) -> dict:
 
 
 def _f(v, nd=2) -> str:
-    from experiments.report import cell
 
     return cell(v, nd)
 

@@ -22,6 +22,9 @@ from pathlib import Path
 
 import numpy as np
 
+from experiments.stats import ALPHA, chance_line, compare, correct_family
+from experiments.tables import cell, row_value
+
 GLOSSARY = {
     "ADE / minADE": "average displacement error [m]: the mean distance between a predicted "
                     "and the true trajectory over its steps; minADE takes the best of the K "
@@ -85,76 +88,6 @@ PAPER = {
 available offline here, so the report gives the direction, not a number."""
 
 
-def cell(v, nd: int = 3, suffix: str = "") -> str:
-    """A number for a table, or "–" when it is missing or not finite."""
-    if v is None or isinstance(v, str) or not math.isfinite(float(v)):
-        return "–"
-    return f"{float(v):.{nd}f}{suffix}"
-
-
-def compare(base, treat, higher_is_better: bool) -> dict:
-    """Welch comparison of per-seed values of a baseline and a treatment: means, the
-    difference (treatment − baseline) with its 95 % Welch t-interval, the two-sided p-value,
-    the relative change [%] (signed so that positive is better) and whether it is
-    significant (p < 0.05). Fewer than two values on a side, or no spread on either side
-    (a t-test has no variance to test against): no test (p None, ``reason`` says which)."""
-    from scipy import stats
-
-    a, b = np.asarray(base, float), np.asarray(treat, float)
-    out = {"base_mean": float(a.mean()) if a.size else math.nan,
-           "treat_mean": float(b.mean()) if b.size else math.nan,
-           "n_base": int(a.size), "n_treat": int(b.size), "p": None, "ci95": None,
-           "significant": False, "reason": None}
-    out["diff"] = out["treat_mean"] - out["base_mean"]
-    sign = 1.0 if higher_is_better else -1.0
-    out["rel_change"] = (sign * out["diff"] / abs(out["base_mean"]) * 100.0
-                         if out["base_mean"] else math.nan)
-    out["better"] = bool(sign * out["diff"] > 0)
-    out["worse"] = bool(sign * out["diff"] < 0)
-    if a.size >= 2 and b.size >= 2:
-        va, vb = a.var(ddof=1) / a.size, b.var(ddof=1) / b.size
-        se = math.sqrt(va + vb)
-        # Equal values on both sides (their float variance may still be ~1e-33): no spread.
-        if se > 0 and (np.ptp(a) > 0 or np.ptp(b) > 0):
-            df = (va + vb) ** 2 / (va ** 2 / (a.size - 1) + vb ** 2 / (b.size - 1))
-            half = float(stats.t.ppf(0.975, df) * se)
-            out["ci95"] = [out["diff"] - half, out["diff"] + half]
-            out["p"] = float(stats.ttest_ind(b, a, equal_var=False).pvalue)
-            out["significant"] = out["p"] < 0.05
-        else:  # no spread on either side: nothing to test the difference against
-            out["ci95"] = [out["diff"], out["diff"]]
-            out["reason"] = "no spread on either side"
-    else:
-        out["reason"] = "fewer than two values on a side"
-    return out
-
-
-ALPHA = 0.05
-
-
-def correct_family(tests: list[dict]) -> dict:
-    """Holm's correction over one family of comparisons (compare's dicts, in place): each
-    tested one gets ``p_holm`` and ``significant`` = p_holm < ALPHA; returns the family's
-    count, how many would be below ALPHA by chance alone, and how many are significant
-    before and after the correction."""
-    from experiments.stats import expected_by_chance, holm
-
-    tested = [c for c in tests if c.get("p") is not None]
-    for c, q in zip(tested, holm([c["p"] for c in tested]), strict=True):
-        c["p_holm"] = q
-        c["significant"] = q < ALPHA
-    return {"tests": len(tested), "expected_by_chance": expected_by_chance(len(tested), ALPHA),
-            "raw_below": sum(c["p"] < ALPHA for c in tested),
-            "significant": sum(c["significant"] for c in tested)}
-
-
-def chance_line(fam: dict) -> str:
-    """The line under a table of tests."""
-    return (f"{fam['tests']} test(s) in this family: {fam['expected_by_chance']:.2f} would "
-            f"have p < {ALPHA:g} by chance alone if no difference existed; {fam['raw_below']} "
-            f"have p < {ALPHA:g}, {fam['significant']} after Holm's correction.")
-
-
 def _closed_group(table: dict, variant: str) -> str | None:
     """The over-seeds group of a variant in an eval-closed table (its name, possibly with the
     checkpoint file, e.g. "fump (last)"): the one with the most seeds."""
@@ -196,13 +129,12 @@ def _adv_values(ec: dict, variant: str, key: str = "per_seed", single: str = "av
 
 def _open_values(eo: dict, variant: str, key: str) -> list:
     """Per-seed values of a variant, or its single run's value."""
-    from experiments.eval_open import _get
 
     st = eo.get("seeds", {}).get(variant, {}).get(key)
     if st:
         return st["values"]
     rows = [r for r in eo.get("rows", []) if r["planner"] == variant]
-    v = _get(rows[0], key) if len(rows) == 1 else None
+    v = row_value(rows[0], key) if len(rows) == 1 else None
     return [] if v is None else [v]
 
 

@@ -30,6 +30,7 @@ from experiments.closed_loop import ClosedLoopConfig
 from experiments.config import save_toml, to_dict, write_json
 from experiments.eval_closed import variant_of
 from experiments.metrics import bounded_yerr, t_interval
+from experiments.tables import signed_cell
 from sim.files import write_atomic
 from sim.perception import NoiseConfig
 from sim.vehicle import VehiclePerturbation
@@ -49,8 +50,6 @@ NOISES: dict[str, tuple[str, tuple[float, ...], str]] = {
     "steer_bias": ("physics", (0.01, 0.02, 0.04), "rad"),
 }
 """Every noise of the study with its three severities (mild, medium, strong)."""
-
-CLOSED_KEYS = ("pdms", "success", "collision_rate")
 
 
 @dataclass(frozen=True)
@@ -166,7 +165,7 @@ def _open(cfg: RobustnessConfig, progress: bool) -> dict:
     the perception noises (physics ones are absent); the learned planners of cfg.planners."""
     from experiments.config import from_dict
     from experiments.eval_closed import planner_names
-    from experiments.eval_open import _score
+    from experiments.eval_open import score_plans
     from experiments.generate import GenerateConfig
     from planners.base import ConstantVelocity
     from planners.learned import LearnedPlanner
@@ -199,7 +198,7 @@ def _open(cfg: RobustnessConfig, progress: bool) -> dict:
         res[tag] = {}
         for name, p in zip(names, planners, strict=True):
             plans = p.plan_batch({k: arrays[k] for k in SAMPLE_KEYS})
-            per = [_score(plans, arrays, np.array([j])) for j in range(len(plans))]
+            per = [score_plans(plans, arrays, np.array([j])) for j in range(len(plans))]
             # Per sample, nan where undefined (an incomplete expert future): the samples of
             # every condition are the same, in the same order, for the paired RCE intervals.
             l2_all = [float(r.get("l2_avg", math.nan)) if r.get("l2_avg") is not None
@@ -259,13 +258,17 @@ def planner_info(cfg: RobustnessConfig) -> dict:
     planners (their checkpoints loaded once more; the names are eval-closed's and the open
     loop's): what eval_closed.seed_grouping pools training seeds by."""
     from experiments.eval_closed import make_planner, planner_names
+    from experiments.recipes import recipe_identity
 
     specs = list(cfg.planners)
     planners = [make_planner(s) for s in specs]
-    return {n: {"spec": s, "train_seed": p.seed, "recipe": getattr(p, "recipe", None),
-                "recipe_fields": getattr(p, "recipe_fields", None)}
-            for n, s, p in zip(planner_names(specs, planners), specs, planners, strict=True)
-            if p.seed is not None}
+    out = {}
+    for n, s, p in zip(planner_names(specs, planners), specs, planners, strict=True):
+        if p.seed is not None:
+            recipe, fields = recipe_identity(getattr(p, "train_config", None))
+            out[n] = {"spec": s, "train_seed": p.seed, "recipe": recipe,
+                      "recipe_fields": fields}
+    return out
 
 
 def over_seeds(rce: dict, planners: dict | None = None, baseline: str = "ego_only",
@@ -280,7 +283,7 @@ def over_seeds(rce: dict, planners: dict | None = None, baseline: str = "ego_onl
     (planner_info); a name it lacks (results written before it was kept) is grouped by its
     variant alone. Empty where no group has two checkpoints."""
     from experiments.eval_closed import group_of_variant, seed_grouping
-    from experiments.report import compare
+    from experiments.stats import compare
 
     planners = planners or {}
 
@@ -346,22 +349,14 @@ def over_seeds_markdown(seeds: dict, baseline: str = "ego_only",
             for v in variants:
                 st = r["variants"].get(v)
                 cells.append("–" if st is None else
-                             f"{_cell(st['mean'])} ± {_cell(st['ci95']).lstrip('+')}")
+                             f"{signed_cell(st['mean'])} ± {signed_cell(st['ci95']).lstrip('+')}")
             if compared:
                 c = r["compare"]
                 cells += ["–", "–"] if c is None else [
-                    _cell(c["diff"]), "–" if c["p"] is None else
+                    signed_cell(c["diff"]), "–" if c["p"] is None else
                     f"{c['p']:.3f} (significant)" if c["significant"] else f"{c['p']:.2f}"]
             lines.append(f"| {noise} | " + " | ".join(cells) + " |")
     return lines
-
-
-def _cell(v: float, nd: int = 1) -> str:
-    """A signed number, "–" when missing; one that rounds to zero is written unsigned."""
-    if v is None or not math.isfinite(v):
-        return "–"
-    text = f"{v:+.{nd}f}"
-    return f"{0:.{nd}f}" if float(text) == 0 else text
 
 
 def markdown(res: dict, cfg: RobustnessConfig) -> str:
@@ -405,9 +400,9 @@ def markdown(res: dict, cfg: RobustnessConfig) -> str:
                     continue
                 lo, hi = r["mean_ci"]
                 ci = "" if not (math.isfinite(lo) and math.isfinite(hi)) else (
-                    f" [{_cell(lo, 0)}, {_cell(hi, 0)}]")
-                cells.append(" / ".join(_cell(v) for v in r["levels"])
-                             + f" (mean {_cell(r['mean'])}{ci})")
+                    f" [{signed_cell(lo, 0)}, {signed_cell(hi, 0)}]")
+                cells.append(" / ".join(signed_cell(v) for v in r["levels"])
+                             + f" (mean {signed_cell(r['mean'])}{ci})")
             lines.append(f"| {noise} | " + " | ".join(cells) + " |")
     # Results written before "rce_seeds" was kept are grouped again from their RCE table.
     lines += over_seeds_markdown(res["rce_seeds"] if "rce_seeds" in res

@@ -198,7 +198,8 @@ def run_study(cfg: StudyConfig, out: Path, progress: bool = True) -> dict:
     from experiments.eval_open import EvalOpenConfig, run_eval_open
     from experiments.eval_open import markdown as open_md
     from experiments.generate import check_splits, generate
-    from experiments.report import ablation_markdown, cell, demote, findings, render
+    from experiments.report import ablation_markdown, demote, findings, render
+    from experiments.tables import cell
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

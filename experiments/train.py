@@ -26,7 +26,7 @@ import signal
 import sys
 import threading
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -538,7 +538,3 @@ def _train(cfg: TrainConfig, out: Path, progress: bool, stop_after: int | None, 
     if size > 1:
         torch.distributed.barrier()  # the others return once rank 0 has written
     return summary
-
-
-def with_variant(cfg: TrainConfig, variant: str) -> TrainConfig:
-    return replace(cfg, model=replace(cfg.model, variant=variant))

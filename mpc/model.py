@@ -92,11 +92,23 @@ class BicycleParams:
 
 
 KINEMATIC_STATES = ("px", "py", "yaw", "v", "delta", "a")
+"""The kinematic bicycle's state vector, in order (about the footprint centre)."""
+DYNAMIC_STATES = ("px", "py", "yaw", "vx", "vy", "r", "delta", "a")
+"""The dynamic bicycle's state vector, in order."""
 INPUTS = ("a_cmd", "delta_rate")
+"""Both models' input vector, in order."""
+
+
+def state_names(nx: int) -> tuple[str, ...]:
+    """The state names of the model with ``nx`` states."""
+    for names in (KINEMATIC_STATES, DYNAMIC_STATES):
+        if len(names) == nx:
+            return names
+    raise ValueError(f"no bicycle model has {nx} states")
 
 
 def kinematic_ode(p: BicycleParams) -> ca.Function:
-    x, u = ca.SX.sym("x", 6), ca.SX.sym("u", 2)
+    x, u = ca.SX.sym("x", len(KINEMATIC_STATES)), ca.SX.sym("u", len(INPUTS))
     yaw, v, delta, a = x[2], x[3], x[4], x[5]
     beta = ca.atan(p.rear_to_ref / p.wheelbase * ca.tan(delta))
     xdot = ca.vertcat(v * ca.cos(yaw + beta), v * ca.sin(yaw + beta),
@@ -107,7 +119,7 @@ def kinematic_ode(p: BicycleParams) -> ca.Function:
 
 def dynamic_ode(p: BicycleParams) -> ca.Function:
     """Dynamic bicycle, linear tyres; states px, py, yaw, vx, vy, r, delta, a."""
-    x, u = ca.SX.sym("x", 8), ca.SX.sym("u", 2)
+    x, u = ca.SX.sym("x", len(DYNAMIC_STATES)), ca.SX.sym("u", len(INPUTS))
     yaw, vx, vy, r, delta, a = x[2], x[3], x[4], x[5], x[6], x[7]
     lr = p.rear_to_ref
     lf = p.wheelbase - lr
@@ -218,13 +230,14 @@ class DiscreteModel:
 def discretise(params: BicycleParams, dt: float, horizon: int,
                kind: str = "kinematic") -> DiscreteModel:
     if kind == "kinematic":
-        ode, nx = kinematic_ode(params), 6
+        ode, nx = kinematic_ode(params), len(KINEMATIC_STATES)
     elif kind == "dynamic":
-        ode, nx = dynamic_ode(params), 8
+        ode, nx = dynamic_ode(params), len(DYNAMIC_STATES)
     else:
         raise ValueError(f"model kind must be 'kinematic' or 'dynamic', got {kind!r}")
-    F = rk4(ode, nx, 2, dt, stable_substeps(ode, nx, 2, dt))
-    x, u = ca.SX.sym("x", nx), ca.SX.sym("u", 2)
+    nu = len(INPUTS)
+    F = rk4(ode, nx, nu, dt, stable_substeps(ode, nx, nu, dt))
+    x, u = ca.SX.sym("x", nx), ca.SX.sym("u", nu)
     fx = F(x, u)
     A, B = ca.jacobian(fx, x), ca.jacobian(fx, u)
     c = fx - ca.mtimes(A, x) - ca.mtimes(B, u)  # affine term of the linearisation

@@ -16,7 +16,14 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 
-from mpc.model import BicycleParams, DiscreteModel, discretise
+from mpc.model import (
+    INPUTS,
+    KINEMATIC_STATES,
+    BicycleParams,
+    DiscreteModel,
+    discretise,
+    state_names,
+)
 from mpc.reference import Reference
 
 # --- interface -------------------------------------------------------------------------------
@@ -196,8 +203,8 @@ class TrackingQP:
     def __init__(self, params: BicycleParams, cfg: MPCConfig, nx: int,
                  a_pattern: np.ndarray | None = None,
                  b_pattern: np.ndarray | None = None) -> None:
-        self.p, self.cfg, self.nx, self.nu = params, cfg, nx, 2
-        N, nu = cfg.horizon, 2
+        self.p, self.cfg, self.nx, self.nu = params, cfg, nx, len(INPUTS)
+        N, nu = cfg.horizon, len(INPUTS)
         self.a_pattern = (np.ones((nx, nx), bool) if a_pattern is None
                           else np.asarray(a_pattern, bool))
         self.b_pattern = (np.ones((nx, nu), bool) if b_pattern is None
@@ -210,8 +217,9 @@ class TrackingQP:
         self.iu = lambda k: (N + 1) * nx + k * nu  # noqa: E731
         self.isl = lambda k: (N + 1) * nx + N * nu + k  # noqa: E731
         self.nz = (N + 1) * nx + N * nu + N
-        self.kin = nx == 6
-        self.i_delta = 4 if self.kin else 6
+        names = state_names(nx)
+        self.kin = names == KINEMATIC_STATES
+        self.i_delta = names.index("delta")
         self._build_cost()
         self._build_constraints()
         self._build_bound_templates()
@@ -376,7 +384,7 @@ def _clip(x: float, lo: float, hi: float) -> float:
 def model_state(params: BicycleParams, nx: int, st: TrackerState) -> np.ndarray:
     """The model's state vector (kinematic: 6, dynamic: 8) of a tracker state."""
     steer = _clip(st.steer, -params.max_steer, params.max_steer)
-    if nx == 6:
+    if state_names(nx) == KINEMATIC_STATES:
         return np.array([st.x, st.y, st.yaw, st.v, steer, st.accel])
     return np.array([st.x, st.y, st.yaw, st.v, 0.0, st.v * math.tan(steer) / params.wheelbase,
                      steer, st.accel])

@@ -3,8 +3,6 @@ navigation command."""
 
 from __future__ import annotations
 
-import hashlib
-import json
 from pathlib import Path
 
 import numpy as np
@@ -49,6 +47,9 @@ class LearnedPlanner(Planner):
     checkpoint on the CPU, a model object where it is. The samples go there and the outputs
     come back to the CPU as float32 numpy arrays."""
 
+    train_config: dict | None = None
+    """The checkpoint's training recipe (None for a model object)."""
+
     def __init__(self, model: FUMP | str | Path, use_command: bool = True,
                  overrides: dict | None = None, device: str | None = None):
         """``overrides``: model config fields that leave the weights alone (stp_at_eval)."""
@@ -60,32 +61,9 @@ class LearnedPlanner(Planner):
             self.device = next(model.parameters()).device
         if isinstance(model, (str, Path)):
             model, meta = load_checkpoint(model, **(overrides or {}))
-            train = dict(meta.get("train_config", {}))
-            self.seed = train.pop("seed", None)
-            # The training recipe without what differs from seed to seed (the seed, and for
-            # a fine-tune its start checkpoint and that policy's collected data): checkpoints
-            # that share it are seeds of one experiment (eval_closed.over_seeds groups them).
-            # A fine-tune stays apart from runs from scratch; extra data sets of a run from
-            # scratch are part of its recipe (more training scenes).
-            if train.get("init"):
-                train.update(init="(a fine-tune)", extra_data=[])
-            # Fields at their default are left out, so a field added to TrainConfig later
-            # does not split one recipe into two (older checkpoints lack it).
-            from experiments.config import to_dict
-            from experiments.train import TrainConfig
-
-            defaults = to_dict(TrainConfig())
-            train = {k: v for k, v in train.items() if k not in defaults or v != defaults[k]}
-            if "model" in train:  # likewise inside the model config
-                dm = defaults["model"]
-                train["model"] = {k: v for k, v in train["model"].items()
-                                  if k not in dm or v != dm[k]}
-            self.recipe = hashlib.sha1(json.dumps(train, sort_keys=True, default=str)
-                                       .encode()).hexdigest()[:8] if train else None
-            # Its fields, dotted ("model.memory_gamma"), so that two recipes can be told
-            # apart by what differs between them (eval_closed.seed_grouping).
-            self.recipe_fields = {**{k: v for k, v in train.items() if k != "model"},
-                                  **{f"model.{k}": v for k, v in train.get("model", {}).items()}}
+            self.train_config = dict(meta.get("train_config", {}))
+            # What the closed loop pools seeds by (experiments.recipes) reads this.
+            self.seed = self.train_config.get("seed")
         self.model = model.eval().to(self.device)
         self.use_command = use_command
         self.name = self.model.cfg.variant
@@ -121,8 +99,7 @@ class ScoredLearnedPlanner(Planner):
     def __init__(self, learned: LearnedPlanner) -> None:
         self.learned, self.scorer = learned, PDMClosed()
         self.name, self.seed, self.dt = f"{learned.name}+pdm", learned.seed, learned.dt
-        self.recipe = getattr(learned, "recipe", None)
-        self.recipe_fields = getattr(learned, "recipe_fields", None)
+        self.train_config = learned.train_config
 
     def reset(self) -> None:
         self.scorer.reset()

@@ -12,12 +12,6 @@ def wrap_angle(a: np.ndarray | float) -> np.ndarray:
     return np.pi - np.mod(np.pi - np.asarray(a, dtype=float), 2 * np.pi)
 
 
-def rot2(yaw: np.ndarray) -> np.ndarray:
-    """(..., 2, 2) rotation matrices for yaw angles (...)."""
-    c, s = np.cos(yaw), np.sin(yaw)
-    return np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)
-
-
 def to_frame(points: np.ndarray, origin: np.ndarray, yaw: float | np.ndarray) -> np.ndarray:
     """Express world points (..., 2) in the frame at ``origin`` (2,) with heading ``yaw``."""
     c, s = np.cos(yaw), np.sin(yaw)

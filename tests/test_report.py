@@ -6,7 +6,8 @@ import math
 import numpy as np
 import pytest
 
-from experiments.report import GLOSSARY, build_report, compare, findings, findings_markdown
+from experiments.report import GLOSSARY, build_report, findings, findings_markdown
+from experiments.stats import compare
 
 
 def _ec(base_pdms, treat_pdms, base_cr, treat_cr):

@@ -248,6 +248,7 @@ def test_train_scenes_keeps_the_first_scenes_of_the_train_split(tmp_path):
 def test_recipe_ignores_fields_at_their_default(tiny_data, tmp_path):
     # A checkpoint written before a TrainConfig field existed has the same recipe as one
     # with that field at its default; a non-default value is another recipe.
+    from experiments.recipes import recipe_identity
     from planners.learned import LearnedPlanner
 
     a = train(replace(tiny_cfg(tiny_data), steps=2, val_every=2), tmp_path / "a",
@@ -260,9 +261,12 @@ def test_recipe_ignores_fields_at_their_default(tiny_data, tmp_path):
     old.pop("train_scenes")
     ck["train_config"] = old
     torch.save(ck, tmp_path / "old.pt")
-    ra = LearnedPlanner(str(tmp_path / "a" / "last.pt")).recipe
-    assert LearnedPlanner(str(tmp_path / "old.pt")).recipe == ra
-    assert LearnedPlanner(str(tmp_path / "b" / "last.pt")).recipe != ra
+    def recipe(path):
+        return recipe_identity(LearnedPlanner(str(path)).train_config)[0]
+
+    ra = recipe(tmp_path / "a" / "last.pt")
+    assert recipe(tmp_path / "old.pt") == ra
+    assert recipe(tmp_path / "b" / "last.pt") != ra
     # Extra data sets make another recipe (more training scenes) -- unless the run is a
     # fine-tune (init), whose start checkpoint and collected data differ from seed to seed;
     # fine-tunes are not seeds of the run from scratch.
@@ -270,7 +274,7 @@ def test_recipe_ignores_fields_at_their_default(tiny_data, tmp_path):
     for extra, init in (((), ""), (("more",), ""), (("more",), "p0.pt"), (("other",), "p1.pt")):
         tc = dict(ck["train_config"], extra_data=list(extra), init=init)
         torch.save(dict(ck, train_config=tc), tmp_path / "x.pt")
-        recipes.append(LearnedPlanner(str(tmp_path / "x.pt")).recipe)
+        recipes.append(recipe(tmp_path / "x.pt"))
     assert recipes[0] == ra and recipes[1] != ra and recipes[2] == recipes[3]
     assert recipes[2] not in (ra, recipes[1])
     # ... and such a run resumes: the missing field is read at its default.
