@@ -339,6 +339,18 @@ def cmd_dagger(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_protocol(args: argparse.Namespace) -> int:
+    from experiments.protocol import load_protocol, run_protocol
+
+    cfg = load_protocol(args.config, _overrides(args))
+    out = args.out or Path("runs") / f"protocol-{cfg.name}"
+    res = run_protocol(cfg, out, progress=not args.quiet)
+    print(res["findings"])
+    print(f"wrote {out}/ (data, train, test, test-dense, dev) and results/{cfg.name}/ "
+          f"(findings.json, findings.md, protocol.toml: commit these)")
+    return 0
+
+
 def cmd_study(args: argparse.Namespace) -> int:
     import time
 
@@ -514,6 +526,17 @@ def build_parser() -> argparse.ArgumentParser:
     _add_backend_args(p)
     p.set_defaults(func=cmd_dagger)
 
+    p = sub.add_parser("protocol", help="the study's fixed protocol on the sealed test "
+                                        "scenes: train every variant x seeds, drive test "
+                                        "and dev scenes, corrected statistics (resumable)")
+    p.add_argument("--config", type=Path, default=None,
+                   help="protocol file (default experiments/configs/protocol.toml)")
+    p.add_argument("--set", dest="overrides", action="append", default=[],
+                   metavar="KEY=VALUE", help="override a protocol field, e.g. workers=1")
+    p.add_argument("--out", type=Path, default=None, help="run folder (rerun to resume)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_protocol)
+
     p = sub.add_parser("study", help="the whole study: data -> training -> open and closed "
                                      "loop -> report.md (resumable)")
     _add_config_args(p)
@@ -585,6 +608,7 @@ EXAMPLES = {
     "dagger": "fump dagger --checkpoint runs/fump/last.pt --data data/demos --rounds 3 "
               "--out runs/dagger-fump",
     "study": "fump study --preset quick",
+    "protocol": "fump protocol --config experiments/configs/protocol.toml --out runs/protocol",
     "bench": "fump bench sim",
 }
 """One example per subcommand, shown under its --help."""

@@ -198,7 +198,7 @@ _WORKER: dict = {}
 def _init_worker(policy_path: str, use_command: bool, device: str = "cpu") -> None:
     import torch
 
-    from experiments.eval_closed import make_planner
+    from planners.registry import make_planner
 
     if (_WORKER.get("path"), _WORKER.get("use_command"), _WORKER.get("device")) == (
             policy_path, use_command, device):

@@ -30,6 +30,13 @@ from experiments.closed_loop import ClosedLoopConfig, EpisodeResult, run_closed_
 from experiments.config import check_resume, default_dict, save_toml, to_dict, write_json
 from experiments.recipes import recipe_identity
 from models.device import DEVICES
+from planners.registry import (
+    RULE_PLANNERS,
+    SPEC_SUFFIXES,
+    is_spec,
+    make_planners,
+    variant_of,
+)
 from sim.files import write_atomic
 from sim.metrics import event_onset
 from sim.scenarios import ABILITIES, ADVERSARIAL, FAMILIES, FAMILY_NAMES, LONG_TAIL, sample_scenario
@@ -40,7 +47,6 @@ SPLITS = {
     "adversarial": ADVERSARIAL,
 }
 """The closed-loop test splits, from the scenario catalogue (sim.scenarios.register)."""
-RULE_PLANNERS = ("expert", "pdm_closed", "idm", "constant_velocity")
 REFERENCE = "pdm_closed"
 
 
@@ -70,7 +76,7 @@ class EvalClosedConfig:
         if not self.planners:
             raise ValueError("EvalClosedConfig.planners is empty")
         for p in self.planners:
-            if p not in RULE_PLANNERS and not split_spec(p)[0].endswith(".pt"):
+            if not is_spec(p):
                 raise ValueError(f"EvalClosedConfig.planners: {p!r} is neither a rule-based "
                                  f"planner {RULE_PLANNERS} nor a checkpoint (*.pt, with "
                                  f"optional suffixes {SPEC_SUFFIXES})")
@@ -106,90 +112,6 @@ def scene_seed(root: int, family: str, k: int) -> int:
                                       ).generate_state(1, np.uint64)[0])
 
 
-# --- planners ---------------------------------------------------------------------------------
-
-
-SPEC_SUFFIXES = ("+pdm", "+oracle")
-"""Checkpoint spec suffixes: ``+pdm`` picks its modes by the PDM score; ``+oracle`` gives
-FUMP's refinement stage the true ego state instead of the state predictor's (STP)."""
-
-
-def split_spec(spec: str) -> tuple[str, tuple[str, ...]]:
-    """(checkpoint path, its suffixes in SPEC_SUFFIXES) of a planner spec."""
-    flags: list[str] = []
-    while True:
-        hit = next((f for f in SPEC_SUFFIXES if spec.endswith(f)), None)
-        if hit is None:
-            return spec, tuple(reversed(flags))
-        flags.append(hit)
-        spec = spec.removesuffix(hit)
-
-
-def make_planner(spec: str, use_command: bool = True, device: str = "cpu"):
-    """A planner from its name or checkpoint path; a learned one runs on ``device``."""
-    from planners.base import ConstantVelocity
-
-    if spec == "expert":
-        from planners.rules import ExpertPlanner
-
-        return ExpertPlanner()
-    if spec == "pdm_closed":
-        from planners.rules import PDMClosed
-
-        return PDMClosed()
-    if spec == "idm":
-        from planners.rules import LaneFollower
-
-        return LaneFollower()
-    if spec == "constant_velocity":
-        return ConstantVelocity()
-    from planners.learned import LearnedPlanner, ScoredLearnedPlanner
-
-    path, flags = split_spec(spec)
-    if not Path(path).is_file():
-        raise FileNotFoundError(f"checkpoint {path} not found")
-    learned = LearnedPlanner(path, use_command=use_command, device=device,
-                             overrides={"stp_at_eval": False} if "+oracle" in flags else None)
-    if "+oracle" in flags:
-        if not learned.model.cfg.uttd:
-            raise ValueError(f"{spec}: +oracle needs a variant with the state predictor "
-                             f"(fump), not {learned.model.cfg.variant}")
-        learned.name += "+oracle"
-    return ScoredLearnedPlanner(learned) if "+pdm" in flags else learned
-
-
-def variant_of(name: str) -> str:
-    """The variant of a planner's display name (planner_names): ``fump@study400/fump`` is
-    ``fump``; a rule-based planner's name is its own."""
-    return name.split("@")[0]
-
-
-def planner_names(specs: list[str], planners: list) -> list[str]:
-    """Unique display names: the variant, with the checkpoint's two parent folders where
-    two share one (``fump@study400/fump``), and the checkpoint's file name where it is not
-    best.pt (``fump@study400/fump/best_l2``)."""
-    names = [p.name for p in planners]
-
-    def where(s: str, depth: int) -> str:
-        path = Path(split_spec(s)[0])
-        stem = "" if path.name == "best.pt" else f"/{path.stem}"
-        return f"{'/'.join(path.parts[-1 - depth:-1])}{stem}"
-
-    out = []
-    for n, s in zip(names, specs, strict=True):
-        if names.count(n) == 1:
-            out.append(n)
-            continue
-        # As few parent folders as tell this checkpoint from the others of its name.
-        twins = [t for m, t in zip(names, specs, strict=True) if m == n and t != s]
-        depth = 2
-        while depth < len(Path(s).parts) and any(where(t, depth) == where(s, depth)
-                                                 for t in twins):
-            depth += 1
-        out.append(f"{n}@{where(s, depth)}")
-    return out
-
-
 _WORKER: dict = {}
 
 
@@ -201,10 +123,7 @@ def _init_worker(cfg: EvalClosedConfig) -> None:
 
     torch.set_num_threads(1)
     specs = list(dict.fromkeys([REFERENCE, *cfg.planners]))
-    planners = [make_planner(s, cfg.use_command, cfg.device) for s in specs]
-    names = planner_names(specs, planners)
-    for p, n in zip(planners, names, strict=True):
-        p.name = n
+    planners = make_planners(specs, cfg.use_command, cfg.device)
     _WORKER.update(cfg=cfg, planners=planners, specs=specs)
 
 

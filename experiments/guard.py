@@ -51,7 +51,8 @@ def per_seed_scene(records: list[dict]) -> dict[str, dict[int, dict[tuple, dict]
     variant of the planner's name; rule-based planners and records without a seed are left
     out). A variant with two recipes in one run is refused: the guard compares one recipe
     per run."""
-    from experiments.eval_closed import seed_grouping, variant_of
+    from experiments.eval_closed import seed_grouping
+    from planners.registry import variant_of
 
     group = seed_grouping(records)
     out: dict[str, dict[int, dict[tuple, dict]]] = {}

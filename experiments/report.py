@@ -99,7 +99,7 @@ def _closed_group(table: dict, variant: str) -> str | None:
 def _closed_values(ec: dict, split: str, variant: str, key: str) -> tuple[list, str | None]:
     """Per-seed values of a variant (over_seeds), or -- a single training seed -- its
     per-scene values, the group name then marked "(per scene)"."""
-    from experiments.eval_closed import variant_of
+    from planners.registry import variant_of
 
     table = ec.get("over_seeds", {}).get(split, {})
     g = _closed_group(table, variant)
@@ -115,7 +115,7 @@ def _closed_values(ec: dict, split: str, variant: str, key: str) -> tuple[list, 
 
 def _adv_values(ec: dict, variant: str, key: str = "per_seed", single: str = "avg"
                 ) -> tuple[list, str | None]:
-    from experiments.eval_closed import variant_of
+    from planners.registry import variant_of
 
     table = ec.get("adversarial_collisions", {}).get("table", {})
     cands = {g: r for g, r in table.items() if variant_of(g).split(" ")[0] == variant

@@ -28,9 +28,9 @@ import numpy as np
 
 from experiments.closed_loop import ClosedLoopConfig
 from experiments.config import save_toml, to_dict, write_json
-from experiments.eval_closed import variant_of
 from experiments.metrics import bounded_yerr, t_interval
 from experiments.tables import signed_cell
+from planners.registry import make_planners, variant_of
 from sim.files import write_atomic
 from sim.perception import NoiseConfig
 from sim.vehicle import VehiclePerturbation
@@ -164,11 +164,8 @@ def _open(cfg: RobustnessConfig, progress: bool) -> dict:
     """{tag: {planner: {"l2_avg": (mean, ci95), "col_avg": (mean, ci95), "n": samples}}} for
     the perception noises (physics ones are absent); the learned planners of cfg.planners."""
     from experiments.config import from_dict
-    from experiments.eval_closed import planner_names
     from experiments.eval_open import score_plans
     from experiments.generate import GenerateConfig
-    from planners.base import ConstantVelocity
-    from planners.learned import LearnedPlanner
     from sim.dataset import episode_samples
     from sim.episode import run_episode
     from sim.scenarios import sample_scenario, scene_seed
@@ -181,10 +178,9 @@ def _open(cfg: RobustnessConfig, progress: bool) -> dict:
         raise ValueError(f"{cfg.data}: no test scene to rebuild for the open loop")
     logs = [(i, run_episode(sample_scenario(gen.scenario, scene_seed(gen.seed, i)),
                             gen.scenario)) for i in test]
-    planners = [ConstantVelocity()] + [LearnedPlanner(p) for p in cfg.planners
-                                       if p.endswith(".pt")]
-    names = planner_names(["constant_velocity"] + [p for p in cfg.planners if p.endswith(".pt")],
-                          planners)
+    planners = make_planners(["constant_velocity"] + [p for p in cfg.planners
+                                                      if p.endswith(".pt")])
+    names = [p.name for p in planners]
     res: dict = {}
     for noise, level in conditions(cfg):
         if noise != "clean" and NOISES[noise][0] != "perception":
@@ -257,13 +253,12 @@ def planner_info(cfg: RobustnessConfig) -> dict:
     """{display name: {"spec", "train_seed", "recipe", "recipe_fields"}} of cfg's learned
     planners (their checkpoints loaded once more; the names are eval-closed's and the open
     loop's): what eval_closed.seed_grouping pools training seeds by."""
-    from experiments.eval_closed import make_planner, planner_names
     from experiments.recipes import recipe_identity
 
     specs = list(cfg.planners)
-    planners = [make_planner(s) for s in specs]
+    planners = make_planners(specs)
     out = {}
-    for n, s, p in zip(planner_names(specs, planners), specs, planners, strict=True):
+    for n, s, p in zip([p.name for p in planners], specs, planners, strict=True):
         if p.seed is not None:
             recipe, fields = recipe_identity(getattr(p, "train_config", None))
             out[n] = {"spec": s, "train_seed": p.seed, "recipe": recipe,

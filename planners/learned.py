@@ -51,8 +51,11 @@ class LearnedPlanner(Planner):
     """The checkpoint's training recipe (None for a model object)."""
 
     def __init__(self, model: FUMP | str | Path, use_command: bool = True,
-                 overrides: dict | None = None, device: str | None = None):
-        """``overrides``: model config fields that leave the weights alone (stp_at_eval)."""
+                 overrides: dict | None = None, device: str | None = None,
+                 name: str | None = None, oracle: bool = False):
+        """``overrides``: model config fields that leave the weights alone (stp_at_eval);
+        ``name``: the display name (default: the variant, ``+oracle`` when ``oracle``, the
+        refinement given the true ego state)."""
         if device is not None:
             self.device = resolve_device(device)
         elif isinstance(model, (str, Path)):
@@ -66,7 +69,7 @@ class LearnedPlanner(Planner):
             self.seed = self.train_config.get("seed")
         self.model = model.eval().to(self.device)
         self.use_command = use_command
-        self.name = self.model.cfg.variant
+        self.name = name or self.model.cfg.variant + ("+oracle" if oracle else "")
         self.dt = float(self.model.cfg.step)
 
     @torch.no_grad()
@@ -96,9 +99,9 @@ class ScoredLearnedPlanner(Planner):
 
     needs_context = True
 
-    def __init__(self, learned: LearnedPlanner) -> None:
+    def __init__(self, learned: LearnedPlanner, name: str | None = None) -> None:
         self.learned, self.scorer = learned, PDMClosed()
-        self.name, self.seed, self.dt = f"{learned.name}+pdm", learned.seed, learned.dt
+        self.name, self.seed, self.dt = name or f"{learned.name}+pdm", learned.seed, learned.dt
         self.train_config = learned.train_config
 
     def reset(self) -> None:

@@ -11,8 +11,9 @@ import pytest
 import torch
 
 from experiments.closed_loop import ClosedLoopConfig, Control, run_closed_loop
-from experiments.eval_closed import SPLITS, EvalClosedConfig, make_planner, run_eval_closed
+from experiments.eval_closed import SPLITS, EvalClosedConfig, run_eval_closed
 from planners.base import ConstantVelocity, PlanContext, Planner, Trajectory
+from planners.registry import make_planner
 from planners.rules import ExpertPlanner, LaneFollower, PDMClosed
 from sim.episode import EpisodeLog, run_episode
 from sim.metrics import route_arclength, route_polyline
@@ -484,24 +485,20 @@ def test_ego_vehicle_perturbation_changes_the_ego_only():
 def test_planner_names_are_unique_for_checkpoints_in_look_alike_folders():
     """Display names (and so episode files) of checkpoints sharing a variant: two parent
     folders where they tell them apart, more where not (DAgger's round-1/train/last.pt)."""
-    from experiments.eval_closed import planner_names
-
-    class P:
-        def __init__(self, name):
-            self.name = name
+    from planners.registry import display_names
 
     specs = ["runs/dagger/ego_only/round-1/train/last.pt",
              "runs/dagger/ego_only-s1/round-1/train/last.pt", "runs/v2/fump/best.pt",
              "runs/v2/fump-s1/best.pt", "runs/v2/ego_only/best.pt+pdm", "expert"]
-    names = planner_names(specs, [P("ego_only"), P("ego_only"), P("fump"), P("fump"),
-                                  P("ego_only+pdm"), P("expert")])
+    names = display_names(specs, ["ego_only", "ego_only", "fump", "fump", "ego_only+pdm",
+                                  "expert"])
     assert len(set(names)) == len(names)
     assert names[2:] == ["fump@v2/fump", "fump@v2/fump-s1", "ego_only+pdm", "expert"]
     assert names[0] == "ego_only@ego_only/round-1/train/last"
 
 
 def test_oracle_suffix_gives_fumps_refinement_the_true_ego_state(tmp_path):
-    from experiments.eval_closed import make_planner, split_spec
+    from planners.registry import split_spec
 
     ck = _tiny_checkpoint(tmp_path / "fump.pt")
     assert split_spec(ck + "+oracle+pdm") == (ck, ("+oracle", "+pdm"))

@@ -1,0 +1,250 @@
+"""``fump protocol``: the study's fixed protocol on the sealed test scenes.
+
+The protocol is a committed file (``experiments/configs/protocol.toml``) read before
+anything runs. One resumable command runs all of it:
+
+1. the demonstrations (``data_scenes`` scenes, the recipe's generator);
+2. every variant × its seeds with the committed recipe (``seeds``: ≥ 5 for the two compared
+   variants);
+3. the closed loop (MPC, reactive traffic) of every variant and every rule reference on the
+   **test** scenes (root ``test_seed``, ``episodes`` per family of all 14) at the training
+   traffic density and with denser traffic, and on the **dev** scenes (the first of
+   ``dev_seeds``) at the training density, so the optimism of the dev set is measured;
+4. the statistics: for each primary endpoint, the treatment against the baseline paired by
+   scene, a two-level bootstrap over seeds and scenes, Holm's correction over the endpoints
+   (one family), the expected-by-chance line, the smallest detectable difference and the
+   seeds the target differences need;
+5. the small result files (findings, per-planner summaries, per-seed values; no checkpoints
+   or episodes) in ``results/<name>/``, to be committed, and ``findings.md``.
+
+A test root that is a dev seed is refused, and every result records its split.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from experiments.closed_loop import ClosedLoopConfig
+from experiments.config import CONFIG_DIR, load_config, save_toml, write_json
+from experiments.stats import ALPHA, expected_by_chance, holm
+from sim.files import write_atomic
+
+RESULTS_DIR = Path(__file__).resolve().parents[1] / "results"
+DEV_SEEDS = (7000,)
+"""The root seeds of the closed-loop scenes that chose checkpoints, recipes and sweeps."""
+KEYS = ("pdms", "success", "dac", "ds")
+
+
+@dataclass(frozen=True)
+class ProtocolConfig:
+    """The protocol (module docstring); its file is ``experiments/configs/protocol.toml``."""
+
+    name: str = "final-v1"
+    test_seed: int = 91_000
+    """Root seed of the sealed test scenes."""
+    dev_seeds: tuple[int, ...] = DEV_SEEDS
+    episodes: int = 10
+    """Test scenes per scenario family (14 families)."""
+    recipe: str = "train-v2"
+    """The training recipe, experiments/configs/<recipe>.toml."""
+    data_scenes: int = 400
+    baseline: str = "ego_only"
+    treatment: str = "fump"
+    route: str = "expert_lane"
+    """The route the planners get: expert_lane (MOBIL's live lane choice, an oracle)."""
+    references: tuple[str, ...] = ("expert", "pdm_closed", "idm", "constant_velocity")
+    dense_vehicles: tuple[int, int] = (18, 22)
+    """Vehicles per scene of the dense-traffic condition (training: ScenarioConfig's)."""
+    endpoints: tuple[str, ...] = ("held_out/success", "held_out/pdms", "long_tail/success",
+                                  "long_tail/pdms")
+    """The primary endpoints, split/metric, one family of tests."""
+    targets: tuple[float, ...] = (0.05, 0.027, 0.05, 0.027)
+    """The differences the power line asks about, one per endpoint."""
+    seeds: dict[str, int] = field(default_factory=lambda: {
+        "ego_only": 5, "fump": 5, "ad_mlp": 3, "ump": 3, "ump_ecsa": 3})
+    """Training seeds per variant."""
+    splits: tuple[str, ...] = ("held_out", "long_tail", "adversarial")
+    workers: int = 2
+    closed_loop: ClosedLoopConfig = field(default_factory=ClosedLoopConfig)
+    """The closed loop of every condition (the dense one raises its vehicle count)."""
+
+    def __post_init__(self) -> None:
+        from experiments.eval_closed import SPLITS
+        from models.fump import VARIANTS
+
+        if self.test_seed in self.dev_seeds or self.test_seed in DEV_SEEDS:
+            raise ValueError(f"ProtocolConfig.test_seed {self.test_seed} is a dev seed: the "
+                             f"test scenes must be ones no choice was made on")
+        if self.episodes < 1 or self.workers < 1 or self.data_scenes < 1:
+            raise ValueError("ProtocolConfig: episodes, workers and data_scenes must be >= 1")
+        for v, n in self.seeds.items():
+            if v not in VARIANTS or n < 1:
+                raise ValueError(f"ProtocolConfig.seeds: {v} = {n} (a variant of {VARIANTS}, "
+                                 f">= 1 seed)")
+        for v in (self.baseline, self.treatment):
+            if self.seeds.get(v, 0) < 2:
+                raise ValueError(f"ProtocolConfig.seeds: the compared variant {v} needs >= 2 "
+                                 f"seeds")
+        if len(self.targets) != len(self.endpoints):
+            raise ValueError("ProtocolConfig.targets: one per endpoint")
+        for e in self.endpoints:
+            split, _, key = e.partition("/")
+            if split not in SPLITS or key not in KEYS or split not in self.splits:
+                raise ValueError(f"ProtocolConfig.endpoints: {e!r} is not split/metric with a "
+                                 f"split of {self.splits} and a metric of {KEYS}")
+        if self.route != "expert_lane":
+            raise ValueError(f"ProtocolConfig.route: {self.route!r} is not built yet "
+                             f"(expert_lane)")
+
+
+def load_protocol(path: str | Path | None = None, overrides: list[str] | None = None
+                  ) -> ProtocolConfig:
+    return load_config(ProtocolConfig, path or CONFIG_DIR / "protocol.toml", overrides)
+
+
+# --- statistics ----------------------------------------------------------------------------------
+
+
+def endpoint_table(records: list[dict], split_families: tuple[str, ...], key: str,
+                   variant: str) -> tuple[list[int], list[tuple], np.ndarray]:
+    """(seeds, scenes, outcomes (seeds, scenes)) of a variant on one split's scenes."""
+    from experiments.guard import per_seed_scene
+
+    fams = set(split_families)
+    rows = [r for r in records if r["family"] in fams]
+    table = per_seed_scene(rows).get(variant, {})
+    if not table:
+        raise ValueError(f"protocol: no episodes of {variant} on {sorted(fams)}")
+    seeds = sorted(table)
+    scenes = sorted(next(iter(table.values())))
+    for s in seeds:
+        if sorted(table[s]) != scenes:
+            raise ValueError(f"protocol: {variant} seed {s} drove other scenes")
+    value = {"pdms": "pdms", "success": "success", "dac": "dac", "ds": "ds"}[key]
+    return seeds, scenes, np.array([[table[s][sc][value] for sc in scenes] for s in seeds])
+
+
+def primary_endpoints(records: list[dict], cfg: ProtocolConfig, n_boot: int = 10_000
+                      ) -> dict:
+    """The treatment against the baseline on every endpoint: the two-level bootstrap, Holm
+    over the endpoints, the detectable difference and the seeds each target needs."""
+    from experiments.eval_closed import SPLITS
+    from experiments.stats import components, detectable, paired_bootstrap, seeds_needed
+
+    rows = []
+    for e, target in zip(cfg.endpoints, cfg.targets, strict=True):
+        split, _, key = e.partition("/")
+        _, scenes, ref = endpoint_table(records, SPLITS[split], key, cfg.baseline)
+        _, scenes_t, cand = endpoint_table(records, SPLITS[split], key, cfg.treatment)
+        if scenes != scenes_t:
+            raise ValueError(f"protocol: {cfg.treatment} and {cfg.baseline} drove other "
+                             f"scenes of {split}")
+        boot = paired_bootstrap(ref, cand, n_boot=n_boot)
+        comp = components(ref, cand)
+        seeds = min(len(ref), len(cand))
+        rows.append({"endpoint": e, "baseline_mean": float(ref.mean()),
+                     "treatment_mean": float(cand.mean()), **boot,
+                     "baseline_per_seed": ref.mean(1).tolist(),
+                     "treatment_per_seed": cand.mean(1).tolist(),
+                     "detectable": detectable(comp, seeds, len(scenes)), "target": target,
+                     "seeds_needed": seeds_needed(comp, target, len(scenes))})
+    for r, q in zip(rows, holm([r["p"] for r in rows]), strict=True):
+        r["p_holm"] = q
+        r["significant"] = bool(q < ALPHA)
+    return {"baseline": cfg.baseline, "treatment": cfg.treatment, "endpoints": rows,
+            "tests": len(rows), "expected_by_chance": expected_by_chance(len(rows), ALPHA),
+            "significant": sum(r["significant"] for r in rows)}
+
+
+def findings_paragraph(prim: dict, split: str = "test") -> str:
+    """The answer in one paragraph, with the corrected p values and the power line."""
+    parts = []
+    for r in prim["endpoints"]:
+        verdict = ("significant" if r["significant"] else "no difference detected")
+        parts.append(f"{r['endpoint']}: {prim['treatment']} {r['treatment_mean']:.3f} vs "
+                     f"{prim['baseline']} {r['baseline_mean']:.3f}, Δ {r['diff']:+.3f} "
+                     f"[{r['ci95'][0]:+.3f}, {r['ci95'][1]:+.3f}], Holm p = "
+                     f"{r['p_holm']:.3f} ({verdict}; detectable {r['detectable']:.3f}, "
+                     f"seeds needed for {r['target']:+.3f}: {r['seeds_needed']})")
+    n_sig = prim["significant"]
+    head = (f"On the {split} scenes, {n_sig} of {prim['tests']} primary endpoints differ after "
+            f"Holm's correction ({prim['expected_by_chance']:.2f} would be below 0.05 by "
+            f"chance alone): ")
+    return head + "; ".join(parts) + "."
+
+
+# --- the run -------------------------------------------------------------------------------------
+
+
+def conditions(cfg: ProtocolConfig) -> list[tuple[str, str, int, dict]]:
+    """(name, split label, root seed, closed-loop scenario overrides) of every closed loop."""
+    return [("test", "test", cfg.test_seed, {}),
+            ("test-dense", "test", cfg.test_seed, {"vehicles": list(cfg.dense_vehicles)}),
+            ("dev", "dev", cfg.dev_seeds[0], {})]
+
+
+def run_protocol(cfg: ProtocolConfig, out: Path, progress: bool = True,
+                 results: Path | None = None, train_overrides: tuple[str, ...] = (),
+                 data_overrides: tuple[str, ...] = (), only: tuple[str, ...] = ()) -> dict:
+    """Every stage (module docstring), resumable; returns the findings. ``results``: where
+    the small result files go (default ``results/<name>``); the overrides shrink the
+    training and the data, and ``only`` the conditions (``test`` at least), for tests."""
+    from experiments.eval_closed import EvalClosedConfig, run_eval_closed
+    from experiments.generate import GenerateConfig, check_splits, generate
+    from experiments.study import _train_job
+    from experiments.train import TrainConfig
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    save_toml(out / "protocol.toml", cfg)
+    gen = load_config(GenerateConfig, None, [f"scenes={cfg.data_scenes}", *data_overrides])
+    check_splits(gen)
+    data = out / "data"
+    generate(gen, data, workers=cfg.workers, progress=progress)
+    recipe = CONFIG_DIR / f"{cfg.recipe}.toml"
+    jobs = []
+    for v, n in cfg.seeds.items():
+        for s in range(n):
+            tc = load_config(TrainConfig, recipe, [f"data={json.dumps(str(data))}",
+                                                   f'model.variant="{v}"', f"seed={s}",
+                                                   *train_overrides])
+            jobs.append((f"{v}-s{s}", tc, str(out / "train" / f"{v}-s{s}")))
+    if cfg.workers > 1 and len(jobs) > 1:
+        import multiprocessing as mp
+
+        with mp.get_context("spawn").Pool(min(cfg.workers, len(jobs))) as pool:
+            list(pool.imap_unordered(_train_job, jobs))
+    else:
+        for job in jobs:
+            _train_job(job)
+    ckpts = tuple(str(Path(run) / "last.pt") for _, _, run in jobs)
+    base_cl = cfg.closed_loop
+    found: dict = {"protocol": cfg.name, "route": cfg.route, "conditions": {}}
+    for name, split, seed, scenario in conditions(cfg):
+        if only and name not in only:
+            continue
+        cl = replace(base_cl, scenario=replace(base_cl.scenario, **{
+            k: tuple(v) if isinstance(v, list) else v for k, v in scenario.items()}))
+        ec = EvalClosedConfig(planners=(*cfg.references, *ckpts), splits=cfg.splits,
+                              episodes=cfg.episodes, seed=seed, closed_loop=cl)
+        res = run_eval_closed(ec, out / name, workers=cfg.workers, progress=progress)
+        records = [json.loads(p.read_text()) for p in sorted((out / name / "episodes")
+                                                             .glob("*.json"))]
+        prim = primary_endpoints(records, cfg)
+        found["conditions"][name] = {
+            "split": split, "root_seed": seed, "scenario": scenario,
+            "scenes": res["scenes"], "primary": prim,
+            "exploratory": name != "test",
+            "summary": {s: {p: {k: row.get(k) for k in KEYS} for p, row in t.items()}
+                        for s, t in res["splits"].items()},
+            "over_seeds": res["over_seeds"]}
+    found["findings"] = findings_paragraph(found["conditions"]["test"]["primary"])
+    dest = Path(results) if results is not None else RESULTS_DIR / cfg.name
+    dest.mkdir(parents=True, exist_ok=True)
+    write_json(dest / "findings.json", found)
+    save_toml(dest / "protocol.toml", cfg)
+    write_atomic(dest / "findings.md", "# Findings\n\n" + found["findings"] + "\n")
+    return found

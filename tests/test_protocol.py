@@ -1,0 +1,141 @@
+"""The fixed protocol: its file, its refusals, its statistics on hand-made outcomes, and a
+miniature run end to end on real generated data."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from experiments.protocol import (
+    ProtocolConfig,
+    findings_paragraph,
+    load_protocol,
+    primary_endpoints,
+    run_protocol,
+)
+
+
+def test_the_committed_protocol_is_valid_and_sealed():
+    cfg = load_protocol()
+    assert cfg.test_seed not in cfg.dev_seeds and cfg.episodes * 14 >= 140
+    assert cfg.seeds["fump"] >= 5 and cfg.seeds["ego_only"] >= 5
+    assert len(cfg.endpoints) == 4 and cfg.route == "expert_lane"
+
+
+@pytest.mark.parametrize("bad, match", [
+    ({"test_seed": 7000}, "dev seed"),
+    ({"seeds": {"ego_only": 1, "fump": 5}}, "needs >= 2"),
+    ({"seeds": {"ego_only": 5, "fump": 5, "gpt": 3}}, "seeds"),
+    ({"endpoints": ("held_out/speed",), "targets": (0.1,)}, "endpoints"),
+    ({"targets": (0.05,)}, "one per endpoint"),
+    ({"route": "road"}, "not built yet"),
+])
+def test_bad_protocols_are_refused_naming_the_field(bad, match):
+    with pytest.raises(ValueError, match=match):
+        ProtocolConfig(**bad)
+
+
+def test_the_protocol_command_refuses_a_dev_seed_as_its_test_root(tmp_path, capsys,
+                                                                  monkeypatch):
+    from experiments.cli import main
+
+    monkeypatch.chdir(tmp_path)
+    assert main(["protocol", "--set", "test_seed=7000", "--out", str(tmp_path / "p")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "dev seed" in err[0]
+    assert not (tmp_path / "p").exists()
+
+
+def _records(variant: str, seeds: int, scores) -> list[dict]:
+    """Episodes of a learned variant on the held-out and long-tail families: scores(seed,
+    scene) -> (pdms, success)."""
+    from experiments.eval_closed import SPLITS
+
+    fams = sorted(set(SPLITS["held_out"]) | set(SPLITS["long_tail"]))
+    out = []
+    for s in range(seeds):
+        for j, f in enumerate(fams):
+            for k in range(3):
+                pdms, success = scores(s, j * 3 + k)
+                out.append({"planner": f"{variant}@x/{variant}-s{s}/last", "family": f,
+                            "k": k, "train_seed": s, "recipe": "r", "recipe_fields": {},
+                            "scores": {"pdms": pdms, "success": success, "dac": 1.0,
+                                       "ds": 100.0 * success}})
+    return out
+
+
+def test_primary_endpoints_on_known_outcomes():
+    """Equal planners: no difference detected on every endpoint; a treatment better by 0.1
+    PDMS on every scene and seed: that difference exactly, significant after Holm."""
+    cfg = ProtocolConfig(seeds={"ego_only": 3, "fump": 3})
+    rng = np.random.default_rng(0)
+    noise = rng.uniform(0.5, 0.9, (3, 60))
+
+    def base(s, i):
+        return float(noise[s, i]), float(noise[s, i] > 0.7)
+
+    same = primary_endpoints(_records("ego_only", 3, base) + _records("fump", 3, base), cfg,
+                             n_boot=2000)
+    assert same["tests"] == 4 and same["significant"] == 0
+    assert same["expected_by_chance"] == pytest.approx(0.2)
+    for r in same["endpoints"]:
+        assert r["diff"] == pytest.approx(0.0) and r["p"] == 1.0 and r["p_holm"] == 1.0
+    assert "no difference detected" in findings_paragraph(same)
+
+    def better(s, i):
+        return float(noise[s, i]) + 0.1, float(noise[s, i] > 0.7)
+
+    up = primary_endpoints(_records("ego_only", 3, base) + _records("fump", 3, better), cfg,
+                           n_boot=2000)
+    pd = {r["endpoint"]: r for r in up["endpoints"]}
+    assert pd["held_out/pdms"]["diff"] == pytest.approx(0.1)
+    assert pd["held_out/pdms"]["significant"] and pd["long_tail/pdms"]["significant"]
+    assert not pd["held_out/success"]["significant"]  # success did not change
+    # Holm: the corrected p values are at least the raw ones and keep their order.
+    for r in up["endpoints"]:
+        assert r["p_holm"] >= r["p"]
+    assert up["significant"] == 2
+
+
+def test_a_miniature_protocol_runs_end_to_end(tmp_path):
+    """Tiny data and training, two seeds per compared variant, the adversarial split only,
+    the test condition only: the findings, the per-seed values and the split land in the
+    results folder."""
+    from experiments.closed_loop import ClosedLoopConfig
+    from sim.scenarios import ScenarioConfig
+
+    cfg = ProtocolConfig(name="mini", episodes=1, data_scenes=4, workers=1,
+                         seeds={"ego_only": 2, "fump": 2}, references=("constant_velocity",),
+                         splits=("adversarial",),
+                         endpoints=("adversarial/success", "adversarial/pdms"),
+                         targets=(0.05, 0.027),
+                         closed_loop=ClosedLoopConfig(scenario=ScenarioConfig(duration=8.0),
+                                                      goal_time=6.0))
+    res = run_protocol(cfg, tmp_path / "run", progress=False, results=tmp_path / "results",
+                       data_overrides=("split=[0.5, 0.5, 0.0]", "scenes_per_shard=2",
+                                       "scenario.duration=7.0"),
+                       train_overrides=("steps=2", "batch_size=4", "val_every=2",
+                                        "log_every=1", "warmup=1", "select_every=0",
+                                        "model.d_model=16", "model.heads=2"),
+                       only=("test",))
+    saved = json.loads((tmp_path / "results" / "findings.json").read_text())
+    test = saved["conditions"]["test"]
+    assert test["split"] == "test" and test["root_seed"] == cfg.test_seed
+    assert not test["exploratory"] and test["scenes"] == 4
+    prim = test["primary"]
+    assert [r["endpoint"] for r in prim["endpoints"]] == list(cfg.endpoints)
+    for r in prim["endpoints"]:
+        assert len(r["baseline_per_seed"]) == 2 and len(r["treatment_per_seed"]) == 2
+        assert 0.0 <= r["p_holm"] <= 1.0 and r["detectable"] >= 0.0
+    assert res["findings"] == saved["findings"] and "Holm" in saved["findings"]
+    assert (tmp_path / "results" / "findings.md").read_text().startswith("# Findings")
+    # A rerun resumes: every episode and checkpoint is found, the same findings.
+    again = run_protocol(cfg, tmp_path / "run", progress=False, results=tmp_path / "results",
+                         data_overrides=("split=[0.5, 0.5, 0.0]", "scenes_per_shard=2",
+                                         "scenario.duration=7.0"),
+                         train_overrides=("steps=2", "batch_size=4", "val_every=2",
+                                          "log_every=1", "warmup=1", "select_every=0",
+                                          "model.d_model=16", "model.heads=2"),
+                         only=("test",))
+    assert again["conditions"]["test"]["primary"] == prim
