@@ -325,11 +325,12 @@ def test_ctrl_c_saves_the_steps_done_and_a_rerun_resumes_exactly(tiny_data, tmp_
 
     monkeypatch.setattr(tr, "lr_at", ctrl_c_at_step_2)
     part = tmp_path / "part"
+    handler = signal.getsignal(signal.SIGINT)  # pytest-xdist's workers ignore SIGINT
     with pytest.raises(KeyboardInterrupt):
         train(cfg, part, progress=False)
     assert "saved last.pt at step 3" in capsys.readouterr().err
     assert torch.load(part / "last.pt", weights_only=True)["step"] == 3
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # restored
+    assert signal.getsignal(signal.SIGINT) == handler  # restored
     monkeypatch.setattr(tr, "lr_at", lr_at)
     assert train(cfg, part, progress=False)["finished"]
     assert "resuming from step 3 of 8" in capsys.readouterr().err
