@@ -27,7 +27,14 @@ from pathlib import Path
 import numpy as np
 
 from experiments.closed_loop import ClosedLoopConfig, EpisodeResult, run_closed_loop
-from experiments.config import check_resume, default_dict, save_toml, to_dict, write_json
+from experiments.config import (
+    CONFIG_DIR,
+    check_resume,
+    default_dict,
+    save_toml,
+    to_dict,
+    write_json,
+)
 from experiments.recipes import recipe_identity
 from models.device import DEVICES
 from planners.registry import (
@@ -420,8 +427,10 @@ def _f(v: float, nd: int = 3) -> str:
 
 
 def markdown(res: dict) -> str:
-    lines = ["# Closed-loop evaluation", "",
-             "Scores (PDMS and its sub-scores NC, DAC, TTC, EP, C, LK, DDC; success and the "
+    lines = ["# Closed-loop evaluation", ""]
+    if "split" in res:
+        lines += [f"Scenes: the **{res['split']}** split (root seed {res['root_seed']}).", ""]
+    lines += ["Scores (PDMS and its sub-scores NC, DAC, TTC, EP, C, LK, DDC; success and the "
              "collision rates as shares of the episodes) are in [0, 1]; RC in % and DS in "
              "0-100; n: episodes.", ""]
     for split, table in res["splits"].items():
@@ -538,13 +547,38 @@ def _episode_path(out: Path, family: str, k: int, planner: str) -> Path:
     return out / "episodes" / f"{family}-{k:03d}-{safe}.json"
 
 
+DEV_SEEDS = (7000,)
+"""Root seeds of the closed-loop scenes that chose checkpoints, recipes and sweeps."""
+
+
+def sealed_test_seed() -> int:
+    """The protocol's test root (experiments/configs/protocol.toml): its scenes are run by
+    ``fump protocol`` alone."""
+    import tomllib
+
+    return int(tomllib.loads((CONFIG_DIR / "protocol.toml").read_text())["test_seed"])
+
+
+def scene_split(seed: int) -> str:
+    """The split a root seed's scenes belong to: dev, test (the sealed protocol root) or
+    other (scenes no choice was made on, outside the protocol)."""
+    if seed in DEV_SEEDS:
+        return "dev"
+    return "test" if seed == sealed_test_seed() else "other"
+
+
 def run_eval_closed(cfg: EvalClosedConfig, out: Path, workers: int = 1,
                     progress: bool = True, backend: str = "local",
-                    address: str | None = None) -> dict:
+                    address: str | None = None, sealed: bool = False) -> dict:
     """Run every planner on every scene (resumable), aggregate, write the report;
-    ``backend`` / ``address``: where the scenes run (experiments.tasks)."""
+    ``backend`` / ``address``: where the scenes run (experiments.tasks). The sealed test
+    root is refused unless ``sealed`` (``fump protocol``); the result records its split."""
     from tqdm import tqdm
 
+    split = scene_split(cfg.seed)
+    if split == "test" and not sealed:
+        raise ValueError(f"EvalClosedConfig.seed {cfg.seed} is the sealed test split "
+                         f"(experiments/configs/protocol.toml): only fump protocol runs it")
     out = Path(out)
     (out / "episodes").mkdir(parents=True, exist_ok=True)
     cfg_json = json.dumps(to_dict(cfg), sort_keys=True, default=str)
@@ -599,6 +633,8 @@ def run_eval_closed(cfg: EvalClosedConfig, out: Path, workers: int = 1,
     res["wall_s"] = wall
     res["workers"] = workers
     res["scenes"] = len(tasks)
+    res["split"] = split
+    res["root_seed"] = cfg.seed
     write_json(out / "eval_closed.json", res)
     write_atomic(out / "eval_closed.md", markdown(res))
     plot(res, out / "eval_closed.png")

@@ -29,12 +29,11 @@ import numpy as np
 
 from experiments.closed_loop import ClosedLoopConfig
 from experiments.config import CONFIG_DIR, load_config, save_toml, write_json
+from experiments.eval_closed import DEV_SEEDS
 from experiments.stats import ALPHA, expected_by_chance, holm
 from sim.files import write_atomic
 
 RESULTS_DIR = Path(__file__).resolve().parents[1] / "results"
-DEV_SEEDS = (7000,)
-"""The root seeds of the closed-loop scenes that chose checkpoints, recipes and sweeps."""
 KEYS = ("pdms", "success", "dac", "ds")
 
 
@@ -230,7 +229,8 @@ def run_protocol(cfg: ProtocolConfig, out: Path, progress: bool = True,
             k: tuple(v) if isinstance(v, list) else v for k, v in scenario.items()}))
         ec = EvalClosedConfig(planners=(*cfg.references, *ckpts), splits=cfg.splits,
                               episodes=cfg.episodes, seed=seed, closed_loop=cl)
-        res = run_eval_closed(ec, out / name, workers=cfg.workers, progress=progress)
+        res = run_eval_closed(ec, out / name, workers=cfg.workers, progress=progress,
+                              sealed=True)
         records = [json.loads(p.read_text()) for p in sorted((out / name / "episodes")
                                                              .glob("*.json"))]
         prim = primary_endpoints(records, cfg)

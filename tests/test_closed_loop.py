@@ -188,6 +188,8 @@ def test_eval_closed_is_worker_count_independent(tmp_path):
     one = run_eval_closed(cfg, tmp_path / "w1", workers=1, progress=False)
     two = run_eval_closed(cfg, tmp_path / "w2", workers=2, progress=False)
     assert one["splits"] == two["splits"] and one["abilities"] == two["abilities"]
+    assert one["split"] == "dev" and one["root_seed"] == 7000  # every result says its split
+    assert "the **dev** split" in (tmp_path / "w1" / "eval_closed.md").read_text()
     assert one["adversarial_collisions"] == two["adversarial_collisions"]
     files = sorted(p.name for p in (tmp_path / "w1" / "episodes").iterdir())
     assert len(files) == 4 * 4  # 4 scenes x (idm, constant_velocity, fump, pdm_closed)

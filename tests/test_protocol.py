@@ -139,3 +139,18 @@ def test_a_miniature_protocol_runs_end_to_end(tmp_path):
                                           "model.d_model=16", "model.heads=2"),
                          only=("test",))
     assert again["conditions"]["test"]["primary"] == prim
+
+
+def test_only_the_protocol_runs_the_sealed_test_scenes(tmp_path, capsys, monkeypatch):
+    from experiments.cli import main
+    from experiments.eval_closed import scene_split, sealed_test_seed
+
+    seed = sealed_test_seed()
+    assert seed == load_protocol().test_seed
+    assert (scene_split(7000), scene_split(seed), scene_split(123)) == ("dev", "test", "other")
+    monkeypatch.chdir(tmp_path)
+    assert main(["eval-closed", "--planner", "idm", "--seed", str(seed), "--out",
+                 str(tmp_path / "peek")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "sealed test split" in err[0]
+    assert not (tmp_path / "peek").exists()
