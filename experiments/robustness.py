@@ -29,6 +29,7 @@ import numpy as np
 from experiments.closed_loop import ClosedLoopConfig
 from experiments.config import save_toml, to_dict, write_json
 from experiments.metrics import bounded_yerr, t_interval
+from experiments.stats import chance_line, compare, correct_family
 from experiments.tables import signed_cell
 from planners.registry import make_planners, variant_of
 from sim.files import write_atomic
@@ -278,7 +279,6 @@ def over_seeds(rce: dict, planners: dict | None = None, baseline: str = "ego_onl
     (planner_info); a name it lacks (results written before it was kept) is grouped by its
     variant alone. Empty where no group has two checkpoints."""
     from experiments.eval_closed import group_of_variant, seed_grouping
-    from experiments.stats import compare
 
     planners = planners or {}
 
@@ -314,6 +314,8 @@ def over_seeds(rce: dict, planners: dict | None = None, baseline: str = "ego_onl
                 compare(stats[b]["values"], stats[t]["values"], higher_is_better=False)
                 | {"baseline": b, "treatment": t}) if both else None}
         if rows:
+            # Each part's table is one family of tests: Holm's correction over its noises.
+            correct_family([r["compare"] for r in rows.values() if r["compare"]])
             out[part] = rows
     return out
 
@@ -337,7 +339,8 @@ def over_seeds_markdown(seeds: dict, baseline: str = "ego_only",
                   "t-interval over the checkpoints of one variant and training recipe (its "
                   "training seeds, n). p: "
                   f"Welch t-test of {treatment} against {baseline} over those per-seed "
-                  "values; lower RCE is better.", "",
+                  "values, with Holm's correction over the table's noises (p_Holm); lower "
+                  "RCE is better.", "",
                   "| noise | " + " | ".join(head) + " |", "|---|" + "---|" * len(head)]
         for noise, r in rows.items():
             cells = []
@@ -349,8 +352,12 @@ def over_seeds_markdown(seeds: dict, baseline: str = "ego_only",
                 c = r["compare"]
                 cells += ["–", "–"] if c is None else [
                     signed_cell(c["diff"]), "–" if c["p"] is None else
-                    f"{c['p']:.3f} (significant)" if c["significant"] else f"{c['p']:.2f}"]
+                    f"{c['p']:.3f}, p_Holm {c['p_holm']:.3f}"
+                    + (" (significant)" if c["significant"] else "")]
             lines.append(f"| {noise} | " + " | ".join(cells) + " |")
+        if compared:
+            tests = [r["compare"] for r in rows.values() if r["compare"]]
+            lines += ["", chance_line(correct_family(tests))]
     return lines
 
 

@@ -170,8 +170,18 @@ def test_over_seeds_groups_checkpoints_by_variant_and_compares_them():
     assert c["p"] < 0.05 and c["significant"]
     md = "\n".join(over_seeds_markdown(seeds))
     assert "| blur | +12.0 ± " in md and "fump − ego_only [pp]" in md and "nan" not in md
-    assert f"| {c['p']:.3f} (significant) |" in md
+    # One test in the table: Holm's p is the raw p, and the chance line says so.
+    assert c["p_holm"] == pytest.approx(c["p"])
+    assert f"| {c['p']:.3f}, p_Holm {c['p_holm']:.3f} (significant) |" in md
+    assert "1 test(s) in this family: 0.05 would have p < 0.05 by chance alone" in md
     assert over_seeds({"open/l2_avg": {"blur": {"ego_only@a/last": r(1.0)}}}) == {}
+    # Two noises in one table: one family, each p multiplied up by Holm.
+    rce["open/l2_avg"]["ghost"] = dict(rce["open/l2_avg"]["blur"])
+    rce["open/l2_avg"]["ghost"]["fump@b/last"] = r(9.0)
+    two = over_seeds(rce)["open/l2_avg"]
+    ps = sorted((two[n]["compare"]["p"], two[n]["compare"]["p_holm"]) for n in two)
+    assert ps[0][1] == pytest.approx(min(1.0, 2 * ps[0][0]))
+    assert ps[1][1] == pytest.approx(max(ps[0][1], ps[1][0]))
 
 
 def test_over_seeds_keeps_training_recipes_apart():
