@@ -304,9 +304,11 @@ def _sig(c: dict) -> str:
         return (f"{'significant' if c['significant'] else 'no difference detected'} over the "
                 f"scenes (Welch t-test, p = {c['p']:.3f}{holm}; one training seed, so "
                 f"seed-to-seed variation is not in this test)")
+    power = (f"; this design detects a difference of {c['detectable']:.3f} at 80 % power"
+             if c.get("detectable") is not None else "")
     return (f"significant (Welch t-test, p = {c['p']:.3f}{holm})" if c["significant"] else
             f"no difference detected (p = {c['p']:.2f}{holm}): within seed-to-seed "
-            f"variation")
+            f"variation{power}")
 
 
 def findings_markdown(f: dict) -> list[str]:

@@ -148,7 +148,7 @@ def compare(base, treat, higher_is_better: bool) -> dict:
     out = {"base_mean": float(a.mean()) if a.size else math.nan,
            "treat_mean": float(b.mean()) if b.size else math.nan,
            "n_base": int(a.size), "n_treat": int(b.size), "p": None, "ci95": None,
-           "significant": False, "reason": None}
+           "significant": False, "reason": None, "detectable": None}
     out["diff"] = out["treat_mean"] - out["base_mean"]
     sign = 1.0 if higher_is_better else -1.0
     out["rel_change"] = (sign * out["diff"] / abs(out["base_mean"]) * 100.0
@@ -165,6 +165,9 @@ def compare(base, treat, higher_is_better: bool) -> dict:
             out["ci95"] = [out["diff"] - half, out["diff"] + half]
             out["p"] = float(stats.ttest_ind(b, a, equal_var=False).pvalue)
             out["significant"] = out["p"] < 0.05
+            # The smallest true difference this many values a side detect at 80 % power
+            # (two-sided 0.05, normal approximation with these spreads).
+            out["detectable"] = float((stats.norm.ppf(0.975) + stats.norm.ppf(0.8)) * se)
         else:  # no spread on either side: nothing to test the difference against
             out["ci95"] = [out["diff"], out["diff"]]
             out["reason"] = "no spread on either side"

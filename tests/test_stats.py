@@ -65,3 +65,18 @@ def test_variance_components_of_an_additive_table():
     # 0.05 needs 2.80158^2 x 0.02 / 0.05^2 = 62.8 -> 63 seeds.
     assert seeds_needed(comp, 0.05, 5) == 63
     assert seeds_needed(comp, 1e-4, 5, most=50) is None
+
+
+def test_welch_comparison_reports_what_it_could_detect():
+    """compare's detectable difference: (z_0.975 + z_0.8) times the standard error of the
+    difference of the means; a non-significant claim prints it."""
+    import math
+
+    from experiments.report import _sig
+    from experiments.stats import compare
+
+    c = compare([0.0, 1.0, 2.0], [0.1, 1.1, 2.1], higher_is_better=True)
+    se = math.sqrt(1.0 / 3 + 1.0 / 3)  # each side's variance is 1
+    assert c["detectable"] == pytest.approx((1.959964 + 0.841621) * se, rel=1e-5)
+    assert not c["significant"] and "detects a difference of 2.287" in _sig(c)
+    assert compare([1.0], [2.0, 3.0], True)["detectable"] is None  # no test, no power
