@@ -31,6 +31,7 @@ import numpy as np
 from mpc.model import BicycleParams
 from mpc.reference import Reference
 from mpc.tracking import (
+    Command,
     MPCConfig,
     MPCTracker,
     PurePursuitTracker,
@@ -233,21 +234,12 @@ def _place_on(world: World, ref: Reference, t: float) -> None:
                 np.array([[v * np.cos(yaw), v * np.sin(yaw)]]), np.array([yaw_rate]))
 
 
-@dataclass(frozen=True)
-class Control:
-    """A low-level ego command, held until the next request of the episode: steering angle
-    [rad] and longitudinal acceleration [m/s^2] (the low-level controller's inputs)."""
-
-    steer: float
-    accel: float
-
-
 @dataclass
 class PlanRequest:
     """What a closed-loop episode asks of its driver at a replanning step: the observation
     (the sample) and the planner's context (pose, time and -- for the privileged planner --
     the live experts and true states). Answer with a Trajectory (tracked by the tracker), a
-    :class:`Control`, or an Exception (a planner failure: the ego brakes to a stop)."""
+    :class:`Command`, or an Exception (a planner failure: the ego brakes to a stop)."""
 
     sample: dict
     context: PlanContext
@@ -294,8 +286,8 @@ def run_closed_loop(scn: Scenario, planner: Planner, cfg: ClosedLoopConfig = Clo
         return done.value
 
 
-def _agent_controls(answer: dict, agents: tuple[int, ...]) -> dict[int, Control]:
-    """The other agents' Controls of a dict answer (vehicle -> Control; the ego is key 0);
+def _agent_controls(answer: dict, agents: tuple[int, ...]) -> dict[int, Command]:
+    """The other agents' Controls of a dict answer (vehicle -> Command; the ego is key 0);
     a vehicle left out is driven by its expert this step."""
     out = {}
     for j, c in answer.items():
@@ -303,9 +295,9 @@ def _agent_controls(answer: dict, agents: tuple[int, ...]) -> dict[int, Control]
             continue
         if j not in agents:
             raise ValueError(f"vehicle {j} is not an agent of this episode (agents {agents})")
-        if not isinstance(c, Control) or not (math.isfinite(c.steer)
+        if not isinstance(c, Command) or not (math.isfinite(c.steer)
                                                and math.isfinite(c.accel)):
-            raise ValueError(f"vehicle {j}: an agent's action must be a finite Control, got "
+            raise ValueError(f"vehicle {j}: an agent's action must be a finite Command, got "
                              f"{c!r}")
         out[int(j)] = c
     return out
@@ -322,7 +314,7 @@ def episode_steps(scn: Scenario, cfg: ClosedLoopConfig = ClosedLoopConfig(),
     takes the answer by ``send``; it returns the EpisodeResult (StopIteration.value), under
     the driver's ``name``. ``agents``: other vehicles driven from outside too (the
     multi-agent environment): each request then carries their observations, and a dict
-    answer {0: the ego's answer, j: Control} drives them (a vehicle left out of it is driven
+    answer {0: the ego's answer, j: Command} drives them (a vehicle left out of it is driven
     by its expert for that step)."""
     sc = cfg.scenario
     if reference is None:
@@ -361,8 +353,8 @@ def episode_steps(scn: Scenario, cfg: ClosedLoopConfig = ClosedLoopConfig(),
     ego_routes: list[tuple[int, list[int]]] = []
     yield PlanContext(graph=graph, route=live)
     reference_traj: Reference | None = None
-    control: Control | None = None
-    agent_controls: dict[int, Control] = {}
+    control: Command | None = None
+    agent_controls: dict[int, Command] = {}
     failures: list[tuple[float, str]] = []
     plans: list[tuple[float, np.ndarray]] = []
     plan_dt = math.nan
@@ -402,18 +394,18 @@ def episode_steps(scn: Scenario, cfg: ClosedLoopConfig = ClosedLoopConfig(),
         agent_controls = {}
         if isinstance(answer, dict):  # the ego's answer and the other agents' controls
             agent_controls = _agent_controls(answer, agents)
-            answer = answer.get(0, Control(0.0, 0.0))
+            answer = answer.get(0, Command(0.0, 0.0))
         control = None
         try:
             if isinstance(answer, Exception):
                 raise answer
-            if isinstance(answer, Control):
+            if isinstance(answer, Command):
                 if not (math.isfinite(answer.steer) and math.isfinite(answer.accel)):
                     raise PlanningFailure(f"non-finite control {answer}")
                 control, reference_traj = answer, None
             else:
                 if not isinstance(answer, Trajectory):
-                    raise TypeError(f"a plan request needs a Trajectory, a Control or "
+                    raise TypeError(f"a plan request needs a Trajectory, a Command or "
                                     f"an Exception, got {type(answer).__name__}")
                 _check_plan(answer)
                 reference_traj = Reference.from_plan(answer.poses, answer.dt, pose[:2],

@@ -27,7 +27,8 @@ from dataclasses import replace
 
 import numpy as np
 
-from experiments.closed_loop import ClosedLoopConfig, Control, PlanRequest, episode_steps
+from experiments.closed_loop import ClosedLoopConfig, PlanRequest, episode_steps
+from mpc.tracking import Command
 from planners.base import Trajectory
 from sim.geometry import box_corners, boxes_overlap
 from sim.metrics import route_arclength
@@ -76,7 +77,7 @@ def to_observation(sample: dict) -> dict:
 
 
 def parse_action(action, mode: str, future: int, dt: float):
-    """A Trajectory or a Control from an action; ValueError naming what is wrong (shape,
+    """A Trajectory or a Command from an action; ValueError naming what is wrong (shape,
     non-finite values) -- a bad action never reaches the simulation."""
     a = np.asarray(action, dtype=float)
     want = (future, 3) if mode == "plan" else (2,)
@@ -87,7 +88,7 @@ def parse_action(action, mode: str, future: int, dt: float):
         raise ValueError(f"action has non-finite values: {a.tolist()}")
     if mode == "plan":
         return Trajectory(a, dt)
-    return Control(float(np.clip(a[0], -MAX_STEER, MAX_STEER)),
+    return Command(float(np.clip(a[0], -MAX_STEER, MAX_STEER)),
                    float(np.clip(a[1], *ACCEL_RANGE)))
 
 
@@ -289,7 +290,7 @@ class MultiDriveEnv(ParallelEnv):
         answer = {int(a.split("_")[1]): parse_action(actions[a], "control", 0, 0.0)
                   for a in self.agents if a in actions}
         if 0 not in answer:  # the ego without an action brakes gently
-            answer[0] = Control(0.0, -1.0)
+            answer[0] = Command(0.0, -1.0)
         alive = ep.advance(answer)
         live = [int(a.split("_")[1]) for a in self.agents]
         s = ep.progress()

@@ -54,6 +54,11 @@ FALLBACK_STOP = "fallback_stop"
 
 @dataclass(frozen=True)
 class Command:
+    """The one low-level command type: steering angle [rad] and longitudinal acceleration
+    [m/s^2], the vehicle's low-level controller's inputs. The trackers return it, and a
+    closed-loop driver (the Gymnasium environment, an agent) may answer a plan request with
+    it, held until the next request."""
+
     steer: float
     accel: float
 

@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 import torch
 
-from experiments.closed_loop import ClosedLoopConfig, Control, run_closed_loop
+from experiments.closed_loop import ClosedLoopConfig, run_closed_loop
 from experiments.eval_closed import SPLITS, EvalClosedConfig, run_eval_closed
+from mpc.tracking import Command
 from planners.base import ConstantVelocity, PlanContext, Planner, Trajectory
 from planners.registry import make_planner
 from planners.rules import ExpertPlanner, LaneFollower, PDMClosed
@@ -411,7 +412,7 @@ class SteerLeft(Planner):
     dt = 0.5
 
     def plan(self, sample, context=None):
-        return Control(steer=0.5, accel=1.0)
+        return Command(steer=0.5, accel=1.0)
 
 
 def test_the_closed_loop_writes_the_datasets_log_type():
