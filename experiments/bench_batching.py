@@ -24,7 +24,7 @@ SCENES = (("cruise", 101), ("merge", 102), ("cut_in", 103))
 
 
 def _samples(n: int) -> list[dict]:
-    from experiments.closed_loop import ClosedLoopConfig
+    from experiments.runtime.closed_loop import ClosedLoopConfig
     from sim.episode import run_episode
     from sim.perception import History, build_sample
     from sim.scenarios import graph_for, sample_scenario
@@ -67,7 +67,7 @@ def batch_invariance(batch: int = 4, variants=("ego_only", "fump")) -> list[dict
 
 
 def sensitivity(eps: float = 5e-6) -> list[dict]:
-    from experiments.closed_loop import ClosedLoopConfig, run_closed_loop
+    from experiments.runtime.closed_loop import ClosedLoopConfig, run_closed_loop
     from models.fump import ModelConfig, build
     from planners.learned import LearnedPlanner
     from sim.scenarios import sample_scenario

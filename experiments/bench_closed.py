@@ -16,7 +16,7 @@ from concurrent.futures import ProcessPoolExecutor
 import numpy as np
 
 from experiments.bench import bare_physics_rtf
-from experiments.closed_loop import ClosedLoopConfig, run_closed_loop
+from experiments.runtime.closed_loop import ClosedLoopConfig, run_closed_loop
 from sim.scenarios import sample_scenario
 
 FAMILIES = ("cruise", "intersection_left", "roundabout", "merge")

@@ -39,7 +39,7 @@ def _latency_ms(model: FUMP, batch: dict, calls: int) -> float:
 
 
 def _closed_loop(model: FUMP, device: torch.device, duration: float) -> dict:
-    from experiments.closed_loop import ClosedLoopConfig, run_closed_loop
+    from experiments.runtime.closed_loop import ClosedLoopConfig, run_closed_loop
     from planners.learned import LearnedPlanner
     from sim.scenarios import ScenarioConfig, sample_scenario
 

@@ -107,7 +107,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 def cmd_bench(args: argparse.Namespace) -> int:
     if args.target == "env":
-        from experiments.env import bench_env
+        from experiments.runtime.env import bench_env
 
         bench_env(seconds=max(args.seconds, 1.0) * 5)
         return 0
@@ -673,7 +673,7 @@ def _check_out(args: argparse.Namespace) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from experiments.tasks import TaskError
+    from experiments.runtime.tasks import TaskError
 
     args = build_parser().parse_args(argv)
     before, absent = _entries(args), _absent_roots(args)

@@ -5,7 +5,7 @@ loop its own small errors take it elsewhere and it has never learned to recover
 (README, closed-loop notes). Each DAgger round:
 
 1. **collect** -- the current policy drives training scenes of the expert dataset in closed
-   loop (``experiments.closed_loop``: the same runner, observation builder and tracker as
+   loop (``experiments.runtime.closed_loop``: the same runner, observation builder and tracker as
    ``eval-closed``). At every replanning instant the privileged expert
    (``planners.rules.ExpertPlanner``: the ego's own rule-based driver rolled forward from
    the true state) says what it would do from *there*: that plan is the ego's label. With
@@ -38,7 +38,6 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments.closed_loop import ClosedLoopConfig, run_closed_loop
 from experiments.config import (
     check_resume,
     default_dict,
@@ -48,6 +47,7 @@ from experiments.config import (
     write_json,
 )
 from experiments.generate import SHARD_ENTRY, GenerateConfig, _done, shard_counts, write_shard
+from experiments.runtime.closed_loop import ClosedLoopConfig, run_closed_loop
 from models.device import DEVICES
 from planners.base import PlanContext, Planner, Trajectory, unprivileged
 from planners.rules import ExpertPlanner
@@ -267,7 +267,7 @@ def collect(cfg: DaggerConfig, r: int, policy: str, out: Path, workers: int = 1,
     todo = [(cfg, cl, r, k, shards[k], str(out)) for k in range(len(shards)) if k not in records]
     bar = tqdm(total=len(seeds), initial=sum(len(shards[k]) for k in records), unit="scene",
                desc=f"dagger round {r}: collect", disable=not progress)
-    from experiments.tasks import run_tasks
+    from experiments.runtime.tasks import run_tasks
 
     for k, rec in run_tasks(_collect_shard, todo, workers, init=_init_worker,
                             initargs=(policy, cfg.use_command, cfg.device), backend=backend,

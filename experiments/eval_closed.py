@@ -26,7 +26,6 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments.closed_loop import ClosedLoopConfig, EpisodeResult, run_closed_loop
 from experiments.config import (
     CONFIG_DIR,
     check_resume,
@@ -36,6 +35,7 @@ from experiments.config import (
     write_json,
 )
 from experiments.recipes import recipe_identity
+from experiments.runtime.closed_loop import ClosedLoopConfig, EpisodeResult, run_closed_loop
 from models.device import DEVICES
 from planners.registry import (
     RULE_PLANNERS,
@@ -571,7 +571,7 @@ def run_eval_closed(cfg: EvalClosedConfig, out: Path, workers: int = 1,
                     progress: bool = True, backend: str = "local",
                     address: str | None = None, sealed: bool = False) -> dict:
     """Run every planner on every scene (resumable), aggregate, write the report;
-    ``backend`` / ``address``: where the scenes run (experiments.tasks). The sealed test
+    ``backend`` / ``address``: where the scenes run (experiments.runtime.tasks). The sealed test
     root is refused unless ``sealed`` (``fump protocol``); the result records its split."""
     from tqdm import tqdm
 
@@ -617,7 +617,7 @@ def run_eval_closed(cfg: EvalClosedConfig, out: Path, workers: int = 1,
             write_json(_episode_path(out, r["family"], r["k"], r["planner"]), r)
         bar.update(1)
 
-    from experiments.tasks import run_tasks
+    from experiments.runtime.tasks import run_tasks
 
     for recs in run_tasks(_run_scene, todo, workers, init=_init_worker, initargs=(cfg,),
                           backend=backend, address=address,

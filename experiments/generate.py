@@ -158,7 +158,7 @@ def generate(cfg: GenerateConfig, out: Path, workers: int = 1, progress: bool = 
              stop_after: int | None = None, backend: str = "local",
              address: str | None = None) -> dict:
     """Generate (or resume) the dataset in ``out``; returns the manifest. ``backend`` /
-    ``address``: where the shards are built (experiments.tasks: the same bytes either way).
+    ``address``: where the shards are built (experiments.runtime.tasks: the same bytes either way).
 
     ``stop_after`` stops after that many new shards without writing the manifest (what a
     killed run leaves behind; used by the resume tests).
@@ -187,7 +187,7 @@ def generate(cfg: GenerateConfig, out: Path, workers: int = 1, progress: bool = 
         todo = todo[:stop_after]
     bar = tqdm(total=cfg.scenes, initial=sum(len(cfg.shard_scenes(k)) for k in records),
                unit="scene", desc="generate", disable=not progress)
-    from experiments.tasks import run_tasks
+    from experiments.runtime.tasks import run_tasks
 
     for k, rec in run_tasks(_worker, [(cfg, k, str(out)) for k in todo], workers,
                             backend=backend, address=address, describe=_describe):

@@ -27,9 +27,9 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments.closed_loop import ClosedLoopConfig
 from experiments.config import CONFIG_DIR, load_config, save_toml, write_json
 from experiments.eval_closed import DEV_SEEDS
+from experiments.runtime.closed_loop import ClosedLoopConfig
 from experiments.stats import ALPHA, expected_by_chance, holm
 from sim.files import write_atomic
 

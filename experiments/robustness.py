@@ -26,9 +26,9 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments.closed_loop import ClosedLoopConfig
 from experiments.config import save_toml, to_dict, write_json
 from experiments.metrics import bounded_yerr, t_interval
+from experiments.runtime.closed_loop import ClosedLoopConfig
 from experiments.stats import chance_line, compare, correct_family
 from experiments.tables import signed_cell
 from planners.registry import make_planners, variant_of

@@ -16,9 +16,9 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments.closed_loop import ClosedLoopConfig, run_closed_loop
 from experiments.config import from_dict
 from experiments.generate import GenerateConfig
+from experiments.runtime.closed_loop import ClosedLoopConfig, run_closed_loop
 from sim.episode import run_episode
 from sim.metrics import route_arclength
 from sim.perception import route_polyline

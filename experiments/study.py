@@ -22,10 +22,10 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from experiments.closed_loop import ClosedLoopConfig
 from experiments.config import save_toml
 from experiments.eval_closed import EvalClosedConfig
 from experiments.generate import GenerateConfig
+from experiments.runtime.closed_loop import ClosedLoopConfig
 from models.fump import ModelConfig
 from sim.files import write_atomic
 
@@ -64,7 +64,7 @@ class StudyConfig:
     """torch threads of a training run when runs go one at a time (workers = 1)."""
     backend: str = "local"
     """Where generation and the closed loop run: local processes or a Ray cluster
-    (experiments.tasks; the results are the same)."""
+    (experiments.runtime.tasks; the results are the same)."""
     address: str = ""
     """An existing Ray cluster's address ("" : Ray starts a local one)."""
     until: str = "report"

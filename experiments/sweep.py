@@ -27,8 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments.closed_loop import ClosedLoopConfig
 from experiments.config import apply_overrides, from_dict, save_toml, to_dict, write_json
+from experiments.runtime.closed_loop import ClosedLoopConfig
 from experiments.train import TrainConfig
 from sim.files import write_atomic
 

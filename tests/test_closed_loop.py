@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 import torch
 
-from experiments.closed_loop import ClosedLoopConfig, run_closed_loop
 from experiments.eval_closed import SPLITS, EvalClosedConfig, run_eval_closed
+from experiments.runtime.closed_loop import ClosedLoopConfig, run_closed_loop
 from mpc.tracking import Command
 from planners.base import ConstantVelocity, PlanContext, Planner, Trajectory
 from planners.registry import make_planner
@@ -113,7 +113,7 @@ def test_a_planner_bug_stops_the_run_naming_planner_and_scene():
     """Defect 9: only declared PlanningFailures are scored; a KeyError in a planner stops
     the run with the planner, the scene and the time named, instead of reading as bad
     driving."""
-    from experiments.closed_loop import PlannerError
+    from experiments.runtime.closed_loop import PlannerError
 
     scn = sample_scenario(SHORT.scenario, 6, "cruise")
     with pytest.raises(PlannerError, match=r"planner buggy raised KeyError on scene cruise "

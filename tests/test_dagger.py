@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 import torch
 
-from experiments.closed_loop import ClosedLoopConfig
 from experiments.dagger import DaggerConfig, collect_scene, round_scenes, run_dagger
+from experiments.runtime.closed_loop import ClosedLoopConfig
 from experiments.train import init_weights
 from models.fump import FUMP, ModelConfig
 from planners.base import ConstantVelocity

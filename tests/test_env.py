@@ -5,8 +5,8 @@ import pytest
 
 gym = pytest.importorskip("gymnasium")
 
-from experiments.closed_loop import ClosedLoopConfig  # noqa: E402
-from experiments.env import DriveEnv  # noqa: E402  (importing it registers fump/Drive-v0)
+from experiments.runtime.closed_loop import ClosedLoopConfig  # noqa: E402
+from experiments.runtime.env import DriveEnv  # noqa: E402  (importing it registers fump/Drive-v0)
 from sim.scenarios import ScenarioConfig  # noqa: E402
 
 SHORT = ClosedLoopConfig(scenario=ScenarioConfig(duration=8.0), goal_time=6.0)
@@ -80,7 +80,7 @@ def test_multi_agent_env_passes_pettingzoos_parallel_api_test():
     pytest.importorskip("pettingzoo")
     from pettingzoo.test import parallel_api_test
 
-    from experiments.env import MultiDriveEnv
+    from experiments.runtime.env import MultiDriveEnv
 
     short = ClosedLoopConfig(scenario=ScenarioConfig(duration=6.0), goal_time=5.0)
     env = MultiDriveEnv(family="cruise", config=short)

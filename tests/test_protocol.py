@@ -102,7 +102,7 @@ def test_a_miniature_protocol_runs_end_to_end(tmp_path):
     """Tiny data and training, two seeds per compared variant, the adversarial split only,
     the test condition only: the findings, the per-seed values and the split land in the
     results folder."""
-    from experiments.closed_loop import ClosedLoopConfig
+    from experiments.runtime.closed_loop import ClosedLoopConfig
     from sim.scenarios import ScenarioConfig
 
     cfg = ProtocolConfig(name="mini", episodes=1, data_scenes=4, workers=1,

@@ -101,8 +101,8 @@ def test_report_without_results_is_an_error(tmp_path):
 
 
 def test_miniature_sweep_end_to_end(tmp_path):
-    from experiments.closed_loop import ClosedLoopConfig
     from experiments.generate import GenerateConfig, generate
+    from experiments.runtime.closed_loop import ClosedLoopConfig
     from experiments.sweep import SweepConfig, cells, run_sweep
     from experiments.train import TrainConfig
     from models.fump import ModelConfig

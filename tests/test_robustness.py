@@ -6,9 +6,9 @@ import math
 import numpy as np
 import pytest
 
-from experiments.closed_loop import ClosedLoopConfig
 from experiments.generate import GenerateConfig, generate
 from experiments.robustness import NOISES, RobustnessConfig, conditions, corrupted, run_robustness
+from experiments.runtime.closed_loop import ClosedLoopConfig
 from experiments.train import TrainConfig, train
 from models.fump import ModelConfig
 from sim.scenarios import ScenarioConfig

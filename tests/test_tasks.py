@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from experiments.generate import GenerateConfig, generate
-from experiments.tasks import TaskError, run_tasks
+from experiments.runtime.tasks import TaskError, run_tasks
 from sim.scenarios import ScenarioConfig
 
 

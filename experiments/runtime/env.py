@@ -2,7 +2,7 @@
 
 ``fump/Drive-v0`` (Gymnasium): the ego is the agent, the other vehicles are the reactive
 expert drivers; ``MultiDrive`` (PettingZoo, parallel API): every vehicle is an agent. Both
-drive :func:`experiments.closed_loop.episode_steps`, the one closed-loop simulation loop, so
+drive :func:`experiments.runtime.closed_loop.episode_steps`, the one closed-loop simulation loop, so
 an environment step is exactly a closed-loop replanning step (``ClosedLoopConfig.replan_hz``,
 default 2 Hz; up to the 10 Hz log rate).
 
@@ -27,7 +27,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from experiments.closed_loop import ClosedLoopConfig, PlanRequest, episode_steps
+from experiments.runtime.closed_loop import ClosedLoopConfig, PlanRequest, episode_steps
 from mpc.tracking import Command
 from planners.base import Trajectory
 from sim.geometry import box_corners, boxes_overlap
@@ -320,7 +320,7 @@ def register_envs() -> None:
     if gym is None:
         return
     if "fump/Drive-v0" not in gym.registry:
-        gym.register("fump/Drive-v0", entry_point="experiments.env:DriveEnv",
+        gym.register("fump/Drive-v0", entry_point="experiments.runtime.env:DriveEnv",
                      max_episode_steps=None)
 
 
