@@ -36,6 +36,7 @@ from experiments.config import (
 )
 from experiments.recipes import recipe_identity
 from experiments.runtime.closed_loop import ClosedLoopConfig, EpisodeResult, run_closed_loop
+from experiments.tables import cell
 from models.device import DEVICES
 from planners.registry import (
     RULE_PLANNERS,
@@ -422,10 +423,6 @@ def over_seeds(records: list[dict], cfg: EvalClosedConfig) -> dict:
     return out
 
 
-def _f(v: float, nd: int = 3) -> str:
-    return "–" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.{nd}f}"
-
-
 def markdown(res: dict) -> str:
     lines = ["# Closed-loop evaluation", ""]
     if "split" in res:
@@ -439,13 +436,12 @@ def markdown(res: dict) -> str:
                   "success | collisions | at fault | planner failures |",
                   "|---|" + "---|" * 15]
         for p, r in table.items():
-            lines.append(
-                f"| {p} | {r['episodes']} | {_f(r['pdms'])} | {_f(r['nc'], 2)} | "
-                f"{_f(r['dac'], 2)} | {_f(r['ttc'], 2)} | {_f(r['ep'], 2)} | {_f(r['c'], 2)} | "
-                f"{_f(r['lk'], 2)} | {_f(r['ddc'], 2)} | {_f(r['rc'], 1)} | {_f(r['ds'], 1)} | "
-                f"{_f(r['success'], 2)} | {_f(r['collision_rate'], 2)} | "
-                f"{_f(r['at_fault_rate'], 2)} | {r['planner_failures']} "
-                f"({r['planner_failure_episodes']} ep.) |")
+            vals = " | ".join(cell(r[k], nd) for k, nd in (
+                ("pdms", 3), ("nc", 2), ("dac", 2), ("ttc", 2), ("ep", 2), ("c", 2), ("lk", 2),
+                ("ddc", 2), ("rc", 1), ("ds", 1), ("success", 2), ("collision_rate", 2),
+                ("at_fault_rate", 2)))
+            lines.append(f"| {p} | {r['episodes']} | {vals} | {r['planner_failures']} "
+                         f"({r['planner_failure_episodes']} ep.) |")
         lines.append("")
     for split, table in res.get("over_seeds", {}).items():
         lines += [f"## {split}: learned planners over training seeds (mean ± 95 % t-interval "
@@ -462,7 +458,7 @@ def markdown(res: dict) -> str:
     lines += ["## Abilities (success rate)", "", "| planner | " + " | ".join(names) + " |",
               "|---|" + "---|" * len(names)]
     for p, ab in res["abilities"].items():
-        lines.append(f"| {p} | " + " | ".join(_f(ab.get(n), 2) for n in names) + " |")
+        lines.append(f"| {p} | " + " | ".join(cell(ab.get(n), 2) for n in names) + " |")
     lines += ["", "## Throughput (simulated s per wall s, one worker) and time shares", "",
               "| planner | × real time | physics | traffic | observation | planner | tracker | "
               "scoring |", "|---|" + "---|" * 7]

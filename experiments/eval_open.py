@@ -193,11 +193,6 @@ def over_seeds(rows: list[dict]) -> dict:
     return out
 
 
-def _f(v, nd=2) -> str:
-
-    return cell(v, nd)
-
-
 def lt_mix_text(lt: dict) -> str:
     """The LT split's manoeuvre mix in words, saying so when it holds one manoeuvre only."""
     mix = lt.get("mix", {})
@@ -226,17 +221,16 @@ def markdown(res: dict) -> str:
          "col 2s [%] | col 3s [%] | col avg [%] | n samples | skipped |",
          "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in res["rows"]:
-        L.append(f"| {_label(res, r)} | {_f(r.get('l2_1s'))} | {_f(r.get('l2_2s'))} | "
-                 f"{_f(r.get('l2_3s'))} | {_f(r.get('l2_avg'))} | {_f(r.get('col_1s'))} | "
-                 f"{_f(r.get('col_2s'))} | {_f(r.get('col_3s'))} | {_f(r.get('col_avg'))} | "
-                 f"{r['n']} | {r['skipped']} |")
+        vals = " | ".join(cell(r.get(k), 2) for k in ("l2_1s", "l2_2s", "l2_3s", "l2_avg",
+                                                     "col_1s", "col_2s", "col_3s", "col_avg"))
+        L.append(f"| {_label(res, r)} | {vals} | {r['n']} | {r['skipped']} |")
     L += ["", "| planner | L2 at 1s [m] | at 2s [m] | at 3s [m] | col at 1s [%] | at 2s [%] | "
           "at 3s [%] |",
           "|---|---|---|---|---|---|---|"]
     for r in res["rows"]:
-        L.append(f"| {_label(res, r)} | {_f(r.get('l2_at_1s'))} | {_f(r.get('l2_at_2s'))} | "
-                 f"{_f(r.get('l2_at_3s'))} | {_f(r.get('col_at_1s'))} | "
-                 f"{_f(r.get('col_at_2s'))} | {_f(r.get('col_at_3s'))} |")
+        vals = " | ".join(cell(r.get(k), 2) for k in ("l2_at_1s", "l2_at_2s", "l2_at_3s",
+                                                     "col_at_1s", "col_at_2s", "col_at_3s"))
+        L.append(f"| {_label(res, r)} | {vals} |")
     lt = res["lt"]
     L += ["", f"Long-tail split: {lt['size']} samples from the {len(lt.get('kept', []))} "
           f"smallest of {lt.get('clusters', 0)} OPTICS clusters; ego manoeuvres in it: "
@@ -246,32 +240,33 @@ def markdown(res: dict) -> str:
           "|---|---|---|---|---|---|---|---|"]
     for r in res["rows"]:
         c = r.get("cegr", {})
-        L.append(f"| {_label(res, r)} | {_f(r.get('l2_avg'))} | {_f(r['rare'].get('l2_avg'))} | "
-                 f"{r['rare']['n']} | {_f(r['lt'].get('l2_avg'))} | "
-                 f"{_f(r['lt'].get('col_avg'))} | {_f(c.get('all/l2_avg'), 1)} | "
-                 f"{_f(c.get('lt/l2_avg'), 1)} |")
+        L.append(f"| {_label(res, r)} | {cell(r.get('l2_avg'), 2)} | "
+                 f"{cell(r['rare'].get('l2_avg'), 2)} | "
+                 f"{r['rare']['n']} | {cell(r['lt'].get('l2_avg'), 2)} | "
+                 f"{cell(r['lt'].get('col_avg'), 2)} | {cell(c.get('all/l2_avg'), 1)} | "
+                 f"{cell(c.get('lt/l2_avg'), 1)} |")
     L += ["", f"CEGR [%] against `ego_only` with D_ego = {res['d_ego']}, D_agent = "
           f"{res['d_agent']} (positive: better than the baseline).", "",
           "| planner | minADE [m] | minFDE [m] | miss rate (0-1) |", "|---|---|---|---|"]
     for r in res["rows"]:
         m = r.get("motion")
         if m:
-            L.append(f"| {_label(res, r)} | {_f(m.get('min_ade'))} | {_f(m.get('min_fde'))} | "
-                     f"{_f(m.get('miss_rate'), 3)} |")
+            L.append(f"| {_label(res, r)} | {cell(m.get('min_ade'))} | {cell(m.get('min_fde'))} | "
+                     f"{cell(m.get('miss_rate'), 3)} |")
     if res.get("seeds"):
         L += ["", "Over training seeds: mean ± 95 % t-interval half-width (L2 and minADE "
               "[m], col [%], CEGR [%]).", "",
               "| planner | seeds | " + " | ".join(SEED_KEYS) + " |",
               "|---|---|" + "---|" * len(SEED_KEYS)]
         for name, st in res["seeds"].items():
-            cells = [f"{_f(st[k]['mean'], 3)} ± {_f(st[k]['ci95'], 3)}" if k in st else "–"
+            cells = [f"{cell(st[k]['mean'], 3)} ± {cell(st[k]['ci95'], 3)}" if k in st else "–"
                      for k in SEED_KEYS]
             L.append(f"| {name} | {st['n_seeds']} | " + " | ".join(cells) + " |")
     mans = sorted({m for r in res["rows"] for m in r["by_manoeuvre"]})
     L += ["", "L2 avg [m] by the ego's manoeuvre (n samples):", "",
           "| planner | " + " | ".join(mans) + " |", "|---|" + "---|" * len(mans)]
     for r in res["rows"]:
-        cells = [f"{_f(r['by_manoeuvre'].get(m, {}).get('l2_avg'))} "
+        cells = [f"{cell(r['by_manoeuvre'].get(m, {}).get('l2_avg'))} "
                  f"({r['by_manoeuvre'].get(m, {}).get('n', 0)})" for m in mans]
         L.append(f"| {_label(res, r)} | " + " | ".join(cells) + " |")
     return "\n".join(L) + "\n"

@@ -2,13 +2,11 @@
 
 ``cell`` writes a number to a fixed number of decimals ("–" when missing or not finite),
 ``signed_cell`` a signed change (a value that rounds to zero unsigned), ``row_value`` reads a
-dotted key ("lt/l2_avg", "cegr/all/l2_avg") out of a result row, and ``markdown_table``
-writes rows under a header.
+dotted key ("lt/l2_avg", "cegr/all/l2_avg") out of a result row.
 """
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Sequence
 
 
 def cell(v, nd: int = 3, suffix: str = "") -> str:
@@ -36,10 +34,3 @@ def row_value(row: dict, key: str):
     for p in parts:
         v = v.get(p) if isinstance(v, dict) else None
     return v
-
-
-def markdown_table(header: Sequence[str], rows: Iterable[Sequence[str]]) -> list[str]:
-    """The lines of a Markdown table."""
-    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    lines += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
-    return lines
