@@ -369,7 +369,8 @@ def findings_markdown(f: dict) -> list[str]:
     for c in claims:
         ci = "–" if c["ci95"] is None else f"[{cell(c['ci95'][0])}, {cell(c['ci95'][1])}]"
         n_unit = "scenes" if "(per scene)" in str(c["baseline"]) else "seeds"
-        ours = ("no difference detected" if not c["significant"] else "same" if c["better"]
+        ours = ("no test" if c["p"] is None else "no difference detected"
+                if not c["significant"] else "same" if c["better"]
                 else "opposite" if c["worse"] else "no change")
         lines.append(f"| {c['title']} | {c['unit']} | {cell(c['base_mean'])} "
                      f"(n = {c['n_base']} {n_unit}) | {cell(c['treat_mean'])} (n = "

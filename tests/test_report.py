@@ -251,3 +251,16 @@ def test_sweeps_of_one_variant_each_join_into_one_data_efficiency_study(tmp_path
     # The same cell twice is refused, naming both sources.
     with pytest.raises(ValueError, match="variant=fump.*is in both"):
         merge([(str(fump), load_result(fump)), ("again", load_result(fump))])
+
+
+def test_an_untested_claim_reads_no_test_in_the_findings_table():
+    """A claim with one value a side has no test: the table says "no test", not "no
+    difference detected" (which is a tested, non-significant result)."""
+    base = {"title": "T", "unit": "m", "baseline": "ego_only", "treatment": "fump",
+            "paper": "lower"}
+    untested = compare([1.0], [2.0], higher_is_better=False) | base
+    tested = compare([1.0, 1.2, 0.9], [1.1, 1.0, 1.05], higher_is_better=False) | base
+    f = {"claims": [untested, tested], "ablation": [], "baseline": "ego_only",
+         "treatment": "fump", "data_efficiency": []}
+    rows = [line for line in findings_markdown(f) if line.startswith("| T |")]
+    assert [r.split("|")[-2].strip() for r in rows] == ["no test", "no difference detected"]
