@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from experiments.bench_models import _latency, real_batch, small_dataset, train_samples_per_s
+from experiments.bench_models import latency, real_batch, small_dataset, train_samples_per_s
 from models.device import autocast, device_name, resolve_device
 from models.fump import FUMP, ModelConfig
 
@@ -35,7 +35,7 @@ CLOSED_FAMILIES = ("cruise", "roundabout")
 def _latency_ms(model: FUMP, batch: dict, calls: int) -> float:
     dev = next(model.parameters()).device
     with torch.inference_mode(), autocast(dev):
-        return _latency(lambda: model(batch), calls, dev)[0]
+        return latency(lambda: model(batch), calls, dev)[0]
 
 
 def _closed_loop(model: FUMP, device: torch.device, duration: float) -> dict:

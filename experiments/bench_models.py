@@ -32,7 +32,7 @@ def _sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-def _latency(fn, calls: int, device: torch.device | None = None) -> tuple[float, float]:
+def latency(fn, calls: int, device: torch.device | None = None) -> tuple[float, float]:
     device = device or torch.device("cpu")
     for _ in range(20):
         fn()
@@ -109,7 +109,7 @@ def bench_models(calls: int = 200, train_steps: int = 10, variants=VARIANTS,
                                          batch_first=True).eval().to(dev)
         tokens = torch.randn(1, 32 + 64, cfg.d_model).to(dev)
         with torch.inference_mode(), autocast(dev):
-            ref_ms, _ = _latency(lambda: ref(tokens), calls, dev)
+            ref_ms, _ = latency(lambda: ref(tokens), calls, dev)
         batch = to_device(synthetic_batch(32, 16, 64, seed=1), dev)
         ref_sps = _ref_train(ref, tokens.expand(32, -1, -1).contiguous(), train_steps)
         rows = []
@@ -117,7 +117,7 @@ def bench_models(calls: int = 200, train_steps: int = 10, variants=VARIANTS,
             torch.manual_seed(0)
             model = FUMP(ModelConfig(**{**cfg.to_dict(), "variant": v})).eval().to(dev)
             with torch.inference_mode(), autocast(dev):
-                med, p90 = _latency(lambda m=model: m(scene), calls, dev)
+                med, p90 = latency(lambda m=model: m(scene), calls, dev)
             sps = train_samples_per_s(model, batch, train_steps)
             rows.append({"variant": v, "parameters": sum(p.numel() for p in model.parameters()),
                          "latency_ms": med, "latency_p90_ms": p90, "ratio_to_ref": med / ref_ms,

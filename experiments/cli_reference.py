@@ -29,9 +29,12 @@ value.
 """
 
 
+def _subparsers(parser: argparse.ArgumentParser) -> argparse._SubParsersAction:
+    return next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+
+
 def _subcommands(parser: argparse.ArgumentParser) -> dict[str, argparse.ArgumentParser]:
-    action = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
-    return dict(action.choices)
+    return dict(_subparsers(parser).choices)
 
 
 def reference() -> str:
@@ -42,9 +45,7 @@ def reference() -> str:
         parser = build_parser()
         subs = _subcommands(parser)
         lines = [INTRO, "| command | what it does |", "|---|---|"]
-        helps = {a.dest: a.help for a in next(
-            a for a in parser._actions
-            if isinstance(a, argparse._SubParsersAction))._choices_actions}
+        helps = {a.dest: a.help for a in _subparsers(parser)._choices_actions}
         lines += [f"| [`fump {n}`](#fump-{n}) | {helps.get(n, '')} |" for n in subs]
         for name, sp in subs.items():
             lines += ["", f"## fump {name}", "", "```text", sp.format_help().rstrip(), "```"]

@@ -35,6 +35,9 @@ from sim.files import write_atomic
 
 RESULTS_DIR = Path(__file__).resolve().parents[1] / "results"
 KEYS = ("pdms", "success", "dac", "ds")
+"""The scores the per-planner summaries keep."""
+ENDPOINT_KEYS = ("pdms", "success", "dac")
+"""The per-episode scores an endpoint can test (what guard.per_seed_scene reads)."""
 
 
 @dataclass(frozen=True)
@@ -91,9 +94,9 @@ class ProtocolConfig:
             raise ValueError("ProtocolConfig.targets: one per endpoint")
         for e in self.endpoints:
             split, _, key = e.partition("/")
-            if split not in SPLITS or key not in KEYS or split not in self.splits:
+            if split not in SPLITS or key not in ENDPOINT_KEYS or split not in self.splits:
                 raise ValueError(f"ProtocolConfig.endpoints: {e!r} is not split/metric with a "
-                                 f"split of {self.splits} and a metric of {KEYS}")
+                                 f"split of {self.splits} and a metric of {ENDPOINT_KEYS}")
         if self.route != "expert_lane":
             raise ValueError(f"ProtocolConfig.route: {self.route!r} is not built yet "
                              f"(expert_lane)")
@@ -122,8 +125,7 @@ def endpoint_table(records: list[dict], split_families: tuple[str, ...], key: st
     for s in seeds:
         if sorted(table[s]) != scenes:
             raise ValueError(f"protocol: {variant} seed {s} drove other scenes")
-    value = {"pdms": "pdms", "success": "success", "dac": "dac", "ds": "ds"}[key]
-    return seeds, scenes, np.array([[table[s][sc][value] for sc in scenes] for s in seeds])
+    return seeds, scenes, np.array([[table[s][sc][key] for sc in scenes] for s in seeds])
 
 
 def primary_endpoints(records: list[dict], cfg: ProtocolConfig, n_boot: int = 10_000
@@ -193,7 +195,7 @@ def run_protocol(cfg: ProtocolConfig, out: Path, progress: bool = True,
     training and the data, and ``only`` the conditions (``test`` at least), for tests."""
     from experiments.eval_closed import EvalClosedConfig, run_eval_closed
     from experiments.generate import GenerateConfig, check_splits, generate
-    from experiments.study import _train_job
+    from experiments.study import train_job
     from experiments.train import TrainConfig
 
     out = Path(out)
@@ -215,10 +217,10 @@ def run_protocol(cfg: ProtocolConfig, out: Path, progress: bool = True,
         import multiprocessing as mp
 
         with mp.get_context("spawn").Pool(min(cfg.workers, len(jobs))) as pool:
-            list(pool.imap_unordered(_train_job, jobs))
+            list(pool.imap_unordered(train_job, jobs))
     else:
         for job in jobs:
-            _train_job(job)
+            train_job(job)
     ckpts = tuple(str(Path(run) / "last.pt") for _, _, run in jobs)
     base_cl = cfg.closed_loop
     found: dict = {"protocol": cfg.name, "route": cfg.route, "conditions": {}}

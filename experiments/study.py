@@ -126,7 +126,9 @@ def _stage(name: str, progress: bool) -> float:
     return time.perf_counter()
 
 
-def _train_job(job: tuple) -> tuple[str, dict]:
+def train_job(job: tuple) -> tuple[str, dict]:
+    """(name, TrainConfig, run folder) -> (name, its summary): one training run, for a pool
+    (the study's and the protocol's)."""
     from experiments.train import train
 
     name, tc, run = job
@@ -156,7 +158,7 @@ def _train_all(cfg: StudyConfig, data: Path, out: Path, progress: bool) -> dict:
             done[name] = train(tc, Path(run), progress=progress)
     else:
         with mp.get_context("spawn").Pool(min(cfg.workers, len(jobs))) as pool:
-            for name, summary in pool.imap_unordered(_train_job, jobs):
+            for name, summary in pool.imap_unordered(train_job, jobs):
                 done[name] = summary
                 if progress:
                     f = summary["final"]

@@ -112,13 +112,13 @@ def test_a_miniature_protocol_runs_end_to_end(tmp_path):
                          targets=(0.05, 0.027),
                          closed_loop=ClosedLoopConfig(scenario=ScenarioConfig(duration=8.0),
                                                       goal_time=6.0))
-    res = run_protocol(cfg, tmp_path / "run", progress=False, results=tmp_path / "results",
-                       data_overrides=("split=[0.5, 0.5, 0.0]", "scenes_per_shard=2",
-                                       "scenario.duration=7.0"),
-                       train_overrides=("steps=2", "batch_size=4", "val_every=2",
-                                        "log_every=1", "warmup=1", "select_every=0",
-                                        "model.d_model=16", "model.heads=2"),
-                       only=("test",))
+    tiny = {"progress": False, "results": tmp_path / "results", "only": ("test",),
+            "data_overrides": ("split=[0.5, 0.5, 0.0]", "scenes_per_shard=2",
+                               "scenario.duration=7.0"),
+            "train_overrides": ("steps=2", "batch_size=4", "val_every=2", "log_every=1",
+                                "warmup=1", "select_every=0", "model.d_model=16",
+                                "model.heads=2")}
+    res = run_protocol(cfg, tmp_path / "run", **tiny)
     saved = json.loads((tmp_path / "results" / "findings.json").read_text())
     test = saved["conditions"]["test"]
     assert test["split"] == "test" and test["root_seed"] == cfg.test_seed
@@ -131,13 +131,7 @@ def test_a_miniature_protocol_runs_end_to_end(tmp_path):
     assert res["findings"] == saved["findings"] and "Holm" in saved["findings"]
     assert (tmp_path / "results" / "findings.md").read_text().startswith("# Findings")
     # A rerun resumes: every episode and checkpoint is found, the same findings.
-    again = run_protocol(cfg, tmp_path / "run", progress=False, results=tmp_path / "results",
-                         data_overrides=("split=[0.5, 0.5, 0.0]", "scenes_per_shard=2",
-                                         "scenario.duration=7.0"),
-                         train_overrides=("steps=2", "batch_size=4", "val_every=2",
-                                          "log_every=1", "warmup=1", "select_every=0",
-                                          "model.d_model=16", "model.heads=2"),
-                         only=("test",))
+    again = run_protocol(cfg, tmp_path / "run", **tiny)
     assert again["conditions"]["test"]["primary"] == prim
 
 
