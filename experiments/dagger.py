@@ -180,7 +180,8 @@ def collect_scene(scn, policy: Planner, cl: ClosedLoopConfig, index: int, beta: 
               "tracker_fallbacks": int(res.tracker_fallbacks),
               "expert_steps": planner.expert_steps, "policy_steps": len(labels)
               - planner.expert_steps, "samples": 0}
-    smp = episode_samples(log, cl.sample, index, cl.replan_hz, only=np.array(sorted(labels)))
+    smp = episode_samples(log, cl.sample, index, cl.replan_hz, only=np.array(sorted(labels)),
+                          route=cl.route)
     if len(smp["frame"]) == 0:
         return None, record
     for i, f in enumerate(smp["frame"]):

@@ -28,6 +28,7 @@ from sim.dataset import (
 from sim.episode import Disturbances, run_episode
 from sim.files import sha256_file, write_json_atomic
 from sim.perception import SampleConfig
+from sim.routes import check_mode
 from sim.scenarios import FAMILY_NAMES, MANOEUVRES, ScenarioConfig, sample_scenario, scene_seed
 from sim.shards import scenes_for_every_split, split_scenes
 
@@ -51,8 +52,13 @@ class GenerateConfig:
     disturbances: Disturbances = field(default_factory=Disturbances)
     """DART-style bursts on every expert's executed commands (off by default); future steps
     after a burst starts are not labels (sim.dataset.episode_samples)."""
+    route: str = "road"
+    """What each sample is told of the ego's route (sim.routes.ROUTE_MODES): ``road`` (the
+    roadblocks; the samples reveal no lane choice), ``expert_lane`` (the lane route the
+    expert follows, the format-v2 samples) or ``initial_lane``."""
 
     def __post_init__(self) -> None:
+        check_mode(self.route, "GenerateConfig.route")
         if self.scenes < 1:
             raise ValueError(f"GenerateConfig.scenes must be >= 1, got {self.scenes}")
         if self.scenes_per_shard < 1:
@@ -90,7 +96,7 @@ def build_shard(cfg: GenerateConfig, k: int, out: Path) -> dict:
         scn = sample_scenario(cfg.scenario, scene_seed(cfg.seed, i))
         log = run_episode(scn, cfg.scenario, cfg.disturbances)
         sim_time += float(log.time[-1])
-        samples.append(episode_samples(log, cfg.sample, i, cfg.sample_hz))
+        samples.append(episode_samples(log, cfg.sample, i, cfg.sample_hz, route=cfg.route))
         scenes.append(scene_record(log))
         index.append(i)
     arrays = {key: np.concatenate([s[key] for s in samples]) for key in samples[0]}

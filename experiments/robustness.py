@@ -189,7 +189,7 @@ def _open(cfg: RobustnessConfig, progress: bool) -> dict:
         tag = _tag(noise, level)
         nz = None if level is None else perception_noise(noise, level)
         parts = [episode_samples(log, gen.sample, i, gen.sample_hz, noise=nz,
-                                 rng=np.random.default_rng([int(i), 2]))
+                                 rng=np.random.default_rng([int(i), 2]), route=gen.route)
                  for i, log in logs]
         arrays = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
         res[tag] = {}

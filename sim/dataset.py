@@ -22,6 +22,7 @@ import numpy as np
 from sim.episode import EpisodeLog
 from sim.labels import classify, episode_labels, episode_quality, vehicle_lanes
 from sim.perception import History, NoiseConfig, SampleConfig, build_sample
+from sim.routes import current_lane, planner_route
 from sim.scenarios import FAMILY_NAMES, MANOEUVRES, graph_for
 from sim.schema import COL, FORMAT_VERSION, META_KEYS, SAMPLE_KEYS  # noqa: F401 (re-exported)
 from sim.shards import (  # noqa: F401 (re-exported: the dataset's files)
@@ -40,12 +41,14 @@ from sim.shards import (  # noqa: F401 (re-exported: the dataset's files)
 
 def episode_samples(log: EpisodeLog, cfg: SampleConfig, scene: int,
                     sample_hz: float = 2.0, only: np.ndarray | None = None,
-                    noise: NoiseConfig | None = None, rng: np.random.Generator | None = None
-                    ) -> dict[str, np.ndarray]:
+                    noise: NoiseConfig | None = None, rng: np.random.Generator | None = None,
+                    route: str = "road") -> dict[str, np.ndarray]:
     """Every ego sample of a logged episode, stacked: sample keys + meta keys. ``only``
     keeps the sampling instants at those frames (a closed-loop log's replanning frames);
     ``noise`` corrupts the other agents' observations (robustness studies; drawn from
-    ``rng``), never the futures."""
+    ``rng``), never the futures. ``route`` (sim.routes.ROUTE_MODES) is what each sample is
+    told of the ego's route: the roadblocks of its scene route (``road``), the lane route
+    its expert followed at that frame (``expert_lane``) or its initial lane route."""
     graph = graph_for(log.scenario.map)
     dt = float(log.time[1] - log.time[0])
     hist = History(log.states, log.valid, log.size, log.cls, dt)
@@ -60,8 +63,11 @@ def episode_samples(log: EpisodeLog, cfg: SampleConfig, scene: int,
     step = int(round(cfg.step / dt))
     out: dict[str, list] = {k: [] for k in SAMPLE_KEYS + META_KEYS}
     family = FAMILY_NAMES.index(log.scenario.family)
+    initial = list(log.scenario.routes[0])
     for f in frames:
-        smp = build_sample(hist, f, 0, graph, cfg, route=log.ego_route_at(f), noise=noise,
+        expert = log.ego_route_at(f)
+        smp = build_sample(hist, f, 0, graph, cfg,
+                           route=planner_route(route, graph, initial, expert), noise=noise,
                            rng=rng)
         # Each agent's manoeuvre over the sample's window (history and future).
         lo, hi = (f - cfg.history * step) // step, (f + cfg.future * step) // step
@@ -96,8 +102,10 @@ def episode_samples(log: EpisodeLog, cfg: SampleConfig, scene: int,
         out["time"].append(log.time[f])
         out["seed"].append(log.scenario.seed)
         out["frame"].append(f)
+        out["expert_lane"].append(current_lane(graph, expert, log.states[f, 0, :2],
+                                               float(log.states[f, 0, COL["yaw"]])))
     dtypes = {"scene": np.int32, "family": np.int8, "time": np.float32, "seed": np.uint64,
-              "frame": np.int16}
+              "frame": np.int16, "expert_lane": np.int16}
     return {k: np.asarray(v, dtype=dtypes.get(k)) if k in dtypes else np.stack(v)
             for k, v in out.items()}
 

@@ -24,6 +24,7 @@ from sim.geometry import (
     wrap_angle,
 )
 from sim.roads import LaneGraph, MapType, candidate_lanes
+from sim.routes import RoadRoute, current_lane, reference_lanes
 from sim.schema import COL, COMMANDS, EGO_STATE, LEAD_RANGE, ROUTE_FLAGS  # noqa: F401 (re-exported)
 from sim.vehicle import CLASS_IDS, VEHICLE_CLASSES
 
@@ -280,15 +281,21 @@ class History:
 
 
 def build_sample(hist: History, frame: int, ego: int, graph: LaneGraph, cfg: SampleConfig,
-                 route: list[int] | None = None, noise: NoiseConfig | None = None,
-                 rng: np.random.Generator | None = None) -> dict[str, np.ndarray]:
+                 route: list[int] | RoadRoute | None = None,
+                 noise: NoiseConfig | None = None, rng: np.random.Generator | None = None
+                 ) -> dict[str, np.ndarray]:
     """One sample (sim.schema) in the ego frame at ``frame``; futures are filled where the
     history has them (a logged episode) and marked invalid where not (closed loop).
 
-    ``route``: the ego's route (lane ids) at this instant; it gives the navigation command,
-    the route flags, the reference line and the ego's route-relative offsets and lead.
-    Without one the command is "straight" and the route arrays are empty. Lane-relative
-    quantities of the other agents are read from their *perceived* poses (noise included).
+    ``route``: the ego's route at this instant; it gives the navigation command, the route
+    flags, the reference line and the ego's route-relative offsets and lead. A
+    :class:`~sim.routes.RoadRoute` (road level) flags every lane of its roadblocks "on
+    route" and takes the reference line along the lane the ego is in now, continued along
+    the roadblocks (sim.routes.reference_lanes): nothing in the sample tells which lane an
+    expert would pick. A lane sequence (lane level) flags its lanes "on route", their
+    neighbours "lane_change_target", and is the reference line itself. Without a route the
+    command is "straight" and the route arrays are empty. Lane-relative quantities of the
+    other agents are read from their *perceived* poses (noise included).
     """
     F, N = hist.valid.shape
     every = int(round(cfg.step / hist.dt))
@@ -401,11 +408,17 @@ def build_sample(hist: History, frame: int, ego: int, graph: LaneGraph, cfg: Sam
     out["map_speed"] = np.zeros((M, P, 2), np.float32)
     out["map_speed"][:len(sel)] = np.where(mask[..., None], pieces.speed[sel], 0.0)
     out["map_route"] = np.zeros(M, np.int8)
-    rl = None if route is None else route_line(graph, route)
+    rl, on_route, targets = None, frozenset(), frozenset()
+    if isinstance(route, RoadRoute):
+        lane = current_lane(graph, route.lanes, origin, yaw0)
+        rl, on_route = route_line(graph, reference_lanes(graph, route, lane)), route.lanes
+    elif route is not None:
+        rl = route_line(graph, route)
+        on_route, targets = rl.lanes, rl.neighbours
     if rl is not None:
         lanes_sel = pieces.lanes[sel]
-        flag = np.where(np.isin(lanes_sel, list(rl.lanes)), ROUTE_FLAGS.index("on_route"),
-                        np.where(np.isin(lanes_sel, list(rl.neighbours)),
+        flag = np.where(np.isin(lanes_sel, list(on_route)), ROUTE_FLAGS.index("on_route"),
+                        np.where(np.isin(lanes_sel, list(targets)),
                                  ROUTE_FLAGS.index("lane_change_target"), 0))
         out["map_route"][:len(sel)] = flag
 

@@ -1,4 +1,4 @@
-"""The sample schema, format v2: what a model sees at one planning instant (docs/design.md).
+"""The sample schema, format v3: what a model sees at one planning instant (docs/design.md).
 
 This module is the one home of the sample format. The sample builder (sim.perception), the
 dataset writer and reader (sim.dataset, sim.shards) and the models (models.data) all import
@@ -14,9 +14,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-FORMAT_VERSION = 2
+FORMAT_VERSION = 3
 """Version of the sample layout in shards. v2 (the issue "Learned planners that drive") adds
-map speeds, route flags, the route reference line, Frenet offsets and the lead vehicle."""
+map speeds, route flags, the route reference line, Frenet offsets and the lead vehicle; v3
+(the issue "Planners decide their own lane changes") builds the route arrays from a
+road-level route by default (the dataset's ``route``, sim.routes) and records the lane the
+expert chose (meta ``expert_lane``)."""
 
 COMMANDS = ("left", "straight", "right")
 """Navigation commands (the sample's ``command`` is an index into this)."""
@@ -104,6 +107,10 @@ META = {
     "time": Field((), "float32", "s", "sample time in the episode"),
     "seed": Field((), "uint64", "-", "scene seed"),
     "frame": Field((), "int16", "-", "log frame of the sample"),
+    "expert_lane": Field((), "int16", "-",
+                         "the lane the ego's expert is bound for at the sample time (the lane "
+                         "of its lane-level route at the ego's position): the lane choice a "
+                         "road-level sample leaves out, kept for the expert_lane ablation"),
     "agent_recovering": Field(("A",), "bool", "-",
                               "the agent's executed commands were disturbed during its history "
                               "(sim.episode.Disturbances) and its future is clean: a recovery "
