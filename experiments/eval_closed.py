@@ -35,7 +35,12 @@ from experiments.config import (
     write_json,
 )
 from experiments.recipes import recipe_identity
-from experiments.runtime.closed_loop import ClosedLoopConfig, EpisodeResult, run_closed_loop
+from experiments.runtime.closed_loop import (
+    ClosedLoopConfig,
+    EpisodeResult,
+    check_route,
+    run_closed_loop,
+)
 from experiments.tables import cell
 from models.device import DEVICES
 from planners.registry import (
@@ -47,7 +52,17 @@ from planners.registry import (
 )
 from sim.files import write_atomic
 from sim.metrics import event_onset
-from sim.scenarios import ABILITIES, ADVERSARIAL, FAMILIES, FAMILY_NAMES, LONG_TAIL, sample_scenario
+from sim.routes import lane_changes, road_route
+from sim.scenarios import (
+    ABILITIES,
+    ADVERSARIAL,
+    FAMILIES,
+    FAMILY_NAMES,
+    LONG_TAIL,
+    graph_for,
+    sample_scenario,
+)
+from sim.schema import COL
 
 SPLITS = {
     "held_out": tuple(sorted(f for f in FAMILIES if f not in ADVERSARIAL)),
@@ -145,6 +160,8 @@ def _run_scene(task: tuple[str, int, tuple[str, ...], float | None]) -> list[dic
     cl = cfg.closed_loop
     scn = sample_scenario(cl.scenario, scene_seed(cfg.seed, family, k), family)
     ref = run_episode(scn, cl.scenario)
+    graph = graph_for(scn.map)
+    road = road_route(graph, scn.routes[0])
     out = []
     for p, spec in zip(_WORKER["planners"], _WORKER["specs"], strict=True):
         if p.name not in todo:
@@ -155,6 +172,11 @@ def _run_scene(task: tuple[str, int, tuple[str, ...], float | None]) -> list[dic
             ref_progress = r.scores["progress"]
         rec = r.summary()
         recipe, recipe_fields = recipe_identity(getattr(p, "train_config", None))
+        f0 = r.start_frame  # from the hand-over on, the reference run's ego alike
+        rec.update(lane_changes=lane_changes(graph, road, r.log.states[f0:, 0, :2],
+                                             r.log.states[f0:, 0, COL["yaw"]]),
+                   reference_lane_changes=lane_changes(graph, road, ref.states[f0:, 0, :2],
+                                                       ref.states[f0:, 0, COL["yaw"]]))
         rec.update(k=k, reference_progress=ref_progress, train_seed=p.seed,
                    recipe=recipe, recipe_fields=recipe_fields, spec=spec,
                    predictions=[{"time": t, "xy": np.round(x, 2).tolist()}
@@ -195,6 +217,14 @@ def aggregate(records: list[dict], cfg: EvalClosedConfig) -> dict:
                 planner_failure_episodes=int(sum(bool(r["planner_failures"]) for r in rs)),
                 planner_failures=int(sum(len(r["planner_failures"]) for r in rs)),
                 tracker_fallbacks=int(sum(r["tracker_fallbacks"] for r in rs)))
+            if all("lane_changes" in r for r in rs):  # episodes since road-level routes
+                changed = np.array([r["lane_changes"] > 0 for r in rs])
+                needed = np.array([r["reference_lane_changes"] > 0 for r in rs])
+                row.update(lane_change_rate=float(changed.mean()),
+                           needed_rate=float(needed.mean()),
+                           changed_when_needed=int((changed & needed).sum()),
+                           needed=int(needed.sum()),
+                           changed_unneeded=int((changed & ~needed).sum()))
             table[p] = row
         out["splits"][split] = table
     for p in planners:
@@ -423,10 +453,48 @@ def over_seeds(records: list[dict], cfg: EvalClosedConfig) -> dict:
     return out
 
 
+ROUTE_NOTES = {
+    "road": "the route's roadblocks; every planner but the expert chooses its own lanes",
+    "expert_lane": "**the expert's lane route, an oracle**: MOBIL, on every vehicle's true "
+                   "state, chooses each lane change, and the planner is handed the new lane",
+    "initial_lane": "the scene's initial lane route for the whole episode",
+}
+"""What each closed_loop.route tells the planners, as the reports say it."""
+
+
+def labelled(planner: str, res: dict) -> str:
+    """A table's planner cell: with the expert-lane route every contestant is an oracle
+    row (the expert is the reference either way)."""
+    oracle = res.get("route") == "expert_lane" and variant_of(planner) != "expert"
+    return f"{planner} (expert-lane oracle)" if oracle else planner
+
+
+def lane_change_markdown(res: dict) -> list[str]:
+    """How often each planner changed lanes (sim.routes.lane_changes, from the hand-over
+    on), and how often the reference run's expert did: where a change was needed."""
+    lines = []
+    for split, table in res["splits"].items():
+        rows = {p: r for p, r in table.items() if "lane_change_rate" in r}
+        if not rows:
+            continue
+        lines += [f"## {split}: lane changes (episodes)", "",
+                  "| planner | changed lanes | the reference's expert did | both | changed "
+                  "where the expert did not |", "|---|---|---|---|---|"]
+        for p, r in rows.items():
+            n = r["episodes"]
+            lines.append(f"| {labelled(p, res)} | {round(r['lane_change_rate'] * n)} of {n} | "
+                         f"{r['needed']} | {r['changed_when_needed']} | "
+                         f"{r['changed_unneeded']} |")
+        lines.append("")
+    return lines
+
+
 def markdown(res: dict) -> str:
     lines = ["# Closed-loop evaluation", ""]
     if "split" in res:
         lines += [f"Scenes: the **{res['split']}** split (root seed {res['root_seed']}).", ""]
+    if "route" in res:
+        lines += [f"Route: `{res['route']}`, {ROUTE_NOTES[res['route']]}.", ""]
     lines += ["Scores (PDMS and its sub-scores NC, DAC, TTC, EP, C, LK, DDC; success and the "
              "collision rates as shares of the episodes) are in [0, 1]; RC in % and DS in "
              "0-100; n: episodes.", ""]
@@ -440,8 +508,8 @@ def markdown(res: dict) -> str:
                 ("pdms", 3), ("nc", 2), ("dac", 2), ("ttc", 2), ("ep", 2), ("c", 2), ("lk", 2),
                 ("ddc", 2), ("rc", 1), ("ds", 1), ("success", 2), ("collision_rate", 2),
                 ("at_fault_rate", 2)))
-            lines.append(f"| {p} | {r['episodes']} | {vals} | {r['planner_failures']} "
-                         f"({r['planner_failure_episodes']} ep.) |")
+            lines.append(f"| {labelled(p, res)} | {r['episodes']} | {vals} | "
+                         f"{r['planner_failures']} ({r['planner_failure_episodes']} ep.) |")
         lines.append("")
     for split, table in res.get("over_seeds", {}).items():
         lines += [f"## {split}: learned planners over training seeds (mean ± 95 % t-interval "
@@ -450,15 +518,17 @@ def markdown(res: dict) -> str:
                   "|---|---|---|---|---|---|"]
         for g, r in table.items():
             cells = " | ".join(f"{r[k]['mean']:.3f} ± {r[k]['ci95']:.3f}" for k in SEED_KEYS)
-            lines.append(f"| {g} | {', '.join(map(str, r['seeds']))} | "
+            lines.append(f"| {labelled(g, res)} | {', '.join(map(str, r['seeds']))} | "
                          f"{r['episodes_per_seed']} | {cells} |")
         lines.append("")
+    lines += lane_change_markdown(res)
     lines += adversarial_markdown(res.get("adversarial_collisions", {}))
     names = list(ABILITIES) + ["mean"]
     lines += ["## Abilities (success rate)", "", "| planner | " + " | ".join(names) + " |",
               "|---|" + "---|" * len(names)]
     for p, ab in res["abilities"].items():
-        lines.append(f"| {p} | " + " | ".join(cell(ab.get(n), 2) for n in names) + " |")
+        lines.append(f"| {labelled(p, res)} | "
+                     + " | ".join(cell(ab.get(n), 2) for n in names) + " |")
     lines += ["", "## Throughput (simulated s per wall s, one worker) and time shares", "",
               "| planner | × real time | physics | traffic | observation | planner | tracker | "
               "scoring |", "|---|" + "---|" * 7]
@@ -590,6 +660,8 @@ def run_eval_closed(cfg: EvalClosedConfig, out: Path, workers: int = 1,
     save_toml(out / "config.toml", cfg)
     # Names are resolved once here (checkpoints are read to know their variants).
     _init_worker(cfg)
+    for p in _WORKER["planners"]:  # before any episode: a checkpoint of the other route
+        check_route(p, cfg.closed_loop)
     names = [p.name for p in _WORKER["planners"]]
     for spec in cfg.animate:  # before any episode: a name no planner has fails at once
         if spec.split(":")[0] not in names:
@@ -631,6 +703,7 @@ def run_eval_closed(cfg: EvalClosedConfig, out: Path, workers: int = 1,
     res["scenes"] = len(tasks)
     res["split"] = split
     res["root_seed"] = cfg.seed
+    res["route"] = cfg.closed_loop.route
     write_json(out / "eval_closed.json", res)
     write_atomic(out / "eval_closed.md", markdown(res))
     plot(res, out / "eval_closed.png")

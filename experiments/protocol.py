@@ -32,6 +32,7 @@ from experiments.eval_closed import DEV_SEEDS
 from experiments.runtime.closed_loop import ClosedLoopConfig
 from experiments.stats import ALPHA, expected_by_chance, holm
 from sim.files import write_atomic
+from sim.routes import check_mode
 
 RESULTS_DIR = Path(__file__).resolve().parents[1] / "results"
 KEYS = ("pdms", "success", "dac", "ds")
@@ -55,8 +56,10 @@ class ProtocolConfig:
     data_scenes: int = 400
     baseline: str = "ego_only"
     treatment: str = "fump"
-    route: str = "expert_lane"
-    """The route the planners get: expert_lane (MOBIL's live lane choice, an oracle)."""
+    route: str = "road"
+    """The route the planners are trained and driven with (sim.routes.ROUTE_MODES): road
+    (the roadblocks; the planners choose their lanes) or expert_lane (MOBIL's live lane
+    choice on the true state, an oracle). It sets the data's and the closed loop's route."""
     references: tuple[str, ...] = ("expert", "pdm_closed", "idm", "constant_velocity")
     dense_vehicles: tuple[int, int] = (18, 22)
     """Vehicles per scene of the dense-traffic condition (training: ScenarioConfig's)."""
@@ -97,9 +100,7 @@ class ProtocolConfig:
             if split not in SPLITS or key not in ENDPOINT_KEYS or split not in self.splits:
                 raise ValueError(f"ProtocolConfig.endpoints: {e!r} is not split/metric with a "
                                  f"split of {self.splits} and a metric of {ENDPOINT_KEYS}")
-        if self.route != "expert_lane":
-            raise ValueError(f"ProtocolConfig.route: {self.route!r} is not built yet "
-                             f"(expert_lane)")
+        check_mode(self.route, "ProtocolConfig.route")
 
 
 def load_protocol(path: str | Path | None = None, overrides: list[str] | None = None
@@ -201,7 +202,8 @@ def run_protocol(cfg: ProtocolConfig, out: Path, progress: bool = True,
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     save_toml(out / "protocol.toml", cfg)
-    gen = load_config(GenerateConfig, None, [f"scenes={cfg.data_scenes}", *data_overrides])
+    gen = load_config(GenerateConfig, None, [f"scenes={cfg.data_scenes}",
+                                             f'route="{cfg.route}"', *data_overrides])
     check_splits(gen)
     data = out / "data"
     generate(gen, data, workers=cfg.workers, progress=progress)
@@ -222,7 +224,7 @@ def run_protocol(cfg: ProtocolConfig, out: Path, progress: bool = True,
         for job in jobs:
             train_job(job)
     ckpts = tuple(str(Path(run) / "last.pt") for _, _, run in jobs)
-    base_cl = cfg.closed_loop
+    base_cl = replace(cfg.closed_loop, route=cfg.route)
     found: dict = {"protocol": cfg.name, "route": cfg.route, "conditions": {}}
     for name, split, seed, scenario in conditions(cfg):
         if only and name not in only:

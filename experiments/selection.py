@@ -37,7 +37,7 @@ class ClosedLoopSelector:
         gen = from_dict(GenerateConfig, man["generator"], f"{root} generator config")
         goal = min(ClosedLoopConfig.goal_time, 0.75 * gen.scenario.duration)  # short scenes
         self.cl = ClosedLoopConfig(scenario=gen.scenario, sample=gen.sample, warmup=warmup,
-                                   goal_time=goal)
+                                   goal_time=goal, route=gen.route)
         train = [sample_scenario(gen.scenario, scene_seed(gen.seed, i))
                  for i in sorted(int(i) for i in man["splits"]["train"])]
         if not train:

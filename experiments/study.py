@@ -217,7 +217,7 @@ def run_study(cfg: StudyConfig, out: Path, progress: bool = True) -> dict:
     t = _stage(f"1/5 demonstrations: {cfg.scenes} scenes", progress)
     data = out / "data"
     gen = GenerateConfig(scenes=cfg.scenes, seed=cfg.seed, split=cfg.split,
-                         scenario=cfg.closed_loop.scenario,
+                         scenario=cfg.closed_loop.scenario, route=cfg.closed_loop.route,
                          scenes_per_shard=max(1, min(10, cfg.scenes // (2 * cfg.workers))))
     check_splits(gen)
     man = generate(gen, data, workers=cfg.workers, progress=progress, backend=cfg.backend,

@@ -164,8 +164,16 @@ class Split:
         of ``root``'s split (the extra folders are kept whole). The tensors are held on
         ``device`` (a GPU holds the whole split: no copy per step)."""
         parts = []
+        self.route = ""
+        """What the samples were told of the route (GenerateConfig.route), the same in
+        every folder."""
         for r in (root, *extra):
             reader = DatasetReader(r, split)
+            route = reader.manifest["generator"].get("route", "road")
+            if self.route and route != self.route:
+                raise ValueError(f"{r}: its samples were built with route = {route!r}, "
+                                 f"{root}'s with {self.route!r}; one dataset, one route")
+            self.route = route
             if len(reader) == 0:
                 raise ValueError(f"{r}: the {split} split has no samples")
             a = reader.arrays(SAMPLE_KEYS + ("family", "agent_label", "scene"))
@@ -499,7 +507,8 @@ def _train(cfg: TrainConfig, out: Path, progress: bool, stop_after: int | None, 
                         best_cl = row["select/pdms"]
                         paths.append(out / "best.pt")
                     for path in (*paths, last):  # each with this step's best values
-                        save_checkpoint(path, model, opt, to_dict(cfg), s, rows, best, best_cl)
+                        save_checkpoint(path, model, opt, to_dict(cfg), s, rows, best, best_cl,
+                                        sample_route=train_split.route)
                     write_csv(out / "metrics.csv", rows)
                 else:
                     rows.append(row)
@@ -517,7 +526,7 @@ def _train(cfg: TrainConfig, out: Path, progress: bool, stop_after: int | None, 
     if interrupted:
         if lead:  # the steps since the last checkpoint are kept, with their losses
             save_checkpoint(last, model, opt, to_dict(cfg), start + done, rows, best, best_cl,
-                            pending=acc)
+                            pending=acc, sample_route=train_split.route)
             write_csv(out / "metrics.csv", rows)
             print(f"{out}: interrupted, saved last.pt at step {start + done}", file=sys.stderr)
         raise KeyboardInterrupt

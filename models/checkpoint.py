@@ -5,7 +5,9 @@ A checkpoint is one ``torch.save`` dict: ``format`` (CHECKPOINT_FORMAT), ``model
 ``optimizer`` state dicts stored as CPU tensors (so a checkpoint trained on a GPU loads
 anywhere), ``step``, ``rows`` (the metrics so far), ``best``, ``best_cl`` and ``pending``
 (the training losses of the steps since the last logged row, saved by an interrupted run
-so that its resumed loss curve is the uninterrupted one). It is written
+so that its resumed loss curve is the uninterrupted one) and ``sample_route``, the route
+its training samples were told (sim.routes.ROUTE_MODES; a checkpoint without it was
+trained on format-v2 samples, ``expert_lane``: SAMPLE_ROUTE_BEFORE_V3). It is written
 atomically (the previous one stays whole until the new one is complete) and read with
 ``torch.load(weights_only=True)``: nothing is unpickled beyond tensors and plain types.
 """
@@ -26,6 +28,8 @@ from sim.files import write_atomic
 
 CHECKPOINT_FORMAT = 1
 """Version of the checkpoint layout."""
+SAMPLE_ROUTE_BEFORE_V3 = "expert_lane"
+"""The route of the samples that a checkpoint without ``sample_route`` was trained on."""
 
 
 def on_cpu(obj):
@@ -41,14 +45,15 @@ def on_cpu(obj):
 
 def save_checkpoint(path: Path, model: FUMP, opt: torch.optim.Optimizer,
                     train_config: dict[str, Any], step: int, rows: list[dict], best: float,
-                    best_cl: float = -math.inf, pending: dict[str, list[float]] | None = None
-                    ) -> None:
+                    best_cl: float = -math.inf, pending: dict[str, list[float]] | None = None,
+                    sample_route: str = "road") -> None:
     """Write a checkpoint atomically (module docstring)."""
     buf = io.BytesIO()
     torch.save({"format": CHECKPOINT_FORMAT, "model_config": model.cfg.to_dict(),
                 "train_config": train_config, "model": on_cpu(model.state_dict()),
                 "optimizer": on_cpu(opt.state_dict()), "step": step, "rows": rows,
-                "best": best, "best_cl": best_cl, "pending": pending or {}}, buf)
+                "best": best, "best_cl": best_cl, "pending": pending or {},
+                "sample_route": sample_route}, buf)
     write_atomic(path, buf.getvalue())
 
 

@@ -17,6 +17,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from sim.routes import RoadRoute
+
 if TYPE_CHECKING:  # types only: planners/ reads the simulator's objects, never builds them
     from sim.experts import Experts
     from sim.roads import LaneGraph
@@ -66,8 +68,9 @@ class PlanContext:
     filled only for planners whose class sets ``privileged = True`` (the expert)."""
 
     graph: LaneGraph
-    route: tuple[int, ...]
-    """The ego's route at this instant: lane ids, consecutive successors."""
+    route: tuple[int, ...] | RoadRoute
+    """The ego's route at this instant: its roadblocks (a sim.routes.RoadRoute; the planner
+    picks the lane), or lane ids, consecutive successors (closed_loop.route)."""
     pose: np.ndarray = field(default_factory=lambda: np.zeros(3))
     """The ego's world pose (x [m], y [m], yaw [rad]) at the sample time (read-only)."""
     time: float = 0.0
@@ -80,7 +83,8 @@ class PlanContext:
             raise ValueError(f"PlanContext.pose must be (x, y, yaw), got shape {pose.shape}")
         pose.flags.writeable = False
         object.__setattr__(self, "pose", pose)
-        object.__setattr__(self, "route", tuple(int(r) for r in self.route))
+        if not isinstance(self.route, RoadRoute):
+            object.__setattr__(self, "route", tuple(int(r) for r in self.route))
 
 
 class Planner:

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from models.checkpoint import load_checkpoint
+from models.checkpoint import SAMPLE_ROUTE_BEFORE_V3, load_checkpoint
 from models.data import to_tensors
 from models.device import autocast, resolve_device, to_device
 from models.fump import FUMP
@@ -49,6 +49,9 @@ class LearnedPlanner(Planner):
 
     train_config: dict | None = None
     """The checkpoint's training recipe (None for a model object)."""
+    sample_route: str | None = None
+    """The route its training samples were told (sim.routes.ROUTE_MODES; None for a model
+    object): the closed loop refuses to drive it with another."""
 
     def __init__(self, model: FUMP | str | Path, use_command: bool = True,
                  overrides: dict | None = None, device: str | None = None,
@@ -65,6 +68,7 @@ class LearnedPlanner(Planner):
         if isinstance(model, (str, Path)):
             model, meta = load_checkpoint(model, **(overrides or {}))
             self.train_config = dict(meta.get("train_config", {}))
+            self.sample_route = str(meta.get("sample_route", SAMPLE_ROUTE_BEFORE_V3))
             # What the closed loop pools seeds by (experiments.recipes) reads this.
             self.seed = self.train_config.get("seed")
         self.model = model.eval().to(self.device)
@@ -102,7 +106,7 @@ class ScoredLearnedPlanner(Planner):
     def __init__(self, learned: LearnedPlanner, name: str | None = None) -> None:
         self.learned, self.scorer = learned, PDMClosed()
         self.name, self.seed, self.dt = name or f"{learned.name}+pdm", learned.seed, learned.dt
-        self.train_config = learned.train_config
+        self.train_config, self.sample_route = learned.train_config, learned.sample_route
 
     def reset(self) -> None:
         self.scorer.reset()

@@ -5,7 +5,9 @@ route, ego pose); they plan in the ego frame of the sample like every other plan
 PDM-Closed (Dauner et al., "Parting with Misconceptions about Learning-based Vehicle Motion
 Planning", 2023) follows the route centreline and ±1 m offsets of it, each with IDM at
 several target speeds, forecasts the other agents at constant velocity, scores every
-proposal with the PDM formula and executes the best one. The lane follower is the same
+proposal with the PDM formula and executes the best one. Given a road-level route
+(sim.routes), it proposes along the centreline of every lane of the ego's roadblock, so it
+chooses its own lane changes from what it perceives. The lane follower is the same
 code with one proposal (no offset, the full target speed) and no scoring.
 """
 
@@ -29,6 +31,7 @@ from sim.metrics import (
     pdms,
     ttc_frames,
 )
+from sim.routes import RoadRoute, current_lane, reference_lanes, roadblocks
 from sim.vehicle import CLASS_NAMES, VEHICLE_CLASSES, rear_to_centre
 
 
@@ -47,6 +50,11 @@ class IDMParams:
     lateral_length: float = 12.0
     """Distance over which a lateral offset from the target path decays (1/e) [m]."""
 
+
+LANE_CHANGE_LENGTH = 30.0
+"""A proposal onto another lane shifts over at least this distance [m] ..."""
+LANE_CHANGE_TIME = 3.0
+"""... and at least this many seconds at the ego's speed (a quintic lateral profile)."""
 
 AHEAD = 150.0
 """Length of route taken ahead of the ego [m]."""
@@ -103,6 +111,10 @@ class PDMClosed(Planner):
         horizon: simulated horizon of each proposal [s] (PDM-Closed uses 4 s); the plan
             returned is its first ``future`` steps of ``dt``.
         score: False runs the first proposal unscored (the lane follower).
+        lane_change_cost: subtracted from the PDM score of every proposal on another lane
+            than the ego's (a road-level route, where the proposals follow every lane of
+            the ego's roadblock): a lane change must gain that much; twice that from
+            every proposal on a lane that ends ahead (:meth:`lane_costs`).
     """
 
     name = "pdm_closed"
@@ -112,46 +124,96 @@ class PDMClosed(Planner):
                  speed_factors: tuple[float, ...] = (1.0, 0.8, 0.6, 0.4, 0.2),
                  horizon: float = 4.0, sim_dt: float = 0.1, future: int = 6, dt: float = 0.5,
                  idm: IDMParams = IDMParams(), score: bool = True,
-                 score_every: int = 2) -> None:
+                 score_every: int = 2, lane_change_cost: float = 0.05) -> None:
         if future * dt > horizon + 1e-9:
             raise ValueError("PDMClosed: the horizon must cover future * dt")
         self.offsets, self.factors = tuple(offsets), tuple(speed_factors)
         self.horizon, self.sim_dt, self.future, self.dt = horizon, sim_dt, future, dt
         self.idm, self.score, self.score_every = idm, score, score_every
+        self.lane_change_cost = lane_change_cost
         self._paths: RoutePaths | None = None
         self.last_scores: np.ndarray | None = None
 
     def reset(self) -> None:
         self._paths = None
 
-    def _route_ahead(self, sample: dict, ctx: PlanContext | None) -> tuple[_Path, np.ndarray]:
+    def lane_routes(self, ctx: PlanContext) -> list[list[int]]:
+        """The lane sequences the proposals follow, the ego's current lane first: the lane
+        route itself, or with a road-level route (sim.routes.RoadRoute) every lane of the
+        ego's current roadblock, nearest first, each continued along the roadblocks."""
+        if not isinstance(ctx.route, RoadRoute):
+            return [list(ctx.route)]
+        g, road, pose = ctx.graph, ctx.route, np.asarray(ctx.pose, float)
+        cur = current_lane(g, road.lanes, pose[:2], float(pose[2]))
+        block = roadblocks(g)
+        same = [k for k in sorted(road.lanes) if block[k] == block[cur]]
+        dist = [float(abs(g.lanes[k].project(pose[None, :2])[1][0])) for k in same]
+        order = sorted(same, key=lambda k: (k != cur, dist[same.index(k)], k))
+        return [reference_lanes(g, road, k) for k in order]
+
+    def lane_costs(self, ctx: PlanContext | None) -> np.ndarray:
+        """What each of :meth:`lane_routes` costs in score: another lane than the ego's
+        ``lane_change_cost`` (equal scores keep the lane), a lane that ends ahead (it
+        merges into another through a taper) twice that, so a gap on a lane that goes on
+        is taken early, as MOBIL would, instead of waiting at the end of the taper."""
+        routes = self._paths.routes if self._paths is not None else [[]]
+        if len(routes) == 1:
+            return np.zeros(1)
+        g = require_context(self, ctx).graph
+        ends = np.array([any(g.lanes[k].turn == "merge" for k in r) for r in routes])
+        return self.lane_change_cost * ((np.arange(len(routes)) > 0) + 2.0 * ends)
+
+    def _paths_ahead(self, sample: dict, ctx: PlanContext | None
+                     ) -> tuple[list[_Path], np.ndarray]:
+        """The :class:`_Path` of each of :meth:`lane_routes` (the current lane's first) and
+        the ego's pose."""
         ctx = require_context(self, ctx)
         pose = np.asarray(ctx.pose, float)
-        if self._paths is None or self._paths.routes[0] != list(ctx.route):  # new or switched
-            self._paths = RoutePaths(ctx.graph, [list(ctx.route)], pad_to=AHEAD + 50.0)
-            self._paths.locate_global(pose[None, :2])
+        routes = self.lane_routes(ctx)
+        at = np.repeat(pose[None, :2], len(routes), 0)
+        if self._paths is None or self._paths.routes != routes:  # new or switched
+            self._paths = RoutePaths(ctx.graph, routes, pad_to=AHEAD + 50.0)
+            self._paths.locate_global(at)
         p = self._paths
-        p.locate(pose[None, :2])
+        p.locate(at)
         sp = ctx.graph.config.spacing
-        idx = p.window(np.arange(-int(10 / sp), int(AHEAD / sp)))[0]
-        pts = to_frame(p.points[0, idx], pose[:2], float(pose[2]))
+        idx = p.window(np.arange(-int(10 / sp), int(AHEAD / sp)))
         ego = VEHICLE_CLASSES[CLASS_NAMES[int(np.asarray(sample["agent_class"])[0])]]
-        return _Path(pts, p.limit[0, idx], self.idm, rear_to_centre(ego.wheelbase)), pose
+        lr = rear_to_centre(ego.wheelbase)
+        return [_Path(to_frame(p.points[i, idx[i]], pose[:2], float(pose[2])),
+                      p.limit[i, idx[i]], self.idm, lr) for i in range(len(routes))], pose
 
     def proposals(self, sample: dict, context: PlanContext | None
                   ) -> tuple[np.ndarray, dict]:
-        """(P, n + 1, 3) proposal poses at sim_dt in the ego frame and what scoring needs."""
-        path, pose = self._route_ahead(sample, context)
-        p = self.idm
-        size = np.asarray(sample["agent_size"], float)
-        v_ego = max(float(np.asarray(sample["ego_state"])[0]), 0.0)
+        """(P, n + 1, 3) proposal poses at sim_dt in the ego frame and what scoring needs
+        (``lane``: the index in :meth:`lane_routes` of each proposal's lane)."""
+        paths, pose = self._paths_ahead(sample, context)
         n = int(round(self.horizon / self.sim_dt))
         t = np.arange(n + 1) * self.sim_dt
         info = self._forecast(sample, t, pose)
-        others, o_size, cur = info["others"], info["o_size"], info["cur"]
         combos = [(o, f) for o in self.offsets for f in self.factors]
         if not self.score:
-            combos = combos[:1]
+            combos, paths = combos[:1], paths[:1]
+        parts = [self._simulate(path, combos, sample, info, n, i > 0)
+                 for i, path in enumerate(paths)]
+        poses = np.concatenate([x[0] for x in parts])
+        info.update(speed=np.concatenate([x[1] for x in parts]),
+                    progress=np.concatenate([x[2] for x in parts]),
+                    lane=np.repeat(np.arange(len(paths)), len(combos)))
+        return poses, info
+
+    def _simulate(self, path: _Path, combos: list[tuple[float, float]], sample: dict,
+                  info: dict, n: int, change: bool = False
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """IDM along ``path`` at each (offset, speed factor): poses (P, n + 1, 3), speeds
+        (P, n + 1) and progress (P,). IDM's leads are the others in the ego's lateral band
+        as it moves onto the path; with ``change`` (a path on another lane) those in the
+        band of the path itself, the lane it changes to (the scoring's collision check
+        keeps it clear of the ones it leaves behind)."""
+        p = self.idm
+        size = np.asarray(sample["agent_size"], float)
+        v_ego = max(float(np.asarray(sample["ego_state"])[0]), 0.0)
+        others, o_size, cur = info["others"], info["o_size"], info["cur"]
         P = len(combos)
         off = np.array([c[0] for c in combos])
         fac = np.array([c[1] for c in combos])
@@ -174,7 +236,7 @@ class PDMClosed(Planner):
         S, V = [s.copy()], [v.copy()]
         for k in range(n):
             v0 = fac * np.interp(s, path.s, path.v_allow)
-            dk = d_own * np.exp(-s / p.lateral_length)
+            dk = 0.0 * s if change else d_own * np.exp(-s / p.lateral_length)
             band = np.abs(lead_d[:, k] - dk[:, None]) < (W + o_size[None, :, 1]) / 2 + 0.3
             gap = lead_s[:, k] - s[:, None] - (L + o_size[None, :, 0]) / 2
             cand = band & (lead_s[:, k] > s[:, None])
@@ -190,12 +252,17 @@ class PDMClosed(Planner):
             S.append(s.copy())
             V.append(v.copy())
         S, V = np.stack(S, 1), np.stack(V, 1)  # (P, n+1)
-        d = off[:, None] + d_own[:, None] * np.exp(-S / p.lateral_length)
-        dd = -d_own[:, None] / p.lateral_length * np.exp(-S / p.lateral_length)
+        if change:  # onto another lane: a smooth (quintic) shift, no heading step
+            span = max(LANE_CHANGE_LENGTH, LANE_CHANGE_TIME * v_ego)
+            x = np.clip(S / span, 0.0, 1.0)
+            d = off[:, None] + d_own[:, None] * (1.0 - x**3 * (10.0 - 15.0 * x + 6.0 * x**2))
+            dd = d_own[:, None] * (-30.0 * x**2 * (1.0 - x) ** 2 / span)
+        else:  # back onto its own lane's path: an exponential decay
+            d = off[:, None] + d_own[:, None] * np.exp(-S / p.lateral_length)
+            dd = -d_own[:, None] / p.lateral_length * np.exp(-S / p.lateral_length)
         poses = path.at(S, d, dd)
         poses[:, 0] = [0.0, 0.0, 0.0]
-        info.update(speed=V, progress=S[:, -1])
-        return poses, info
+        return poses, V, S[:, -1]
 
     @staticmethod
     def _forecast(sample: dict, t: np.ndarray, pose: np.ndarray) -> dict:
@@ -218,7 +285,8 @@ class PDMClosed(Planner):
         planner's modes): resampled at sim_dt from the current pose, progress along the
         route, the others forecast at constant velocity -- the same scoring as the
         proposals'."""
-        path, pose = self._route_ahead(sample, context)
+        path, pose = self._paths_ahead(sample, context)[0][0], np.asarray(
+            require_context(self, context).pose, float)
         K, T = plans.shape[:2]
         tk = np.arange(T + 1) * dt
         t = np.arange(int(round(T * dt / self.sim_dt)) + 1) * self.sim_dt
@@ -268,7 +336,7 @@ class PDMClosed(Planner):
     def plan(self, sample: dict, context: PlanContext | None = None) -> Trajectory:
         poses, info = self.proposals(sample, context)
         if self.score and len(poses) > 1:
-            sc = self.scores(poses, info, context)
+            sc = self.scores(poses, info, context) - self.lane_costs(context)[info["lane"]]
             self.last_scores = sc
             best = int(np.argmax(sc))
         else:

@@ -51,6 +51,7 @@ from sim.episode import EpisodeLog, Recorder, make_experts, rollout, run_episode
 from sim.metrics import Rollout, route_arclength, score_rollout
 from sim.perception import History, NoiseConfig, SampleConfig, build_sample, route_polyline
 from sim.roads import candidate_lanes
+from sim.routes import check_mode, planner_route, road_route
 from sim.scenarios import Scenario, ScenarioConfig, graph_for
 from sim.schema import COL
 from sim.vehicle import CLASS_IDS, VEHICLE_CLASSES, ActuatorFault, VehiclePerturbation
@@ -88,13 +89,15 @@ class ClosedLoopConfig:
     ego_vehicle: VehiclePerturbation = VehiclePerturbation()
     """Physics perturbation of the ego's MuJoCo vehicle (friction, mass, actuator delay,
     steering bias), from the first step on; the trackers keep the nominal model."""
-    live_route: bool = True
-    """The planner's route is the one the ego's own expert keeps on the live closed-loop
-    state (its MOBIL lane changes switch it), as the dataset logged it for every sample;
-    False: the scene's initial route for the whole episode (a lane change never appears
-    in the route, so no route-anchored planner overtakes)."""
+    route: str = "road"
+    """What the planner is told of its route (sim.routes.ROUTE_MODES): ``road`` the
+    roadblocks of the scene's route, so the planner chooses its lane; ``expert_lane`` the
+    lane route that the ego's own expert keeps on the live closed-loop state (its MOBIL
+    lane changes, made on every vehicle's true state, switch it): an *oracle*, labelled so
+    in the tables; ``initial_lane`` the scene's initial lane route for the whole episode."""
 
     def __post_init__(self) -> None:
+        check_mode(self.route, "ClosedLoopConfig.route")
         if self.tracker not in TRACKERS:
             raise ValueError(f"ClosedLoopConfig.tracker must be one of {TRACKERS}, got "
                              f"{self.tracker!r}")
@@ -165,7 +168,7 @@ class EpisodeResult:
     @property
     def ego_routes(self) -> list[tuple[int, list[int]]]:
         """(first log frame, route) each time the planner was given another route
-        (live_route), in the log's convention."""
+        (``route = "expert_lane"``), in the log's convention."""
         return self.log.ego_routes
 
     @property
@@ -257,6 +260,18 @@ class PlannerError(RuntimeError):
     planner and the scene (a programming error is not a driving result)."""
 
 
+def check_route(planner: Planner, cfg: ClosedLoopConfig) -> None:
+    """A ValueError unless a learned planner's training samples were told the route the
+    way this closed loop tells it (``cfg.route``): a checkpoint trained on one kind of
+    route sample would otherwise be driven, silently, on inputs it never saw."""
+    trained = getattr(planner, "sample_route", None)
+    if trained is not None and trained != cfg.route:
+        raise ValueError(f"planner {planner.name} was trained on samples with route = "
+                         f"{trained!r}, the closed loop runs route = {cfg.route!r}: drive "
+                         f"it with --set closed_loop.route={trained} or train it on data "
+                         f"generated with --set route={cfg.route}")
+
+
 def run_closed_loop(scn: Scenario, planner: Planner, cfg: ClosedLoopConfig = ClosedLoopConfig(),
                     reference: EpisodeLog | None = None,
                     reference_progress: float | None = None,
@@ -267,6 +282,7 @@ def run_closed_loop(scn: Scenario, planner: Planner, cfg: ClosedLoopConfig = Clo
         reference: the scene's expert-driven episode (computed when None).
         reference_progress: the EP reference (PDM-Closed's progress on this scene) [m].
     """
+    check_route(planner, cfg)
     steps = episode_steps(scn, cfg, reference, reference_progress, params, planner.name)
     next(steps)
     planner.reset()
@@ -351,7 +367,7 @@ def episode_steps(scn: Scenario, cfg: ClosedLoopConfig = ClosedLoopConfig(),
 
     live = list(route)  # the ego expert's route now (its lane changes switch it)
     ego_routes: list[tuple[int, list[int]]] = []
-    yield PlanContext(graph=graph, route=live)
+    yield PlanContext(graph=graph, route=planner_route(cfg.route, graph, route, live))
     reference_traj: Reference | None = None
     control: Command | None = None
     agent_controls: dict[int, Command] = {}
@@ -377,15 +393,16 @@ def episode_steps(scn: Scenario, cfg: ClosedLoopConfig = ClosedLoopConfig(),
             return
         t = i * dt
         t0 = clock()
-        if cfg.live_route and list(experts.paths.routes[0]) != live:
+        if cfg.route == "expert_lane" and list(experts.paths.routes[0]) != live:
             live = list(experts.paths.routes[0])
             ego_routes.append((i // every_log, list(live)))
+        given = planner_route(cfg.route, graph, route, live)
         seen = hist.upto(i // every_log)  # what has been driven: no future in the samples
-        sample = build_sample(seen, i // every_log, 0, graph, cfg.sample, route=live,
+        sample = build_sample(seen, i // every_log, 0, graph, cfg.sample, route=given,
                               noise=cfg.noise, rng=noise_rng)
         t1 = clock()
         pose = np.array([st.xy[0, 0], st.xy[0, 1], st.yaw[0]])
-        ctx = PlanContext(graph=graph, route=live, pose=pose, time=t,
+        ctx = PlanContext(graph=graph, route=given, pose=pose, time=t,
                           privileged=ExpertSnapshot(experts, st))
         others_obs = {j: build_sample(seen, i // every_log, j, graph, cfg.sample,
                                       route=list(experts.paths.routes[j]))
@@ -460,9 +477,11 @@ def episode_steps(scn: Scenario, cfg: ClosedLoopConfig = ClosedLoopConfig(),
                 speed=states[f0:, :, COL["speed"]],
                 valid=valid[f0:], size=world.size, route=route)
     s_end = float(route_arclength(line, states[-1:, 0, :2], states[-1:, 0, COL["yaw"]])[0])
+    on_route = set(candidate_lanes(graph, route + reference.routes[0]))
+    if cfg.route == "road":  # every lane of the route's roadblocks is on the route
+        on_route |= road_route(graph, route).lanes
     scores = score_rollout(graph, r, reference_progress=reference_progress, goal_s=goal_s,
-                           timeout=s_end < goal_s - 0.5,
-                           route_lanes=candidate_lanes(graph, route + reference.routes[0]))
+                           timeout=s_end < goal_s - 0.5, route_lanes=sorted(on_route))
     timings["scoring"] += clock() - t0
     timings["simulated"] = float(times[-1])
     n_fallback = sum(not s.ok for _, s in tracker.log)
