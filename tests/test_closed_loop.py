@@ -178,7 +178,8 @@ def _tiny_checkpoint(path, variant="fump", fmt=1, nan=False):
     if nan:  # a broken model: every plan it makes is NaN
         weights = {k: torch.full_like(v, float("nan")) if v.is_floating_point() else v
                    for k, v in weights.items()}
-    torch.save({"format": fmt, "model_config": to_dict(model.cfg), "model": weights}, path)
+    torch.save({"format": fmt, "model_config": to_dict(model.cfg), "model": weights,
+                "sample_route": "road"}, path)
     return str(path)
 
 
@@ -443,29 +444,41 @@ class RouteRecorder(Planner):
         self.inner.reset()
 
     def plan(self, sample, context=None):
-        self.routes.append(tuple(context.route))
+        r = context.route
+        self.routes.append(r)
         self.first_points.append(np.asarray(sample["route_ref"])[0, :2].copy())
         return self.inner.plan(sample, context)
 
 
-def test_live_route_follows_the_ego_experts_lane_change():
-    """With live_route the planner's route (context and the sample's route_ref) switches
-    when the ego's own expert changes lanes on the live state, as the dataset logs it; with
-    live_route off it stays the scene's initial route."""
+def test_each_route_mode_tells_the_planner_what_it_says():
+    """expert_lane: the planner's route (context and the sample's route_ref) switches when
+    the ego's own expert changes lanes on the live state; initial_lane: it stays the scene's
+    initial route; road: the context holds the same roadblocks at every call, and the
+    reference line follows the lane the ego is in (it moves over once the ego has)."""
+    from sim.routes import RoadRoute, road_route
+
     cfg = ClosedLoopConfig(scenario=ScenarioConfig(duration=10.0), goal_time=8.0,
                            stop_at_goal=False)
     scn = next(sample_scenario(cfg.scenario, s, "lane_change") for s in range(40)
                if run_episode(sample_scenario(cfg.scenario, s, "lane_change"),
                               cfg.scenario).ego_routes[1:])
-    live, fixed = RouteRecorder(), RouteRecorder()
-    run_closed_loop(scn, live, cfg)
-    run_closed_loop(scn, fixed, dataclasses.replace(cfg, live_route=False))
+    live, fixed, road = RouteRecorder(), RouteRecorder(), RouteRecorder()
+    run_closed_loop(scn, live, dataclasses.replace(cfg, route="expert_lane"))
+    run_closed_loop(scn, fixed, dataclasses.replace(cfg, route="initial_lane"))
+    run_closed_loop(scn, road, cfg)
     assert len(set(fixed.routes)) == 1 and fixed.routes[0] == tuple(scn.routes[0])
     assert len(set(live.routes)) >= 2 and live.routes[0] == tuple(scn.routes[0])
     switch = next(i for i, r in enumerate(live.routes) if r != live.routes[0])
     # After the switch the route reference starts on the other lane, about a lane away.
     lateral = np.linalg.norm(live.first_points[switch] - fixed.first_points[switch])
     assert 2.0 < lateral < 5.0, lateral
+    graph = graph_for(scn.map)
+    assert all(isinstance(r, RoadRoute) and r == road_route(graph, scn.routes[0])
+               for r in road.routes)
+    # The same expert drives: by the end it is in the other lane, and so is the reference.
+    end = np.linalg.norm(road.first_points[-1] - fixed.first_points[-1])
+    assert 2.0 < end < 5.0, end
+    assert np.linalg.norm(road.first_points[0] - fixed.first_points[0]) < 0.5
 
 
 def test_ego_vehicle_perturbation_changes_the_ego_only():

@@ -20,7 +20,7 @@ def test_the_committed_protocol_is_valid_and_sealed():
     cfg = load_protocol()
     assert cfg.test_seed not in cfg.dev_seeds and cfg.episodes * 14 >= 140
     assert cfg.seeds["fump"] >= 5 and cfg.seeds["ego_only"] >= 5
-    assert len(cfg.endpoints) == 4 and cfg.route == "expert_lane"
+    assert len(cfg.endpoints) == 4 and cfg.route == "road"  # the planners choose lanes
 
 
 @pytest.mark.parametrize("bad, match", [
@@ -29,7 +29,7 @@ def test_the_committed_protocol_is_valid_and_sealed():
     ({"seeds": {"ego_only": 5, "fump": 5, "gpt": 3}}, "seeds"),
     ({"endpoints": ("held_out/speed",), "targets": (0.1,)}, "endpoints"),
     ({"targets": (0.05,)}, "one per endpoint"),
-    ({"route": "road"}, "not built yet"),
+    ({"route": "lanes"}, "ProtocolConfig.route must be one of"),
 ])
 def test_bad_protocols_are_refused_naming_the_field(bad, match):
     with pytest.raises(ValueError, match=match):
