@@ -251,8 +251,8 @@ class PlanRequest:
     size: np.ndarray
     """(N, 2) every vehicle's length and width [m], the ego first."""
     others: dict = field(default_factory=dict)
-    """vehicle -> its observation (a sample from its own frame and route), for the agents
-    other than the ego (episode_steps' ``agents``)."""
+    """vehicle -> its observation (a sample from its own frame and route, told as the ego's
+    is: closed_loop.route), for the agents other than the ego (episode_steps' ``agents``)."""
 
 
 class PlannerError(RuntimeError):
@@ -405,7 +405,8 @@ def episode_steps(scn: Scenario, cfg: ClosedLoopConfig = ClosedLoopConfig(),
         ctx = PlanContext(graph=graph, route=given, pose=pose, time=t,
                           privileged=ExpertSnapshot(experts, st))
         others_obs = {j: build_sample(seen, i // every_log, j, graph, cfg.sample,
-                                      route=list(experts.paths.routes[j]))
+                                      route=planner_route(cfg.route, graph, scn.routes[j],
+                                                          experts.paths.routes[j]))
                       for j in agents}
         answer = yield PlanRequest(sample, ctx, st, world.size, others_obs)
         agent_controls = {}
