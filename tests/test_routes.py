@@ -251,10 +251,11 @@ def test_a_checkpoint_is_driven_only_with_the_route_it_was_trained_on():
 
 EXPERT_LANE_STATES_SHA256 = {
     "pdm_closed": "bc9d7faa93fddeb81a56a516979faa08c35678f09939b2e3568596a626cab857",
-    "fump": "903cb5e4e662dc654a6c5f84d2fdab0c326e0f97dc8096e3f7a318a05ed9ea72",
+    "fump": "97ba5e89023b385f4fbf7d723f2d2b625e9eabcc2f544bbef17eae325abe5007",
 }
 """sha256 of the logged states of two expert_lane episodes, as the code before road-level
-routes (commit 476cf78, ``live_route = True``) wrote them on this kind of machine. A
+routes (commit 476cf78, ``live_route = True``) wrote them on this kind of machine, torch on
+one thread (its sums, and so the plans' last bits, depend on the thread count). A
 deliberate change of the closed loop's numerics changes them: recompute, and say so in
 the commit."""
 
@@ -268,12 +269,18 @@ def test_expert_lane_reproduces_the_episodes_of_the_lane_route_code():
 
     cfg = ClosedLoopConfig(scenario=ScenarioConfig(duration=10.0), goal_time=8.0,
                            route="expert_lane")
-    torch.manual_seed(0)
-    model = build(ModelConfig(variant="fump", d_model=16, heads=2))
-    scn = sample_scenario(cfg.scenario, 1, "lane_change")
-    for name, planner in (("pdm_closed", PDMClosed()), ("fump", LearnedPlanner(model))):
-        states = run_closed_loop(scn, planner, cfg).log.states
-        assert hashlib.sha256(states.tobytes()).hexdigest() == EXPERT_LANE_STATES_SHA256[name]
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        torch.manual_seed(0)
+        model = build(ModelConfig(variant="fump", d_model=16, heads=2))
+        scn = sample_scenario(cfg.scenario, 1, "lane_change")
+        for name, planner in (("pdm_closed", PDMClosed()), ("fump", LearnedPlanner(model))):
+            states = run_closed_loop(scn, planner, cfg).log.states
+            digest = hashlib.sha256(states.tobytes()).hexdigest()
+            assert digest == EXPERT_LANE_STATES_SHA256[name], name
+    finally:
+        torch.set_num_threads(threads)
 
 
 def test_lane_changes_count_moves_across_lanes_not_along_them():
