@@ -51,11 +51,6 @@ class IDMParams:
     """Distance over which a lateral offset from the target path decays (1/e) [m]."""
 
 
-LANE_CHANGE_LENGTH = 30.0
-"""A proposal onto another lane shifts over at least this distance [m] ..."""
-LANE_CHANGE_TIME = 3.0
-"""... and at least this many seconds at the ego's speed (a quintic lateral profile)."""
-
 AHEAD = 150.0
 """Length of route taken ahead of the ego [m]."""
 
@@ -124,7 +119,7 @@ class PDMClosed(Planner):
                  speed_factors: tuple[float, ...] = (1.0, 0.8, 0.6, 0.4, 0.2),
                  horizon: float = 4.0, sim_dt: float = 0.1, future: int = 6, dt: float = 0.5,
                  idm: IDMParams = IDMParams(), score: bool = True,
-                 score_every: int = 2, lane_change_cost: float = 0.05) -> None:
+                 score_every: int = 2, lane_change_cost: float = 0.1) -> None:
         if future * dt > horizon + 1e-9:
             raise ValueError("PDMClosed: the horizon must cover future * dt")
         self.offsets, self.factors = tuple(offsets), tuple(speed_factors)
@@ -132,36 +127,47 @@ class PDMClosed(Planner):
         self.idm, self.score, self.score_every = idm, score, score_every
         self.lane_change_cost = lane_change_cost
         self._paths: RoutePaths | None = None
+        self._target: int | None = None
+        """The lane a lane change under way is bound for (road-level routes)."""
         self.last_scores: np.ndarray | None = None
 
     def reset(self) -> None:
         self._paths = None
+        self._target = None
 
     def lane_routes(self, ctx: PlanContext) -> list[list[int]]:
         """The lane sequences the proposals follow, the ego's current lane first: the lane
-        route itself, or with a road-level route (sim.routes.RoadRoute) every lane of the
-        ego's current roadblock, nearest first, each continued along the roadblocks."""
+        route itself, or with a road-level route (sim.routes.RoadRoute) the lanes of the
+        ego's roadblock within one lane change of it (their centrelines less than 1.5 lane
+        widths away), nearest first, each continued along the roadblocks."""
         if not isinstance(ctx.route, RoadRoute):
             return [list(ctx.route)]
         g, road, pose = ctx.graph, ctx.route, np.asarray(ctx.pose, float)
         cur = current_lane(g, road.lanes, pose[:2], float(pose[2]))
         block = roadblocks(g)
-        same = [k for k in sorted(road.lanes) if block[k] == block[cur]]
-        dist = [float(abs(g.lanes[k].project(pose[None, :2])[1][0])) for k in same]
-        order = sorted(same, key=lambda k: (k != cur, dist[same.index(k)], k))
+        near = {}
+        for k in sorted(road.lanes):
+            if block[k] == block[cur]:
+                d = float(abs(g.lanes[k].project(pose[None, :2])[1][0]))
+                if k == cur or d < 1.5 * g.lanes[k].width:
+                    near[k] = d
+        order = sorted(near, key=lambda k: (k != cur, near[k], k))
         return [reference_lanes(g, road, k) for k in order]
 
     def lane_costs(self, ctx: PlanContext | None) -> np.ndarray:
-        """What each of :meth:`lane_routes` costs in score: another lane than the ego's
-        ``lane_change_cost`` (equal scores keep the lane), a lane that ends ahead (it
-        merges into another through a taper) twice that, so a gap on a lane that goes on
-        is taken early, as MOBIL would, instead of waiting at the end of the taper."""
+        """What each of :meth:`lane_routes` costs in score: ``lane_change_cost`` for every
+        lane but the preferred one (the ego's, or the lane a change under way is bound
+        for: a change once begun is kept, not dithered), and twice that more for a lane
+        that ends ahead (it merges into another through a taper), so a gap on a lane that
+        goes on is taken early, as MOBIL would, not waited for at the end of the taper."""
         routes = self._paths.routes if self._paths is not None else [[]]
         if len(routes) == 1:
             return np.zeros(1)
         g = require_context(self, ctx).graph
+        firsts = [r[0] for r in routes]
+        pref = firsts.index(self._target) if self._target in firsts else 0
         ends = np.array([any(g.lanes[k].turn == "merge" for k in r) for r in routes])
-        return self.lane_change_cost * ((np.arange(len(routes)) > 0) + 2.0 * ends)
+        return self.lane_change_cost * ((np.arange(len(routes)) != pref) + 2.0 * ends)
 
     def _paths_ahead(self, sample: dict, ctx: PlanContext | None
                      ) -> tuple[list[_Path], np.ndarray]:
@@ -194,8 +200,7 @@ class PDMClosed(Planner):
         combos = [(o, f) for o in self.offsets for f in self.factors]
         if not self.score:
             combos, paths = combos[:1], paths[:1]
-        parts = [self._simulate(path, combos, sample, info, n, i > 0)
-                 for i, path in enumerate(paths)]
+        parts = [self._simulate(path, combos, sample, info, n) for path in paths]
         poses = np.concatenate([x[0] for x in parts])
         info.update(speed=np.concatenate([x[1] for x in parts]),
                     progress=np.concatenate([x[2] for x in parts]),
@@ -203,13 +208,12 @@ class PDMClosed(Planner):
         return poses, info
 
     def _simulate(self, path: _Path, combos: list[tuple[float, float]], sample: dict,
-                  info: dict, n: int, change: bool = False
-                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                  info: dict, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """IDM along ``path`` at each (offset, speed factor): poses (P, n + 1, 3), speeds
-        (P, n + 1) and progress (P,). IDM's leads are the others in the ego's lateral band
-        as it moves onto the path; with ``change`` (a path on another lane) those in the
-        band of the path itself, the lane it changes to (the scoring's collision check
-        keeps it clear of the ones it leaves behind)."""
+        (P, n + 1) and progress (P,). The ego moves onto the path with an exponential
+        lateral decay (IDMParams.lateral_length); IDM's leads are the others in the ego's
+        lateral band at each step, so a change to another lane keeps its gap to the vehicle
+        ahead until it has moved clear of it."""
         p = self.idm
         size = np.asarray(sample["agent_size"], float)
         v_ego = max(float(np.asarray(sample["ego_state"])[0]), 0.0)
@@ -236,7 +240,7 @@ class PDMClosed(Planner):
         S, V = [s.copy()], [v.copy()]
         for k in range(n):
             v0 = fac * np.interp(s, path.s, path.v_allow)
-            dk = 0.0 * s if change else d_own * np.exp(-s / p.lateral_length)
+            dk = d_own * np.exp(-s / p.lateral_length)
             band = np.abs(lead_d[:, k] - dk[:, None]) < (W + o_size[None, :, 1]) / 2 + 0.3
             gap = lead_s[:, k] - s[:, None] - (L + o_size[None, :, 0]) / 2
             cand = band & (lead_s[:, k] > s[:, None])
@@ -252,14 +256,8 @@ class PDMClosed(Planner):
             S.append(s.copy())
             V.append(v.copy())
         S, V = np.stack(S, 1), np.stack(V, 1)  # (P, n+1)
-        if change:  # onto another lane: a smooth (quintic) shift, no heading step
-            span = max(LANE_CHANGE_LENGTH, LANE_CHANGE_TIME * v_ego)
-            x = np.clip(S / span, 0.0, 1.0)
-            d = off[:, None] + d_own[:, None] * (1.0 - x**3 * (10.0 - 15.0 * x + 6.0 * x**2))
-            dd = d_own[:, None] * (-30.0 * x**2 * (1.0 - x) ** 2 / span)
-        else:  # back onto its own lane's path: an exponential decay
-            d = off[:, None] + d_own[:, None] * np.exp(-S / p.lateral_length)
-            dd = -d_own[:, None] / p.lateral_length * np.exp(-S / p.lateral_length)
+        d = off[:, None] + d_own[:, None] * np.exp(-S / p.lateral_length)
+        dd = -d_own[:, None] / p.lateral_length * np.exp(-S / p.lateral_length)
         poses = path.at(S, d, dd)
         poses[:, 0] = [0.0, 0.0, 0.0]
         return poses, V, S[:, -1]
@@ -339,6 +337,9 @@ class PDMClosed(Planner):
             sc = self.scores(poses, info, context) - self.lane_costs(context)[info["lane"]]
             self.last_scores = sc
             best = int(np.argmax(sc))
+            lane = self._paths.routes[int(info["lane"][best])][0]
+            # A change under way keeps its target lane until the ego is in it.
+            self._target = None if lane == self._paths.routes[0][0] else lane
         else:
             best = 0
         every = int(round(self.dt / self.sim_dt))

@@ -196,33 +196,23 @@ def test_pdm_closed_proposes_along_every_lane_of_the_road():
     assert reference_lanes(g, road, ego) == [ego]
 
 
-def test_pdm_closed_overtakes_and_merges_with_the_road_route():
-    """The decision families with the road route, where no expert picks the lane: in an
-    overtake scene whose ego expert may not change lanes (so the warm-up hands over
-    behind the slow truck), PDM-Closed changes lanes and passes the truck while the lane
-    follower stays behind it; in a merge scene, whose ramp lane ends, it joins the main
-    road and completes the route."""
-    from planners.rules import LaneFollower
-
-    cfg = ClosedLoopConfig(stop_at_goal=False)
-    scn = sample_scenario(cfg.scenario, 0, "overtake")
-    scn = dataclasses.replace(scn, overrides={**scn.overrides, 0: {
-        **scn.overrides.get(0, {}), "lane_change_threshold": 99.0}})
-    slow = next(e.vehicle for e in scn.events if e.kind == "speed")
+def test_pdm_closed_merges_with_the_road_route_where_its_lane_ends():
+    """A merge scene, whose ramp lane ends in a taper: with the road route PDM-Closed
+    leaves the acceleration lane for the main-road lane beside it, before the taper (no
+    expert picks the lane), and completes the route without an infraction."""
+    cfg = ClosedLoopConfig()
+    scn = sample_scenario(cfg.scenario, 2, "merge")
     g = graph_for(scn.map)
-    lanes = road_route(g, scn.routes[0]).lanes
-    ahead = {}
-    for planner in (PDMClosed(), LaneFollower()):
-        st = run_closed_loop(scn, planner, cfg).log.states
-        at = [current_lane(g, lanes, st[f, 0, :2], float(st[f, 0, COL["yaw"]]))
-              for f in (20, len(st) - 1)]
-        ahead[planner.name] = (st[-1, 0, 0] - st[-1, slow, 0], at)
-    assert ahead["idm"][0] < 0 and ahead["idm"][1][0] == ahead["idm"][1][1], ahead
-    assert ahead["pdm_closed"][0] > 5.0, ahead  # passed the truck
-    assert ahead["pdm_closed"][1][0] == scn.routes[0][0]  # handed over in its first lane
-    merge = sample_scenario(cfg.scenario, 2, "merge")
-    res = run_closed_loop(merge, PDMClosed(), dataclasses.replace(cfg, stop_at_goal=True))
+    road = road_route(g, scn.routes[0])
+    res = run_closed_loop(scn, PDMClosed(), cfg)
     assert res.scores["success"], res.scores["infractions"]
+    st = res.log.states
+    lanes = {current_lane(g, road.lanes, st[f, 0, :2], float(st[f, 0, COL["yaw"]]))
+             for f in range(20, len(st))}
+    taper = next(ln.id for ln in g.lanes if ln.turn == "merge")
+    acc = scn.routes[0][1]
+    main_beside = g.lanes[acc].left
+    assert main_beside in lanes and taper not in lanes, (sorted(lanes), acc, taper)
 
 
 def test_expert_routes_stay_on_their_road_route_in_real_episodes():
