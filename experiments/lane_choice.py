@@ -31,7 +31,13 @@ import numpy as np
 from experiments.config import from_dict, write_json
 from experiments.eval_closed import SPLITS
 from experiments.metrics import t_interval
-from experiments.stats import chance_line, correct_family, paired_bootstrap
+from experiments.stats import (
+    chance_line,
+    components,
+    correct_family,
+    detectable,
+    paired_bootstrap,
+)
 from planners.registry import RULE_PLANNERS, variant_of
 from sim.episode import run_episode
 from sim.files import write_atomic
@@ -153,6 +159,8 @@ def summarise(road_runs: list[Path], oracle_runs: list[Path]) -> dict:
                 if not a.size or not b.size or sa != sb:
                     continue
                 t = paired_bootstrap(a, b) | {"route": route, "group": group, "metric": key}
+                # What this design (seeds x scenes) detects at 80 % power.
+                t["detectable"] = detectable(components(a, b), len(a), a.shape[1])
                 out["tests"].append(t)
     out["family"] = correct_family(out["tests"]) if out["tests"] else None  # Holm
     return out
@@ -182,12 +190,14 @@ def markdown(res: dict) -> str:
     if res["tests"]:
         lines += ["", "## fump − ego_only, paired by scene (two-level bootstrap over seeds "
                   "and scenes)", "",
-                  "| route | group | metric | Δ | 95 % interval | p | p (Holm) |",
-                  "|---|---|---|---|---|---|---|"]
+                  "| route | group | metric | Δ | 95 % interval | p | p (Holm) | reading | "
+                  "detectable at 80 % power |", "|---|---|---|---|---|---|---|---|---|"]
         for t in res["tests"]:
             lo, hi = t["ci95"]
+            reading = "significant" if t["significant"] else "no difference detected"
             lines.append(f"| {t['route']} | {t['group']} | {t['metric']} | {t['diff']:+.3f} | "
-                         f"[{lo:+.3f}, {hi:+.3f}] | {t['p']:.2f} | {t['p_holm']:.2f} |")
+                         f"[{lo:+.3f}, {hi:+.3f}] | {t['p']:.2f} | {t['p_holm']:.2f} | "
+                         f"{reading} | {t['detectable']:.2f} |")
         lines += ["", chance_line(res["family"])]
     return "\n".join(lines) + "\n"
 
