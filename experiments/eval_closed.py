@@ -597,9 +597,13 @@ def plot(res: dict, path: Path) -> None:
         ax.set_ylabel(title)
         ax.grid(axis="y", alpha=0.3)
     axes[1].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0))
-    fig.suptitle("Closed loop through the MPC in MuJoCo; error bars: 95 % t-interval over the "
-                 "training seeds (pooled bars) or the scenes"
-                 + (", cut at the metric's range (0-1)" if clipped else ""), fontsize=9)
+    route = {"road": "road route (the planners choose their lanes)",
+             "expert_lane": "expert-lane route (an oracle: MOBIL's lane on the true state)",
+             "initial_lane": "the initial lane route"}.get(res.get("route", ""), "")
+    fig.suptitle("Closed loop through the MPC in MuJoCo" + (f", {route}" if route else "")
+                 + "; error bars: 95 % t-interval over the training seeds (pooled bars) or "
+                 "the scenes" + (", cut at the metric's range (0-1)" if clipped else ""),
+                 fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
