@@ -162,6 +162,9 @@ def _run_scene(task: tuple[str, int, tuple[str, ...], float | None]) -> list[dic
     ref = run_episode(scn, cl.scenario)
     graph = graph_for(scn.map)
     road = road_route(graph, scn.routes[0])
+    f0 = int(round(cl.warmup * cl.scenario.log_hz))  # the hand-over frame (EpisodeResult)
+    ref_changes = lane_changes(graph, road, ref.states[f0:, 0, :2],
+                               ref.states[f0:, 0, COL["yaw"]])
     out = []
     for p, spec in zip(_WORKER["planners"], _WORKER["specs"], strict=True):
         if p.name not in todo:
@@ -172,11 +175,11 @@ def _run_scene(task: tuple[str, int, tuple[str, ...], float | None]) -> list[dic
             ref_progress = r.scores["progress"]
         rec = r.summary()
         recipe, recipe_fields = recipe_identity(getattr(p, "train_config", None))
-        f0 = r.start_frame  # from the hand-over on, the reference run's ego alike
+        if r.start_frame != f0:
+            raise RuntimeError(f"hand-over at frame {r.start_frame}, expected {f0}")
         rec.update(lane_changes=lane_changes(graph, road, r.log.states[f0:, 0, :2],
                                              r.log.states[f0:, 0, COL["yaw"]]),
-                   reference_lane_changes=lane_changes(graph, road, ref.states[f0:, 0, :2],
-                                                       ref.states[f0:, 0, COL["yaw"]]))
+                   reference_lane_changes=ref_changes)  # from the hand-over on, both
         rec.update(k=k, reference_progress=ref_progress, train_seed=p.seed,
                    recipe=recipe, recipe_fields=recipe_fields, spec=spec,
                    predictions=[{"time": t, "xy": np.round(x, 2).tolist()}

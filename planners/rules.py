@@ -283,8 +283,8 @@ class PDMClosed(Planner):
         planner's modes): resampled at sim_dt from the current pose, progress along the
         route, the others forecast at constant velocity -- the same scoring as the
         proposals'."""
-        path, pose = self._paths_ahead(sample, context)[0][0], np.asarray(
-            require_context(self, context).pose, float)
+        paths, pose = self._paths_ahead(sample, context)
+        path = paths[0]  # progress along the ego's own lane
         K, T = plans.shape[:2]
         tk = np.arange(T + 1) * dt
         t = np.arange(int(round(T * dt / self.sim_dt)) + 1) * self.sim_dt

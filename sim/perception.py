@@ -24,15 +24,16 @@ from sim.geometry import (
     wrap_angle,
 )
 from sim.roads import LaneGraph, MapType, candidate_lanes
-from sim.routes import RoadRoute, current_lane, reference_lanes
+from sim.routes import HEADING_GATE, RoadRoute, current_lane, reference_lanes
 from sim.schema import COL, COMMANDS, EGO_STATE, LEAD_RANGE, ROUTE_FLAGS  # noqa: F401 (re-exported)
 from sim.vehicle import CLASS_IDS, VEHICLE_CLASSES
 
 CURVE_LAT_ACCEL = 2.0
 """Lateral acceleration of the curvature-limited speeds on map points [m/s^2] (the
 experts' and the rule planners' comfortable value)."""
-LANE_HEADING_GATE = math.radians(60)
-"""A vehicle belongs to a lane (or a route segment) only if their headings differ by less."""
+LANE_HEADING_GATE = HEADING_GATE
+"""A vehicle belongs to a lane (or a route segment) only if their headings differ by less
+(the one gate, sim.routes.HEADING_GATE)."""
 
 
 @dataclass(frozen=True)

@@ -29,7 +29,7 @@ true state (MOBIL decides every lane change: an *oracle*), ``initial_lane`` the 
 initial lane sequence for the whole episode."""
 
 HEADING_GATE = math.radians(60)
-"""A vehicle is in a lane only if their headings differ by less (sim.perception's gate)."""
+"""A vehicle is in a lane only if their headings differ by less (sim.perception uses it too)."""
 
 
 def roadblocks(graph: LaneGraph) -> np.ndarray:
@@ -95,6 +95,9 @@ def road_route(graph: LaneGraph, route: list[int] | tuple[int, ...]) -> RoadRout
     lane change inside a roadblock adds none)."""
     if not len(route):
         raise ValueError("road_route: a route needs at least one lane")
+    key = ("road_route", tuple(int(k) for k in route))
+    if key in graph.derived:  # asked at every replanning step and every sample
+        return graph.derived[key]  # type: ignore[return-value]
     block = roadblocks(graph)
     seq: list[int] = []
     for k in route:
@@ -102,7 +105,8 @@ def road_route(graph: LaneGraph, route: list[int] | tuple[int, ...]) -> RoadRout
         if not seq or seq[-1] != b:
             seq.append(b)
     lanes = frozenset(int(i) for i in np.flatnonzero(np.isin(block, seq)))
-    return RoadRoute(tuple(seq), lanes)
+    graph.derived[key] = out = RoadRoute(tuple(seq), lanes)
+    return out
 
 
 def check_mode(mode: str, where: str) -> None:
