@@ -177,7 +177,8 @@ PACKAGES = ("fump-physics", "mujoco", "dm-control", "torch", "casadi", "osqp", "
 @functools.cache
 def provenance() -> dict[str, Any]:
     """What produced a run: the project's git commit (and whether the work tree had
-    uncommitted changes to tracked files), Python's and the key packages' versions."""
+    uncommitted changes to tracked files), Python's and the key packages' versions, and the
+    SIMD level numpy and torch ran at (sim/__init__.py)."""
     import importlib.metadata
     import platform
     import subprocess
@@ -196,9 +197,16 @@ def provenance() -> dict[str, Any]:
             versions[name] = importlib.metadata.version(name)
         except importlib.metadata.PackageNotFoundError:
             versions[name] = None
+    import os
+
+    import sim
+
     status = git("status", "--porcelain", "--untracked-files=no")
     return {"commit": git("rev-parse", "HEAD"), "dirty": bool(status) if status is not None
-            else None, "versions": versions}
+            else None, "versions": versions,
+            "simd": {"level": sim.SIMD_LEVEL, "machine": platform.machine(),
+                     **{k: os.environ.get(k) for k in ("NPY_DISABLE_CPU_FEATURES",
+                                                       "ATEN_CPU_CAPABILITY")}}}
 
 
 def provenance_comment() -> str:

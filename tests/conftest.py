@@ -1,3 +1,6 @@
+import sim  # noqa: F401, I001  (first: its SIMD pin, sim/__init__.py, precedes numpy)
+
+# isort: split
 import numpy as np
 import pytest
 

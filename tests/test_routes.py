@@ -244,8 +244,9 @@ EXPERT_LANE_STATES_SHA256 = {
     "fump": "97ba5e89023b385f4fbf7d723f2d2b625e9eabcc2f544bbef17eae325abe5007",
 }
 """sha256 of the logged states of two expert_lane episodes, as the code before road-level
-routes (commit 476cf78, ``live_route = True``) wrote them on this kind of machine, torch on
-one thread (its sums, and so the plans' last bits, depend on the thread count). A
+routes (commit 476cf78, ``live_route = True``) wrote them on a machine without AVX-512,
+torch on one thread (its sums, and so the plans' last bits, depend on the thread count).
+Under the SIMD pin (sim/__init__.py) a machine with AVX-512 writes the same bytes. A
 deliberate change of the closed loop's numerics changes them: recompute, and say so in
 the commit."""
 
