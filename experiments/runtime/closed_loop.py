@@ -325,171 +325,202 @@ def episode_steps(scn: Scenario, cfg: ClosedLoopConfig = ClosedLoopConfig(),
                   agents: tuple[int, ...] = ()):
     """One closed-loop episode, as a generator (run_closed_loop and the Gymnasium /
     PettingZoo environments drive it) over the one simulation loop, sim.episode.rollout,
-    with the planner and the tracker as its hooks. It first yields the planner's
+    with an :class:`Episode`'s planner and tracker hooks. It first yields the planner's
     PlanContext, then a :class:`PlanRequest` at every replanning step (``replan_hz``) and
     takes the answer by ``send``; it returns the EpisodeResult (StopIteration.value), under
     the driver's ``name``. ``agents``: other vehicles driven from outside too (the
     multi-agent environment): each request then carries their observations, and a dict
     answer {0: the ego's answer, j: Command} drives them (a vehicle left out of it is driven
     by its expert for that step)."""
-    sc = cfg.scenario
-    if reference is None:
-        reference = run_episode(scn, sc)
-    graph = graph_for(scn.map)
-    pert = cfg.ego_vehicle
-    if pert.clean:
-        world = World(graph, scn.classes, sc.world)
-        fault = None
-    else:
-        nominal = [VEHICLE_CLASSES[c] for c in scn.classes]
-        world = World(graph, scn.classes, sc.world, params=[pert.built(nominal[0])] + nominal[1:],
-                      controller_params=nominal)
-        fault = ActuatorFault(pert, sc.world.dt_ctrl)
-    st = world.reset(scn.spawns)
-    experts = make_experts(scn, world, sc, np.random.default_rng([scn.seed, 1]))
-    noise_rng = np.random.default_rng([scn.seed, 2])
-    tracker = make_tracker(cfg.tracker, params)
-    route = list(scn.routes[0])
-    line = route_polyline(graph, route)  # navigation command and route progress alike
-    s_ref = route_arclength(line, reference.states[:, 0, :2],
-                            reference.states[:, 0, COL["yaw"]])
-    goal_s = float(s_ref[min(int(round(cfg.goal_time * sc.log_hz)), len(s_ref) - 1)])
+    ep = Episode(scn, cfg, reference, reference_progress, params, agents)
+    yield ep.context()
+    frames = yield from rollout(ep.world, ep.experts, ep.rec, ep.start, ep.n_steps,
+                                on_frame=ep.frame, before=ep.plan, override=ep.ego_command,
+                                timings=ep.timings)
+    return ep.result(frames, name)
 
-    dt = sc.world.dt_ctrl
-    every_log = int(round(1.0 / (sc.log_hz * dt)))
-    every_plan = int(round(1.0 / (cfg.replan_hz * dt)))
-    n_steps = int(round(sc.duration / dt))
-    i_warm = int(round(cfg.warmup / dt))
-    rec = Recorder(world, n_steps, every_log)
-    cls = np.array([CLASS_IDS[c] for c in scn.classes])
-    hist = History(rec.states, rec.valid, world.size, cls, every_log * dt)
-    others = np.arange(1, world.n)
 
-    live = list(route)  # the ego expert's route now (its lane changes switch it)
-    ego_routes: list[tuple[int, list[int]]] = []
-    yield PlanContext(graph=graph, route=planner_route(cfg.route, graph, route, live))
-    reference_traj: Reference | None = None
-    control: Command | None = None
-    agent_controls: dict[int, Command] = {}
-    failures: list[tuple[float, str]] = []
-    plans: list[tuple[float, np.ndarray]] = []
-    plan_dt = math.nan
-    predictions: list[tuple[float, np.ndarray]] = []
-    timings = dict.fromkeys(("physics", "traffic", "observation", "planner", "tracker",
-                             "scoring"), 0.0)
-    clock = time.perf_counter
+class Episode:
+    """The state of one closed-loop episode between the simulation loop's hooks: the world
+    and its experts, the tracker, the running 10 Hz history the observations are built
+    from, the command the ego holds until the next plan, and what the result records
+    (plans, MPC predictions, planner failures, timings). :func:`episode_steps` drives it."""
 
-    def frame(i: int, st) -> bool:
+    def __init__(self, scn: Scenario, cfg: ClosedLoopConfig, reference: EpisodeLog | None,
+                 reference_progress: float | None, params: BicycleParams | None,
+                 agents: tuple[int, ...]):
+        sc = cfg.scenario
+        self.scn, self.cfg, self.agents = scn, cfg, agents
+        self.reference = run_episode(scn, sc) if reference is None else reference
+        self.reference_progress = reference_progress
+        self.graph = graph = graph_for(scn.map)
+        pert = cfg.ego_vehicle
+        if pert.clean:
+            self.world = World(graph, scn.classes, sc.world)
+            self.fault = None
+        else:
+            nominal = [VEHICLE_CLASSES[c] for c in scn.classes]
+            self.world = World(graph, scn.classes, sc.world,
+                               params=[pert.built(nominal[0])] + nominal[1:],
+                               controller_params=nominal)
+            self.fault = ActuatorFault(pert, sc.world.dt_ctrl)
+        world = self.world
+        self.start = world.reset(scn.spawns)
+        self.experts = make_experts(scn, world, sc, np.random.default_rng([scn.seed, 1]))
+        self.noise_rng = np.random.default_rng([scn.seed, 2])
+        self.tracker = make_tracker(cfg.tracker, params)
+        self.route = list(scn.routes[0])
+        self.line = route_polyline(graph, self.route)  # navigation command, route progress
+        ref_states = self.reference.states
+        s_ref = route_arclength(self.line, ref_states[:, 0, :2], ref_states[:, 0, COL["yaw"]])
+        self.goal_s = float(s_ref[min(int(round(cfg.goal_time * sc.log_hz)), len(s_ref) - 1)])
+
+        self.dt = dt = sc.world.dt_ctrl
+        self.every_log = int(round(1.0 / (sc.log_hz * dt)))
+        self.every_plan = int(round(1.0 / (cfg.replan_hz * dt)))
+        self.n_steps = int(round(sc.duration / dt))
+        self.i_warm = int(round(cfg.warmup / dt))
+        self.rec = Recorder(world, self.n_steps, self.every_log)
+        cls = np.array([CLASS_IDS[c] for c in scn.classes])
+        self.hist = History(self.rec.states, self.rec.valid, world.size, cls,
+                            self.every_log * dt)
+        self.others = np.arange(1, world.n)
+
+        self.live = list(self.route)  # the ego expert's route now (its lane changes switch it)
+        self.ego_routes: list[tuple[int, list[int]]] = []
+        self.reference_traj: Reference | None = None
+        self.control: Command | None = None  # a low-level command, held to the next request
+        self.agent_controls: dict[int, Command] = {}
+        self.failures: list[tuple[float, str]] = []
+        self.plans: list[tuple[float, np.ndarray]] = []
+        self.plan_dt = math.nan
+        self.predictions: list[tuple[float, np.ndarray]] = []
+        self.timings = dict.fromkeys(("physics", "traffic", "observation", "planner",
+                                      "tracker", "scoring"), 0.0)
+
+    def context(self) -> PlanContext:
+        """The planner's context before the episode (its reset)."""
+        return PlanContext(graph=self.graph, route=planner_route(self.cfg.route, self.graph,
+                                                                 self.route, self.live))
+
+    def frame(self, i: int, st) -> bool:
         """At a log frame: keep the MPC's prediction; stop once the ego reached the goal."""
-        if i > i_warm and isinstance(tracker, MPCTracker) and tracker.last_solution:
-            predictions.append((i * dt, tracker.last_solution["x"][:, :2].copy()))
-        return bool(cfg.stop_at_goal and i > i_warm
-                    and route_arclength(line, st.xy[:1], st.yaw[:1])[0] >= goal_s)
+        cfg, tracker = self.cfg, self.tracker
+        if i > self.i_warm and isinstance(tracker, MPCTracker) and tracker.last_solution:
+            self.predictions.append((i * self.dt, tracker.last_solution["x"][:, :2].copy()))
+        return bool(cfg.stop_at_goal and i > self.i_warm
+                    and route_arclength(self.line, st.xy[:1], st.yaw[:1])[0] >= self.goal_s)
 
-    def plan(i: int, st):
+    def plan(self, i: int, st):
         """At a replanning step after the warm-up: the plan request and its answer."""
-        nonlocal live, reference_traj, control, agent_controls, plan_dt
-        if i < i_warm or (i - i_warm) % every_plan:
+        cfg, graph, clock = self.cfg, self.graph, time.perf_counter
+        if i < self.i_warm or (i - self.i_warm) % self.every_plan:
             return
-        t = i * dt
+        t = i * self.dt
         t0 = clock()
-        if cfg.route == "expert_lane" and list(experts.paths.routes[0]) != live:
-            live = list(experts.paths.routes[0])
-            ego_routes.append((i // every_log, list(live)))
-        given = planner_route(cfg.route, graph, route, live)
-        seen = hist.upto(i // every_log)  # what has been driven: no future in the samples
-        sample = build_sample(seen, i // every_log, 0, graph, cfg.sample, route=given,
-                              noise=cfg.noise, rng=noise_rng)
+        routes = self.experts.paths.routes
+        if cfg.route == "expert_lane" and list(routes[0]) != self.live:
+            self.live = list(routes[0])
+            self.ego_routes.append((i // self.every_log, list(self.live)))
+        given = planner_route(cfg.route, graph, self.route, self.live)
+        seen = self.hist.upto(i // self.every_log)  # what has been driven: no future
+        sample = build_sample(seen, i // self.every_log, 0, graph, cfg.sample, route=given,
+                              noise=cfg.noise, rng=self.noise_rng)
         t1 = clock()
         pose = np.array([st.xy[0, 0], st.xy[0, 1], st.yaw[0]])
         ctx = PlanContext(graph=graph, route=given, pose=pose, time=t,
-                          privileged=ExpertSnapshot(experts, st))
-        others_obs = {j: build_sample(seen, i // every_log, j, graph, cfg.sample,
-                                      route=planner_route(cfg.route, graph, scn.routes[j],
-                                                          experts.paths.routes[j]))
-                      for j in agents}
-        answer = yield PlanRequest(sample, ctx, st, world.size, others_obs)
-        agent_controls = {}
+                          privileged=ExpertSnapshot(self.experts, st))
+        others_obs = {j: build_sample(seen, i // self.every_log, j, graph, cfg.sample,
+                                      route=planner_route(cfg.route, graph,
+                                                          self.scn.routes[j], routes[j]))
+                      for j in self.agents}
+        answer = yield PlanRequest(sample, ctx, st, self.world.size, others_obs)
+        self.agent_controls = {}
         if isinstance(answer, dict):  # the ego's answer and the other agents' controls
-            agent_controls = _agent_controls(answer, agents)
+            self.agent_controls = _agent_controls(answer, self.agents)
             answer = answer.get(0, Command(0.0, 0.0))
-        control = None
+        self.control = None
         try:
             if isinstance(answer, Exception):
                 raise answer
             if isinstance(answer, Command):
                 if not (math.isfinite(answer.steer) and math.isfinite(answer.accel)):
                     raise PlanningFailure(f"non-finite control {answer}")
-                control, reference_traj = answer, None
+                self.control, self.reference_traj = answer, None
             else:
                 if not isinstance(answer, Trajectory):
                     raise TypeError(f"a plan request needs a Trajectory, a Command or "
                                     f"an Exception, got {type(answer).__name__}")
                 _check_plan(answer)
-                reference_traj = Reference.from_plan(answer.poses, answer.dt, pose[:2],
-                                                     float(pose[2]), t,
-                                                     max(float(st.speed[0]), 0.0))
-                plans.append((t, reference_traj.poses.copy()))
-                plan_dt = float(answer.dt)
+                self.reference_traj = Reference.from_plan(answer.poses, answer.dt, pose[:2],
+                                                          float(pose[2]), t,
+                                                          max(float(st.speed[0]), 0.0))
+                self.plans.append((t, self.reference_traj.poses.copy()))
+                self.plan_dt = float(answer.dt)
         except PlanningFailure as e:  # declared: recorded and scored; anything else raises
-            failures.append((t, f"{type(e).__name__}: {e}"))
-            reference_traj, control = None, None
-        timings["observation"] += t1 - t0
-        timings["planner"] += clock() - t1
+            self.failures.append((t, f"{type(e).__name__}: {e}"))
+            self.reference_traj, self.control = None, None
+        self.timings["observation"] += t1 - t0
+        self.timings["planner"] += clock() - t1
 
-    def ego_command(i: int, st, cmds: np.ndarray) -> np.ndarray:
+    def ego_command(self, i: int, st, cmds: np.ndarray) -> np.ndarray:
         """Every vehicle's expert has run, the ego's too: its state (route progress,
         lane-change decisions) is what the privileged expert planner rolls forward. Once
         the planner drives, the tracker's command replaces the expert's for the ego."""
-        t0 = clock()
-        if i >= i_warm:
-            t = i * dt
+        cfg, tracker = self.cfg, self.tracker
+        t0 = time.perf_counter()
+        if i >= self.i_warm:
+            t = i * self.dt
             ts = TrackerState(x=float(st.xy[0, 0]), y=float(st.xy[0, 1]), yaw=float(st.yaw[0]),
                               v=float(st.speed[0]), steer=float(st.steer[0]),
                               accel=float(st.accel_body[0, 0]))
-            if control is not None:  # a low-level command, held until the next request
-                cmd = control
-            elif reference_traj is None:
+            if self.control is not None:  # a low-level command, held until the next request
+                cmd = self.control
+            elif self.reference_traj is None:
                 cmd, _ = tracker.stop(ts, t, "planner failure")
             elif cfg.tracker == "perfect":
-                _place_on(world, reference_traj, t)
+                _place_on(self.world, self.reference_traj, t)
                 cmd = None
             else:
-                cmd, _ = tracker.command(ts, reference_traj, t)
+                cmd, _ = tracker.command(ts, self.reference_traj, t)
             cmds[0] = (0.0, 0.0) if cmd is None else (cmd.steer, cmd.accel)
-            timings["tracker"] += clock() - t0
+            self.timings["tracker"] += time.perf_counter() - t0
             if cfg.mode == "log_replay":
-                world.place(others, *_replay_state(reference, t, others))
-        for j, c in agent_controls.items():  # agents driven from outside (PettingZoo)
+                self.world.place(self.others,
+                                 *_replay_state(self.reference, t, self.others))
+        for j, c in self.agent_controls.items():  # agents driven from outside (PettingZoo)
             cmds[j] = (c.steer, c.accel)
-        if fault is not None:
-            cmds[0] = fault(cmds[0])
+        if self.fault is not None:
+            cmds[0] = self.fault(cmds[0])
         return cmds
 
-    frames = yield from rollout(world, experts, rec, st, n_steps, on_frame=frame, before=plan,
-                                override=ego_command, timings=timings)
-
-    t0 = clock()
-    f0 = i_warm // every_log
-    log = rec.log(scn, experts, ego_routes, frames=frames)
-    states, valid, times = log.states, log.valid, log.time
-    r = Rollout(time=times[f0:],
-                xy=states[f0:, :, :2], yaw=states[f0:, :, COL["yaw"]],
-                speed=states[f0:, :, COL["speed"]],
-                valid=valid[f0:], size=world.size, route=route)
-    s_end = float(route_arclength(line, states[-1:, 0, :2], states[-1:, 0, COL["yaw"]])[0])
-    on_route = set(candidate_lanes(graph, route + reference.routes[0]))
-    if cfg.route == "road":  # every lane of the route's roadblocks is on the route
-        on_route |= road_route(graph, route).lanes
-    scores = score_rollout(graph, r, reference_progress=reference_progress, goal_s=goal_s,
-                           timeout=s_end < goal_s - 0.5, route_lanes=sorted(on_route))
-    timings["scoring"] += clock() - t0
-    timings["simulated"] = float(times[-1])
-    n_fallback = sum(not s.ok for _, s in tracker.log)
-    scores["planner_failures"] = len(failures)
-    events = [{"vehicle": e.vehicle, "kind": e.kind, "time": e.time,
-               "fired": None if math.isnan(e.fired_at) else round(float(e.fired_at), 3)}
-              for e in experts.events if e.vehicle != 0]
-    return EpisodeResult(scn.family, scn.seed, name, scores, failures, n_fallback,
-                         timings, log, goal_s, f0, plans, predictions, plan_dt,
-                         events)
+    def result(self, frames: int, name: str) -> EpisodeResult:
+        """The scored episode, from the hand-over on (``frames``: the frames logged)."""
+        cfg, graph, route = self.cfg, self.graph, self.route
+        t0 = time.perf_counter()
+        f0 = self.i_warm // self.every_log
+        log = self.rec.log(self.scn, self.experts, self.ego_routes, frames=frames)
+        states, valid, times = log.states, log.valid, log.time
+        r = Rollout(time=times[f0:],
+                    xy=states[f0:, :, :2], yaw=states[f0:, :, COL["yaw"]],
+                    speed=states[f0:, :, COL["speed"]],
+                    valid=valid[f0:], size=self.world.size, route=route)
+        s_end = float(route_arclength(self.line, states[-1:, 0, :2],
+                                      states[-1:, 0, COL["yaw"]])[0])
+        on_route = set(candidate_lanes(graph, route + self.reference.routes[0]))
+        if cfg.route == "road":  # every lane of the route's roadblocks is on the route
+            on_route |= road_route(graph, route).lanes
+        scores = score_rollout(graph, r, reference_progress=self.reference_progress,
+                               goal_s=self.goal_s, timeout=s_end < self.goal_s - 0.5,
+                               route_lanes=sorted(on_route))
+        timings = self.timings
+        timings["scoring"] += time.perf_counter() - t0
+        timings["simulated"] = float(times[-1])
+        n_fallback = sum(not s.ok for _, s in self.tracker.log)
+        scores["planner_failures"] = len(self.failures)
+        events = [{"vehicle": e.vehicle, "kind": e.kind, "time": e.time,
+                   "fired": None if math.isnan(e.fired_at) else round(float(e.fired_at), 3)}
+                  for e in self.experts.events if e.vehicle != 0]
+        return EpisodeResult(self.scn.family, self.scn.seed, name, scores, self.failures,
+                             n_fallback, timings, log, self.goal_s, f0, self.plans,
+                             self.predictions, self.plan_dt, events)
