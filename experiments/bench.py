@@ -16,6 +16,7 @@ import time
 import mujoco
 import numpy as np
 
+from experiments.tables import header
 from sim.roads import MapConfig, build_map
 from sim.world import World, WorldConfig, sample_spawns
 
@@ -97,9 +98,8 @@ def bench_mpc() -> None:
             timings[name] += [s for _, s in tr.log]  # the log is cleared at each reset
     print(f"Per control step at horizon {cfg.horizon} x {cfg.dt} s over the tracking suite "
           "(closed loop on MuJoCo, one thread):")
-    print("| tracker | steps | median [ms] | p99 [ms] | solver alone median [ms] | iterations "
-          "median |")
-    print("|---|---|---|---|---|---|")
+    print(*header("tracker", "steps", "median [ms]", "p99 [ms]", "solver alone median [ms]",
+                  "iterations median"), sep="\n")
     med = {}
     for name in ("MPC (OSQP, RTI)", vm, "NMPC (IPOPT)", loose):
         st = timings[name]
@@ -119,8 +119,7 @@ def bench_mpc() -> None:
           "solve alone\n")
     print("Tracking suite, RMS lateral [m] / heading [rad] / speed [m/s]:")
     names = [r.name for r in results["MPC (OSQP, RTI)"]]
-    print("| manoeuvre | " + " | ".join(trackers) + " |")
-    print("|---|" + "---|" * len(trackers))
+    print(*header("manoeuvre", *trackers), sep="\n")
     for i, man in enumerate(names):
         cells = [f"{results[t][i].rms_lateral:.3f} / {results[t][i].rms_heading:.3f} / "
                  f"{results[t][i].rms_speed:.2f}" for t in trackers]
@@ -134,9 +133,8 @@ def main(target: str, seconds: float = 2.0, backend: str = "local") -> int:
         cfg = WorldConfig()
         print(f"World benchmark: dt_phys {cfg.dt_phys * 1e3:.0f} ms, control {1 / cfg.dt_ctrl:.0f}"
               f" Hz ({cfg.substeps} substeps per mj_step call), one thread")
-        print("| vehicles | vehicle-steps/s | physics steps/s | x real time | raw mj_step x real "
-              "time | project overhead vs raw |")
-        print("|---|---|---|---|---|---|")
+        print(*header("vehicles", "vehicle-steps/s", "physics steps/s", "x real time",
+                      "raw mj_step x real time", "project overhead vs raw"), sep="\n")
         for r in bench_sim(seconds):
             print(f"| {r['vehicles']} | {r['vehicle_steps_per_s']:,.0f} | {r['steps_per_s']:,.0f} |"
                   f" {r['rtf']:.1f} | {r['raw_rtf']:.1f} | {r['overhead'] * 100:+.1f} % |")
@@ -151,24 +149,6 @@ def main(target: str, seconds: float = 2.0, backend: str = "local") -> int:
     raise ValueError(f"unknown benchmark {target!r}")
 
 
-def bare_physics_rtf(scenes: list, cfg) -> float:
-    """Simulated seconds per wall second of bare ``mj_step`` calls over the scenes
-    (sim.scenarios.Scenario, from their spawns, actuators at rest): the reference the
-    generation and closed-loop benchmarks are read against."""
-    from sim.scenarios import graph_for
-
-    wall = 0.0
-    for scn in scenes:
-        world = World(graph_for(scn.map), scn.classes, cfg.world)
-        world.reset(scn.spawns)
-        m, d = world.model, world.data
-        t0 = time.perf_counter()
-        for _ in range(int(round(cfg.duration / cfg.world.dt_ctrl))):
-            mujoco.mj_step(m, d, nstep=cfg.world.substeps)
-        wall += time.perf_counter() - t0
-    return len(scenes) * cfg.duration / wall
-
-
 def bench_generate(scenes: int = 8, backend: str = "local") -> dict:
     """Generation throughput with 1 and 2 workers, and bare physics of the same scenes;
     ``backend="ray"`` also runs the Ray backend at 1 and 2 workers in the same run and
@@ -178,6 +158,7 @@ def bench_generate(scenes: int = 8, backend: str = "local") -> dict:
     import tempfile
     from pathlib import Path
 
+    from experiments.bench_closed import bare_physics_rtf
     from experiments.generate import GenerateConfig, generate
     from sim.scenarios import sample_scenario, scene_seed
 
@@ -209,8 +190,7 @@ def bench_generate(scenes: int = 8, backend: str = "local") -> dict:
             ray.shutdown()
     print(f"Generation benchmark: {scenes} scenes x {cfg.scenario.duration:.0f} s, "
           f"{os.cpu_count()} cores")
-    print("| run | simulated s per wall s | per worker |")
-    print("|---|---|---|")
+    print(*header("run", "simulated s per wall s", "per worker"), sep="\n")
     print(f"| bare physics (mj_step only, same scenes) | {out['raw_physics_rtf']:.1f} | - |")
     print(f"| generate, 1 worker | {out['rtf_1']:.1f} | {out['rtf_1']:.1f} |")
     print(f"| generate, 2 workers | {out['rtf_2']:.1f} | {out['rtf_per_worker_2']:.1f} |")
@@ -223,3 +203,31 @@ def bench_generate(scenes: int = 8, backend: str = "local") -> dict:
           f"generation / bare physics: {out['rtf_1'] / out['raw_physics_rtf']:.2f}")
     print("target: >= 15x real time per worker")
     return out
+
+
+def run(target: str, seconds: float = 2.0, device: str | None = None,
+        checkpoint: str | None = None, backend: str = "local") -> int:
+    """``fump bench TARGET``: the benchmarks of the other modules, or this one's."""
+    if target == "env":
+        from experiments.runtime.env import bench_env
+
+        bench_env(seconds=max(seconds, 1.0) * 5)
+    elif target == "closed":
+        from experiments.bench_closed import bench_closed
+
+        bench_closed(per_worker=max(int(seconds), 1), checkpoint=checkpoint)
+    elif target == "model":
+        from experiments import bench_models
+
+        bench_models.main(calls=max(int(seconds * 100), 200), device=device or "cpu")
+    elif target == "batching":
+        from experiments import bench_batching
+
+        bench_batching.main()
+    elif target == "gpu":
+        from experiments import bench_gpu
+
+        bench_gpu.main(device=device or "auto", seconds=seconds)
+    else:
+        return main(target, seconds, backend=backend)
+    return 0

@@ -20,6 +20,8 @@ import time
 import numpy as np
 import torch
 
+from experiments.tables import header
+
 SCENES = (("cruise", 101), ("merge", 102), ("cut_in", 103))
 
 
@@ -104,9 +106,8 @@ def main(batch: int = 4, eps: float = 5e-6) -> dict:
     inv, sens = batch_invariance(batch), sensitivity(eps)
     print(f"Batch invariance: a sample alone vs inside a batch of {batch} real closed-loop "
           "samples (untrained default-size weights, one thread)")
-    print("| variant | outputs identical | max |Δ plan| [m] | max |Δ plan score| | "
-          f"max |Δ motion| [m] | ms per sample, batch 1 | batch {batch} |")
-    print("|---|---|---|---|---|---|---|")
+    print(*header("variant", "outputs identical", "max |Δ plan| [m]", "max |Δ plan score|",
+                  "max |Δ motion| [m]", "ms per sample, batch 1", f"batch {batch}"), sep="\n")
     for r in inv:
         d = r["max_abs_diff"]
         print(f"| {r['variant']} | {'yes' if r['identical'] else 'no'} | {d['plan']:.1e} | "
@@ -114,9 +115,8 @@ def main(batch: int = 4, eps: float = 5e-6) -> dict:
               f"{r['ms_per_sample_batch']:.1f} |")
     print(f"\nClosed-loop sensitivity: FUMP (untrained) through the MPC, every plan moved by "
           f"N(0, ({eps:g} m)^2)")
-    print("| scene | same scores | max |Δ| of the logged positions [m] | logged numbers "
-          "that differ |")
-    print("|---|---|---|---|")
+    print(*header("scene", "same scores", "max |Δ| of the logged positions [m]",
+                  "logged numbers that differ"), sep="\n")
     for r in sens:
         print(f"| {r['family']} (seed {r['seed']}) | {'yes' if r['same_scores'] else 'no'} | "
               f"{r['max_log_diff_m']:.3f} | {r['numbers_differing']} of {r['numbers']} |")

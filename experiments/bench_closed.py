@@ -13,11 +13,13 @@ import os
 import time
 from concurrent.futures import ProcessPoolExecutor
 
+import mujoco
 import numpy as np
 
-from experiments.bench import bare_physics_rtf
 from experiments.runtime.closed_loop import ClosedLoopConfig, run_closed_loop
-from sim.scenarios import sample_scenario
+from experiments.tables import header
+from sim.scenarios import graph_for, sample_scenario
+from sim.world import World
 
 FAMILIES = ("cruise", "intersection_left", "roundabout", "merge")
 
@@ -51,6 +53,22 @@ def _episodes(args: tuple[list[tuple[str, int]], str | None]) -> tuple[float, di
     return sim, timings, time.perf_counter() - t0
 
 
+def bare_physics_rtf(scenes: list, cfg) -> float:
+    """Simulated seconds per wall second of bare ``mj_step`` calls over the scenes
+    (sim.scenarios.Scenario, from their spawns, actuators at rest): the reference the
+    generation and closed-loop benchmarks are read against."""
+    wall = 0.0
+    for scn in scenes:
+        world = World(graph_for(scn.map), scn.classes, cfg.world)
+        world.reset(scn.spawns)
+        m, d = world.model, world.data
+        t0 = time.perf_counter()
+        for _ in range(int(round(cfg.duration / cfg.world.dt_ctrl))):
+            mujoco.mj_step(m, d, nstep=cfg.world.substeps)
+        wall += time.perf_counter() - t0
+    return len(scenes) * cfg.duration / wall
+
+
 def bench_closed(per_worker: int = 2, checkpoint: str | None = None) -> dict:
     scenes = [(FAMILIES[i % len(FAMILIES)], 100 + i) for i in range(2 * per_worker)]
     cfg = ClosedLoopConfig()
@@ -74,8 +92,7 @@ def bench_closed(per_worker: int = 2, checkpoint: str | None = None) -> dict:
           f"{per_worker} x 20 s scenes per worker "
           f"({', '.join(f for f, _ in scenes[:per_worker])}), {os.cpu_count()} cores, one "
           f"thread per worker")
-    print("| run | simulated s per wall s | per worker |")
-    print("|---|---|---|")
+    print(*header("run", "simulated s per wall s", "per worker"), sep="\n")
     print(f"| bare physics (mj_step only, same scenes) | {raw:.1f} | - |")
     print(f"| closed loop, 1 worker | {out['rtf_1']:.1f} | {out['rtf_1']:.1f} |")
     print(f"| closed loop, 2 workers | {out['rtf_2']:.1f} | {out['rtf_per_worker_2']:.1f} |")

@@ -25,6 +25,7 @@ import numpy as np
 import torch
 
 from experiments.bench_models import latency, real_batch, small_dataset, train_samples_per_s
+from experiments.tables import header
 from models.device import autocast, device_name, resolve_device
 from models.fump import FUMP, ModelConfig
 
@@ -97,9 +98,9 @@ def markdown(res: dict) -> str:
             + ("" if res["gpu"] else "; no GPU visible, so only the CPU is measured")
             + f"; real samples of {res['scenes']} generated scenes, one CPU thread")
     lines = [head, "",
-             "| device | variant | train samples/s, B 32 | B 256 | latency B 1 [ms] | "
-             "B 64 [ms] | closed loop × real time | planner share |",
-             "|---|---|---|---|---|---|---|---|"]
+             *header("device", "variant", "train samples/s, B 32", "B 256",
+                     "latency B 1 [ms]", "B 64 [ms]", "closed loop × real time",
+                     "planner share")]
 
     def f(v, nd=1, pct=False):
         if v is None or (isinstance(v, float) and np.isnan(v)):

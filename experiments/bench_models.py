@@ -18,6 +18,7 @@ import time
 import torch
 from torch import nn
 
+from experiments.tables import header
 from models.device import autocast, device_name, resolve_device, to_device
 from models.fump import FUMP, VARIANTS, ModelConfig
 from models.synthetic import synthetic_batch
@@ -135,9 +136,8 @@ def main(calls: int = 200, device: str = "cpu") -> dict:
           f"calls; reference TransformerEncoderLayer(64, 4) on 96 tokens: "
           f"{res['reference_ms']:.3f} ms; training it: "
           f"{res['reference_train_samples_per_s']:.0f} samples/s")
-    print("| variant | parameters | latency [ms] | p90 [ms] | x reference layer | "
-          "train samples/s (B 32, A 16) | train cost x reference layer |")
-    print("|---|---|---|---|---|---|---|")
+    print(*header("variant", "parameters", "latency [ms]", "p90 [ms]", "x reference layer",
+                  "train samples/s (B 32, A 16)", "train cost x reference layer"), sep="\n")
     for r in res["rows"]:
         print(f"| {r['variant']} | {r['parameters']:,} | {r['latency_ms']:.2f} | "
               f"{r['latency_p90_ms']:.2f} | {r['ratio_to_ref']:.1f} | "
@@ -242,9 +242,9 @@ def time_to_driver_markdown(res: dict) -> str:
     lines = [f"Time to a driver (projected from costs measured in this run, one thread; "
              f"{res['train_samples']:,} training / {res['val_samples']:,} validation "
              "samples):", "",
-             "| recipe | variant | steps × batch | selection rounds | training [min] | "
-             f"validation [min] | selection [min] | total [min] | × faster than {ref} |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             *header("recipe", "variant", "steps × batch", "selection rounds",
+                     "training [min]", "validation [min]", "selection [min]", "total [min]",
+                     f"× faster than {ref}")]
     for r in res["rows"]:
         p = r["parts_s"]
         lines.append(f"| {r['recipe']} | {r['variant']} | {r['steps']} × {r['batch_size']} | "

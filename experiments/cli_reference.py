@@ -11,6 +11,7 @@ import sys
 from pathlib import Path
 
 from experiments.cli import build_parser
+from experiments.tables import header
 
 DOC = Path(__file__).resolve().parents[1] / "docs" / "cli.md"
 WIDTH = 96
@@ -44,7 +45,7 @@ def reference() -> str:
     try:
         parser = build_parser()
         subs = _subcommands(parser)
-        lines = [INTRO, "| command | what it does |", "|---|---|"]
+        lines = [INTRO, *header("command", "what it does")]
         helps = {a.dest: a.help for a in _subparsers(parser)._choices_actions}
         lines += [f"| [`fump {n}`](#fump-{n}) | {helps.get(n, '')} |" for n in subs]
         for name, sp in subs.items():

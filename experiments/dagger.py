@@ -42,12 +42,14 @@ from experiments.config import (
     check_resume,
     default_dict,
     from_dict,
+    save_toml,
     to_dict,
     write_atomic,
     write_json,
 )
 from experiments.generate import SHARD_ENTRY, GenerateConfig, _done, shard_counts, write_shard
 from experiments.runtime.closed_loop import ClosedLoopConfig, run_closed_loop
+from experiments.tables import header
 from models.device import DEVICES
 from planners.base import PlanContext, Planner, Trajectory, unprivileged
 from planners.rules import ExpertPlanner
@@ -330,6 +332,11 @@ def round_train_config(cfg: DaggerConfig, policy: str, data_dirs: list[str]):
                    val_every=val_every, device=cfg.device)
 
 
+def default_out(cfg: DaggerConfig) -> Path:
+    """``fump dagger``'s folder without ``--out``: named after the start run."""
+    return Path("runs") / f"dagger-{Path(cfg.checkpoint).parent.name}"
+
+
 def run_dagger(cfg: DaggerConfig, out: Path, workers: int = 1, progress: bool = True,
                backend: str = "local", address: str | None = None) -> dict:
     """Every round (resumable): collect with the current policy, fine-tune on all data."""
@@ -358,6 +365,7 @@ def run_dagger(cfg: DaggerConfig, out: Path, workers: int = 1, progress: bool = 
                        "val_l2_avg": summary["final"].get("val/l2_avg")})
         policy = str(rdir / "train" / "last.pt")
     res = {"config": to_dict(cfg), "rounds": rounds, "final_policy": policy}
+    save_toml(out / "config.toml", cfg)
     write_json(out / "dagger.json", res)
     write_atomic(out / "dagger.md", markdown(res))
     plot(res, out / "dagger.png")
@@ -365,9 +373,9 @@ def run_dagger(cfg: DaggerConfig, out: Path, workers: int = 1, progress: bool = 
 
 
 def markdown(res: dict) -> str:
-    lines = ["| round | policy | episodes | PDMS | NC | DAC | TTC | EP | RC [%] | success | "
-             "collision rate | planner failures | closed-loop samples | train samples | "
-             "val L2 avg [m] |", "|---" * 15 + "|"]
+    lines = header("round", "policy", "episodes", "PDMS", "NC", "DAC", "TTC", "EP", "RC [%]",
+                   "success", "collision rate", "planner failures", "closed-loop samples",
+                   "train samples", "val L2 avg [m]")
     for r in res["rounds"]:
         c = r["collection"]
         lines.append(f"| {r['round']} | `{r['policy']}` | {c['episodes']} | {c['pdms']:.3f} | "

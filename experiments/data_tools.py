@@ -12,6 +12,7 @@ import numpy as np
 from tqdm import tqdm
 
 from experiments.config import save_toml, write_atomic, write_json
+from experiments.tables import header
 from sim.episode import run_episode
 from sim.labels import check_intent, episode_labels, episode_quality
 from sim.scenarios import ADVERSARIAL, FAMILIES, RARE_MANOEUVRES, ScenarioConfig, sample_scenario
@@ -71,8 +72,8 @@ def quality(cfg: QualityConfig, progress: bool = True) -> dict:
 
 
 def quality_table(result: dict) -> str:
-    lines = ["| family | episodes | collision % | off-road episodes | comfort % | manoeuvre ok % |",
-             "|---|---|---|---|---|---|"]
+    lines = header("family", "episodes", "collision %", "off-road episodes", "comfort %",
+                   "manoeuvre ok %")
     for fam, v in result["families"].items():
         tag = " (adversarial)" if v["adversarial"] else ""
         lines.append(f"| {fam}{tag} | {v['episodes']} | {100 * v['collision_rate']:.1f} | "
@@ -153,8 +154,8 @@ def stats_markdown(st: dict) -> str:
              f"(other-vehicle : ego demonstrations = {st['agent_to_ego']:.1f} : 1).", "",
              "Ego family mix (weights): " + ", ".join(f"{k} {v:g}" for k, v in
                                                       sorted(st["ego_mix"].items())), "",
-             "| manoeuvre (sample window) | ego | others | others / ego | rate ratio |",
-             "|---|---|---|---|---|"]
+             *header("manoeuvre (sample window)", "ego", "others", "others / ego",
+                     "rate ratio")]
     for m, e in st["sample_manoeuvres"]["ego"].items():
         o = st["sample_manoeuvres"]["others"][m]
         r = st["rare"].get(m)
@@ -310,3 +311,30 @@ def run_stats(root: Path, out: Path | None = None) -> dict:
     plot_ego_futures(Path(root), out / "ego_futures.png")
     plot_manoeuvres(st, out / "manoeuvres.png")
     return st
+
+
+def default_out(cfg: QualityConfig, action: str, dataset: Path | None) -> Path:
+    """``fump data``'s folder without ``--out``: the dataset's ``stats/``, or
+    ``runs/quality-<episodes>``."""
+    if action == "stats":
+        if dataset is None:
+            raise ValueError("fump data stats needs a dataset folder")
+        return Path(dataset) / "stats"
+    return Path("runs") / f"quality-{cfg.episodes}"
+
+
+def run_data(cfg: QualityConfig, out: Path, action: str, dataset: Path | None,
+             progress: bool = True) -> dict:
+    """``fump data stats`` (of ``dataset``) or ``fump data quality`` (``cfg``)."""
+    if action == "stats":
+        return run_stats(dataset, out)
+    return run_quality(cfg, out, progress=progress)
+
+
+def summary_text(res: dict, action: str) -> str:
+    """What ``fump data`` prints: the statistics, or the quality table and its summary."""
+    if action == "stats":
+        return stats_markdown(res)
+    summary = {k: round(v, 4) if isinstance(v, float) else v
+               for k, v in res["summary"].items()}
+    return f"{quality_table(res)}\n{summary}"

@@ -162,3 +162,10 @@ def _plot(graph, world, log, path: Path, cfg: DemoConfig) -> None:
     fig.tight_layout(rect=(0, 0.05, 1, 0.95))
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def summary_text(res: dict, cfg: DemoConfig) -> str:
+    """What ``fump demo`` prints of its summary."""
+    return (f"{len(res['vehicles'])} vehicles, {cfg.duration:.0f} s simulated at "
+            f"{res['real_time_factor']}x real time; contact pairs: {res['contact_pairs']}; "
+            f"off-road vehicles: {res['offroad_vehicles']}")

@@ -41,7 +41,7 @@ from experiments.runtime.closed_loop import (
     check_route,
     run_closed_loop,
 )
-from experiments.tables import cell
+from experiments.tables import cell, header
 from models.device import DEVICES
 from planners.registry import (
     RULE_PLANNERS,
@@ -402,8 +402,8 @@ def adversarial_markdown(adv: dict) -> list[str]:
              "**ep.**: the share of episodes [%] with an ego collision after the onset. "
              "Learned planners pool their training seeds (± 95 % t-interval over the "
              "per-seed means where there are two or more).", "",
-             "| planner | " + " | ".join(f"{f}: 1 / 2 / 3 s (avg), ep. [%]" for f in fams)
-             + " | episodes (all) |", "|---|" + "---|" * (len(fams) + 1)]
+             *header("planner", *(f"{f}: 1 / 2 / 3 s (avg), ep. [%]" for f in fams),
+                     "episodes (all)")]
     for g, row in adv["table"].items():
         cells = []
         for f in fams:
@@ -481,8 +481,8 @@ def lane_change_markdown(res: dict) -> list[str]:
         if not rows:
             continue
         lines += [f"## {split}: lane changes (episodes)", "",
-                  "| planner | changed lanes | the reference's expert did | both | changed "
-                  "where the expert did not |", "|---|---|---|---|---|"]
+                  *header("planner", "changed lanes", "the reference's expert did", "both",
+                          "changed where the expert did not")]
         for p, r in rows.items():
             n = r["episodes"]
             lines.append(f"| {labelled(p, res)} | {round(r['lane_change_rate'] * n)} of {n} | "
@@ -503,9 +503,9 @@ def markdown(res: dict) -> str:
              "0-100; n: episodes.", ""]
     for split, table in res["splits"].items():
         lines += [f"## {split} ({', '.join(SPLITS[split])})", "",
-                  "| planner | n | PDMS | NC | DAC | TTC | EP | C | LK | DDC | RC [%] | DS | "
-                  "success | collisions | at fault | planner failures |",
-                  "|---|" + "---|" * 15]
+                  *header("planner", "n", "PDMS", "NC", "DAC", "TTC", "EP", "C", "LK", "DDC",
+                          "RC [%]", "DS", "success", "collisions", "at fault",
+                          "planner failures")]
         for p, r in table.items():
             vals = " | ".join(cell(r[k], nd) for k, nd in (
                 ("pdms", 3), ("nc", 2), ("dac", 2), ("ttc", 2), ("ep", 2), ("c", 2), ("lk", 2),
@@ -517,8 +517,7 @@ def markdown(res: dict) -> str:
     for split, table in res.get("over_seeds", {}).items():
         lines += [f"## {split}: learned planners over training seeds (mean ± 95 % t-interval "
                   f"of the per-seed means)", "",
-                  "| planner | seeds | scenes per seed | PDMS | success | DAC |",
-                  "|---|---|---|---|---|---|"]
+                  *header("planner", "seeds", "scenes per seed", "PDMS", "success", "DAC")]
         for g, r in table.items():
             cells = " | ".join(f"{r[k]['mean']:.3f} ± {r[k]['ci95']:.3f}" for k in SEED_KEYS)
             lines.append(f"| {labelled(g, res)} | {', '.join(map(str, r['seeds']))} | "
@@ -527,14 +526,13 @@ def markdown(res: dict) -> str:
     lines += lane_change_markdown(res)
     lines += adversarial_markdown(res.get("adversarial_collisions", {}))
     names = list(ABILITIES) + ["mean"]
-    lines += ["## Abilities (success rate)", "", "| planner | " + " | ".join(names) + " |",
-              "|---|" + "---|" * len(names)]
+    lines += ["## Abilities (success rate)", "", *header("planner", *names)]
     for p, ab in res["abilities"].items():
         lines.append(f"| {labelled(p, res)} | "
                      + " | ".join(cell(ab.get(n), 2) for n in names) + " |")
     lines += ["", "## Throughput (simulated s per wall s, one worker) and time shares", "",
-              "| planner | × real time | physics | traffic | observation | planner | tracker | "
-              "scoring |", "|---|" + "---|" * 7]
+              *header("planner", "× real time", "physics", "traffic", "observation", "planner",
+                      "tracker", "scoring")]
     for p, t in res["timing"].items():
         sh = t["shares"]
         lines.append(f"| {p} | {t['real_time_factor']:.1f} | " + " | ".join(

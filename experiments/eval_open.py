@@ -24,7 +24,7 @@ from experiments.metrics import (
     plan_l2,
     t_interval,
 )
-from experiments.tables import cell, row_value
+from experiments.tables import cell, header, row_value
 from planners.base import ConstantVelocity, Planner
 from planners.learned import LearnedPlanner
 from sim.dataset import SAMPLE_KEYS, DatasetReader
@@ -217,16 +217,14 @@ def markdown(res: dict) -> str:
          "L2 [m] and collision rate [%] of the executed (highest-scored, command-consistent) "
          "plan: mean of the per-step values up to t (SparseDrive / VAD convention) and, in "
          "the second table, the value at t (UniAD convention).", "",
-         "| planner | L2 1s [m] | L2 2s [m] | L2 3s [m] | L2 avg [m] | col 1s [%] | "
-         "col 2s [%] | col 3s [%] | col avg [%] | n samples | skipped |",
-         "|---|---|---|---|---|---|---|---|---|---|---|"]
+         *header("planner", "L2 1s [m]", "L2 2s [m]", "L2 3s [m]", "L2 avg [m]", "col 1s [%]",
+                 "col 2s [%]", "col 3s [%]", "col avg [%]", "n samples", "skipped")]
     for r in res["rows"]:
         vals = " | ".join(cell(r.get(k), 2) for k in ("l2_1s", "l2_2s", "l2_3s", "l2_avg",
                                                      "col_1s", "col_2s", "col_3s", "col_avg"))
         L.append(f"| {_label(res, r)} | {vals} | {r['n']} | {r['skipped']} |")
-    L += ["", "| planner | L2 at 1s [m] | at 2s [m] | at 3s [m] | col at 1s [%] | at 2s [%] | "
-          "at 3s [%] |",
-          "|---|---|---|---|---|---|---|"]
+    L += ["", *header("planner", "L2 at 1s [m]", "at 2s [m]", "at 3s [m]", "col at 1s [%]",
+                      "at 2s [%]", "at 3s [%]")]
     for r in res["rows"]:
         vals = " | ".join(cell(r.get(k), 2) for k in ("l2_at_1s", "l2_at_2s", "l2_at_3s",
                                                      "col_at_1s", "col_at_2s", "col_at_3s"))
@@ -235,9 +233,8 @@ def markdown(res: dict) -> str:
     L += ["", f"Long-tail split: {lt['size']} samples from the {len(lt.get('kept', []))} "
           f"smallest of {lt.get('clusters', 0)} OPTICS clusters; ego manoeuvres in it: "
           f"{lt_mix_text(lt)}. Rare = ego labelled {', '.join(RARE_MANOEUVRES)}.", "",
-          "| planner | L2 avg (all) [m] | L2 avg (rare) [m] | n rare | L2 avg (LT) [m] | "
-          "col avg (LT) [%] | CEGR L2 [%] | CEGR L2 (LT) [%] |",
-          "|---|---|---|---|---|---|---|---|"]
+          *header("planner", "L2 avg (all) [m]", "L2 avg (rare) [m]", "n rare",
+                  "L2 avg (LT) [m]", "col avg (LT) [%]", "CEGR L2 [%]", "CEGR L2 (LT) [%]")]
     for r in res["rows"]:
         c = r.get("cegr", {})
         L.append(f"| {_label(res, r)} | {cell(r.get('l2_avg'), 2)} | "
@@ -247,7 +244,7 @@ def markdown(res: dict) -> str:
                  f"{cell(c.get('lt/l2_avg'), 1)} |")
     L += ["", f"CEGR [%] against `ego_only` with D_ego = {res['d_ego']}, D_agent = "
           f"{res['d_agent']} (positive: better than the baseline).", "",
-          "| planner | minADE [m] | minFDE [m] | miss rate (0-1) |", "|---|---|---|---|"]
+          *header("planner", "minADE [m]", "minFDE [m]", "miss rate (0-1)")]
     for r in res["rows"]:
         m = r.get("motion")
         if m:
@@ -256,20 +253,24 @@ def markdown(res: dict) -> str:
     if res.get("seeds"):
         L += ["", "Over training seeds: mean ± 95 % t-interval half-width (L2 and minADE "
               "[m], col [%], CEGR [%]).", "",
-              "| planner | seeds | " + " | ".join(SEED_KEYS) + " |",
-              "|---|---|" + "---|" * len(SEED_KEYS)]
+              *header("planner", "seeds", *SEED_KEYS)]
         for name, st in res["seeds"].items():
             cells = [f"{cell(st[k]['mean'], 3)} ± {cell(st[k]['ci95'], 3)}" if k in st else "–"
                      for k in SEED_KEYS]
             L.append(f"| {name} | {st['n_seeds']} | " + " | ".join(cells) + " |")
     mans = sorted({m for r in res["rows"] for m in r["by_manoeuvre"]})
     L += ["", "L2 avg [m] by the ego's manoeuvre (n samples):", "",
-          "| planner | " + " | ".join(mans) + " |", "|---|" + "---|" * len(mans)]
+          *header("planner", *mans)]
     for r in res["rows"]:
         cells = [f"{cell(r['by_manoeuvre'].get(m, {}).get('l2_avg'))} "
                  f"({r['by_manoeuvre'].get(m, {}).get('n', 0)})" for m in mans]
         L.append(f"| {_label(res, r)} | " + " | ".join(cells) + " |")
     return "\n".join(L) + "\n"
+
+
+def default_out(cfg: EvalOpenConfig) -> Path:
+    """``fump eval-open``'s folder without ``--out``."""
+    return Path("runs") / f"eval-open-{Path(cfg.data).name}-{cfg.split}"
 
 
 def run_eval_open(cfg: EvalOpenConfig, out: Path, progress: bool = True) -> dict:

@@ -255,3 +255,25 @@ def write_manifest(cfg: GenerateConfig, out: Path, shards: list[dict]) -> dict:
     write_json_atomic(out / "manifest.json", manifest)
     return manifest
 
+
+def load_generate(path: Path | None, overrides: list[str]) -> GenerateConfig:
+    """``fump generate``'s config, refused before any simulation when a split would get no
+    scene (training needs its val split)."""
+    from experiments.config import load_config
+
+    cfg = load_config(GenerateConfig, path, overrides)
+    check_splits(cfg)
+    return cfg
+
+
+def summary_text(res: dict) -> str:
+    """What ``fump generate`` prints of a dataset's manifest."""
+    c = res["counts"]
+    lines = [f"{c['scenes']} scenes, {c['samples']} samples, D_ego {c['d_ego']}, D_agent "
+             f"{c['d_agent']} ({c['d_agent'] / max(c['d_ego'], 1):.1f} : 1)",
+             f"splits: {split_counts_text(res)}"]
+    if c.get("d_ego_recovery") or c.get("d_agent_recovery"):
+        lines.append(f"recovery windows (a disturbance in the history): D_ego "
+                     f"{c['d_ego_recovery']}, D_agent {c['d_agent_recovery']} "
+                     f"({c['d_agent_recovery'] / max(c['d_ego_recovery'], 1):.1f} : 1)")
+    return "\n".join(lines)

@@ -26,6 +26,7 @@ import numpy as np
 from experiments.config import write_json
 from experiments.metrics import t_interval
 from experiments.stats import components, detectable, paired_bootstrap, seeds_needed
+from experiments.tables import header
 from sim.files import write_atomic
 
 KEYS = ("pdms", "success", "dac")
@@ -39,7 +40,9 @@ SCENE_KEYS = ("seed", "episodes", "splits", "closed_loop", "use_command", "devic
 @dataclass(frozen=True)
 class GuardConfig:
     pdms_margin: float = 0.03
+    """The candidate's mean PDMS may be this much below the reference's."""
     success_margin: float = 0.05
+    """The candidate's mean success may be this much below the reference's."""
 
     def __post_init__(self) -> None:
         if self.pdms_margin < 0 or self.success_margin < 0:
@@ -167,17 +170,17 @@ def markdown(res: dict) -> str:
              "reference's worst seed (PDMS and success). Paired: per scene, the candidate's "
              "mean over its seeds minus the reference's, mean ± 95 % t-interval over the "
              "scenes.", "",
-             "| variant | recipe | seeds | PDMS per seed | success per seed | DAC per seed | "
-             "mean PDMS | mean success | mean DAC |", "|---|---|---|---|---|---|---|---|---|"]
+             *header("variant", "recipe", "seeds", "PDMS per seed", "success per seed",
+                     "DAC per seed", "mean PDMS", "mean success", "mean DAC")]
     for v, r in res["variants"].items():
         for side in ("reference", "candidate"):
             ps, mn = r["per_seed"][side], r["mean"][side]
             lines.append(f"| {v} | {side} | {', '.join(map(str, r[side + '_seeds']))} | "
                          + " | ".join(", ".join(f"{x:.3f}" for x in ps[k]) for k in KEYS)
                          + " | " + " | ".join(f"{mn[k]:.3f}" for k in KEYS) + " |")
-    lines += ["", "| variant | scenes | paired Δ PDMS | paired Δ success | paired Δ DAC | "
-              "PDMS mean | PDMS worst seed | success mean | success worst seed | verdict |",
-              "|---|---|---|---|---|---|---|---|---|---|"]
+    lines += ["", *header("variant", "scenes", "paired Δ PDMS", "paired Δ success",
+                          "paired Δ DAC", "PDMS mean", "PDMS worst seed", "success mean",
+                          "success worst seed", "verdict")]
     def cell(check: dict) -> str:
         return (f"{check['candidate']:.3f} ≥ {check['bound']:.3f} "
                 f"{'✓' if check['ok'] else '✗'}")
@@ -192,9 +195,9 @@ def markdown(res: dict) -> str:
     lines += ["", "Over seeds and scenes (two-level bootstrap: scenes resampled for both recipes, "
               "then each recipe's seeds; 10,000 draws) and what the design could detect (two-"
               "sided, α = 0.05, 80 % power, from the variance components of these runs):", "",
-              "| variant | metric | Δ (candidate − reference) | 95 % bootstrap interval | p | "
-              "detectable difference | seeds per variant for the target at these scenes |",
-              "|---|---|---|---|---|---|---|"]
+              *header("variant", "metric", "Δ (candidate − reference)",
+                      "95 % bootstrap interval", "p", "detectable difference",
+                      "seeds per variant for the target at these scenes")]
     for v, r in res["variants"].items():
         for k in KEYS:
             b, pw = r["paired"][k]["bootstrap"], r["paired"][k]["power"]

@@ -38,6 +38,7 @@ from experiments.stats import (
     detectable,
     paired_bootstrap,
 )
+from experiments.tables import header
 from planners.registry import RULE_PLANNERS, variant_of
 from sim.episode import run_episode
 from sim.files import write_atomic
@@ -174,24 +175,23 @@ def markdown(res: dict) -> str:
              "planners were trained on samples built that way). Mean ± 95 % t-interval "
              "over the training seeds (each seed's mean over the scenes); rule-based "
              "planners: one run.", ""]
-    lines += ["| variant | route | group | seeds × scenes | success | PDMS | DAC |",
-              "|---|---|---|---|---|---|---|"]
+    lines += header("variant", "route", "group", "seeds × scenes", "success", "PDMS", "DAC")
     for r in res["rows"]:
         cells = " | ".join(f"{r[k]:.2f}" + ("" if np.isnan(r[f"{k}_ci95"])
                                              else f" ± {r[f'{k}_ci95']:.2f}") for k in KEYS)
         lines.append(f"| {r['variant']} | {r['route']} | {r['group']} | {r['seeds']} × "
                      f"{r['scenes']} | {cells} |")
     lines += ["", "## Lane changes on the held-out scenes (episodes)", "",
-              "| variant | route | episodes | changed lanes | the reference's expert did | "
-              "both | changed where the expert did not |", "|---|---|---|---|---|---|---|"]
+              *header("variant", "route", "episodes", "changed lanes",
+                      "the reference's expert did", "both", "changed where the expert did not")]
     for r in res["lane_changes"]:
         lines.append(f"| {r['variant']} | {r['route']} | {r['episodes']} | {r['changed']} | "
                      f"{r['needed']} | {r['changed_when_needed']} | {r['changed_unneeded']} |")
     if res["tests"]:
         lines += ["", "## fump − ego_only, paired by scene (two-level bootstrap over seeds "
                   "and scenes)", "",
-                  "| route | group | metric | Δ | 95 % interval | p | p (Holm) | reading | "
-                  "detectable at 80 % power |", "|---|---|---|---|---|---|---|---|---|"]
+                  *header("route", "group", "metric", "Δ", "95 % interval", "p", "p (Holm)",
+                          "reading", "detectable at 80 % power")]
         for t in res["tests"]:
             lo, hi = t["ci95"]
             reading = "significant" if t["significant"] else "no difference detected"

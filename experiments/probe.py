@@ -23,6 +23,7 @@ import numpy as np
 import torch
 
 from experiments.config import write_json
+from experiments.tables import header
 from models.augment import move_ego
 from models.data import to_tensors
 from planners.learned import LearnedPlanner
@@ -33,7 +34,9 @@ from sim.shards import DatasetReader
 @dataclass(frozen=True)
 class ProbeConfig:
     checkpoints: tuple[str, ...] = ()
+    """Model checkpoints (fump train's best.pt / last.pt)."""
     data: str = "data/demos-seed0-n200"
+    """Dataset folder (its val split is probed)."""
     samples: int = 256
     """Validation samples probed (the first ones of the split)."""
     shift: float = 0.5
@@ -77,6 +80,8 @@ def probe(planner: LearnedPlanner, batch: dict[str, torch.Tensor], shift: float 
 
 
 def run_probe(cfg: ProbeConfig, out: Path) -> dict:
+    if not cfg.checkpoints:
+        raise ValueError("probe: give at least one checkpoint")
     reader = DatasetReader(cfg.data, "val")
     if len(reader) == 0:
         raise ValueError(f"{cfg.data}: the validation split has no samples")
@@ -97,8 +102,8 @@ def run_probe(cfg: ProbeConfig, out: Path) -> dict:
 def markdown(res: dict, cfg: ProbeConfig) -> str:
     lines = [f"Lateral-response probe ({cfg.shift} m shift, {cfg.yaw_rate} rad/s yaw-rate bump, "
              f"median over samples)", "",
-             "| checkpoint | variant | restoring 1 s | 2 s | 3 s | yaw-rate bump: end moved [m] "
-             "| share of kinematic |", "|---|---|---|---|---|---|---|"]
+             *header("checkpoint", "variant", "restoring 1 s", "2 s", "3 s",
+                     "yaw-rate bump: end moved [m]", "share of kinematic")]
     for ck, r in res.items():
         rf = r["restoring_fraction"]
         lines.append(f"| {ck} | {r['variant']} | {rf[1]:.2f} | {rf[3]:.2f} | {rf[-1]:.2f} | "

@@ -252,3 +252,9 @@ def run_protocol(cfg: ProtocolConfig, out: Path, progress: bool = True,
     save_toml(dest / "protocol.toml", cfg)
     write_atomic(dest / "findings.md", "# Findings\n\n" + found["findings"] + "\n")
     return found
+
+
+def summary_text(res: dict, cfg: ProtocolConfig, out: Path) -> str:
+    """What ``fump protocol`` prints: the findings, and where the result files are."""
+    return (f"{res['findings']}\nwrote {out}/ (data, train, test, test-dense, dev) and "
+            f"results/{cfg.name}/ (findings.json, findings.md, protocol.toml: commit these)")

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from experiments.stats import ALPHA, chance_line, compare, correct_family
-from experiments.tables import cell, row_value
+from experiments.tables import cell, header, row_value
 
 GLOSSARY = {
     "ADE / minADE": "average displacement error [m]: the mean distance between a predicted "
@@ -363,9 +363,9 @@ def findings_markdown(f: dict) -> list[str]:
                      f"(UMP < +ECSA < +UTTD) {'holds' if o['monotone'] else 'does not hold'} "
                      f"here in the means; {steps}.")
     lines += de
-    lines += ["", "| claim | unit | baseline | treatment | change [%] | difference, 95 % CI "
-              "| p | Holm p | significant (Holm) | paper's direction | ours |",
-              "|---|---|---|---|---|---|---|---|---|---|---|"]
+    lines += ["", *header("claim", "unit", "baseline", "treatment", "change [%]",
+                          "difference, 95 % CI", "p", "Holm p", "significant (Holm)",
+                          "paper's direction", "ours")]
     for c in claims:
         ci = "–" if c["ci95"] is None else f"[{cell(c['ci95'][0])}, {cell(c['ci95'][1])}]"
         n_unit = "scenes" if "(per scene)" in str(c["baseline"]) else "seeds"
@@ -389,7 +389,7 @@ def findings_markdown(f: dict) -> list[str]:
 
 
 def glossary_markdown() -> list[str]:
-    lines = ["## Glossary", "", "| term | meaning |", "|---|---|"]
+    lines = ["## Glossary", "", *header("term", "meaning")]
     lines += [f"| {k} | {v} |" for k, v in GLOSSARY.items()]
     return lines + [""]
 
@@ -475,6 +475,9 @@ def build_report(out: Path, eval_open: str | Path | None = None,
                  intro: list[str] | None = None, baseline: str = "ego_only",
                  treatment: str = "fump") -> dict:
     """Write ``report.md`` and ``findings.json`` in ``out`` from finished runs' results."""
+    if not (eval_open or eval_closed or robustness or sweeps):
+        raise ValueError("give at least one of --eval-open, --eval-closed, --robustness, "
+                         "--sweep (finished run folders)")
     from experiments.eval_closed import markdown as closed_md
     from experiments.eval_open import markdown as open_md
     from sim.files import write_atomic
@@ -522,3 +525,8 @@ def build_report(out: Path, eval_open: str | Path | None = None,
     write_atomic(out / "report.md", render(title, intro, f, sections))
     write_atomic(out / "findings.json", json.dumps(f, indent=1))
     return f
+
+
+def summary_text(res: dict) -> str:
+    """What ``fump report`` prints of its findings."""
+    return f"{len(res['claims'])} claim(s) tested"

@@ -30,7 +30,7 @@ from experiments.config import save_toml, to_dict, write_json
 from experiments.metrics import bounded_yerr, t_interval
 from experiments.runtime.closed_loop import ClosedLoopConfig
 from experiments.stats import chance_line, compare, correct_family
-from experiments.tables import signed_cell
+from experiments.tables import header, signed_cell
 from planners.registry import make_planners, variant_of
 from sim.files import write_atomic
 from sim.perception import NoiseConfig
@@ -341,7 +341,7 @@ def over_seeds_markdown(seeds: dict, baseline: str = "ego_only",
                   f"Welch t-test of {treatment} against {baseline} over those per-seed "
                   "values, with Holm's correction over the table's noises (p_Holm); lower "
                   "RCE is better.", "",
-                  "| noise | " + " | ".join(head) + " |", "|---|" + "---|" * len(head)]
+                  *header("noise", *head)]
         for noise, r in rows.items():
             cells = []
             for v in variants:
@@ -379,7 +379,7 @@ def markdown(res: dict, cfg: RobustnessConfig) -> str:
              "scenes (closed loop) or samples (open loop) in brackets; \"–\": not defined "
              "there (physics noises do not change logged samples; a zero clean score has no "
              "relative error).", "",
-             "## Severities", "", "| noise | kind | severities | unit |", "|---|---|---|---|"]
+             "## Severities", "", *header("noise", "kind", "severities", "unit")]
     for n in cfg.noises:
         kind, lv, unit = NOISES[n]
         lines.append(f"| {n} | {kind} | {', '.join(f'{x:g}' for x in lv[:cfg.levels])} | "
@@ -391,8 +391,7 @@ def markdown(res: dict, cfg: RobustnessConfig) -> str:
         if not table:
             continue
         planners = list(next(iter(table.values())).keys()) if table else []
-        lines += ["", f"## {title}", "", "| noise | " + " | ".join(planners) + " |",
-                  "|---|" + "---|" * len(planners)]
+        lines += ["", f"## {title}", "", *header("noise", *planners)]
         for noise, rows in table.items():
             cells = []
             for p in planners:
@@ -412,7 +411,7 @@ def markdown(res: dict, cfg: RobustnessConfig) -> str:
     clean = res.get("closed", {}).get("clean", {}).get(split, {})
     if clean:
         lines += ["", "## Clean closed loop (the reference of every RCE)", "",
-                  "| planner | n | PDMS | success | collision rate |", "|---|---|---|---|---|"]
+                  *header("planner", "n", "PDMS", "success", "collision rate")]
         for p, r in clean.items():
             lines.append(f"| {p} | {r['n']} | {r['pdms'][0]:.3f} | {r['success'][0]:.2f} | "
                          f"{r['collision_rate'][0]:.2f} |")

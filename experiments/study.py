@@ -26,6 +26,7 @@ from experiments.config import save_toml
 from experiments.eval_closed import EvalClosedConfig
 from experiments.generate import GenerateConfig
 from experiments.runtime.closed_loop import ClosedLoopConfig
+from experiments.tables import header
 from models.fump import ModelConfig
 from sim.files import write_atomic
 
@@ -182,8 +183,7 @@ def times_markdown(runs: list[dict]) -> list[str]:
     lines = ["## Stage times", "",
              "Wall seconds per stage and invocation; a resumed invocation finds finished "
              "work and takes only what was left (\"–\": the stage did not run).", "",
-             "| invocation | started (UTC) | " + " | ".join(STAGES) + " | total [min] |",
-             "|---|---|" + "---|" * (len(STAGES) + 1)]
+             *header("invocation", "started (UTC)", *STAGES, "total [min]")]
     for k, r in enumerate(runs):
         sec = r["seconds"]
         cells = [f"{sec[s]:.0f}" if s in sec else "–" for s in STAGES]
@@ -264,7 +264,7 @@ def run_study(cfg: StudyConfig, out: Path, progress: bool = True) -> dict:
     anim = f"eval-closed/{cfg.animate_family}-0-{ec_cfg.animate[0].split(':')[0]}"
     f = findings(eo, ec)
     train_lines = ["## Training", "",
-                   "| run | parameters | val L2 avg [m] | val minADE [m] |", "|---|---|---|---|"]
+                   *header("run", "parameters", "val L2 avg [m]", "val minADE [m]")]
     for name, s in train_summaries.items():
         fin = s["final"]
         train_lines.append(f"| {name} | {s['parameters']:,} | "
@@ -297,3 +297,21 @@ def run_study(cfg: StudyConfig, out: Path, progress: bool = True) -> dict:
     write_atomic(out / "report.json", json.dumps(report, indent=1, default=str))
     report["stage_runs"] = runs
     return report
+
+
+def load_study(path: Path | None, overrides: list[str], preset: str = "quick",
+               backend: str | None = None, address: str | None = None) -> StudyConfig:
+    """``fump study``'s config: the preset, then the config file, then the overrides (the
+    backend flags among them)."""
+    from experiments.config import load_config
+
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; known: {sorted(PRESETS)}")
+    flags = [f'{k}="{v}"' for k, v in (("backend", backend), ("address", address))
+             if v is not None]
+    return load_config(StudyConfig, path, list(overrides) + flags, base=PRESETS[preset])
+
+
+def summary_text(out: Path, minutes: float) -> str:
+    return (f"\nwrote {out}/report.md (+ report.json, stage_times.json, PNGs, GIF + MP4) in "
+            f"{minutes:.1f} min")

@@ -367,3 +367,22 @@ def plot(res: dict, path: Path) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def load_sweep(path: Path | None, overrides: list[str],
+               train_config: str | Path | None = None) -> SweepConfig:
+    """``fump sweep``'s config: the recipe every cell starts from (``train_config``, a
+    TOML or a run's config.toml) as its ``train`` table, then the sweep file on top of it
+    (its ``train`` table merged field by field), then the overrides."""
+    import tomllib
+
+    from experiments.config import apply_overrides, from_dict, load_config, to_dict
+    from experiments.train import TrainConfig
+
+    data: dict = {}
+    if train_config:
+        data["train"] = to_dict(load_config(TrainConfig, train_config))
+    if path:
+        top = tomllib.loads(Path(path).read_text())
+        data = {**data, **top, "train": {**data.get("train", {}), **top.get("train", {})}}
+    return from_dict(SweepConfig, apply_overrides(data, overrides))

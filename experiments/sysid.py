@@ -14,6 +14,7 @@ replaces.
 from __future__ import annotations
 
 import datetime
+import json
 import math
 from pathlib import Path
 
@@ -122,15 +123,20 @@ def identify(cls: str = "car") -> dict:
     }
 
 
-def default_out(cls: str) -> Path:
+def default_out(vehicle: str) -> Path:
     """Where ``fump sysid`` writes without ``--out``: a run folder, never the package."""
-    return Path("runs") / "sysid" / f"{cls}.json"
+    return Path("runs") / "sysid" / f"{vehicle}.json"
 
 
-def main(cls: str = "car", out: Path | None = None) -> dict:
-    out = Path(out) if out else default_out(cls)
+def main(vehicle: str = "car", out: Path | None = None) -> dict:
+    out = Path(out) if out else default_out(vehicle)
     if out.is_dir():
         raise ValueError(f"--out {out} is a folder; sysid writes one JSON file")
-    result = identify(cls)
+    result = identify(vehicle)
     write_json(out, result)
     return result
+
+
+def summary_text(res: dict, out: Path, vehicle: str) -> str:
+    return (json.dumps(res["fit"], indent=2) + f"\nwrote {out} (the MPC reads "
+            f"mpc/params/{vehicle}.json: pass it as --out to replace it)")

@@ -2,7 +2,10 @@
 
 ``cell`` writes a number to a fixed number of decimals ("–" when missing or not finite),
 ``signed_cell`` a signed change (a value that rounds to zero unsigned), ``row_value`` reads a
-dotted key ("lt/l2_avg", "cegr/all/l2_avg") out of a result row.
+dotted key ("lt/l2_avg", "cegr/all/l2_avg") out of a result row. ``header`` and ``row`` are
+the one Markdown table writer: every table of the reports, benchmarks and results starts
+with ``header`` (its rule has as many columns as its names) and writes its lines with
+``row`` (a "|" inside a cell is escaped, so it cannot split the cell).
 """
 from __future__ import annotations
 
@@ -34,3 +37,15 @@ def row_value(row: dict, key: str):
     for p in parts:
         v = v.get(p) if isinstance(v, dict) else None
     return v
+
+
+def row(*cells) -> str:
+    """One line of a Markdown table: the cells (as ``str``), a "|" inside one escaped."""
+    return "| " + " | ".join(str(c).replace("|", "\\|") for c in cells) + " |"
+
+
+def header(*columns: str) -> list[str]:
+    """A Markdown table's header line and its rule, one column per name."""
+    if not columns:
+        raise ValueError("a table needs at least one column")
+    return [row(*columns), "|" + "---|" * len(columns)]

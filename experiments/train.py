@@ -547,3 +547,12 @@ def _train(cfg: TrainConfig, out: Path, progress: bool, stop_after: int | None, 
     if size > 1:
         torch.distributed.barrier()  # the others return once rank 0 has written
     return summary
+
+
+def summary_text(res: dict, cfg: TrainConfig) -> str:
+    """What ``fump train`` prints of a run's summary."""
+    f = res["final"]
+    return (f"{cfg.model.variant}: {res['parameters']:,} parameters, step {res['steps_done']}, "
+            f"val/l2_avg {f.get('val/l2_avg', float('nan')):.3f} m, val/min_ade "
+            f"{f.get('val/min_ade', float('nan')):.3f} m, "
+            f"{res['samples_per_s_this_call']:.0f} samples/s")

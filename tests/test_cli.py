@@ -94,10 +94,10 @@ def test_missing_checkpoint_and_interrupt_are_one_line(tmp_path, capsys, monkeyp
     assert (tmp_path / "kept").is_dir()
     capsys.readouterr()
 
-    def interrupted(args):
+    def interrupted(cfg, out):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(cli, "cmd_probe", interrupted)
+    monkeypatch.setattr("experiments.probe.run_probe", interrupted)
     assert cli.main(["probe", "--data", str(tmp_path)]) == 130
     assert "rerun the same command to resume" in capsys.readouterr().err
 
@@ -260,3 +260,31 @@ def test_pictures_say_what_they_draw():
     xy = np.array([[200.0, 0.0], [0.0, 0.0], [10.0, 5.0], [-12.0, 3.0], [-150.0, 40.0]])
     assert np.array_equal(zoom_centre(xy), [0.0, 0.0])
     assert (np.abs(xy[1:4] - zoom_centre(xy)) < ZOOM_M / 2).all()
+
+
+def test_every_row_of_the_command_table_names_functions_the_runner_can_call():
+    """The command table's strings resolve, and every function it names asks only for
+    arguments the runner gives (a typo in a row, or a renamed parameter, fails here and not
+    in a user's run)."""
+    import dataclasses
+    import inspect
+
+    from experiments.cli import COMMANDS, _plain_dests, _resolve, build_parser
+
+    base = {"cfg", "out", "progress", "workers", "backend", "address"}
+    assert [c.name for c in COMMANDS] == list(
+        build_parser()._subparsers._group_actions[0].choices)
+    for cmd in COMMANDS:
+        plain = set(_plain_dests(cmd))
+        if cmd.config:
+            assert dataclasses.is_dataclass(_resolve(cmd.config)), cmd.name
+        given = {"run": base | plain, "load": {"path", "overrides"} | base | plain,
+                 "text": {"res", "cfg", "out", "minutes"} | plain,
+                 "out": {"cfg"} | plain}
+        for role in given:
+            name = getattr(cmd, role)
+            if name is None or (role == "out" and ":" not in name):
+                continue
+            params = inspect.signature(_resolve(name)).parameters.values()
+            needed = {p.name for p in params if p.default is inspect.Parameter.empty}
+            assert needed <= given[role], (cmd.name, role, needed - given[role])

@@ -95,3 +95,18 @@ def test_sim_and_mpc_never_import_torch():
                 names = ([a.name for a in node.names] if isinstance(node, ast.Import) else
                          [node.module or ""] if isinstance(node, ast.ImportFrom) else [])
                 assert not any(n.split(".")[0] == "torch" for n in names), f
+
+
+def test_markdown_tables_have_one_writer():
+    """A table's rule is written by experiments.tables.header only, so it cannot be counted
+    wrong by hand (a string literal that starts with a rule, anywhere else, fails)."""
+    found = []
+    for pkg in PACKAGES:
+        for f in (ROOT / pkg).rglob("*.py"):
+            if f.relative_to(ROOT).as_posix() == "experiments/tables.py":
+                continue
+            for node in ast.walk(ast.parse(f.read_text())):
+                if (isinstance(node, ast.Constant) and isinstance(node.value, str)
+                        and node.value.lstrip().startswith("|---")):
+                    found.append(f"{f.relative_to(ROOT)}:{node.lineno}")
+    assert found == []
