@@ -315,6 +315,10 @@ COMMANDS = (
         run="experiments.protocol:run_protocol", config="experiments.protocol:ProtocolConfig",
         load="experiments.protocol:load_protocol",
         config_help="protocol file (default experiments/configs/protocol.toml)",
+        args=(("--unit", {"dest": "units", "metavar": "UNIT", "action": "append",
+                          "default": [], "help": "run only this unit (repeat): references "
+                          "or <variant>-s<seed>; default: every unit not yet in "
+                          "results/<name>/units"}),),
         out="runs/protocol-{cfg.name}", text="experiments.protocol:summary_text",
         example="fump protocol --config experiments/configs/protocol.toml --out runs/protocol"),
     Command(

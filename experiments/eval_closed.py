@@ -198,8 +198,35 @@ def aggregate(records: list[dict], cfg: EvalClosedConfig) -> dict:
     """Per planner and split: mean sub-scores, success and collision rates, failures; per
     planner: abilities and their mean."""
     planners = list(dict.fromkeys(r["planner"] for r in records))
-    out: dict = {"splits": {}, "abilities": {}}
-    for split in cfg.splits:
+    out: dict = {"splits": split_tables(records, cfg.splits), "abilities": {}}
+    for p in planners:
+        ab = {}
+        for name, fams in ABILITIES.items():
+            rs = [r for r in records if r["planner"] == p and r["family"] in fams]
+            if rs:
+                ab[name] = float(np.mean([r["scores"]["success"] for r in rs]))
+        ab["mean"] = float(np.mean(list(ab.values()))) if ab else float("nan")
+        out["abilities"][p] = ab
+    out["over_seeds"] = over_seeds(records, cfg)
+    out["adversarial_collisions"] = adversarial_collisions(records)
+    out["timing"] = {}
+    for p in planners:
+        rs = [r for r in records if r["planner"] == p]
+        tot = {k: sum(r["timings"][k] for r in rs) for k in rs[0]["timings"]}
+        sim_s = tot.pop("simulated")
+        wall = sum(tot.values())
+        out["timing"][p] = {"real_time_factor": sim_s / max(wall, 1e-9),
+                            "shares": {k: v / max(wall, 1e-9) for k, v in tot.items()}}
+    return out
+
+
+def split_tables(records: list[dict], splits: tuple[str, ...]) -> dict:
+    """{split: {planner: row}}: per planner the mean sub-scores, success and collision rates,
+    failures and lane changes over the split's episodes (the records need their scores,
+    collisions, planner_failures and tracker_fallbacks)."""
+    planners = list(dict.fromkeys(r["planner"] for r in records))
+    out: dict = {}
+    for split in splits:
         fams = set(SPLITS[split])
         table = {}
         for p in planners:
@@ -229,25 +256,7 @@ def aggregate(records: list[dict], cfg: EvalClosedConfig) -> dict:
                            needed=int(needed.sum()),
                            changed_unneeded=int((changed & ~needed).sum()))
             table[p] = row
-        out["splits"][split] = table
-    for p in planners:
-        ab = {}
-        for name, fams in ABILITIES.items():
-            rs = [r for r in records if r["planner"] == p and r["family"] in fams]
-            if rs:
-                ab[name] = float(np.mean([r["scores"]["success"] for r in rs]))
-        ab["mean"] = float(np.mean(list(ab.values()))) if ab else float("nan")
-        out["abilities"][p] = ab
-    out["over_seeds"] = over_seeds(records, cfg)
-    out["adversarial_collisions"] = adversarial_collisions(records)
-    out["timing"] = {}
-    for p in planners:
-        rs = [r for r in records if r["planner"] == p]
-        tot = {k: sum(r["timings"][k] for r in rs) for k in rs[0]["timings"]}
-        sim_s = tot.pop("simulated")
-        wall = sum(tot.values())
-        out["timing"][p] = {"real_time_factor": sim_s / max(wall, 1e-9),
-                            "shares": {k: v / max(wall, 1e-9) for k, v in tot.items()}}
+        out[split] = table
     return out
 
 

@@ -14,8 +14,14 @@ anything runs. One resumable command runs all of it:
    scene, a two-level bootstrap over seeds and scenes, Holm's correction over the endpoints
    (one family), the expected-by-chance line, the smallest detectable difference and the
    seeds the target differences need;
-5. the small result files (findings, per-planner summaries, per-seed values; no checkpoints
-   or episodes) in ``results/<name>/``, to be committed, and ``findings.md``.
+5. the small result files (findings, per-planner summaries, per-seed values, each unit's
+   episode scores; no checkpoints or logs) in ``results/<name>/``, to be committed, and
+   ``findings.md``.
+
+It runs in units (the rule references; each variant × seed), and a unit's scores are kept
+in ``results/<name>/units/`` as soon as it is done, so a protocol longer than one session
+on this machine is run over several (``--unit`` chooses what runs now); the statistics
+come from the committed unit files once all of them are there.
 
 A test root that is a dev seed is refused, and every result records its split.
 """
@@ -188,33 +194,100 @@ def conditions(cfg: ProtocolConfig) -> list[tuple[str, str, int, dict]]:
             ("dev", "dev", cfg.dev_seeds[0], {})]
 
 
+REFERENCES_UNIT = "references"
+"""The unit of the rule references (the other units are ``<variant>-s<seed>``)."""
+UNIT_KEYS = ("family", "k", "seed", "planner", "spec", "scores", "collisions",
+             "planner_failures", "tracker_fallbacks", "train_seed", "recipe", "recipe_fields",
+             "reference_progress", "lane_changes", "reference_lane_changes")
+"""What a unit file keeps of an episode record: what the statistics and the summary tables
+read (no logs, plans or predictions)."""
+
+
+def protocol_units(cfg: ProtocolConfig) -> list[str]:
+    """Every unit of the protocol, in order: the references, then each variant's seeds."""
+    return [REFERENCES_UNIT] + [f"{v}-s{s}" for v, n in cfg.seeds.items() for s in range(n)]
+
+
+def protocol_hash(cfg: ProtocolConfig) -> str:
+    """sha256 of the resolved protocol: every unit of one protocol run carries it."""
+    import hashlib
+
+    from experiments.config import to_dict
+
+    return hashlib.sha256(json.dumps(to_dict(cfg), sort_keys=True, default=str)
+                          .encode()).hexdigest()
+
+
+def _unit_of(record: dict, checkpoints: dict[str, str]) -> str:
+    return checkpoints.get(record.get("spec"), REFERENCES_UNIT)
+
+
+def load_units(folder: Path, cfg: ProtocolConfig) -> dict[str, dict]:
+    """The finished units under ``folder`` (results/<name>/units), each checked to belong to
+    this protocol and to the same demonstrations as the others."""
+    found = {}
+    for path in sorted(Path(folder).glob("*.json")):
+        unit = json.loads(path.read_text())
+        if unit.get("protocol_sha256") != protocol_hash(cfg):
+            raise ValueError(f"{path}: a unit of another protocol (its protocol.toml "
+                             f"differs from {cfg.name}'s): move it away or restore the file")
+        found[unit["unit"]] = unit
+    data = {u["data_sha256"] for u in found.values() if u.get("data_sha256")}
+    if len(data) > 1:
+        raise ValueError(f"{folder}: its units were trained on different demonstrations "
+                         f"(manifest sha256 {sorted(data)})")
+    return found
+
+
 def run_protocol(cfg: ProtocolConfig, out: Path, progress: bool = True,
                  results: Path | None = None, train_overrides: tuple[str, ...] = (),
-                 data_overrides: tuple[str, ...] = (), only: tuple[str, ...] = ()) -> dict:
+                 data_overrides: tuple[str, ...] = (), only: tuple[str, ...] = (),
+                 units: tuple[str, ...] = ()) -> dict:
     """Every stage (module docstring), resumable; returns the findings. ``results``: where
     the small result files go (default ``results/<name>``); the overrides shrink the
-    training and the data, and ``only`` the conditions (``test`` at least), for tests."""
-    from experiments.eval_closed import EvalClosedConfig, run_eval_closed
+    training and the data, and ``only`` the conditions (``test`` at least), for tests.
+
+    The protocol runs in units (:func:`protocol_units`): the rule references, and each
+    variant × seed (its training and its episodes). A finished unit's episodes, without
+    logs, are written to ``results/<name>/units/<unit>.json`` (commit them): a unit found
+    there is not run again, so the protocol can be run over several sessions, ``units``
+    naming the ones to run now (default: all that are missing). The statistics are
+    computed from the unit files once every unit is there; until then the result says
+    which units are missing."""
+    from experiments.eval_closed import EvalClosedConfig, over_seeds, run_eval_closed, split_tables
     from experiments.generate import GenerateConfig, check_splits, generate
     from experiments.study import train_job
     from experiments.train import TrainConfig
+    from sim.files import sha256_file
 
+    every = protocol_units(cfg)
+    unknown = [u for u in units if u not in every]
+    if unknown:
+        raise ValueError(f"protocol: no unit {unknown[0]!r}; the units of {cfg.name}: "
+                         f"{', '.join(every)}")
+    dest = Path(results) if results is not None else RESULTS_DIR / cfg.name
+    unit_dir = dest / "units"
+    done = load_units(unit_dir, cfg)
+    todo = [u for u in (units or every) if u not in done]
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     save_toml(out / "protocol.toml", cfg)
-    gen = load_config(GenerateConfig, None, [f"scenes={cfg.data_scenes}",
-                                             f'route="{cfg.route}"', *data_overrides])
-    check_splits(gen)
-    data = out / "data"
-    generate(gen, data, workers=cfg.workers, progress=progress)
+    learned = [u for u in todo if u != REFERENCES_UNIT]
+    data, data_sha = out / "data", None
+    if learned:
+        gen = load_config(GenerateConfig, None, [f"scenes={cfg.data_scenes}",
+                                                 f'route="{cfg.route}"', *data_overrides])
+        check_splits(gen)
+        generate(gen, data, workers=cfg.workers, progress=progress)
+        data_sha = sha256_file(data / "manifest.json")
     recipe = CONFIG_DIR / f"{cfg.recipe}.toml"
     jobs = []
-    for v, n in cfg.seeds.items():
-        for s in range(n):
-            tc = load_config(TrainConfig, recipe, [f"data={json.dumps(str(data))}",
-                                                   f'model.variant="{v}"', f"seed={s}",
-                                                   *train_overrides])
-            jobs.append((f"{v}-s{s}", tc, str(out / "train" / f"{v}-s{s}")))
+    for u in learned:
+        v, _, s = u.rpartition("-s")
+        tc = load_config(TrainConfig, recipe, [f"data={json.dumps(str(data))}",
+                                               f'model.variant="{v}"', f"seed={s}",
+                                               *train_overrides])
+        jobs.append((u, tc, str(out / "train" / u)))
     if cfg.workers > 1 and len(jobs) > 1:
         import multiprocessing as mp
 
@@ -223,38 +296,75 @@ def run_protocol(cfg: ProtocolConfig, out: Path, progress: bool = True,
     else:
         for job in jobs:
             train_job(job)
-    ckpts = tuple(str(Path(run) / "last.pt") for _, _, run in jobs)
+    checkpoints = {str(Path(run) / "last.pt"): u for u, _, run in jobs}
+    planners = (*(cfg.references if REFERENCES_UNIT in todo else ()), *checkpoints)
     base_cl = replace(cfg.closed_loop, route=cfg.route)
-    found: dict = {"protocol": cfg.name, "route": cfg.route, "conditions": {}}
-    for name, split, seed, scenario in conditions(cfg):
-        if only and name not in only:
+    new: dict[str, dict] = {u: {} for u in todo}
+    for name, _, seed, scenario in conditions(cfg):
+        if (only and name not in only) or not planners:
             continue
         cl = replace(base_cl, scenario=replace(base_cl.scenario, **{
             k: tuple(v) if isinstance(v, list) else v for k, v in scenario.items()}))
-        ec = EvalClosedConfig(planners=(*cfg.references, *ckpts), splits=cfg.splits,
-                              episodes=cfg.episodes, seed=seed, closed_loop=cl)
-        res = run_eval_closed(ec, out / name, workers=cfg.workers, progress=progress,
-                              sealed=True)
-        records = [json.loads(p.read_text()) for p in sorted((out / name / "episodes")
-                                                             .glob("*.json"))]
+        ec = EvalClosedConfig(planners=planners, splits=cfg.splits, episodes=cfg.episodes,
+                              seed=seed, closed_loop=cl)
+        run_eval_closed(ec, out / name, workers=cfg.workers, progress=progress, sealed=True)
+        for path in sorted((out / name / "episodes").glob("*.json")):
+            r = json.loads(path.read_text())
+            unit = _unit_of(r, checkpoints)
+            if unit in new and (r.get("spec") in planners):
+                kept = {k: r[k] for k in UNIT_KEYS if k in r}
+                if unit != REFERENCES_UNIT:  # one recipe and one name in every session (the
+                    # run folder, its data path and the planners beside it are its own)
+                    kept.update(recipe=f"{cfg.recipe}@{data_sha[:12]}", spec=f"{unit}/last.pt",
+                                planner=f"{unit.rpartition('-s')[0]}@{unit}",
+                                recipe_fields={"recipe": cfg.recipe, "data_sha256": data_sha})
+                new[unit].setdefault(name, []).append(kept)
+    from experiments.config import provenance
+
+    unit_dir.mkdir(parents=True, exist_ok=True)
+    for u, conds in new.items():
+        rec = {"unit": u, "protocol": cfg.name, "protocol_sha256": protocol_hash(cfg),
+               "data_sha256": data_sha if u != REFERENCES_UNIT else None,
+               "provenance": provenance(), "conditions": conds}
+        write_json(unit_dir / f"{u}.json", rec)
+        done[u] = rec
+    save_toml(dest / "protocol.toml", cfg)
+    missing = [u for u in every if u not in done]
+    if missing:
+        return {"protocol": cfg.name, "units_done": [u for u in every if u in done],
+                "units_missing": missing,
+                "findings": f"{len(every) - len(missing)} of {len(every)} units of "
+                            f"{cfg.name} are done; missing: {', '.join(missing)} (run "
+                            f"fump protocol again, --unit to choose; the statistics come "
+                            f"when every unit is there)"}
+    found: dict = {"protocol": cfg.name, "route": cfg.route, "conditions": {},
+                   "units": {u: {"provenance": done[u]["provenance"]} for u in every}}
+    for name, split, seed, scenario in conditions(cfg):
+        records = [r for u in every for r in done[u]["conditions"].get(name, [])]
+        if not records:
+            continue
         prim = primary_endpoints(records, cfg)
+        shown = [r for r in records if r.get("spec") in cfg.references
+                 or r.get("train_seed") is not None]
         found["conditions"][name] = {
             "split": split, "root_seed": seed, "scenario": scenario,
-            "scenes": res["scenes"], "primary": prim,
+            "scenes": len({(r["family"], r["k"]) for r in records}), "primary": prim,
             "exploratory": name != "test",
             "summary": {s: {p: {k: row.get(k) for k in KEYS} for p, row in t.items()}
-                        for s, t in res["splits"].items()},
-            "over_seeds": res["over_seeds"]}
+                        for s, t in split_tables(shown, cfg.splits).items()},
+            "over_seeds": over_seeds(shown, EvalClosedConfig(splits=cfg.splits))}
     found["findings"] = findings_paragraph(found["conditions"]["test"]["primary"])
-    dest = Path(results) if results is not None else RESULTS_DIR / cfg.name
-    dest.mkdir(parents=True, exist_ok=True)
     write_json(dest / "findings.json", found)
-    save_toml(dest / "protocol.toml", cfg)
     write_atomic(dest / "findings.md", "# Findings\n\n" + found["findings"] + "\n")
     return found
 
 
 def summary_text(res: dict, cfg: ProtocolConfig, out: Path) -> str:
-    """What ``fump protocol`` prints: the findings, and where the result files are."""
+    """What ``fump protocol`` prints: the findings (or the units still missing), and where
+    the result files are."""
+    where = f"results/{cfg.name}/"
+    if "units_missing" in res:
+        return (f"{res['findings']}\nwrote {out}/ (data, train, test, test-dense, dev) and "
+                f"{where}units/ (one file per finished unit: commit them)")
     return (f"{res['findings']}\nwrote {out}/ (data, train, test, test-dense, dev) and "
-            f"results/{cfg.name}/ (findings.json, findings.md, protocol.toml: commit these)")
+            f"{where} (units/, findings.json, findings.md, protocol.toml: commit these)")

@@ -2,6 +2,7 @@
 miniature run end to end on real generated data."""
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -12,6 +13,7 @@ from experiments.protocol import (
     findings_paragraph,
     load_protocol,
     primary_endpoints,
+    protocol_units,
     run_protocol,
 )
 
@@ -100,8 +102,9 @@ def test_primary_endpoints_on_known_outcomes():
 
 def test_a_miniature_protocol_runs_end_to_end(tmp_path):
     """Tiny data and training, two seeds per compared variant, the adversarial split only,
-    the test condition only: the findings, the per-seed values and the split land in the
-    results folder."""
+    the test condition only, run in units over two "sessions" that share nothing but the
+    results folder: the findings, the per-seed values and the split land there, and a
+    rerun finds every unit and gives the same findings."""
     from experiments.runtime.closed_loop import ClosedLoopConfig
     from sim.scenarios import ScenarioConfig
 
@@ -112,14 +115,22 @@ def test_a_miniature_protocol_runs_end_to_end(tmp_path):
                          targets=(0.05, 0.027),
                          closed_loop=ClosedLoopConfig(scenario=ScenarioConfig(duration=8.0),
                                                       goal_time=6.0))
-    tiny = {"progress": False, "results": tmp_path / "results", "only": ("test",),
+    results = tmp_path / "results"
+    tiny = {"progress": False, "results": results, "only": ("test",),
             "data_overrides": ("split=[0.5, 0.5, 0.0]", "scenes_per_shard=2",
                                "scenario.duration=7.0"),
             "train_overrides": ("steps=2", "batch_size=4", "val_every=2", "log_every=1",
                                 "warmup=1", "select_every=0", "model.d_model=16",
                                 "model.heads=2")}
-    res = run_protocol(cfg, tmp_path / "run", **tiny)
-    saved = json.loads((tmp_path / "results" / "findings.json").read_text())
+    assert protocol_units(cfg) == ["references", "ego_only-s0", "ego_only-s1", "fump-s0",
+                                   "fump-s1"]
+    first = run_protocol(cfg, tmp_path / "session-1", **tiny,
+                         units=("references", "fump-s0", "ego_only-s1"))
+    assert first["units_missing"] == ["ego_only-s0", "fump-s1"]
+    assert "3 of 5 units" in first["findings"] and not (results / "findings.json").exists()
+    res = run_protocol(cfg, tmp_path / "session-2", **tiny)
+    assert not (tmp_path / "session-2" / "train" / "fump-s0").exists()  # not trained again
+    saved = json.loads((results / "findings.json").read_text())
     test = saved["conditions"]["test"]
     assert test["split"] == "test" and test["root_seed"] == cfg.test_seed
     assert not test["exploratory"] and test["scenes"] == 4
@@ -129,10 +140,21 @@ def test_a_miniature_protocol_runs_end_to_end(tmp_path):
         assert len(r["baseline_per_seed"]) == 2 and len(r["treatment_per_seed"]) == 2
         assert 0.0 <= r["p_holm"] <= 1.0 and r["detectable"] >= 0.0
     assert res["findings"] == saved["findings"] and "Holm" in saved["findings"]
-    assert (tmp_path / "results" / "findings.md").read_text().startswith("# Findings")
-    # A rerun resumes: every episode and checkpoint is found, the same findings.
-    again = run_protocol(cfg, tmp_path / "run", **tiny)
+    assert (results / "findings.md").read_text().startswith("# Findings")
+    # Every seed's planner keeps its unit's name, whichever session drove it.
+    assert sorted(test["summary"]["adversarial"]) == [
+        "constant_velocity", "ego_only@ego_only-s0", "ego_only@ego_only-s1", "fump@fump-s0",
+        "fump@fump-s1"]
+    unit = json.loads((results / "units" / "fump-s0.json").read_text())
+    assert unit["data_sha256"] and "log" not in unit["conditions"]["test"][0]
+    # A rerun resumes: every unit is found in the results, the same findings.
+    again = run_protocol(cfg, tmp_path / "session-3", **tiny)
     assert again["conditions"]["test"]["primary"] == prim
+    assert not (tmp_path / "session-3" / "data").exists()
+    with pytest.raises(ValueError, match="no unit 'fump-s7'"):
+        run_protocol(cfg, tmp_path / "x", **tiny, units=("fump-s7",))
+    with pytest.raises(ValueError, match="a unit of another protocol"):
+        run_protocol(dataclasses.replace(cfg, episodes=2), tmp_path / "y", **tiny)
 
 
 def test_only_the_protocol_runs_the_sealed_test_scenes(tmp_path, capsys, monkeypatch):
