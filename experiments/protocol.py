@@ -218,6 +218,25 @@ def protocol_hash(cfg: ProtocolConfig) -> str:
                           .encode()).hexdigest()
 
 
+CODE_PARTS = ("sim", "models", "planners", "mpc", "experiments")
+"""The packages whose source decides a unit's numbers (every file of them is hashed, so a
+change anywhere in them keeps the units before it apart from the ones after it)."""
+
+
+def code_hash() -> str:
+    """sha256 of the source (``*.py``, ``*.toml``, ``*.json``) of :data:`CODE_PARTS`, by path:
+    the units of one protocol run must come from the same code."""
+    import hashlib
+
+    root = Path(__file__).resolve().parents[1]
+    h = hashlib.sha256()
+    for part in CODE_PARTS:
+        for f in sorted((root / part).rglob("*")):
+            if f.suffix in (".py", ".toml", ".json") and "__pycache__" not in f.parts:
+                h.update(f.relative_to(root).as_posix().encode() + b"\0" + f.read_bytes())
+    return h.hexdigest()
+
+
 def _unit_of(record: dict, checkpoints: dict[str, str]) -> str:
     return checkpoints.get(record.get("spec"), REFERENCES_UNIT)
 
@@ -231,6 +250,12 @@ def load_units(folder: Path, cfg: ProtocolConfig) -> dict[str, dict]:
         if unit.get("protocol_sha256") != protocol_hash(cfg):
             raise ValueError(f"{path}: a unit of another protocol (its protocol.toml "
                              f"differs from {cfg.name}'s): move it away or restore the file")
+        if unit.get("code_sha256") != code_hash():
+            raise ValueError(f"{path}: a unit run by other code (sim/, models/, planners/, "
+                             f"mpc/ or experiments/ changed since, commit "
+                             f"{unit['provenance'].get('commit')}): the units of one protocol "
+                             f"run come from one code; rerun it (delete the file) or check "
+                             f"that commit out")
         found[unit["unit"]] = unit
     data = {u["data_sha256"] for u in found.values() if u.get("data_sha256")}
     if len(data) > 1:
@@ -251,9 +276,10 @@ def run_protocol(cfg: ProtocolConfig, out: Path, progress: bool = True,
     variant × seed (its training and its episodes). A finished unit's episodes, without
     logs, are written to ``results/<name>/units/<unit>.json`` (commit them): a unit found
     there is not run again, so the protocol can be run over several sessions, ``units``
-    naming the ones to run now (default: all that are missing). The statistics are
-    computed from the unit files once every unit is there; until then the result says
-    which units are missing."""
+    naming the ones to run now (default: all that are missing). Units of another protocol
+    file or other code (:func:`code_hash`) are refused. The statistics are computed from
+    the unit files once every unit is there; until then the result says which units are
+    missing."""
     from experiments.eval_closed import EvalClosedConfig, over_seeds, run_eval_closed, split_tables
     from experiments.generate import GenerateConfig, check_splits, generate
     from experiments.study import train_job
@@ -324,6 +350,7 @@ def run_protocol(cfg: ProtocolConfig, out: Path, progress: bool = True,
     unit_dir.mkdir(parents=True, exist_ok=True)
     for u, conds in new.items():
         rec = {"unit": u, "protocol": cfg.name, "protocol_sha256": protocol_hash(cfg),
+               "code_sha256": code_hash(),
                "data_sha256": data_sha if u != REFERENCES_UNIT else None,
                "provenance": provenance(), "conditions": conds}
         write_json(unit_dir / f"{u}.json", rec)

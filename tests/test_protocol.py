@@ -155,6 +155,11 @@ def test_a_miniature_protocol_runs_end_to_end(tmp_path):
         run_protocol(cfg, tmp_path / "x", **tiny, units=("fump-s7",))
     with pytest.raises(ValueError, match="a unit of another protocol"):
         run_protocol(dataclasses.replace(cfg, episodes=2), tmp_path / "y", **tiny)
+    # A unit from other code is refused too: the units of one run come from one code.
+    path = results / "units" / "fump-s1.json"
+    path.write_text(json.dumps({**json.loads(path.read_text()), "code_sha256": "0" * 64}))
+    with pytest.raises(ValueError, match="fump-s1.json: a unit run by other code"):
+        run_protocol(cfg, tmp_path / "z", **tiny)
 
 
 def test_only_the_protocol_runs_the_sealed_test_scenes(tmp_path, capsys, monkeypatch):
