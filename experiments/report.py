@@ -450,7 +450,7 @@ def ablation_markdown(eo: dict | None, ec: dict | None,
     lines = ["## Ablation over training seeds", "",
              "Mean ± 95 % t-interval over the training seeds (n in the second column); open "
              "loop on the validation split, closed loop on the test scenes of each split.", "",
-             "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+             *header(*head)]
     any_row = False
     for v in variants:
         st = (eo or {}).get("seeds", {}).get(v, {})

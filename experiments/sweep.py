@@ -29,6 +29,7 @@ import numpy as np
 
 from experiments.config import apply_overrides, from_dict, save_toml, to_dict, write_json
 from experiments.runtime.closed_loop import ClosedLoopConfig
+from experiments.tables import header
 from experiments.train import TrainConfig
 from sim.files import write_atomic
 
@@ -290,9 +291,8 @@ def markdown(res: dict) -> str:
     if len(res.get("sources", [])) > 1:
         lines += ["Cells joined from the sweeps " + ", ".join(f"`{s}`" for s in res["sources"])
                   + " (the same grid keys, split and test scenes).", ""]
-    lines += ["| " + " | ".join(k.split(".")[-1] for k in keys) + " | ego state | seeds | "
-             "train scenes | val L2 avg [m] | PDMS | success | DAC | CI over | episodes |",
-             "|" + "---|" * (len(keys) + 9)]
+    lines += header(*(k.split(".")[-1] for k in keys), "ego state", "seeds", "train scenes",
+                    "val L2 avg [m]", "PDMS", "success", "DAC", "CI over", "episodes")
     for r in res["rows"]:
         vals = " | ".join(value_text(k, r["values"][k]) for k in keys)
         state = "true (oracle)" if r["oracle"] else "model's"

@@ -107,6 +107,7 @@ def test_markdown_tables_have_one_writer():
                 continue
             for node in ast.walk(ast.parse(f.read_text())):
                 if (isinstance(node, ast.Constant) and isinstance(node.value, str)
-                        and node.value.lstrip().startswith("|---")):
+                        and (node.value.lstrip().startswith("|---")
+                             or node.value.strip() == "---|")):
                     found.append(f"{f.relative_to(ROOT)}:{node.lineno}")
     assert found == []
