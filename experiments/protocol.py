@@ -371,15 +371,13 @@ def run_protocol(cfg: ProtocolConfig, out: Path, progress: bool = True,
         if not records:
             continue
         prim = primary_endpoints(records, cfg)
-        shown = [r for r in records if r.get("spec") in cfg.references
-                 or r.get("train_seed") is not None]
         found["conditions"][name] = {
             "split": split, "root_seed": seed, "scenario": scenario,
             "scenes": len({(r["family"], r["k"]) for r in records}), "primary": prim,
             "exploratory": name != "test",
             "summary": {s: {p: {k: row.get(k) for k in KEYS} for p, row in t.items()}
-                        for s, t in split_tables(shown, cfg.splits).items()},
-            "over_seeds": over_seeds(shown, EvalClosedConfig(splits=cfg.splits))}
+                        for s, t in split_tables(records, cfg.splits).items()},
+            "over_seeds": over_seeds(records, EvalClosedConfig(splits=cfg.splits))}
     found["findings"] = findings_paragraph(found["conditions"]["test"]["primary"])
     write_json(dest / "findings.json", found)
     write_atomic(dest / "findings.md", "# Findings\n\n" + found["findings"] + "\n")
