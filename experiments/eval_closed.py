@@ -649,10 +649,14 @@ def scene_split(seed: int) -> str:
 
 def run_eval_closed(cfg: EvalClosedConfig, out: Path, workers: int = 1,
                     progress: bool = True, backend: str = "local",
-                    address: str | None = None, sealed: bool = False) -> dict:
+                    address: str | None = None, sealed: bool = False,
+                    reference_progress: dict[tuple[str, int], float] | None = None) -> dict:
     """Run every planner on every scene (resumable), aggregate, write the report;
     ``backend`` / ``address``: where the scenes run (experiments.runtime.tasks). The sealed test
-    root is refused unless ``sealed`` (``fump protocol``); the result records its split."""
+    root is refused unless ``sealed`` (``fump protocol``); the result records its split.
+    ``reference_progress``: PDM-Closed's progress on scenes (family, k) from an earlier run
+    of the same scenes and closed loop (the protocol's references unit); where one is given
+    and PDM-Closed is not among the planners, it is not driven again."""
     from tqdm import tqdm
 
     split = scene_split(cfg.seed)
@@ -682,12 +686,19 @@ def run_eval_closed(cfg: EvalClosedConfig, out: Path, workers: int = 1,
             raise ValueError(f"animate {spec!r}: no planner of this run is called "
                              f"{spec.split(':')[0]!r}; the run's planners: {names}")
     tasks = [(f, k) for f in cfg.families for k in range(cfg.episodes)]
+    given = reference_progress if REFERENCE not in cfg.planners and reference_progress else {}
+
+    def wanted(f: str, k: int, n: str) -> bool:  # PDM-Closed is not driven where given
+        return not (n == REFERENCE and (f, k) in given)
+
     todo = []  # per scene the planners without a stored episode (a planner added to a run
     for f, k in tasks:  # runs on the scenes alone; the others are kept)
-        missing = tuple(n for n in names if not _episode_path(out, f, k, n).exists())
+        missing = tuple(n for n in names if wanted(f, k, n)
+                        and not _episode_path(out, f, k, n).exists())
         if missing:
             ref = _episode_path(out, f, k, REFERENCE)
-            ref_progress = (json.loads(ref.read_text())["scores"]["progress"]
+            ref_progress = (given[(f, k)] if (f, k) in given else
+                            json.loads(ref.read_text())["scores"]["progress"]
                             if REFERENCE not in missing else None)
             todo.append((f, k, missing, ref_progress))
     t0 = time.perf_counter()
@@ -709,7 +720,7 @@ def run_eval_closed(cfg: EvalClosedConfig, out: Path, workers: int = 1,
     bar.close()
     wall = time.perf_counter() - t0
     records = [json.loads(_episode_path(out, f, k, n).read_text())
-               for f, k in tasks for n in names]
+               for f, k in tasks for n in names if wanted(f, k, n)]
     shown = [n for n, s in zip(names, _WORKER["specs"], strict=True) if s in cfg.planners]
     res = aggregate([r for r in records if r["planner"] in shown], cfg)
     res["wall_s"] = wall

@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from experiments.config import CONFIG_DIR, load_config, save_toml, write_json
-from experiments.eval_closed import DEV_SEEDS
+from experiments.eval_closed import DEV_SEEDS, REFERENCE
 from experiments.runtime.closed_loop import ClosedLoopConfig
 from experiments.stats import ALPHA, expected_by_chance, holm
 from sim.files import write_atomic
@@ -333,11 +333,16 @@ def run_protocol(cfg: ProtocolConfig, out: Path, progress: bool = True,
             k: tuple(v) if isinstance(v, list) else v for k, v in scenario.items()}))
         ec = EvalClosedConfig(planners=planners, splits=cfg.splits, episodes=cfg.episodes,
                               seed=seed, closed_loop=cl)
-        run_eval_closed(ec, out / name, workers=cfg.workers, progress=progress, sealed=True)
+        refs = done.get(REFERENCES_UNIT, {}).get("conditions", {}).get(name, [])
+        known = {(r["family"], r["k"]): r["scores"]["progress"] for r in refs
+                 if r["planner"] == REFERENCE}  # PDM-Closed's EP reference, kept
+        run_eval_closed(ec, out / name, workers=cfg.workers, progress=progress, sealed=True,
+                        reference_progress=known)
         for path in sorted((out / name / "episodes").glob("*.json")):
             r = json.loads(path.read_text())
             unit = _unit_of(r, checkpoints)
-            if unit in new and (r.get("spec") in planners):
+            if unit in new and (r.get("spec") in planners or (unit == REFERENCES_UNIT and
+                                                              r["planner"] == REFERENCE)):
                 kept = {k: r[k] for k in UNIT_KEYS if k in r}
                 if unit != REFERENCES_UNIT:  # one recipe and one name in every session (the
                     # run folder, its data path and the planners beside it are its own)
@@ -371,13 +376,17 @@ def run_protocol(cfg: ProtocolConfig, out: Path, progress: bool = True,
         if not records:
             continue
         prim = primary_endpoints(records, cfg)
+        # The references unit keeps PDM-Closed (every planner's EP reference) even where it
+        # is not one of cfg.references; the tables show the protocol's planners.
+        shown = [r for r in records
+                 if r.get("train_seed") is not None or r.get("spec") in cfg.references]
         found["conditions"][name] = {
             "split": split, "root_seed": seed, "scenario": scenario,
             "scenes": len({(r["family"], r["k"]) for r in records}), "primary": prim,
             "exploratory": name != "test",
             "summary": {s: {p: {k: row.get(k) for k in KEYS} for p, row in t.items()}
-                        for s, t in split_tables(records, cfg.splits).items()},
-            "over_seeds": over_seeds(records, EvalClosedConfig(splits=cfg.splits))}
+                        for s, t in split_tables(shown, cfg.splits).items()},
+            "over_seeds": over_seeds(shown, EvalClosedConfig(splits=cfg.splits))}
     found["findings"] = findings_paragraph(found["conditions"]["test"]["primary"])
     write_json(dest / "findings.json", found)
     write_atomic(dest / "findings.md", "# Findings\n\n" + found["findings"] + "\n")

@@ -130,6 +130,16 @@ def test_a_miniature_protocol_runs_end_to_end(tmp_path):
     assert "3 of 5 units" in first["findings"] and not (results / "findings.json").exists()
     res = run_protocol(cfg, tmp_path / "session-2", **tiny)
     assert not (tmp_path / "session-2" / "train" / "fump-s0").exists()  # not trained again
+    # PDM-Closed, the EP reference, was driven once: the second sitting reads its progress
+    # from the references unit.
+    assert not list((tmp_path / "session-2" / "test" / "episodes").glob("*pdm_closed*"))
+    refs = json.loads((results / "units" / "references.json").read_text())
+    pdm = {(r["family"], r["k"]): r["scores"]["progress"]
+           for r in refs["conditions"]["test"] if r["planner"] == "pdm_closed"}
+    late = json.loads((results / "units" / "fump-s1.json").read_text())["conditions"]["test"]
+    early = json.loads((results / "units" / "fump-s0.json").read_text())["conditions"]["test"]
+    assert len(pdm) == 4 and all(r["reference_progress"] == pdm[r["family"], r["k"]]
+                                 for r in late + early)
     saved = json.loads((results / "findings.json").read_text())
     test = saved["conditions"]["test"]
     assert test["split"] == "test" and test["root_seed"] == cfg.test_seed
