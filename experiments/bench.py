@@ -128,25 +128,17 @@ def bench_mpc() -> None:
     print("| mean lateral | " + " | ".join(means) + " |")
 
 
-def main(target: str, seconds: float = 2.0, backend: str = "local") -> int:
-    if target == "sim":
-        cfg = WorldConfig()
-        print(f"World benchmark: dt_phys {cfg.dt_phys * 1e3:.0f} ms, control {1 / cfg.dt_ctrl:.0f}"
-              f" Hz ({cfg.substeps} substeps per mj_step call), one thread")
-        print(*header("vehicles", "vehicle-steps/s", "physics steps/s", "x real time",
-                      "raw mj_step x real time", "project overhead vs raw"), sep="\n")
-        for r in bench_sim(seconds):
-            print(f"| {r['vehicles']} | {r['vehicle_steps_per_s']:,.0f} | {r['steps_per_s']:,.0f} |"
-                  f" {r['rtf']:.1f} | {r['raw_rtf']:.1f} | {r['overhead'] * 100:+.1f} % |")
-        print("targets: 16 vehicles >= 20x real time; overhead <= 25 %")
-        return 0
-    if target == "mpc":
-        bench_mpc()
-        return 0
-    if target == "generate":
-        bench_generate(scenes=max(int(seconds * 4), 8), backend=backend)
-        return 0
-    raise ValueError(f"unknown benchmark {target!r}")
+def print_sim(seconds: float) -> None:
+    """``fump bench sim``: World.step against raw mj_step, 1-32 vehicles."""
+    cfg = WorldConfig()
+    print(f"World benchmark: dt_phys {cfg.dt_phys * 1e3:.0f} ms, control {1 / cfg.dt_ctrl:.0f}"
+          f" Hz ({cfg.substeps} substeps per mj_step call), one thread")
+    print(*header("vehicles", "vehicle-steps/s", "physics steps/s", "x real time",
+                  "raw mj_step x real time", "project overhead vs raw"), sep="\n")
+    for r in bench_sim(seconds):
+        print(f"| {r['vehicles']} | {r['vehicle_steps_per_s']:,.0f} | {r['steps_per_s']:,.0f} |"
+              f" {r['rtf']:.1f} | {r['raw_rtf']:.1f} | {r['overhead'] * 100:+.1f} % |")
+    print("targets: 16 vehicles >= 20x real time; overhead <= 25 %")
 
 
 def bench_generate(scenes: int = 8, backend: str = "local") -> dict:
@@ -207,7 +199,7 @@ def bench_generate(scenes: int = 8, backend: str = "local") -> dict:
 
 def run(target: str, seconds: float = 2.0, device: str | None = None,
         checkpoint: str | None = None, backend: str = "local") -> int:
-    """``fump bench TARGET``: the benchmarks of the other modules, or this one's."""
+    """``fump bench TARGET``: every benchmark, this module's and the others'."""
     if target == "env":
         from experiments.runtime.env import bench_env
 
@@ -228,6 +220,12 @@ def run(target: str, seconds: float = 2.0, device: str | None = None,
         from experiments import bench_gpu
 
         bench_gpu.main(device=device or "auto", seconds=seconds)
+    elif target == "sim":
+        print_sim(seconds)
+    elif target == "mpc":
+        bench_mpc()
+    elif target == "generate":
+        bench_generate(scenes=max(int(seconds * 4), 8), backend=backend)
     else:
-        return main(target, seconds, backend=backend)
+        raise ValueError(f"unknown benchmark {target!r}")
     return 0

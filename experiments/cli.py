@@ -210,7 +210,7 @@ COMMANDS = (
         run="experiments.eval_open:run_eval_open", config="experiments.eval_open:EvalOpenConfig",
         fields=(("checkpoints", "checkpoints", {"type": Path, "help": "model checkpoints"}),
                 ("--data", "data"), ("--device", "device")),
-        out="runs/eval-open-{cfg.data.name}-{cfg.split}", out_help="output folder",
+        out="experiments.eval_open:default_out", out_help="output folder",
         text="experiments.eval_open:markdown", wrote="eval_open.json, eval_open.md, config.toml",
         example="fump eval-open runs/*/last.pt --data data/demos --out runs/eval-open"),
     Command(

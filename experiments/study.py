@@ -307,7 +307,7 @@ def load_study(path: Path | None, overrides: list[str], preset: str = "quick",
 
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; known: {sorted(PRESETS)}")
-    flags = [f'{k}="{v}"' for k, v in (("backend", backend), ("address", address))
+    flags = [f"{k}={json.dumps(v)}" for k, v in (("backend", backend), ("address", address))
              if v is not None]
     return load_config(StudyConfig, path, list(overrides) + flags, base=PRESETS[preset])
 

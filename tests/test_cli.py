@@ -281,6 +281,13 @@ def test_every_row_of_the_command_table_names_functions_the_runner_can_call():
         given = {"run": base | plain, "load": {"path", "overrides"} | base | plain,
                  "text": {"res", "cfg", "out", "minutes"} | plain,
                  "out": {"cfg"} | plain}
+        if cmd.out and ":" not in cmd.out and cmd.config:  # a format: of the default config
+            try:
+                cfg = _resolve(cmd.config)()
+            except ValueError:  # a config with a required field (sweep's grid)
+                cfg = None
+            if cfg is not None:
+                cmd.out.format(cfg=cfg, **{d: "x" for d in plain})
         for role in given:
             name = getattr(cmd, role)
             if name is None or (role == "out" and ":" not in name):
