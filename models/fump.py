@@ -52,6 +52,7 @@ from models.losses import (
     STATE_SCALE,
     candidate_endpoints,
     distribution_loss,
+    drivable_loss,
     state_loss,
     wrap,
     wta_loss,
@@ -136,6 +137,12 @@ class ModelConfig:
     reference line (sample ``route_ref``), converted to poses; False: free-form poses."""
     route_spacing: float = 1.5
     """Spacing of ``route_ref`` points [m] (the dataset's SampleConfig.polyline_spacing)."""
+    w_drivable: float = 0.0
+    """Weight of the drivable-area loss on every mode of the plan that is driven (FUMP's
+    refined stage; models.losses.drivable_loss); 0 leaves it out."""
+    drivable_limit: float = 1.5
+    """Farthest a planned footprint corner may lie from every lane centreline before the
+    drivable-area loss pulls it back [m]: the maps' half lane width (1.75 m) less 0.25 m."""
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
@@ -443,6 +450,12 @@ class FUMP(nn.Module):
             ends = to_local(out["plan1"][:, :, -1, :2], pos[:, :1], cs[:, :1])
             parts["loss_dist"] = distribution_loss(ends, cand, cmask, radius)
             total = total + cfg.w_dist * parts["loss_dist"]
+        if cfg.w_drivable > 0:
+            parts["loss_drivable"] = drivable_loss(  # on the plan that is driven (best_plan)
+                out["plan"], gt[:, 0], valid[:, 0], batch["agent_size"][:, 0],
+                batch["map_polylines"], batch["map_type"].long(), batch["map_mask"].bool(),
+                cfg.drivable_limit)
+            total = total + cfg.w_drivable * parts["loss_drivable"]
         if cfg.variant != "ad_mlp":
             others = amask.clone()
             others[:, 0] = False

@@ -1,7 +1,10 @@
 """Training losses: winner-take-all regression + mode classification, FUMP's distribution loss
-against lane-centreline candidate endpoints, and the state-predictor loss."""
+against lane-centreline candidate endpoints, the drivable-area loss on the plan's footprints
+and the state-predictor loss."""
 
 from __future__ import annotations
+
+import math
 
 import torch
 import torch.nn.functional as F
@@ -96,6 +99,80 @@ def distribution_loss(endpoints: torch.Tensor, cand: torch.Tensor, cmask: torch.
     per = (dmin * w).sum(-1) / w.sum(-1).clamp(min=1.0)
     has = cmask.any(-1).to(d.dtype)
     return (per * has).sum() / global_count(has.sum())
+
+
+def footprint_corners(poses: torch.Tensor, size: torch.Tensor) -> torch.Tensor:
+    """(..., 4, 2) corners of boxes at poses (..., 3) = x, y, yaw with size (..., 2) =
+    length, width (broadcast), counter-clockwise from front-left (sim.geometry.box_corners)."""
+    half = size / 2
+    sx = torch.tensor([1.0, -1.0, -1.0, 1.0], dtype=poses.dtype, device=poses.device)
+    sy = torch.tensor([1.0, 1.0, -1.0, -1.0], dtype=poses.dtype, device=poses.device)
+    lx, ly = half[..., :1] * sx, half[..., 1:2] * sy  # (..., 4)
+    c, s = torch.cos(poses[..., 2:3]), torch.sin(poses[..., 2:3])
+    return torch.stack((poses[..., :1] + c * lx - s * ly, poses[..., 1:2] + s * lx + c * ly), -1)
+
+
+def centreline_distance(pts: torch.Tensor, points: torch.Tensor, types: torch.Tensor,
+                        mask: torch.Tensor) -> torch.Tensor:
+    """Distance [m] of points (B, N, 2) to the lane centrelines of their sample's map
+    (points (B, M, P, 4), types (B, M), mask (B, M, P)), all in one frame; +inf where the
+    sample has no centreline point.
+
+    The search is without gradient: the nearest centreline vertex, then the distance to the
+    nearer of its two segments (on polylines sampled every 1.5 m, the nearest point of the
+    map but where two centrelines pass within a spacing of each other), which carries the
+    gradient to ``pts``."""
+    B, M, P, _ = points.shape
+    ok = (mask & (types == CENTERLINE)[..., None]).flatten(1)  # (B, M P)
+    xy = points[..., :2].flatten(1, 2)  # (B, M P, 2)
+    with torch.no_grad():
+        d2 = torch.cdist(pts.detach(), xy)  # (B, N, M P)
+        d2.masked_fill_(~ok[:, None], math.inf)
+        near, v = d2.min(-1)  # (B, N)
+    k = v % P
+    seg_ok = ok[:, :, None] & torch.roll(ok, -1, 1)[:, :, None]  # vertex j and j + 1 (same line)
+    seg_ok = seg_ok[..., 0] & (torch.arange(M * P, device=pts.device) % P != P - 1)
+    best = torch.full_like(near, math.inf)
+    for start in (v - 1, v):  # the segment ending at the vertex, the one starting there
+        j = start.clamp(0, M * P - 2)
+        valid = torch.gather(seg_ok, 1, j) & (start >= 0) & ((start % P) <= P - 2) & \
+            ((start == v) | (k > 0))
+        a = torch.gather(xy, 1, j[..., None].expand(-1, -1, 2))
+        b = torch.gather(xy, 1, (j + 1)[..., None].expand(-1, -1, 2))
+        d = b - a
+        rel = pts - a
+        t = ((rel * d).sum(-1) / (d * d).sum(-1).clamp(min=1e-9)).clamp(0.0, 1.0)
+        dist = torch.sqrt(((rel - t[..., None] * d) ** 2).sum(-1) + 1e-9)
+        best = torch.where(valid, torch.minimum(best, dist), best)
+    vert = torch.sqrt(((pts - torch.gather(xy, 1, v[..., None].expand(-1, -1, 2))) ** 2).sum(-1)
+                      + 1e-9)  # a lone vertex (no segment) keeps its point distance
+    best = torch.where(torch.isfinite(best), best, vert)
+    return torch.where(torch.isfinite(near), best, torch.full_like(best, math.inf))
+
+
+def drivable_loss(plan: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor,
+                  size: torch.Tensor, points: torch.Tensor, types: torch.Tensor,
+                  mask: torch.Tensor, limit: float) -> torch.Tensor:
+    """The drivable-area loss on every mode of the ego plan (PLUTO's auxiliary cost, with the
+    lane centrelines standing in for the drivable area's distance field).
+
+    plan (B, K, T, 3) and gt (B, T, 3) in the ego frame, valid (B, T), the ego's size (B, 2),
+    the sample's map arrays. A footprint corner of a planned pose is pulled back when it lies
+    farther from every lane centreline than ``limit`` [m] and than the expert's own corner at
+    that step (so no demonstration is ever penalised): the worst corner's excess [m] per
+    planned pose, averaged over the modes and valid steps of the samples with a centreline."""
+    B, K, T, _ = plan.shape
+    corners = footprint_corners(plan, size[:, None, None])  # (B, K, T, 4, 2)
+    own = footprint_corners(gt, size[:, None])  # (B, T, 4, 2)
+    dist = centreline_distance(torch.cat((corners.reshape(B, -1, 2), own.reshape(B, -1, 2)), 1),
+                               points, types, mask)
+    d_plan = dist[:, :K * T * 4].reshape(B, K, T, 4)
+    d_own = dist[:, K * T * 4:].reshape(B, 1, T, 4)
+    has = valid & torch.isfinite(d_own[:, 0]).all(-1)  # (B, T)
+    allowed = torch.where(torch.isfinite(d_own), d_own, torch.zeros_like(d_own)).clamp(min=limit)
+    excess = torch.relu(d_plan - allowed).amax(-1)  # (B, K, T)
+    excess = torch.where(has[:, None], excess, torch.zeros_like(excess))
+    return excess.sum() / global_count(has.to(plan.dtype).sum() * K)
 
 
 STATE_SCALE = (10.0, 2.0, 0.5, 0.5)
