@@ -9,7 +9,14 @@ import torch
 
 from models.checkpoint import load_model
 from models.fump import FUMP, VARIANTS, ModelConfig, build, ego_l2
-from models.losses import candidate_endpoints, mode_errors, wta_loss
+from models.losses import (
+    candidate_endpoints,
+    centreline_distance,
+    drivable_loss,
+    footprint_corners,
+    mode_errors,
+    wta_loss,
+)
 from models.memory import MemoryQueue
 from models.synthetic import synthetic_batch, transform_batch
 from sim.schema import SAMPLE
@@ -350,6 +357,92 @@ def test_candidate_endpoints_on_a_straight_lane():
                                    torch.tensor([[1.0, 0.0]]), torch.tensor([15.0]))
     assert ok.sum() == 1
     assert torch.allclose(cand[ok], torch.tensor([[15.0, 0.0]]), atol=1e-4)
+
+
+def _straight_map(P=11, y=0.0, kind=0):
+    """One centreline (or boundary, kind != 0) along +x from -5 to 25 m at height y."""
+    x = torch.linspace(-5.0, 25.0, P)
+    line = torch.stack((x, torch.full((P,), y), torch.ones(P), torch.zeros(P)), -1)
+    return line[None, None], torch.tensor([[kind]]), torch.ones(1, 1, P, dtype=torch.bool)
+
+
+def test_footprint_corners_equal_the_simulator_boxes():
+    from sim.geometry import box_corners
+
+    g = torch.Generator().manual_seed(0)
+    poses = torch.randn(5, 7, 3, generator=g, dtype=torch.float64) * 4
+    size = torch.tensor([[4.6, 1.85], [12.0, 2.5], [3.9, 1.7], [4.6, 1.85], [5.2, 2.0]],
+                        dtype=torch.float64)
+    ours = footprint_corners(poses, size[:, None])
+    theirs = box_corners(poses[..., :2].numpy(), poses[..., 2].numpy(),
+                         size[:, None, 0].numpy(), size[:, None, 1].numpy())
+    assert np.abs(ours.numpy() - theirs).max() < 1e-12
+
+
+def test_centreline_distance_on_a_straight_lane():
+    """Offsets beside the line, past its end, on no centreline (a boundary only: inf), and
+    the gradient points away from the line."""
+    pts, types, mask = _straight_map()
+    q = torch.tensor([[[3.0, 1.2], [10.1, -0.4], [30.0, 4.0], [-9.0, 0.0]]], requires_grad=True)
+    d = centreline_distance(q, pts, types, mask)
+    want = torch.tensor([[1.2, 0.4, math.hypot(5.0, 4.0), 4.0]])
+    assert torch.allclose(d, want, atol=1e-4)
+    d[0, 0].backward()
+    assert torch.allclose(q.grad[0, 0], torch.tensor([0.0, 1.0]), atol=1e-4)
+    bpts, btypes, bmask = _straight_map(kind=3)  # a road edge is no centreline
+    assert torch.isinf(centreline_distance(q.detach(), bpts, btypes, bmask)).all()
+
+
+def test_drivable_loss_pulls_a_mode_off_the_road_back_and_spares_the_expert():
+    """Ego (4.6 x 1.85 m) on a lane along +x: a mode 1 m to the left puts its left corners
+    1.925 m from the centreline, 0.425 m past the 1.5 m limit; a mode on the expert's
+    path costs nothing, nor does any mode where the expert itself is farther out."""
+    pts, types, mask = _straight_map()
+    T = 6
+    gt = torch.zeros(1, T, 3)
+    gt[0, :, 0] = torch.linspace(2.0, 12.0, T)
+    valid = torch.ones(1, T, dtype=torch.bool)
+    size = torch.tensor([[4.6, 1.85]])
+    plan = gt[:, None].repeat(1, 2, 1, 1)
+    plan[:, 1, :, 1] += 1.0
+    plan.requires_grad_()
+    loss = drivable_loss(plan, gt, valid, size, pts, types, mask, 1.5)
+    assert loss.item() == pytest.approx(0.425 / 2, abs=1e-4)  # one of two modes
+    loss.backward()
+    assert (plan.grad[0, 1, :, 1] > 0).all() and (plan.grad[0, 0] == 0).all()
+    wide = gt.clone()
+    wide[..., 1] = 1.0  # the expert drove there: allowed
+    assert drivable_loss(plan.detach(), wide, valid, size, pts, types, mask, 1.5).item() == 0.0
+    assert drivable_loss(plan.detach(), gt, torch.zeros_like(valid), size, pts, types, mask,
+                         1.5).item() == 0.0
+
+
+def test_drivable_loss_is_zero_on_the_demonstrations_of_real_samples(real_batch):
+    """Real samples (an intersection, a roundabout, a U-turn; where a map piece is missing
+    ahead, or a junction is wider than its connectors): the experts' own futures cost
+    nothing, and a plan moved 2 m sideways does."""
+    b = real_batch
+    gt, valid = b["agent_fut"][:, 0], b["agent_fut_valid"][:, 0]
+    args = (b["agent_size"][:, 0], b["map_polylines"], b["map_type"].long(),
+            b["map_mask"].bool(), 1.5)
+    assert drivable_loss(gt[:, None], gt, valid, *args).item() == 0.0
+    moved = gt[:, None].clone()
+    moved[..., 1] += 2.0
+    assert drivable_loss(moved, gt, valid, *args).item() > 0.1
+
+
+def test_the_drivable_loss_is_off_by_default_and_learns_when_on(batch):
+    """w_drivable = 0 (every recipe so far) computes nothing; > 0 adds a finite part with
+    gradients to the plan head."""
+    off = small("ego_only")
+    _, parts = off.loss(batch, off(batch))
+    assert "loss_drivable" not in parts
+    for variant in ("ego_only", "fump"):
+        model = small(variant, w_drivable=1.0)
+        total, parts = model.loss(batch, model(batch))
+        assert math.isfinite(parts["loss_drivable"])
+        total.backward()
+        assert all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)
 
 
 # -- learning ----------------------------------------------------------------------------------
