@@ -59,6 +59,8 @@ class Reference:
         table = np.c_[self._spline(tt), yaw, self._speed(self._spline(tt, 1), yaw)]
         self._table, self._dtable = table, np.diff(table, axis=0)
         self._t0, self._n, self._inv_step = times[0], n, n / (times[-1] - times[0])
+        self._t0f, self._inv_stepf, self._nf = float(self._t0), float(self._inv_step), float(n)
+        self._t_end, self._last_i = float(times[-1]), np.intp(n - 1)
         # Past the last pose: constant velocity and yaw rate.
         self._rate_end = np.array([*self._vel_end, self._yaw_rate_end])
         self._speed_end = float(self._speed(self._vel_end[None], self.yaw[-1:])[0])
@@ -88,16 +90,26 @@ class Reference:
         times = t0 + dt_plan * np.arange(len(poses))
         return cls(times, poses, start_speed=speed)
 
-    def sample(self, t: np.ndarray) -> np.ndarray:
+    def sample(self, t: np.ndarray, ascending: bool = False) -> np.ndarray:
         """(len(t), 4) x, y, yaw, v at times t (yaw unwrapped along the reference; the poses'
-        own yaw, i.e. the body heading, linear in time between poses)."""
+        own yaw, i.e. the body heading, linear in time between poses). ``ascending``: t is
+        sorted, so only its last time is checked against the reference's end."""
+        # In place, with Python floats and ndarray.take: the MPC calls this every control
+        # step, and numpy's call overheads on 31 points cost more than the arithmetic (the
+        # same numbers as np.clip and table[i] + dtable[i] * frac).
         t = np.asarray(t, float)
-        f = np.clip((t - self._t0) * self._inv_step, 0.0, self._n)
-        i = np.minimum(f.astype(np.intp), self._n - 1)
-        out = self._table[i] + self._dtable[i] * (f - i)[:, None]
-        extra = t - self.times[-1]
-        beyond = extra > 0
-        if beyond.any():
+        f = (t - self._t0f) * self._inv_stepf
+        np.maximum(f, 0.0, out=f)
+        np.minimum(f, self._nf, out=f)
+        i = f.astype(np.intp)
+        np.minimum(i, self._last_i, out=i)
+        f -= i
+        out = self._dtable.take(i, axis=0)
+        out *= f[:, None]
+        out += self._table.take(i, axis=0)
+        if t.size and (t[-1] if ascending else t.max()) > self._t_end:
+            extra = t - self._t_end
+            beyond = extra > 0
             out[beyond, :3] += extra[beyond, None] * self._rate_end
             out[beyond, 3] = self._speed_end
         return out

@@ -259,14 +259,16 @@ class TrackingQP:
         self.P = sp.triu(2.0 * P.tocsc(), format="csc")  # OSQP wants 1/2 z'Pz, upper part
         self.w_state = w
         self.rd = rd
+        self._m2w, self._m2rd = -2.0 * w, -2.0 * rd  # q_vector's factors
 
     def q_vector(self, xref: np.ndarray, u_prev: np.ndarray) -> np.ndarray:
         """Linear cost for references (N+1, nx) (cost on x_1..x_N) and the last applied input."""
         q = np.zeros(self.nz)
-        q[self.ix(1):self.ix(self.N + 1)] = (-2.0 * self.w_state * xref[1:]).reshape(-1)
+        np.multiply(self._m2w, xref[1:], out=q[self.ix(1):self.ix(self.N + 1)].reshape(self.N,
+                                                                                      self.nx))
         # Rate cost of u_0 against the previous input: rd (u_0 - u_prev)^2.
         i0 = self.iu(0)
-        q[i0:i0 + self.nu] += -2.0 * self.rd * u_prev
+        q[i0:i0 + self.nu] += self._m2rd * u_prev
         return q
 
     def _build_constraints(self) -> None:
@@ -339,6 +341,7 @@ class TrackingQP:
         self.slot_b = pos_to_slot[np.array(dyn_b_pos, dtype=int)]
         self._a_flat = np.flatnonzero(self.a_pattern.reshape(-1))
         self._b_flat = np.flatnonzero(self.b_pattern.reshape(-1))
+        self._stacked_key: tuple[int, int] | None = None
 
     def matrix_data(self, A: np.ndarray, B: np.ndarray) -> np.ndarray:
         """CSC data of the constraint matrix for Jacobians A (N, nx, nx), B (N, nx, nu)."""
@@ -346,6 +349,22 @@ class TrackingQP:
         data = self.A_template.copy()
         data[self.slot_a] = -A.reshape(N, -1)[:, self._a_flat].reshape(-1)
         data[self.slot_b] = -B.reshape(N, -1)[:, self._b_flat].reshape(-1)
+        return data
+
+    def matrix_data_stacked(self, stacked: np.ndarray) -> np.ndarray:
+        """:meth:`matrix_data` of the (N, nx nx + nx nu + nx) rows of the linearisation
+        (mpc.model.DiscreteModel.evaluator) in one gather: the same array."""
+        N, width = stacked.shape
+        if self._stacked_key != (N, width):
+            nx = self.nx
+            k = np.arange(N)[:, None] * width
+            self._take_a = (k + self._a_flat).reshape(-1)
+            self._take_b = (k + nx * nx + self._b_flat).reshape(-1)
+            self._stacked_key = (N, width)
+        data = self.A_template.copy()
+        flat = stacked.reshape(-1)
+        data[self.slot_a] = -flat.take(self._take_a)
+        data[self.slot_b] = -flat.take(self._take_b)
         return data
 
     def _build_bound_templates(self) -> None:
@@ -395,6 +414,14 @@ def model_state(params: BicycleParams, nx: int, st: TrackerState) -> np.ndarray:
                      steer, st.accel])
 
 
+def _round(v: float) -> float:
+    """``np.round`` of one number, exactly (half to even, the sign of a zero result kept,
+    NaN and inf unchanged), without numpy's scalar overhead."""
+    if not math.isfinite(v):
+        return v
+    return math.copysign(float(round(v)), v)
+
+
 _STEPS: dict[int, np.ndarray] = {}
 
 
@@ -408,9 +435,9 @@ def _steps(n: int) -> np.ndarray:
 def reference_states(reference: Reference, t: float, yaw0: float, N: int, dt: float,
                      nx: int) -> np.ndarray:
     """(N+1, nx) reference states from t on: x, y, yaw, speed set, the rest zero."""
-    r = reference.sample(t + dt * _steps(N + 1))  # (N+1, 4)
+    r = reference.sample(t + dt * _steps(N + 1), ascending=dt > 0)  # (N+1, 4)
     # The reference yaw on the branch nearest the vehicle's own yaw.
-    r[:, 2] += 2 * np.pi * np.round((yaw0 - r[0, 2]) / (2 * np.pi))
+    r[:, 2] += 2 * math.pi * _round((float(yaw0) - float(r[0, 2])) / (2 * math.pi))
     xr = np.zeros((N + 1, nx))
     xr[:, :4] = r
     return xr
@@ -432,6 +459,7 @@ class MPCTracker(Tracker):
         self.nx, self.nu, self.N = self.model.nx, 2, cfg.horizon
         self.qp = TrackingQP(params, cfg, self.nx, self.model.a_pattern, self.model.b_pattern)
         self._linearise = self.model.evaluator(cfg.compiled)
+        self._shifts: dict[int, tuple[np.ndarray, ...]] = {}
         self.solver = osqp.OSQP()
         settings = dict(eps_abs=cfg.eps, eps_rel=cfg.eps, max_iter=cfg.max_iter,
                         warm_starting=True, polishing=False, verbose=False,
@@ -441,6 +469,16 @@ class MPCTracker(Tracker):
         n = self.qp.nz
         self.solver.setup(self.qp.P, np.zeros(n), self.qp.A, -np.ones(self.qp.m),
                           np.ones(self.qp.m), **settings)
+        # OSQP's Python wrapper does per call what this loop needs once (it looks its
+        # infinity up through importlib on every update, caches data for derivatives and
+        # copies every info field into a new namespace on every solve): about a fifth of
+        # the RTI step outside the solver. Where its extension object is there, the step
+        # calls it directly, with the wrapper's own clamping of l and u (the same numbers);
+        # elsewhere the public calls.
+        ext = getattr(self.solver, "_solver", None)
+        calls = ("update_data_vec", "update_data_mat", "solve", "info", "solution")
+        self._ext = ext if ext is not None and all(hasattr(ext, c) for c in calls) else None
+        self._infty = float(self.solver.constant("OSQP_INFTY"))
         self.reset()
 
     def reset(self) -> None:
@@ -460,10 +498,14 @@ class MPCTracker(Tracker):
             shift = (t - self.prev_t) / self.cfg.dt
             i0 = int(shift)
             w = shift - i0  # linear interpolation between neighbouring knots, end held
-            ix = np.minimum(np.arange(N + 1) + i0, N)
-            xs = (1 - w) * self.prev_x[ix] + w * self.prev_x[np.minimum(ix + 1, N)]
-            iu = np.minimum(np.arange(N) + i0, N - 1)
-            us = (1 - w) * self.prev_u[iu] + w * self.prev_u[np.minimum(iu + 1, N - 1)]
+            if i0 not in self._shifts:  # the knots of a shift, made once per shift
+                ix = np.minimum(np.arange(N + 1) + i0, N)
+                iu = np.minimum(np.arange(N) + i0, N - 1)
+                self._shifts[i0] = (ix, np.minimum(ix + 1, N), iu, np.minimum(iu + 1, N - 1))
+            ix, ix1, iu, iu1 = self._shifts[i0]
+            px, pu = self.prev_x, self.prev_u
+            xs = (1 - w) * px.take(ix, axis=0) + w * px.take(ix1, axis=0)
+            us = (1 - w) * pu.take(iu, axis=0) + w * pu.take(iu1, axis=0)
             xs[0] = x0
             return xs, us
         xs = xref.copy()
@@ -480,32 +522,45 @@ class MPCTracker(Tracker):
             # command, not the lagging wheel angle, is where the steering is heading.
             x0[self.qp.i_delta] = self.last_steer
         if self.prev_x is not None:  # keep the yaw on the branch of the last solution
-            x0[2] += 2 * np.pi * np.round((self.prev_x[0, 2] - x0[2]) / (2 * np.pi))
+            x0[2] += 2 * math.pi * _round((float(self.prev_x[0, 2]) - float(x0[2]))
+                                          / (2 * math.pi))
         xref = reference_states(reference, t, x0[2], self.N, self.cfg.dt, self.nx)
         xs, us = self._guess(x0, xref, t)
-        A, B, c = self.model.split(self._linearise(xs[:-1], us))
+        stacked = self._linearise(xs[:-1], us)
+        c = stacked[:, self.nx * (self.nx + self.nu):]
         q = self.qp.q_vector(xref, self.u_applied)
         lo, hi = self.qp.bounds(x0, c, self.u_applied)
-        return dict(x0=x0, xref=xref, guess=(xs, us), Ax=self.qp.matrix_data(A, B), q=q,
-                    l=lo, u=hi)
+        return dict(x0=x0, xref=xref, guess=(xs, us), Ax=self.qp.matrix_data_stacked(stacked),
+                    q=q, l=lo, u=hi)
 
     def _track(self, state: TrackerState, reference: Reference,
                t: float) -> tuple[Command, Status]:
         t_start = time.perf_counter()
         prob = self.build(state, reference, t)
-        self.solver.update(q=prob["q"], l=prob["l"], u=prob["u"], Ax=prob["Ax"])
+        ext = self._ext
+        if ext is not None:
+            lo = np.maximum(prob["l"], -self._infty)
+            hi = np.minimum(prob["u"], self._infty)
+            ext.update_data_vec(q=prob["q"], l=lo, u=hi)
+            ext.update_data_mat(P_x=None, P_i=None, A_x=prob["Ax"], A_i=None)
+        else:
+            self.solver.update(q=prob["q"], l=prob["l"], u=prob["u"], Ax=prob["Ax"])
         if self._cold:
             self.solver.warm_start(x=np.zeros(self.qp.nz), y=np.zeros(self.qp.m))
-        res = self.solver.solve(raise_error=False)  # failures are handled below
+        if ext is not None:
+            ext.solve()
+            info, z = ext.info, ext.solution.x
+        else:
+            res = self.solver.solve(raise_error=False)  # failures are handled below
+            info, z = res.info, res.x
         elapsed = time.perf_counter() - t_start
-        status_val = res.info.status_val
+        status_val = info.status_val
         solved = status_val == osqp.SolverStatus.OSQP_SOLVED
-        if not solved or not np.all(np.isfinite(res.x)):
+        if not solved or not np.all(np.isfinite(z)):
             self._cold = True  # a poisoned warm start would carry into the next solve
-            cmd, status = self._fallback(state, t, f"OSQP: {res.info.status}")
-            return cmd, Status(status.kind, status.reason, elapsed, res.info.iter)
+            cmd, status = self._fallback(state, t, f"OSQP: {info.status}")
+            return cmd, Status(status.kind, status.reason, elapsed, info.iter)
         self._cold = False
-        z = res.x
         N, nx, nu = self.N, self.nx, self.nu
         xs = z[: (N + 1) * nx].reshape(N + 1, nx)
         us = z[(N + 1) * nx:(N + 1) * nx + N * nu].reshape(N, nu)
@@ -513,7 +568,7 @@ class MPCTracker(Tracker):
         self.last_solution = dict(x=xs, u=us, z=z, xref=prob["xref"])
         self.u_applied = us[0].copy()
         return self._to_command(xs[0, self.qp.i_delta], us[0]), Status(
-            OK, "", elapsed, res.info.iter, res.info.run_time)
+            OK, "", elapsed, info.iter, info.run_time)
 
     def _to_command(self, steer0: float, u0: np.ndarray) -> Command:
         """The steering angle reached after one control period, and the accel command."""

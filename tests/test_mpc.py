@@ -273,3 +273,53 @@ def test_the_compiled_linearisation_gives_the_virtual_machines_numbers(tmp_path,
     monkeypatch.setattr(mm.shutil, "which", lambda name: None)
     m = mm.discretise(BicycleParams.load(), 0.1, 8)
     assert mm.compiled(m.linearised) is m.linearised
+
+
+# -- the RTI step's glue: faster, the same numbers -----------------------------------------------
+
+
+def test_rounding_helper_is_numpys_round():
+    from mpc.tracking import _round
+
+    vals = [0.5, 1.5, 2.5, -0.5, -2.5, -0.3, 0.3, 0.0, -0.0, 7.5, 1e17, math.nan, math.inf,
+            -math.inf, *np.random.default_rng(0).normal(0.0, 3.0, 2000)]
+    for v in vals:
+        assert np.array(_round(float(v))).tobytes() == np.round(np.float64(v)).tobytes(), v
+
+
+def test_reference_sampling_in_order_equals_the_general_path():
+    """``ascending=True`` checks only the last time against the end: for sorted times
+    (before the start, inside, past the end) the same bytes as the unsorted path, which
+    handles any order."""
+    t = np.arange(7) * 0.5
+    ref = Reference(t, np.c_[10 * t + 0.3 * t ** 3, 2 * np.sin(t), 0.2 * t])
+    q = np.linspace(-0.7, 4.9, 57)
+    assert ref.sample(q, ascending=True).tobytes() == ref.sample(q).tobytes()
+    perm = np.random.default_rng(0).permutation(len(q))
+    assert ref.sample(q[perm]).tobytes() == ref.sample(q)[perm].tobytes()
+
+
+def test_stacked_matrix_data_equals_the_split_jacobians(params):
+    for kind in ("kinematic", "dynamic"):
+        mpc = MPCTracker(params, MPCConfig(horizon=12, kind=kind))
+        rng = np.random.default_rng(1)
+        stacked = mpc._linearise(rng.normal(size=(12, mpc.nx)), rng.normal(size=(12, 2))).copy()
+        A, B, _ = mpc.model.split(stacked)
+        assert mpc.qp.matrix_data_stacked(stacked).tobytes() == mpc.qp.matrix_data(A, B).tobytes()
+
+
+def test_direct_osqp_calls_give_the_public_wrappers_commands(params):
+    """The RTI step calls OSQP's extension object directly (mpc.tracking.MPCTracker): over
+    two manoeuvres of the suite, both models, the commands and errors are the bytes the
+    public update / solve give."""
+    world = suite_world()
+    for kind in ("kinematic", "dynamic"):
+        fast = MPCTracker(params, MPCConfig(kind=kind))
+        assert fast._ext is not None, "this OSQP has no extension object: the public calls run"
+        slow = MPCTracker(params, MPCConfig(kind=kind))
+        slow._ext = None
+        names = ["lane_change_15mps", "stop_and_go"]
+        for a, b in zip(run_suite(fast, world, names), run_suite(slow, world, names),
+                        strict=True):
+            for k in ("commands", "lateral", "heading", "speed"):
+                assert a.log[k].tobytes() == b.log[k].tobytes(), (kind, a.name, k)
