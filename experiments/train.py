@@ -272,7 +272,7 @@ def plot_curves(path: Path, rows: list[dict], title: str) -> None:
 
     fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4))
     tr = [r for r in rows if "train/loss" in r]
-    for k in ("loss", "loss_plan", "loss_motion", "loss_refine"):
+    for k in ("loss", "loss_plan", "loss_motion", "loss_refine", "loss_drivable"):
         pts = [(r["step"], r[f"train/{k}"]) for r in tr if f"train/{k}" in r]
         if pts:
             a.plot(*zip(*pts, strict=True), label=f"train/{k}")
