@@ -122,28 +122,58 @@ def compare(reference: dict[int, dict[tuple, dict]], candidate: dict[int, dict[t
     return out
 
 
-def _records(run: Path) -> tuple[dict, list[dict]]:
+def per_seed_scene_of_results(res: dict, cfg: dict) -> dict[str, dict[int, dict[tuple, dict]]]:
+    """:func:`per_seed_scene` of a committed result folder (``eval_closed.json`` without its
+    episodes, results/README.md): each split's per-scene values, in (family, k) order, of
+    the learned planners pooled in its ``over_seeds`` rows, their seeds from there."""
+    from experiments.eval_closed import SPLITS
+    from planners.registry import variant_of
+
+    out: dict[str, dict[int, dict[tuple, dict]]] = {}
+    groups: dict[str, str] = {}
+    for split, rows in res.get("over_seeds", {}).items():
+        scenes = sorted((f, k) for f in SPLITS[split] for k in range(int(cfg["episodes"])))
+        for g, row in rows.items():
+            v = variant_of(row["members"][0])
+            if groups.setdefault(v, g) != g:
+                raise ValueError(f"{v}: two recipes in one run ({groups[v]!r}, {g!r})")
+            for seed, member in zip(row["seeds"], row["members"], strict=True):
+                values = res["splits"][split][member]["values"]
+                if any(len(values[k]) != len(scenes) for k in KEYS):
+                    raise ValueError(f"{member}: {len(values['pdms'])} scenes in {split}, "
+                                     f"expected {len(scenes)}")
+                cell = out.setdefault(v, {}).setdefault(int(seed), {})
+                for i, sc in enumerate(scenes):
+                    cell[sc] = {k: float(values[k][i]) for k in KEYS}
+    return out
+
+
+def _sides(run: Path) -> tuple[dict, dict[str, dict[int, dict[tuple, dict]]]]:
+    """A run's config and its learned planners' scores per seed and scene: from its episodes,
+    or, where it has none (a committed result folder), from its eval_closed.json."""
     cfg_path = run / "config.json"
     if not cfg_path.is_file():
         raise FileNotFoundError(f"{run}: not a finished eval-closed run (no config.json)")
+    cfg = json.loads(cfg_path.read_text())
     eps = sorted((run / "episodes").glob("*.json"))
-    if not eps:
-        raise ValueError(f"{run}: no episodes")
-    return json.loads(cfg_path.read_text()), [json.loads(p.read_text()) for p in eps]
+    if eps:
+        return cfg, per_seed_scene([json.loads(p.read_text()) for p in eps])
+    if (run / "eval_closed.json").is_file():
+        return cfg, per_seed_scene_of_results(json.loads((run / "eval_closed.json").read_text()),
+                                              cfg)
+    raise ValueError(f"{run}: no episodes and no eval_closed.json")
 
 
 def run_guard(reference: Path, candidate: Path, out: Path,
               cfg: GuardConfig = GuardConfig()) -> dict:
     """Compare the two runs' learned planners variant by variant; write guard.json and
-    guard.md to ``out``."""
-    (ref_cfg, ref_recs), (cand_cfg, cand_recs) = _records(Path(reference)), _records(
-        Path(candidate))
+    guard.md to ``out``. Either run may be a committed result folder (no episodes)."""
+    (ref_cfg, ref), (cand_cfg, cand) = _sides(Path(reference)), _sides(Path(candidate))
     for k in SCENE_KEYS:
         if ref_cfg.get(k) != cand_cfg.get(k):
             raise ValueError(f"guard: the runs differ in {k!r} ({ref_cfg.get(k)!r} vs "
                              f"{cand_cfg.get(k)!r}): their episodes are not on the same "
                              f"scenes under the same conditions")
-    ref, cand = per_seed_scene(ref_recs), per_seed_scene(cand_recs)
     common = [v for v in ref if v in cand]
     if not common:
         raise ValueError(f"guard: no learned variant in both runs (reference {sorted(ref)}, "

@@ -98,6 +98,33 @@ def test_run_guard_reads_two_runs_and_refuses_other_scenes(tmp_path):
         run_guard(tmp_path / "old", tmp_path / "other", tmp_path / "out2")
 
 
+def test_a_committed_result_folder_is_a_guard_side():
+    """results/dev-2026-12-18-road (no episodes): its per-seed means are its own over_seeds
+    values, and guarded against itself every paired difference is 0 and it passes."""
+    from pathlib import Path
+
+    from experiments.guard import _sides
+
+    root = Path(__file__).resolve().parents[1] / "results" / "dev-2026-12-18-road"
+    cfg, sides = _sides(root)
+    rows = json.loads((root / "eval_closed.json").read_text())["over_seeds"]["held_out"]
+    for variant, group in (("ego_only", "ego_only (last)"), ("fump", "fump (last)")):
+        per_seed = compare(sides[variant], sides[variant])["per_seed"]["reference"]
+        for k in ("pdms", "success", "dac"):
+            assert per_seed[k] == pytest.approx(rows[group][k]["values"], abs=1e-12)
+        assert len(sides[variant][0]) == 30 and cfg["seed"] == 7000
+
+
+def test_run_guard_of_a_result_folder_against_itself(tmp_path):
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1] / "results" / "dev-2026-12-18-road"
+    res = run_guard(root, root, tmp_path / "out")
+    assert res["passed"] and set(res["variants"]) == {"ego_only", "fump"}
+    assert all(r["paired"][k]["mean"] == 0.0 for r in res["variants"].values()
+               for k in ("pdms", "success", "dac"))
+
+
 def test_selection_rounds_leave_last_pt_unchanged(tiny_data, tmp_path):
     """The v3 recipe drops closed-loop selection (select_every) because the studies
     evaluate last.pt: selection drives the model in eval mode and changes none of its
