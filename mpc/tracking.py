@@ -356,15 +356,14 @@ class TrackingQP:
         (mpc.model.DiscreteModel.evaluator) in one gather: the same array."""
         N, width = stacked.shape
         if self._stacked_key != (N, width):
-            nx = self.nx
             k = np.arange(N)[:, None] * width
-            self._take_a = (k + self._a_flat).reshape(-1)
-            self._take_b = (k + nx * nx + self._b_flat).reshape(-1)
+            take_a = (k + self._a_flat).reshape(-1)
+            take_b = (k + self.nx * self.nx + self._b_flat).reshape(-1)
+            self._take = np.concatenate([take_a, take_b])
+            self._slots = np.concatenate([self.slot_a, self.slot_b])
             self._stacked_key = (N, width)
         data = self.A_template.copy()
-        flat = stacked.reshape(-1)
-        data[self.slot_a] = -flat.take(self._take_a)
-        data[self.slot_b] = -flat.take(self._take_b)
+        data[self._slots] = -stacked.reshape(-1).take(self._take)
         return data
 
     def _build_bound_templates(self) -> None:
