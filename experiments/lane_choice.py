@@ -108,11 +108,16 @@ def _matrix(recs: list[dict], variant: str, fams: tuple[str, ...], key: str
     return m, scenes
 
 
-def summarise(road_runs: list[Path], oracle_runs: list[Path]) -> dict:
+def summarise(road_runs: list[Path], oracle_runs: list[Path] | None = None) -> dict:
     """The tables (module docstring) of the road-route runs against the oracle runs (each
-    side one or more eval-closed folders of one root seed, e.g. held_out and adversarial)."""
+    side one or more eval-closed folders of one root seed, e.g. held_out and adversarial);
+    without oracle runs, the road route's rows alone."""
+    if not road_runs:
+        raise ValueError("lane_choice: no road-route run")
     runs, seeds = {}, set()
-    for name, paths in (("road", road_runs), ("expert_lane", oracle_runs)):
+    for name, paths in (("road", road_runs), ("expert_lane", oracle_runs or [])):
+        if not paths:
+            continue
         recs = []
         for path in paths:
             rs, cfg = _records(Path(path))
@@ -206,8 +211,9 @@ def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--road", required=True, nargs="+",
                     help="eval-closed run(s) with route = road")
-    ap.add_argument("--oracle", required=True, nargs="+",
-                    help="eval-closed run(s) with the expert-lane route, on the same scenes")
+    ap.add_argument("--oracle", nargs="*", default=[],
+                    help="eval-closed run(s) with the expert-lane route, on the same scenes "
+                         "(none: the road route's rows alone)")
     ap.add_argument("--out", required=True)
     a = ap.parse_args(argv)
     res = summarise([Path(p) for p in a.road], [Path(p) for p in a.oracle])

@@ -57,3 +57,8 @@ def test_lane_choice_tables_and_tests(tmp_path):
     other = _run(tmp_path / "other", "expert_lane", seed=91000)
     with pytest.raises(ValueError, match="different scenes"):
         summarise([road], [other])
+    alone = summarise([road])  # no oracle runs: the road rows and tests, the same numbers
+    assert {r["route"] for r in alone["rows"]} == {"road"}
+    assert json.dumps(alone["rows"]) == json.dumps([r for r in res["rows"]
+                                                    if r["route"] == "road"])
+    assert {t["route"] for t in alone["tests"]} == {"road"}
