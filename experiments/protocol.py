@@ -57,7 +57,7 @@ class ProtocolConfig:
     dev_seeds: tuple[int, ...] = DEV_SEEDS
     episodes: int = 10
     """Test scenes per scenario family (14 families)."""
-    recipe: str = "train-v2"
+    recipe: str = "train-v5"
     """The training recipe, experiments/configs/<recipe>.toml."""
     data_scenes: int = 400
     baseline: str = "ego_only"

@@ -47,6 +47,9 @@ class StudyConfig:
     batch_size: int = 32
     perturb: float = 0.5
     """Share of training samples with the recovery perturbation (TrainConfig.perturb)."""
+    w_drivable: float = 1.0
+    """Weight of the drivable-area loss of every variant (ModelConfig.w_drivable; 1: the v5
+    recipe's, experiments/configs/train-v5.toml; 0: v2's)."""
     train_seeds: int = 1
     """Training seeds per variant."""
     checkpoint: str = "last.pt"
@@ -149,7 +152,7 @@ def _train_all(cfg: StudyConfig, data: Path, out: Path, progress: bool) -> dict:
                              seed=cfg.seed + s, threads=1 if cfg.workers > 1 else cfg.threads,
                              perturb=cfg.perturb, warmup=min(100, cfg.steps // 10),
                              val_every=max(25, (cfg.steps // 4) // 25 * 25),
-                             model=ModelConfig(variant=v))
+                             model=ModelConfig(variant=v, w_drivable=cfg.w_drivable))
             jobs.append((name, tc, str(out / "train" / name)))
     done: dict = {}
     if cfg.workers <= 1 or len(jobs) <= 1:

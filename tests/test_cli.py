@@ -128,10 +128,11 @@ def test_study_presets_are_the_shipped_toml_files():
     assert full == PRESETS["full"] and full.train_seeds == 3 and len(full.variants) == 5
 
 
-def test_shipped_training_recipe_is_the_command_it_documents():
-    """experiments/configs/train-v2.toml, which the studies and sweeps start from, is the
-    config that the `fump train` command written in its own header builds (read from the
-    file, so editing either one alone fails here)."""
+@pytest.mark.parametrize("recipe", ["train-v2.toml", "train-v5.toml"])
+def test_shipped_training_recipe_is_the_command_it_documents(recipe):
+    """experiments/configs/train-v2.toml, which the sweeps start from, and train-v5.toml
+    are the configs that the `fump train` command written in their own headers builds (read
+    from the file, so editing either one alone fails here)."""
     import shlex
 
     from experiments.cli import _overrides, build_parser
@@ -139,7 +140,7 @@ def test_shipped_training_recipe_is_the_command_it_documents():
     from experiments.study import CONFIG_DIR
     from experiments.train import TrainConfig
 
-    path = CONFIG_DIR / "train-v2.toml"
+    path = CONFIG_DIR / recipe
     header = [line[1:].strip() for line in path.read_text().splitlines()
               if line.startswith("#")]
     start = next(i for i, line in enumerate(header) if line.startswith("fump train"))
