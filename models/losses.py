@@ -129,14 +129,11 @@ def centreline_distance(pts: torch.Tensor, points: torch.Tensor, types: torch.Te
         d2 = torch.cdist(pts.detach(), xy)  # (B, N, M P)
         d2.masked_fill_(~ok[:, None], math.inf)
         near, v = d2.min(-1)  # (B, N)
-    k = v % P
-    seg_ok = ok[:, :, None] & torch.roll(ok, -1, 1)[:, :, None]  # vertex j and j + 1 (same line)
-    seg_ok = seg_ok[..., 0] & (torch.arange(M * P, device=pts.device) % P != P - 1)
+    seg_ok = ok & torch.roll(ok, -1, 1)  # vertices j and j + 1 are real centreline points
     best = torch.full_like(near, math.inf)
     for start in (v - 1, v):  # the segment ending at the vertex, the one starting there
-        j = start.clamp(0, M * P - 2)
-        valid = torch.gather(seg_ok, 1, j) & (start >= 0) & ((start % P) <= P - 2) & \
-            ((start == v) | (k > 0))
+        j = start.clamp(0, M * P - 2)  # = start wherever the segment is valid
+        valid = (start >= 0) & (start % P != P - 1) & torch.gather(seg_ok, 1, j)  # one line
         a = torch.gather(xy, 1, j[..., None].expand(-1, -1, 2))
         b = torch.gather(xy, 1, (j + 1)[..., None].expand(-1, -1, 2))
         d = b - a

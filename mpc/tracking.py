@@ -343,17 +343,10 @@ class TrackingQP:
         self._b_flat = np.flatnonzero(self.b_pattern.reshape(-1))
         self._stacked_key: tuple[int, int] | None = None
 
-    def matrix_data(self, A: np.ndarray, B: np.ndarray) -> np.ndarray:
-        """CSC data of the constraint matrix for Jacobians A (N, nx, nx), B (N, nx, nu)."""
-        N = len(A)
-        data = self.A_template.copy()
-        data[self.slot_a] = -A.reshape(N, -1)[:, self._a_flat].reshape(-1)
-        data[self.slot_b] = -B.reshape(N, -1)[:, self._b_flat].reshape(-1)
-        return data
-
-    def matrix_data_stacked(self, stacked: np.ndarray) -> np.ndarray:
-        """:meth:`matrix_data` of the (N, nx nx + nx nu + nx) rows of the linearisation
-        (mpc.model.DiscreteModel.evaluator) in one gather: the same array."""
+    def matrix_data(self, stacked: np.ndarray) -> np.ndarray:
+        """CSC data of the constraint matrix for the (N, nx nx + nx nu + nx) rows of the
+        linearisation (mpc.model.DiscreteModel.evaluator: A_k, B_k, c_k per row), in one
+        gather of the structural A_k, B_k entries."""
         N, width = stacked.shape
         if self._stacked_key != (N, width):
             k = np.arange(N)[:, None] * width
@@ -470,10 +463,10 @@ class MPCTracker(Tracker):
                           np.ones(self.qp.m), **settings)
         # OSQP's Python wrapper does per call what this loop needs once (it looks its
         # infinity up through importlib on every update, caches data for derivatives and
-        # copies every info field into a new namespace on every solve): about a fifth of
-        # the RTI step outside the solver. Where its extension object is there, the step
-        # calls it directly, with the wrapper's own clamping of l and u (the same numbers);
-        # elsewhere the public calls.
+        # copies every info field into a new namespace on every solve): about a tenth of
+        # the RTI step (0.06 of 0.57 ms, measured under load). Where its extension object
+        # is there, the step calls it directly, with the wrapper's own clamping of l and u
+        # (the same numbers); elsewhere the public calls.
         ext = getattr(self.solver, "_solver", None)
         calls = ("update_data_vec", "update_data_mat", "solve", "info", "solution")
         self._ext = ext if ext is not None and all(hasattr(ext, c) for c in calls) else None
@@ -526,32 +519,20 @@ class MPCTracker(Tracker):
         xref = reference_states(reference, t, x0[2], self.N, self.cfg.dt, self.nx)
         xs, us = self._guess(x0, xref, t)
         stacked = self._linearise(xs[:-1], us)
-        c = stacked[:, self.nx * (self.nx + self.nu):]
+        c = self.model.split(stacked)[2]
         q = self.qp.q_vector(xref, self.u_applied)
         lo, hi = self.qp.bounds(x0, c, self.u_applied)
-        return dict(x0=x0, xref=xref, guess=(xs, us), Ax=self.qp.matrix_data_stacked(stacked),
-                    q=q, l=lo, u=hi)
+        return dict(x0=x0, xref=xref, guess=(xs, us), Ax=self.qp.matrix_data(stacked), q=q,
+                    l=lo, u=hi)
 
     def _track(self, state: TrackerState, reference: Reference,
                t: float) -> tuple[Command, Status]:
         t_start = time.perf_counter()
         prob = self.build(state, reference, t)
-        ext = self._ext
-        if ext is not None:
-            lo = np.maximum(prob["l"], -self._infty)
-            hi = np.minimum(prob["u"], self._infty)
-            ext.update_data_vec(q=prob["q"], l=lo, u=hi)
-            ext.update_data_mat(P_x=None, P_i=None, A_x=prob["Ax"], A_i=None)
-        else:
-            self.solver.update(q=prob["q"], l=prob["l"], u=prob["u"], Ax=prob["Ax"])
+        self._update(prob)
         if self._cold:
             self.solver.warm_start(x=np.zeros(self.qp.nz), y=np.zeros(self.qp.m))
-        if ext is not None:
-            ext.solve()
-            info, z = ext.info, ext.solution.x
-        else:
-            res = self.solver.solve(raise_error=False)  # failures are handled below
-            info, z = res.info, res.x
+        info, z = self._solve()  # failures are handled below
         elapsed = time.perf_counter() - t_start
         status_val = info.status_val
         solved = status_val == osqp.SolverStatus.OSQP_SOLVED
@@ -568,6 +549,23 @@ class MPCTracker(Tracker):
         self.u_applied = us[0].copy()
         return self._to_command(xs[0, self.qp.i_delta], us[0]), Status(
             OK, "", elapsed, info.iter, info.run_time)
+
+    def _update(self, prob: dict) -> None:
+        """The step's q, l, u and matrix data into OSQP (see ``_ext`` in __init__)."""
+        if self._ext is None:
+            self.solver.update(q=prob["q"], l=prob["l"], u=prob["u"], Ax=prob["Ax"])
+            return
+        self._ext.update_data_vec(q=prob["q"], l=np.maximum(prob["l"], -self._infty),
+                                  u=np.minimum(prob["u"], self._infty))
+        self._ext.update_data_mat(P_x=None, P_i=None, A_x=prob["Ax"], A_i=None)
+
+    def _solve(self):
+        """OSQP's solve: (its info, the solution z)."""
+        if self._ext is None:
+            res = self.solver.solve(raise_error=False)
+            return res.info, res.x
+        self._ext.solve()
+        return self._ext.info, self._ext.solution.x
 
     def _to_command(self, steer0: float, u0: np.ndarray) -> Command:
         """The steering angle reached after one control period, and the accel command."""

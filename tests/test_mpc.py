@@ -305,7 +305,11 @@ def test_stacked_matrix_data_equals_the_split_jacobians(params):
         rng = np.random.default_rng(1)
         stacked = mpc._linearise(rng.normal(size=(12, mpc.nx)), rng.normal(size=(12, 2))).copy()
         A, B, _ = mpc.model.split(stacked)
-        assert mpc.qp.matrix_data_stacked(stacked).tobytes() == mpc.qp.matrix_data(A, B).tobytes()
+        qp = mpc.qp  # the entries placed one Jacobian at a time, as the QP's slots name them
+        want = qp.A_template.copy()
+        want[qp.slot_a] = -A.reshape(12, -1)[:, qp._a_flat].reshape(-1)
+        want[qp.slot_b] = -B.reshape(12, -1)[:, qp._b_flat].reshape(-1)
+        assert qp.matrix_data(stacked).tobytes() == want.tobytes()
 
 
 def test_direct_osqp_calls_give_the_public_wrappers_commands(params):
