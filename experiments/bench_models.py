@@ -12,6 +12,7 @@ milliseconds and samples per second are not.
 
 from __future__ import annotations
 
+import json
 import statistics
 import time
 
@@ -175,7 +176,7 @@ def real_batch(split, batch_size: int) -> dict[str, torch.Tensor]:
                                                         batch_size), 0.5, 1.0, 0.1, 1.5)
 
 
-RECIPES = ("train-v2", "train-v3")
+RECIPES = ("train-v2", "train-v3", "train-v4", "train-v5")
 """The shipped recipes compared by :func:`time_to_driver` (experiments/configs/)."""
 
 
@@ -185,17 +186,21 @@ def time_to_driver(recipes=RECIPES, variants=("ego_only", "fump"), steps: int = 
     projected from costs measured in this run on real samples (a small dataset generated
     here): a training step at the recipe's batch size (recovery perturbation on), the
     validation forward per sample, and one closed-loop selection episode (the selection
-    rounds' unit). ``train_samples`` / ``val_samples``: the dataset the projection is for
-    (default: ``data/v2-n400``'s split). One thread, like ``fump train``."""
+    rounds' unit), each with the recipe's own model (recipes with the same model config
+    share one measurement). ``train_samples`` / ``val_samples``: the dataset the
+    projection is for (default: ``data/v2-n400``'s split). One thread, like ``fump train``."""
     import tempfile
     from pathlib import Path
 
-    from experiments.config import load_config
+    from experiments.config import load_config, to_dict
     from experiments.selection import ClosedLoopSelector
     from experiments.train import Split, TrainConfig, evaluate
 
     configs = {r: load_config(TrainConfig, Path(__file__).parent / "configs" / f"{r}.toml")
                for r in recipes}
+    models: dict[str, int] = {}  # a model config (its JSON) -> its index, in recipe order
+    for c in configs.values():
+        models.setdefault(json.dumps(to_dict(c.model), sort_keys=True), len(models))
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     rows = []
@@ -205,29 +210,32 @@ def time_to_driver(recipes=RECIPES, variants=("ego_only", "fump"), steps: int = 
             split = Split(data, "train")  # validation's forward costs the same per sample
             selector = ClosedLoopSelector(data, 1)
             for v in variants:
-                cost: dict[str, dict[int, float]] = {"step": {}}
-                torch.manual_seed(0)
-                model = FUMP(ModelConfig(**{**configs[recipes[0]].model.__dict__,
-                                            "variant": v}))
-                for bs in sorted({c.batch_size for c in configs.values()}):
-                    cost["step"][bs] = bs / train_samples_per_s(model, real_batch(split, bs),
-                                                                steps)
-                t0 = time.perf_counter()
-                evaluate(model, split)
-                val_per_sample = (time.perf_counter() - t0) / split.n
-                selector(model)  # the references once, as a run computes them once
-                t0 = time.perf_counter()
-                selector(model)
-                episode = time.perf_counter() - t0
+                cost: dict[tuple[int, int], dict[str, float]] = {}  # (model, batch) -> costs
                 for r, c in configs.items():
+                    m = models[json.dumps(to_dict(c.model), sort_keys=True)]
+                    if (m, c.batch_size) not in cost:
+                        torch.manual_seed(0)
+                        model = FUMP(ModelConfig(**{**c.model.__dict__, "variant": v}))
+                        step = c.batch_size / train_samples_per_s(
+                            model, real_batch(split, c.batch_size), steps)
+                        t0 = time.perf_counter()
+                        evaluate(model, split)
+                        val = (time.perf_counter() - t0) / split.n
+                        selector(model)  # the references once, as a run computes them once
+                        t0 = time.perf_counter()
+                        selector(model)
+                        cost[m, c.batch_size] = {"step": step, "val": val,
+                                                 "episode": time.perf_counter() - t0}
+                    k = cost[m, c.batch_size]
                     vals = c.steps // c.val_every
                     rounds = c.steps // c.select_every if c.select_every else 0
-                    parts = {"train": c.steps * cost["step"][c.batch_size],
-                             "validation": vals * val_samples * val_per_sample,
-                             "selection": rounds * c.select_scenes * episode}
-                    rows.append({"recipe": r, "variant": v, "steps": c.steps,
+                    parts = {"train": c.steps * k["step"],
+                             "validation": vals * val_samples * k["val"],
+                             "selection": rounds * c.select_scenes * k["episode"]}
+                    rows.append({"recipe": r, "variant": v, "model": m, "steps": c.steps,
                                  "batch_size": c.batch_size, "select_rounds": rounds,
-                                 "parts_s": parts, "total_s": sum(parts.values())})
+                                 "step_s": k["step"], "parts_s": parts,
+                                 "total_s": sum(parts.values())})
     finally:
         torch.set_num_threads(threads)
     base = {r["variant"]: r["total_s"] for r in rows if r["recipe"] == recipes[0]}

@@ -99,13 +99,16 @@ def test_batching_benchmark_measures_the_batch_difference():
 
 
 def test_time_to_driver_projects_each_shipped_recipe():
-    """bench model's time to a driver: each recipe's parts from costs measured here; v3 (a
+    """bench model's time to a driver: each recipe's parts from costs measured here with its
+    own model (v2 and v3 share one, v4's is smaller, v5 adds the drivable-area loss); v3 (a
     third of the steps, no selection rounds) comes out faster than v2."""
     from experiments.bench_models import time_to_driver, time_to_driver_markdown
 
     res = time_to_driver(variants=("ego_only",), steps=1)
     rows = {r["recipe"]: r for r in res["rows"]}
-    assert set(rows) == {"train-v2", "train-v3"}
+    assert set(rows) == {"train-v2", "train-v3", "train-v4", "train-v5"}
+    assert [rows[f"train-v{i}"]["model"] for i in (2, 3, 4, 5)] == [0, 0, 1, 2]
+    assert rows["train-v3"]["step_s"] == rows["train-v2"]["step_s"]
     assert rows["train-v2"]["select_rounds"] == 6 and rows["train-v3"]["select_rounds"] == 0
     assert rows["train-v3"]["parts_s"]["selection"] == 0.0
     assert all(v > 0 for v in rows["train-v2"]["parts_s"].values())
