@@ -79,3 +79,38 @@ def test_an_edited_number_or_result_file_fails(tmp_path):
     path.write_text(json.dumps(res))
     found = mismatches(text, tmp_path)
     assert len(found) == 1 and found[0].startswith(f"{row['planner']} pdms: README")
+
+
+def test_the_committed_protocol_units_are_one_run_of_the_committed_protocol():
+    """results/final-v1/units (the protocol run under way, results/README.md): every unit
+    is of the committed protocol file (editing it mid-run fails here), from one commit, one
+    code and one set of demonstrations; every planner drove every scene of every condition
+    (test, test-dense, dev); and the README names the commit and counts the units there."""
+    from experiments.protocol import conditions, load_protocol, protocol_hash, protocol_units
+
+    cfg = load_protocol()
+    folder = ROOT / "results" / cfg.name / "units"
+    units = {p.stem: json.loads(p.read_text()) for p in sorted(folder.glob("*.json"))}
+    if not units:
+        return
+    assert set(units) <= set(protocol_units(cfg))
+    assert {u["protocol_sha256"] for u in units.values()} == {protocol_hash(cfg)}
+    assert len({u["code_sha256"] for u in units.values()}) == 1
+    assert len({u["provenance"]["commit"] for u in units.values()}) == 1
+    assert not any(u["provenance"]["dirty"] for u in units.values())
+    assert len({u["data_sha256"] for u in units.values() if u["unit"] != "references"}) <= 1
+    scenes = 14 * cfg.episodes
+    for name, u in units.items():
+        assert u["unit"] == name and sorted(u["conditions"]) == sorted(
+            c for c, *_ in conditions(cfg))
+        for cond, records in u["conditions"].items():
+            per_planner: dict[str, set] = {}
+            for r in records:
+                per_planner.setdefault(r["planner"], set()).add((r["family"], r["k"]))
+            assert per_planner and all(len(s) == scenes for s in per_planner.values()), (
+                name, cond)
+    commit = next(iter(units.values()))["provenance"]["commit"]
+    readme = (ROOT / "README.md").read_text()
+    assert f"at commit `{commit[:7]}`" in readme
+    assert f"({len(units)} of {len(protocol_units(cfg))} so" in " ".join(readme.split())
+    assert f"add --detach <worktree> {commit[:7]}" in (ROOT / "results" / "README.md").read_text()
