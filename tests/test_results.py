@@ -114,3 +114,28 @@ def test_the_committed_protocol_units_are_one_run_of_the_committed_protocol():
     assert f"at commit `{commit[:7]}`" in readme
     assert f"({len(units)} of {len(protocol_units(cfg))} so" in " ".join(readme.split())
     assert f"add --detach <worktree> {commit[:7]}" in (ROOT / "results" / "README.md").read_text()
+
+
+def test_the_protocol_dev_scenes_reproduce_the_committed_dev_runs():
+    """The protocol trains recipe v5 on the same demonstrations (the same manifest sha256
+    as data/road-n400) with the same seeds as results/dev-2026-12-21-v5: on the 30 held-out
+    dev scenes both drove, its dev condition gives those runs' per-scene scores exactly."""
+    from experiments.guard import per_seed_scene_of_results
+    from experiments.protocol import load_protocol
+
+    cfg = load_protocol()
+    dev = ROOT / "results" / "dev-2026-12-21-v5"
+    old = per_seed_scene_of_results(json.loads((dev / "eval_closed.json").read_text()),
+                                    json.loads((dev / "config.json").read_text()))
+    checked, units = 0, 0
+    for path in sorted((ROOT / "results" / cfg.name / "units").glob("*-s*.json")):
+        variant, _, seed = path.stem.rpartition("-s")
+        if variant not in old or int(seed) not in old[variant]:
+            continue
+        units += 1
+        unit = json.loads(path.read_text())
+        new = {(r["family"], r["k"]): r["scores"] for r in unit["conditions"]["dev"]}
+        for scene, values in old[variant][int(seed)].items():
+            assert {k: new[scene][k] for k in values} == values, (path.stem, scene)
+            checked += 1
+    assert checked == 30 * units
