@@ -622,6 +622,21 @@ def plot(res: dict, path: Path) -> None:
 # --- the run -----------------------------------------------------------------------------------
 
 
+def check_names(out: Path, named: dict[str, str]) -> None:
+    """A run folder keeps its episodes by planner name (:func:`_episode_path`), and a name is
+    the checkpoint's variant unless two of one variant drive together: a name that meant
+    another spec in an earlier call on this folder would take that planner's episodes for
+    this one's. Refused; ``planners.json`` keeps every name's spec."""
+    path = out / "planners.json"
+    known = json.loads(path.read_text()) if path.exists() else {}
+    for n, s in named.items():
+        if known.get(n, s) != s:
+            raise ValueError(f"the closed-loop run {out}: the planner name {n!r} is {s} now "
+                             f"and was {known[n]} in an earlier call, whose episodes are kept "
+                             f"under that name: use a new --out")
+    write_atomic(path, json.dumps({**known, **named}, indent=1, sort_keys=True))
+
+
 def _episode_path(out: Path, family: str, k: int, planner: str) -> Path:
     safe = "".join(c if c.isalnum() or c in "-_@." else "_" for c in planner)
     return out / "episodes" / f"{family}-{k:03d}-{safe}.json"
@@ -681,6 +696,7 @@ def run_eval_closed(cfg: EvalClosedConfig, out: Path, workers: int = 1,
     for p in _WORKER["planners"]:  # before any episode: a checkpoint of the other route
         check_route(p, cfg.closed_loop)
     names = [p.name for p in _WORKER["planners"]]
+    check_names(out, dict(zip(names, dict.fromkeys([REFERENCE, *cfg.planners]), strict=True)))
     for spec in cfg.animate:  # before any episode: a name no planner has fails at once
         if spec.split(":")[0] not in names:
             raise ValueError(f"animate {spec!r}: no planner of this run is called "

@@ -27,6 +27,7 @@ A test root that is a dev seed is refused, and every result records its split.
 """
 from __future__ import annotations
 
+import hashlib
 import json
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -210,8 +211,6 @@ def protocol_units(cfg: ProtocolConfig) -> list[str]:
 
 def protocol_hash(cfg: ProtocolConfig) -> str:
     """sha256 of the resolved protocol: every unit of one protocol run carries it."""
-    import hashlib
-
     from experiments.config import to_dict
 
     return hashlib.sha256(json.dumps(to_dict(cfg), sort_keys=True, default=str)
@@ -326,6 +325,9 @@ def run_protocol(cfg: ProtocolConfig, out: Path, progress: bool = True,
     planners = (*(cfg.references if REFERENCES_UNIT in todo else ()), *checkpoints)
     base_cl = replace(cfg.closed_loop, route=cfg.route)
     new: dict[str, dict] = {u: {} for u in todo}
+    # One folder per planner set: a sitting's checkpoints are named by their variant, so a
+    # later sitting's would find the earlier one's episodes under the same names.
+    sitting = hashlib.sha256("\n".join(planners).encode()).hexdigest()[:12]
     for name, _, seed, scenario in conditions(cfg):
         if (only and name not in only) or not planners:
             continue
@@ -336,9 +338,10 @@ def run_protocol(cfg: ProtocolConfig, out: Path, progress: bool = True,
         refs = done.get(REFERENCES_UNIT, {}).get("conditions", {}).get(name, [])
         known = {(r["family"], r["k"]): r["scores"]["progress"] for r in refs
                  if r["planner"] == REFERENCE}  # PDM-Closed's EP reference, kept
-        run_eval_closed(ec, out / name, workers=cfg.workers, progress=progress, sealed=True,
+        drive = out / name / sitting
+        run_eval_closed(ec, drive, workers=cfg.workers, progress=progress, sealed=True,
                         reference_progress=known)
-        for path in sorted((out / name / "episodes").glob("*.json")):
+        for path in sorted((drive / "episodes").glob("*.json")):
             r = json.loads(path.read_text())
             unit = _unit_of(r, checkpoints)
             if unit in new and (r.get("spec") in planners or (unit == REFERENCES_UNIT and
@@ -350,6 +353,11 @@ def run_protocol(cfg: ProtocolConfig, out: Path, progress: bool = True,
                                 planner=f"{unit.rpartition('-s')[0]}@{unit}",
                                 recipe_fields={"recipe": cfg.recipe, "data_sha256": data_sha})
                 new[unit].setdefault(name, []).append(kept)
+        for u in todo:  # never a unit without its episodes
+            if len(new[u].get(name, [])) < len(ec.families) * cfg.episodes:
+                raise RuntimeError(f"protocol: unit {u} has {len(new[u].get(name, []))} "
+                                   f"episodes in {drive}, expected "
+                                   f"{len(ec.families) * cfg.episodes} or more")
     from experiments.config import provenance
 
     unit_dir.mkdir(parents=True, exist_ok=True)

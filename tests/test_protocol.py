@@ -124,20 +124,27 @@ def test_a_miniature_protocol_runs_end_to_end(tmp_path):
                                 "model.heads=2")}
     assert protocol_units(cfg) == ["references", "ego_only-s0", "ego_only-s1", "fump-s0",
                                    "fump-s1"]
-    first = run_protocol(cfg, tmp_path / "session-1", **tiny,
-                         units=("references", "fump-s0", "ego_only-s1"))
-    assert first["units_missing"] == ["ego_only-s0", "fump-s1"]
+    run_protocol(cfg, tmp_path / "session-1", **tiny, units=("references", "fump-s0"))
+    # A second sitting in the same folder: its fump checkpoint is named "fump" like the
+    # first's, and drives in a folder of its own (it once found the first sitting's
+    # episodes under that name and wrote a unit without episodes).
+    first = run_protocol(cfg, tmp_path / "session-1", **tiny, units=("fump-s1",))
+    assert first["units_missing"] == ["ego_only-s0", "ego_only-s1"]
     assert "3 of 5 units" in first["findings"] and not (results / "findings.json").exists()
+    assert len(list((tmp_path / "session-1" / "test").iterdir())) == 2
     res = run_protocol(cfg, tmp_path / "session-2", **tiny)
     assert not (tmp_path / "session-2" / "train" / "fump-s0").exists()  # not trained again
-    # PDM-Closed, the EP reference, was driven once: the second sitting reads its progress
+    # PDM-Closed, the EP reference, was driven once: the later sittings read its progress
     # from the references unit.
-    assert not list((tmp_path / "session-2" / "test" / "episodes").glob("*pdm_closed*"))
+    driven = [len(list(d.glob("episodes/*pdm_closed*")))
+              for s in ("session-1", "session-2") for d in (tmp_path / s / "test").iterdir()]
+    assert sorted(driven) == [0, 0, 4]
     refs = json.loads((results / "units" / "references.json").read_text())
     pdm = {(r["family"], r["k"]): r["scores"]["progress"]
            for r in refs["conditions"]["test"] if r["planner"] == "pdm_closed"}
     late = json.loads((results / "units" / "fump-s1.json").read_text())["conditions"]["test"]
     early = json.loads((results / "units" / "fump-s0.json").read_text())["conditions"]["test"]
+    assert [r["spec"] for r in late] == ["fump-s1/last.pt"] * 4
     assert len(pdm) == 4 and all(r["reference_progress"] == pdm[r["family"], r["k"]]
                                  for r in late + early)
     saved = json.loads((results / "findings.json").read_text())
@@ -185,3 +192,16 @@ def test_only_the_protocol_runs_the_sealed_test_scenes(tmp_path, capsys, monkeyp
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "sealed test split" in err[0]
     assert not (tmp_path / "peek").exists()
+
+
+def test_a_run_folder_refuses_a_name_that_meant_another_planner(tmp_path):
+    """eval-closed keeps episodes by planner name: a name that meant another checkpoint in
+    an earlier call on the folder is refused (its episodes would pass for the new one's)."""
+    from experiments.eval_closed import check_names
+
+    check_names(tmp_path, {"pdm_closed": "pdm_closed", "fump": "a/last.pt"})
+    check_names(tmp_path, {"fump": "a/last.pt", "idm": "idm"})  # the same, and one added
+    with pytest.raises(ValueError, match="'fump' is b/last.pt now and was a/last.pt"):
+        check_names(tmp_path, {"fump": "b/last.pt"})
+    assert json.loads((tmp_path / "planners.json").read_text()) == {
+        "fump": "a/last.pt", "idm": "idm", "pdm_closed": "pdm_closed"}
