@@ -696,7 +696,6 @@ def run_eval_closed(cfg: EvalClosedConfig, out: Path, workers: int = 1,
     for p in _WORKER["planners"]:  # before any episode: a checkpoint of the other route
         check_route(p, cfg.closed_loop)
     names = [p.name for p in _WORKER["planners"]]
-    check_names(out, dict(zip(names, dict.fromkeys([REFERENCE, *cfg.planners]), strict=True)))
     for spec in cfg.animate:  # before any episode: a name no planner has fails at once
         if spec.split(":")[0] not in names:
             raise ValueError(f"animate {spec!r}: no planner of this run is called "
@@ -717,6 +716,9 @@ def run_eval_closed(cfg: EvalClosedConfig, out: Path, workers: int = 1,
                             json.loads(ref.read_text())["scores"]["progress"]
                             if REFERENCE not in missing else None)
             todo.append((f, k, missing, ref_progress))
+    # Before any episode, after every check of the arguments (a refused command leaves
+    # nothing behind).
+    check_names(out, dict(zip(names, dict.fromkeys([REFERENCE, *cfg.planners]), strict=True)))
     t0 = time.perf_counter()
     bar = tqdm(total=len(tasks), initial=len(tasks) - len(todo), desc="closed loop",
                unit="scene", disable=not progress)
