@@ -718,7 +718,7 @@ def run_eval_closed(cfg: EvalClosedConfig, out: Path, workers: int = 1,
             todo.append((f, k, missing, ref_progress))
     # Before any episode, after every check of the arguments (a refused command leaves
     # nothing behind).
-    check_names(out, dict(zip(names, dict.fromkeys([REFERENCE, *cfg.planners]), strict=True)))
+    check_names(out, dict(zip(names, _WORKER["specs"], strict=True)))
     t0 = time.perf_counter()
     bar = tqdm(total=len(tasks), initial=len(tasks) - len(todo), desc="closed loop",
                unit="scene", disable=not progress)
