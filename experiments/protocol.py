@@ -185,6 +185,66 @@ def findings_paragraph(prim: dict, split: str = "test") -> str:
     return head + "; ".join(parts) + "."
 
 
+def planner_rows(condition: dict, split: str) -> dict[str, dict]:
+    """{planner: row} of one condition's split in a findings file: a rule reference's row as
+    driven (``seeds`` None); a learned variant's mean over its training seeds (the summary's
+    ``variant@unit`` rows, one per seed) with the 95 % t half-width over the seeds (``ci``)."""
+    from experiments.metrics import t_interval
+
+    table = condition["summary"][split]
+    rows: dict[str, dict] = {}
+    seeded: dict[str, list[dict]] = {}
+    for name, row in table.items():
+        if "@" in name:
+            seeded.setdefault(name.split("@", 1)[0], []).append(row)
+        else:
+            rows[name] = {"seeds": None, **{k: float(row[k]) for k in KEYS}, "ci": {}}
+    for variant, per_seed in seeded.items():
+        row: dict = {"seeds": len(per_seed), "ci": {}}
+        for k in KEYS:
+            row[k], row["ci"][k] = t_interval([r[k] for r in per_seed])
+        rows[variant] = row
+    return rows
+
+
+def results_tables(found: dict) -> str:
+    """The findings' tables in markdown, as the README shows them: every planner on the test
+    scenes (its first split, held-out, in full; success and PDMS of the others; a learned
+    variant as mean ± 95 % t half-width over its seeds), then the first split's PDMS and
+    success under denser traffic and on the dev scenes beside the test scenes' (dev − test:
+    the dev set's optimism)."""
+    conds = found["conditions"]
+    main, *more = conds["test"]["summary"]
+    test = planner_rows(conds["test"], main)
+    extra = {s: planner_rows(conds["test"], s) for s in more}
+
+    def cell(row: dict, k: str, ci: bool = True) -> str:
+        half = row["ci"].get(k)
+        return f"{row[k]:.3f}" + (f" ± {half:.3f}" if ci and half is not None else "")
+
+    label = {s: s.replace("_", "-") for s in conds["test"]["summary"]}
+    head = ["planner", "seeds", f"{label[main]} success", "PDMS", "DAC", "DS",
+            *(f"{label[s]} {k}" for s in more for k in ("success", "PDMS"))]
+    out = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for p, r in test.items():
+        cells = [p, str(r["seeds"] or "—"), cell(r, "success"), cell(r, "pdms"),
+                 cell(r, "dac", False), cell(r, "ds", False),
+                 *(cell(extra[s][p], k) for s in more for k in ("success", "pdms"))]
+        out.append("| " + " | ".join(cells) + " |")
+    others = {c: planner_rows(conds[c], main) for c in ("test-dense", "dev") if c in conds}
+    if others:
+        names = " / ".join(["test", *others])
+        out += ["", f"| planner | {label[main]} PDMS: {names} | dev − test | {label[main]} "
+                f"success: {names} |", "|---|---|---|---|"]
+        for p, r in test.items():
+            rows = [r, *(o[p] for o in others.values())]
+            gap = f"{others['dev'][p]['pdms'] - r['pdms']:+.3f}" if "dev" in others else "—"
+            pdms = " / ".join(f"{x['pdms']:.3f}" for x in rows)
+            success = " / ".join(f"{x['success']:.3f}" for x in rows)
+            out.append(f"| {p} | {pdms} | {gap} | {success} |")
+    return "\n".join(out) + "\n"
+
+
 # --- the run -------------------------------------------------------------------------------------
 
 
@@ -397,7 +457,8 @@ def run_protocol(cfg: ProtocolConfig, out: Path, progress: bool = True,
             "over_seeds": over_seeds(shown, EvalClosedConfig(splits=cfg.splits))}
     found["findings"] = findings_paragraph(found["conditions"]["test"]["primary"])
     write_json(dest / "findings.json", found)
-    write_atomic(dest / "findings.md", "# Findings\n\n" + found["findings"] + "\n")
+    write_atomic(dest / "findings.md", "# Findings\n\n" + found["findings"] + "\n\n"
+                 + results_tables(found))
     return found
 
 

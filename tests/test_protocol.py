@@ -12,8 +12,10 @@ from experiments.protocol import (
     ProtocolConfig,
     findings_paragraph,
     load_protocol,
+    planner_rows,
     primary_endpoints,
     protocol_units,
+    results_tables,
     run_protocol,
 )
 
@@ -100,6 +102,37 @@ def test_primary_endpoints_on_known_outcomes():
     assert up["significant"] == 2
 
 
+def _condition(rows: dict[str, tuple[float, float]]) -> dict:
+    """A findings condition whose held-out and long-tail summaries give each planner the
+    (PDMS, success) in ``rows`` (DAC and DS: PDMS)."""
+    table = {p: {"pdms": v, "success": s, "dac": v, "ds": v} for p, (v, s) in rows.items()}
+    return {"summary": {"held_out": table, "long_tail": table}}
+
+
+def test_the_results_tables_on_known_rows():
+    """A reference's row as driven; a learned variant's seeds pooled: their mean and 95 %
+    t half-width; the dev set's optimism is dev − test."""
+    test = _condition({"expert": (0.9, 1.0), "fump@fump-s0": (0.6, 0.5),
+                       "fump@fump-s1": (0.8, 0.7), "fump@fump-s2": (0.7, 0.6)})
+    rows = planner_rows(test, "held_out")
+    assert rows["expert"] == {"seeds": None, "pdms": 0.9, "success": 1.0, "dac": 0.9,
+                              "ds": 0.9, "ci": {}}
+    # Three seeds 0.6, 0.7, 0.8: mean 0.7, sd 0.1, half-width t(0.975, 2) 0.1 / sqrt(3).
+    assert rows["fump"]["seeds"] == 3 and rows["fump"]["pdms"] == pytest.approx(0.7)
+    assert rows["fump"]["ci"]["pdms"] == pytest.approx(4.302653 * 0.1 / np.sqrt(3))
+    dev = _condition({"expert": (0.95, 1.0), "fump@fump-s0": (0.9, 0.9),
+                      "fump@fump-s1": (0.9, 0.9), "fump@fump-s2": (0.9, 0.9)})
+    md = results_tables({"conditions": {"test": test, "dev": dev}})
+    lines = md.splitlines()
+    assert lines[0] == ("| planner | seeds | held-out success | PDMS | DAC | DS | "
+                        "long-tail success | long-tail PDMS |")
+    assert lines[2] == "| expert | — | 1.000 | 0.900 | 0.900 | 0.900 | 1.000 | 0.900 |"
+    assert lines[3] == ("| fump | 3 | 0.600 ± 0.248 | 0.700 ± 0.248 | 0.700 | 0.700 | "
+                        "0.600 ± 0.248 | 0.700 ± 0.248 |")
+    assert lines[-2:] == ["| expert | 0.900 / 0.950 | +0.050 | 1.000 / 1.000 |",
+                          "| fump | 0.700 / 0.900 | +0.200 | 0.600 / 0.900 |"]
+
+
 def test_a_miniature_protocol_runs_end_to_end(tmp_path):
     """Tiny data and training, two seeds per compared variant, the adversarial split only,
     the test condition only, run in units over two "sessions" that share nothing but the
@@ -157,7 +190,8 @@ def test_a_miniature_protocol_runs_end_to_end(tmp_path):
         assert len(r["baseline_per_seed"]) == 2 and len(r["treatment_per_seed"]) == 2
         assert 0.0 <= r["p_holm"] <= 1.0 and r["detectable"] >= 0.0
     assert res["findings"] == saved["findings"] and "Holm" in saved["findings"]
-    assert (results / "findings.md").read_text().startswith("# Findings")
+    assert (results / "findings.md").read_text() == (
+        f"# Findings\n\n{saved['findings']}\n\n{results_tables(saved)}")
     # Every seed's planner keeps its unit's name, whichever session drove it.
     assert sorted(test["summary"]["adversarial"]) == [
         "constant_velocity", "ego_only@ego_only-s0", "ego_only@ego_only-s1", "fump@fump-s0",

@@ -139,3 +139,24 @@ def test_the_protocol_dev_scenes_reproduce_the_committed_dev_runs():
             assert {k: new[scene][k] for k in values} == values, (path.stem, scene)
             checked += 1
     assert checked == 30 * units
+
+
+def test_the_readme_test_results_are_the_protocol_findings(tmp_path):
+    """Once every unit of the protocol is in, its findings (results/<name>/findings.json)
+    are in the README as the protocol prints them (the Findings paragraph and the tables of
+    experiments.protocol.results_tables), so a table cannot drift from its data; before
+    that, the README reports no test figure."""
+    from experiments.protocol import load_protocol, protocol_units, results_tables
+
+    cfg = load_protocol()
+    folder = ROOT / "results" / cfg.name
+    readme = (ROOT / "README.md").read_text()
+    units = sorted(p.stem for p in (folder / "units").glob("*.json"))
+    if not (folder / "findings.json").exists():
+        assert units != sorted(protocol_units(cfg))  # the last unit brings the findings
+        assert "### Test results" not in readme
+        return
+    found = json.loads((folder / "findings.json").read_text())
+    section = readme.split("### Test results", 1)[1].split("\n## ", 1)[0]
+    assert found["findings"] in " ".join(section.split())
+    assert results_tables(found) in section
