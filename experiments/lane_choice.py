@@ -18,6 +18,9 @@ same closed loop byte for byte), and writes, per variant and route:
 
     python -m experiments.lane_choice --road runs/road/closed runs/road/closed-adv \\
         --oracle runs/closed-v2 runs/closed-v2-adv --out runs/lane-choice
+
+or, from a protocol's committed units, its dev condition (``--units results/final-v1
+--condition dev``; a test condition is refused: ``fump protocol`` alone reports those).
 """
 
 from __future__ import annotations
@@ -73,6 +76,8 @@ def _route_of(cfg: dict) -> str:
 def _fill_lane_changes(recs: list[dict], cfg: dict) -> None:
     """lane_changes / reference_lane_changes of records that lack them, from their logs
     (the reference run is simulated again: it is deterministic)."""
+    if all("lane_changes" in r for r in recs):
+        return
     sc = from_dict(ScenarioConfig, cfg["closed_loop"]["scenario"], "closed_loop.scenario")
     refs: dict[tuple, object] = {}
     for r in recs:
@@ -108,17 +113,39 @@ def _matrix(recs: list[dict], variant: str, fams: tuple[str, ...], key: str
     return m, scenes
 
 
-def summarise(road_runs: list[Path], oracle_runs: list[Path] | None = None) -> dict:
+def protocol_records(results: Path, condition: str = "dev") -> tuple[list[dict], int, str]:
+    """The episode records of one condition of a protocol's units (``results/<name>/``,
+    written by ``fump protocol``), with its root seed and route. A dev condition only: the
+    sealed test scenes are reported by ``fump protocol`` alone."""
+    from experiments.protocol import conditions, load_protocol
+
+    cfg = load_protocol(results / "protocol.toml")
+    known = {name: (split, seed) for name, split, seed, _ in conditions(cfg)}
+    if condition not in known:
+        raise ValueError(f"{results}: protocol {cfg.name} has no condition {condition!r} "
+                         f"(its conditions: {', '.join(known)})")
+    split, seed = known[condition]
+    if split != "dev":
+        raise ValueError(f"lane_choice: condition {condition!r} is on the {split} split; the "
+                         f"sealed test scenes are reported by fump protocol alone")
+    recs = [r for p in sorted((results / "units").glob("*.json"))
+            for r in json.loads(p.read_text())["conditions"].get(condition, [])]
+    if not recs:
+        raise ValueError(f"{results}/units: no episodes of condition {condition!r}")
+    return recs, seed, cfg.route
+
+
+def summarise(road_runs: list[Path], oracle_runs: list[Path] | None = None,
+              units: Path | None = None, condition: str = "dev") -> dict:
     """The tables (module docstring) of the road-route runs against the oracle runs (each
     side one or more eval-closed folders of one root seed, e.g. held_out and adversarial);
-    without oracle runs, the road route's rows alone."""
-    if not road_runs:
+    without oracle runs, the road route's rows alone. ``units``: a protocol's results folder,
+    whose ``condition`` (a dev one) is read as runs of its route."""
+    if not road_runs and units is None:
         raise ValueError("lane_choice: no road-route run")
-    runs, seeds = {}, set()
+    runs: dict[str, dict] = {}
+    seeds = set()
     for name, paths in (("road", road_runs), ("expert_lane", oracle_runs or [])):
-        if not paths:
-            continue
-        recs = []
         for path in paths:
             rs, cfg = _records(Path(path))
             route = _route_of(cfg)
@@ -126,9 +153,16 @@ def summarise(road_runs: list[Path], oracle_runs: list[Path] | None = None) -> d
                 raise ValueError(f"{path}: its closed loop ran route = {route!r}, not "
                                  f"{name!r}")
             _fill_lane_changes(rs, cfg)
-            recs += rs
+            run = runs.setdefault(name, {"records": [], "paths": []})
+            run["records"] += rs
+            run["paths"].append(str(path))
             seeds.add(cfg["seed"])
-        runs[name] = {"records": recs, "paths": [str(p) for p in paths]}
+    if units is not None:
+        rs, seed, route = protocol_records(Path(units), condition)
+        run = runs.setdefault(route, {"records": [], "paths": []})
+        run["records"] += rs
+        run["paths"].append(f"{units} ({condition})")
+        seeds.add(seed)
     if len(seeds) != 1:
         raise ValueError(f"the runs drove different scenes (root seeds {sorted(seeds)})")
     out: dict = {"scenes_root_seed": seeds.pop(), "runs": {k: v["paths"]
@@ -209,14 +243,20 @@ def markdown(res: dict) -> str:
 
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--road", required=True, nargs="+",
+    ap.add_argument("--road", nargs="*", default=[],
                     help="eval-closed run(s) with route = road")
     ap.add_argument("--oracle", nargs="*", default=[],
                     help="eval-closed run(s) with the expert-lane route, on the same scenes "
                          "(none: the road route's rows alone)")
+    ap.add_argument("--units", type=Path,
+                    help="a protocol's results folder (results/<name>): its units' episodes "
+                         "of --condition, as runs of the protocol's route")
+    ap.add_argument("--condition", default="dev",
+                    help="the protocol condition read from --units (a dev one)")
     ap.add_argument("--out", required=True)
     a = ap.parse_args(argv)
-    res = summarise([Path(p) for p in a.road], [Path(p) for p in a.oracle])
+    res = summarise([Path(p) for p in a.road], [Path(p) for p in a.oracle], a.units,
+                    a.condition)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     write_json(out / "lane_choice.json", res)

@@ -62,3 +62,33 @@ def test_lane_choice_tables_and_tests(tmp_path):
     assert json.dumps(alone["rows"]) == json.dumps([r for r in res["rows"]
                                                     if r["route"] == "road"])
     assert {t["route"] for t in alone["tests"]} == {"road"}
+
+
+def test_lane_choice_reads_a_protocols_dev_condition_and_refuses_its_test_ones(tmp_path):
+    """On the committed units of the protocol run (results/final-v1): the dev condition's
+    episodes give the same tables as an eval-closed folder holding those episodes; a test
+    condition is refused (the protocol alone reports the sealed scenes), and so is an
+    unknown one."""
+    from pathlib import Path
+
+    from experiments.lane_choice import protocol_records
+
+    results = Path(__file__).resolve().parents[1] / "results" / "final-v1"
+    recs, seed, route = protocol_records(results, "dev")
+    assert (seed, route) == (7000, "road")
+    folder = tmp_path / "dev"
+    (folder / "episodes").mkdir(parents=True)
+    (folder / "config.json").write_text(json.dumps({"seed": seed,
+                                                    "closed_loop": {"route": route}}))
+    for i, r in enumerate(recs):
+        (folder / "episodes" / f"{i:05d}.json").write_text(json.dumps(r))
+    res = summarise([], units=results)
+    assert res["scenes_root_seed"] == 7000 and set(res["runs"]) == {"road"}
+    assert json.dumps(res["rows"]) == json.dumps(summarise([folder])["rows"])
+    seeds = len(list((results / "units").glob("fump-s*.json")))
+    fump = next(r for r in res["rows"] if r["variant"] == "fump" and r["group"] == "held_out")
+    assert fump["seeds"] == seeds and fump["scenes"] == 100  # 10 per non-adversarial family
+    for bad, match in (("test", "test split"), ("test-dense", "test split"),
+                       ("nowhere", "no condition 'nowhere'")):
+        with pytest.raises(ValueError, match=match):
+            summarise([], units=results, condition=bad)
