@@ -219,8 +219,9 @@ def results_tables(found: dict) -> str:
     extra = {s: planner_rows(conds["test"], s) for s in more}
 
     def cell(row: dict, k: str, ci: bool = True) -> str:
-        half = row["ci"].get(k)
-        return f"{row[k]:.3f}" + (f" ± {half:.3f}" if ci and half is not None else "")
+        half = row["ci"].get(k)  # none for a reference, nan for a single seed
+        shown = ci and half is not None and not np.isnan(half)
+        return f"{row[k]:.3f}" + (f" ± {half:.3f}" if shown else "")
 
     label = {s: s.replace("_", "-") for s in conds["test"]["summary"]}
     head = ["planner", "seeds", f"{label[main]} success", "PDMS", "DAC", "DS",

@@ -131,6 +131,10 @@ def test_the_results_tables_on_known_rows():
                         "0.600 ± 0.248 | 0.700 ± 0.248 |")
     assert lines[-2:] == ["| expert | 0.900 / 0.950 | +0.050 | 1.000 / 1.000 |",
                           "| fump | 0.700 / 0.900 | +0.200 | 0.600 / 0.900 |"]
+    # One seed: its value, with no interval.
+    alone = _condition({"ego_only@ego_only-s0": (0.5, 0.4)})
+    assert results_tables({"conditions": {"test": alone}}).splitlines()[2] == (
+        "| ego_only | 1 | 0.400 | 0.500 | 0.500 | 0.500 | 0.400 | 0.500 |")
 
 
 def test_a_miniature_protocol_runs_end_to_end(tmp_path):
