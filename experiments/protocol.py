@@ -213,6 +213,8 @@ def results_tables(found: dict) -> str:
     variant as mean ± 95 % t half-width over its seeds), then the first split's PDMS and
     success under denser traffic and on the dev scenes beside the test scenes' (dev − test:
     the dev set's optimism)."""
+    from experiments.tables import header
+
     conds = found["conditions"]
     main, *more = conds["test"]["summary"]
     test = planner_rows(conds["test"], main)
@@ -226,7 +228,7 @@ def results_tables(found: dict) -> str:
     label = {s: s.replace("_", "-") for s in conds["test"]["summary"]}
     head = ["planner", "seeds", f"{label[main]} success", "PDMS", "DAC", "DS",
             *(f"{label[s]} {k}" for s in more for k in ("success", "PDMS"))]
-    out = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    out = header(*head)
     for p, r in test.items():
         cells = [p, str(r["seeds"] or "—"), cell(r, "success"), cell(r, "pdms"),
                  cell(r, "dac", False), cell(r, "ds", False),
@@ -235,8 +237,8 @@ def results_tables(found: dict) -> str:
     others = {c: planner_rows(conds[c], main) for c in ("test-dense", "dev") if c in conds}
     if others:
         names = " / ".join(["test", *others])
-        out += ["", f"| planner | {label[main]} PDMS: {names} | dev − test | {label[main]} "
-                f"success: {names} |", "|---|---|---|---|"]
+        out += ["", *header("planner", f"{label[main]} PDMS: {names}", "dev − test",
+                            f"{label[main]} success: {names}")]
         for p, r in test.items():
             rows = [r, *(o[p] for o in others.values())]
             gap = f"{others['dev'][p]['pdms'] - r['pdms']:+.3f}" if "dev" in others else "—"
