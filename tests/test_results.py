@@ -112,7 +112,9 @@ def test_the_committed_protocol_units_are_one_run_of_the_committed_protocol():
     commit = next(iter(units.values()))["provenance"]["commit"]
     readme = (ROOT / "README.md").read_text()
     assert f"at commit `{commit[:7]}`" in readme
-    assert f"({len(units)} of {len(protocol_units(cfg))} so" in " ".join(readme.split())
+    every = len(protocol_units(cfg))
+    count = (f"all {every} units" if len(units) == every else f"({len(units)} of {every} so")
+    assert count in " ".join(readme.split())
     assert f"add --detach <worktree> {commit[:7]}" in (ROOT / "results" / "README.md").read_text()
 
 
@@ -160,3 +162,32 @@ def test_the_readme_test_results_are_the_protocol_findings(tmp_path):
     section = readme.split("### Test results", 1)[1].split("\n## ", 1)[0]
     assert found["findings"] in " ".join(section.split())
     assert results_tables(found) in section
+
+
+def test_the_protocol_findings_are_recomputed_from_its_units():
+    """findings.json's answer (fump against ego_only on the test scenes, Holm over the
+    primary endpoints) and findings.md are what the committed units give: the bootstrap is
+    seeded, so recomputing them with this checkout's statistics reproduces every figure."""
+    from experiments.protocol import (
+        findings_paragraph,
+        load_protocol,
+        primary_endpoints,
+        protocol_units,
+        results_tables,
+    )
+
+    cfg = load_protocol()
+    folder = ROOT / "results" / cfg.name
+    if not (folder / "findings.json").exists():
+        return
+    every = protocol_units(cfg)
+    units = {u: json.loads((folder / "units" / f"{u}.json").read_text()) for u in every}
+    records = [r for u in every for r in units[u]["conditions"]["test"]]
+    prim = primary_endpoints(records, cfg)
+    found = json.loads((folder / "findings.json").read_text())
+    assert (json.dumps(prim, sort_keys=True)
+            == json.dumps(found["conditions"]["test"]["primary"], sort_keys=True))
+    assert found["findings"] == findings_paragraph(prim)
+    assert sorted(found["units"]) == sorted(every)
+    assert (folder / "findings.md").read_text() == (
+        "# Findings\n\n" + found["findings"] + "\n\n" + results_tables(found))
