@@ -38,7 +38,7 @@ def subsets(results: Path, chosen: int = 3) -> dict[str, list[dict]]:
     """{subset: held-out episode records} of a protocol's units (``results/<name>/``), the
     subsets of the module docstring. Refused before the protocol's findings exist (no test
     figure is read before them) and for a ``chosen`` that leaves no other dev scene."""
-    from experiments.protocol import conditions, load_protocol
+    from experiments.protocol import load_protocol
 
     results = Path(results)
     if not (results / "findings.json").exists():
@@ -49,9 +49,6 @@ def subsets(results: Path, chosen: int = 3) -> dict[str, list[dict]]:
         raise ValueError(f"optimism: chosen = {chosen} must be between 1 and "
                          f"{cfg.episodes - 1} (the protocol drives {cfg.episodes} scenes "
                          f"per family)")
-    split = {name: s for name, s, *_ in conditions(cfg)}
-    if split.get("test") != "test" or split.get("dev") != "dev":
-        raise ValueError(f"{results}: protocol {cfg.name} has no test and dev conditions")
     held_out = set(SPLITS["held_out"])
     units = [json.loads(p.read_text()) for p in sorted((results / "units").glob("*.json"))]
     out: dict[str, list[dict]] = {s: [] for s in SUBSETS}
@@ -65,14 +62,14 @@ def subsets(results: Path, chosen: int = 3) -> dict[str, list[dict]]:
     return out
 
 
-def _per_seed(recs: list[dict], key: str) -> dict[str, list[float]]:
-    """{variant: each training seed's mean over the scenes} (a rule planner: one value)."""
-    acc: dict[str, dict] = {}  # a rule planner's one run has train_seed None
+def _per_seed(recs: list[dict], key: str) -> dict[str, dict]:
+    """{variant: {training seed: its mean over the scenes}}; a rule planner's one run has
+    the seed None."""
+    acc: dict[str, dict] = {}
     for r in recs:
         acc.setdefault(variant_of(r["planner"]), {}).setdefault(
             r.get("train_seed"), []).append(float(r["scores"][key]))
-    return {v: [float(np.mean(x)) for _, x in sorted(seeds.items(), key=lambda s: str(s[0]))]
-            for v, seeds in acc.items()}
+    return {v: {s: float(np.mean(x)) for s, x in seeds.items()} for v, seeds in acc.items()}
 
 
 def summarise(results: Path, chosen: int = 3, n_boot: int = 10_000) -> dict:
@@ -86,12 +83,10 @@ def summarise(results: Path, chosen: int = 3, n_boot: int = 10_000) -> dict:
     for s, recs in subs.items():
         scenes[s] = len({(r["family"], r["k"]) for r in recs})
         for k in KEYS:
-            for v, values in _per_seed(recs, k).items():
-                mean, half = t_interval(values)
-                seeded = any(r.get("train_seed") is not None for r in recs
-                             if variant_of(r["planner"]) == v)
-                rows.setdefault(v, {}).setdefault(
-                    s, {"seeds": len(values) if seeded else None})[k] = [mean, half]
+            for v, by_seed in _per_seed(recs, k).items():
+                seeds = None if None in by_seed else len(by_seed)
+                rows.setdefault(v, {}).setdefault(s, {"seeds": seeds})[k] = list(
+                    t_interval(list(by_seed.values())))
     tests = []
     for s, recs in subs.items():
         for k in KEYS:
@@ -145,9 +140,10 @@ def main(argv: list[str] | None = None) -> None:
         raise SystemExit(f"optimism: {e}") from None
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
+    text = markdown(res)
     write_json(out / "optimism.json", res)
-    write_atomic(out / "optimism.md", markdown(res))
-    print(markdown(res))
+    write_atomic(out / "optimism.md", text)
+    print(text)
 
 
 if __name__ == "__main__":
