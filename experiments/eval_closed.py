@@ -5,7 +5,9 @@ never from a dataset's seeds); the scenes are grouped into the splits of the iss
 
 - ``held_out``: every non-adversarial family;
 - ``long_tail``: the families of the rare ego manoeuvres;
-- ``adversarial``: cut-ins, hard brakes ahead, blind-spot intrusions, lane weaves.
+- ``adversarial``: cut-ins, hard brakes ahead, blind-spot intrusions, lane weaves;
+- ``must_act``: the families whose success needs the manoeuvre (a required-manoeuvre
+  check, sim.scenarios.Family.check: staying in lane fails them).
 
 A scene is one task: its reference run, then PDM-Closed (whose progress is every
 planner's EP reference on that scene, docs/metrics.md), then each planner. Tasks run in a
@@ -56,9 +58,11 @@ from sim.routes import lane_changes, road_route
 from sim.scenarios import (
     ABILITIES,
     ADVERSARIAL,
+    CATALOGUE,
     FAMILIES,
     FAMILY_NAMES,
     LONG_TAIL,
+    MUST_ACT,
     graph_for,
     sample_scenario,
 )
@@ -68,6 +72,7 @@ SPLITS = {
     "held_out": tuple(sorted(f for f in FAMILIES if f not in ADVERSARIAL)),
     "long_tail": LONG_TAIL,
     "adversarial": ADVERSARIAL,
+    "must_act": MUST_ACT,
 }
 """The closed-loop test splits, from the scenario catalogue (sim.scenarios.register)."""
 REFERENCE = "pdm_closed"
@@ -80,8 +85,8 @@ class EvalClosedConfig:
     planners: tuple[str, ...] = ("expert", "pdm_closed", "idm", "constant_velocity")
     """Rule-based planner names (expert, pdm_closed, idm, constant_velocity) or model
     checkpoints (fump train's best.pt; ``best.pt+pdm``: its modes chosen by the PDM score)."""
-    splits: tuple[str, ...] = ("held_out", "long_tail", "adversarial")
-    """Scenario splits driven: held_out, long_tail, adversarial (SPLITS)."""
+    splits: tuple[str, ...] = ("held_out", "long_tail", "adversarial", "must_act")
+    """Scenario splits driven: held_out, long_tail, adversarial, must_act (SPLITS)."""
     episodes: int = 2
     """Scenes per family."""
     seed: int = 7_000
@@ -198,7 +203,8 @@ def aggregate(records: list[dict], cfg: EvalClosedConfig) -> dict:
     """Per planner and split: mean sub-scores, success and collision rates, failures; per
     planner: abilities and their mean."""
     planners = list(dict.fromkeys(r["planner"] for r in records))
-    out: dict = {"splits": split_tables(records, cfg.splits), "abilities": {}}
+    out: dict = {"splits": split_tables(records, cfg.splits), "abilities": {},
+                 "split_families": {s: list(SPLITS[s]) for s in cfg.splits}}
     for p in planners:
         ab = {}
         for name, fams in ABILITIES.items():
@@ -207,6 +213,7 @@ def aggregate(records: list[dict], cfg: EvalClosedConfig) -> dict:
                 ab[name] = float(np.mean([r["scores"]["success"] for r in rs]))
         ab["mean"] = float(np.mean(list(ab.values()))) if ab else float("nan")
         out["abilities"][p] = ab
+    out["must_act_families"] = must_act_families(records)
     out["over_seeds"] = over_seeds(records, cfg)
     out["adversarial_collisions"] = adversarial_collisions(records)
     out["timing"] = {}
@@ -220,44 +227,62 @@ def aggregate(records: list[dict], cfg: EvalClosedConfig) -> dict:
     return out
 
 
+def run_split_families(res: dict, cfg: dict, split: str) -> tuple[str, ...]:
+    """The families of ``split`` in a finished run (its ``eval_closed.json`` and
+    ``config.json``): as the run recorded them (``split_families``), or, for a run from
+    before that record, the split's families that its catalogue had: those of its ego mix
+    and the test-only ones (weight 0), so a family added since is not read into it."""
+    if split in res.get("split_families", {}):
+        return tuple(res["split_families"][split])
+    mix = cfg.get("closed_loop", {}).get("scenario", {}).get("ego_mix")
+    if mix is None:
+        return SPLITS[split]
+    return tuple(f for f in SPLITS[split] if f in mix or CATALOGUE[f].weight == 0)
+
+
 def split_tables(records: list[dict], splits: tuple[str, ...]) -> dict:
     """{split: {planner: row}}: per planner the mean sub-scores, success and collision rates,
     failures and lane changes over the split's episodes (the records need their scores,
     collisions, planner_failures and tracker_fallbacks)."""
+    return {split: family_rows(records, SPLITS[split]) for split in splits}
+
+
+def family_rows(records: list[dict], families: tuple[str, ...]) -> dict:
+    """{planner: row} over the episodes of ``families`` (split_tables' rows)."""
     planners = list(dict.fromkeys(r["planner"] for r in records))
-    out: dict = {}
-    for split in splits:
-        fams = set(SPLITS[split])
-        table = {}
-        for p in planners:
-            rs = sorted((r for r in records if r["planner"] == p and r["family"] in fams),
-                        key=lambda r: (r["family"], r["k"]))
-            if not rs:
-                continue
-            row = {k: float(np.mean([r["scores"][k] for r in rs])) for k in SCORE_KEYS}
-            # Per scene, in (family, k) order: what single-seed comparisons test over.
-            row["values"] = {k: [float(r["scores"][k]) for r in rs]
-                             for k in ("pdms", "success", "dac")}
-            row.update(
-                episodes=len(rs),
-                success=float(np.mean([r["scores"]["success"] for r in rs])),
-                collision_rate=float(np.mean([bool(r["collisions"]) for r in rs])),
-                at_fault_rate=float(np.mean([any(c["at_fault"] for c in r["collisions"])
-                                             for r in rs])),
-                planner_failure_episodes=int(sum(bool(r["planner_failures"]) for r in rs)),
-                planner_failures=int(sum(len(r["planner_failures"]) for r in rs)),
-                tracker_fallbacks=int(sum(r["tracker_fallbacks"] for r in rs)))
-            if all("lane_changes" in r for r in rs):  # episodes since road-level routes
-                changed = np.array([r["lane_changes"] > 0 for r in rs])
-                needed = np.array([r["reference_lane_changes"] > 0 for r in rs])
-                row.update(lane_change_rate=float(changed.mean()),
-                           needed_rate=float(needed.mean()),
-                           changed_when_needed=int((changed & needed).sum()),
-                           needed=int(needed.sum()),
-                           changed_unneeded=int((changed & ~needed).sum()))
-            table[p] = row
-        out[split] = table
-    return out
+    fams = set(families)
+    table = {}
+    for p in planners:
+        rs = sorted((r for r in records if r["planner"] == p and r["family"] in fams),
+                    key=lambda r: (r["family"], r["k"]))
+        if not rs:
+            continue
+        row = {k: float(np.mean([r["scores"][k] for r in rs])) for k in SCORE_KEYS}
+        # Per scene, in (family, k) order: what single-seed comparisons test over.
+        row["values"] = {k: [float(r["scores"][k]) for r in rs]
+                         for k in ("pdms", "success", "dac")}
+        checked = [r["scores"]["manoeuvre"] for r in rs if "manoeuvre" in r["scores"]]
+        row.update(
+            manoeuvre=float(np.mean(checked)) if checked else None,
+            manoeuvre_episodes=len(checked),
+            episodes=len(rs),
+            success=float(np.mean([r["scores"]["success"] for r in rs])),
+            collision_rate=float(np.mean([bool(r["collisions"]) for r in rs])),
+            at_fault_rate=float(np.mean([any(c["at_fault"] for c in r["collisions"])
+                                         for r in rs])),
+            planner_failure_episodes=int(sum(bool(r["planner_failures"]) for r in rs)),
+            planner_failures=int(sum(len(r["planner_failures"]) for r in rs)),
+            tracker_fallbacks=int(sum(r["tracker_fallbacks"] for r in rs)))
+        if all("lane_changes" in r for r in rs):  # episodes since road-level routes
+            changed = np.array([r["lane_changes"] > 0 for r in rs])
+            needed = np.array([r["reference_lane_changes"] > 0 for r in rs])
+            row.update(lane_change_rate=float(changed.mean()),
+                       needed_rate=float(needed.mean()),
+                       changed_when_needed=int((changed & needed).sum()),
+                       needed=int(needed.sum()),
+                       changed_unneeded=int((changed & ~needed).sum()))
+        table[p] = row
+    return table
 
 
 SEED_KEYS = ("pdms", "success", "dac")
@@ -501,25 +526,52 @@ def lane_change_markdown(res: dict) -> list[str]:
     return lines
 
 
+def must_act_markdown(res: dict) -> list[str]:
+    """Per must-act family and planner: success, the required-manoeuvre check, PDMS (the
+    family table that a benchmark check reads: the expert must solve the family, the
+    trivial baselines must fail what they cannot do)."""
+    fams = res.get("must_act_families", {})
+    if not fams:
+        return []
+    lines = ["## Must-act families (success needs the manoeuvre)", "",
+             *header("family", "planner", "n", "success", "manoeuvre", "PDMS", "RC [%]",
+                     "collisions")]
+    for fam, table in fams.items():
+        for p, r in table.items():
+            lines.append(f"| {fam} | {labelled(p, res)} | {r['episodes']} | "
+                         f"{cell(r['success'], 2)} | {cell(r['manoeuvre'], 2)} | "
+                         f"{cell(r['pdms'], 3)} | {cell(r['rc'], 1)} | "
+                         f"{cell(r['collision_rate'], 2)} |")
+    return lines + [""]
+
+
+def must_act_families(records: list[dict]) -> dict:
+    """{family: {planner: row}} over the must-act families' episodes (split_tables' rows)."""
+    return {fam: family_rows(records, (fam,)) for fam in MUST_ACT
+            if any(r["family"] == fam for r in records)}
+
+
 def markdown(res: dict) -> str:
     lines = ["# Closed-loop evaluation", ""]
     if "split" in res:
         lines += [f"Scenes: the **{res['split']}** split (root seed {res['root_seed']}).", ""]
     if "route" in res:
         lines += [f"Route: `{res['route']}`, {ROUTE_NOTES[res['route']]}.", ""]
-    lines += ["Scores (PDMS and its sub-scores NC, DAC, TTC, EP, C, LK, DDC; success and the "
-             "collision rates as shares of the episodes) are in [0, 1]; RC in % and DS in "
-             "0-100; n: episodes.", ""]
+    lines += ["Scores (PDMS and its sub-scores NC, DAC, TTC, EP, C, LK, DDC; the required "
+             "manoeuvre's check, man.; success and the collision rates as shares of the "
+             "episodes) are in [0, 1]; RC in % and DS in 0-100; n: episodes. man. is the "
+             "mean over the episodes of must-act families (– where the split has "
+             "none); success includes it.", ""]
     for split, table in res["splits"].items():
         lines += [f"## {split} ({', '.join(SPLITS[split])})", "",
                   *header("planner", "n", "PDMS", "NC", "DAC", "TTC", "EP", "C", "LK", "DDC",
-                          "RC [%]", "DS", "success", "collisions", "at fault",
+                          "RC [%]", "DS", "man.", "success", "collisions", "at fault",
                           "planner failures")]
         for p, r in table.items():
-            vals = " | ".join(cell(r[k], nd) for k, nd in (
+            vals = " | ".join(cell(r.get(k), nd) for k, nd in (
                 ("pdms", 3), ("nc", 2), ("dac", 2), ("ttc", 2), ("ep", 2), ("c", 2), ("lk", 2),
-                ("ddc", 2), ("rc", 1), ("ds", 1), ("success", 2), ("collision_rate", 2),
-                ("at_fault_rate", 2)))
+                ("ddc", 2), ("rc", 1), ("ds", 1), ("manoeuvre", 2), ("success", 2),
+                ("collision_rate", 2), ("at_fault_rate", 2)))
             lines.append(f"| {labelled(p, res)} | {r['episodes']} | {vals} | "
                          f"{r['planner_failures']} ({r['planner_failure_episodes']} ep.) |")
         lines.append("")
@@ -532,6 +584,7 @@ def markdown(res: dict) -> str:
             lines.append(f"| {labelled(g, res)} | {', '.join(map(str, r['seeds']))} | "
                          f"{r['episodes_per_seed']} | {cells} |")
         lines.append("")
+    lines += must_act_markdown(res)
     lines += lane_change_markdown(res)
     lines += adversarial_markdown(res.get("adversarial_collisions", {}))
     names = list(ABILITIES) + ["mean"]

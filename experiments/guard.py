@@ -126,13 +126,14 @@ def per_seed_scene_of_results(res: dict, cfg: dict) -> dict[str, dict[int, dict[
     """:func:`per_seed_scene` of a committed result folder (``eval_closed.json`` without its
     episodes, results/README.md): each split's per-scene values, in (family, k) order, of
     the learned planners pooled in its ``over_seeds`` rows, their seeds from there."""
-    from experiments.eval_closed import SPLITS
+    from experiments.eval_closed import run_split_families
     from planners.registry import variant_of
 
     out: dict[str, dict[int, dict[tuple, dict]]] = {}
     groups: dict[str, str] = {}
     for split, rows in res.get("over_seeds", {}).items():
-        scenes = sorted((f, k) for f in SPLITS[split] for k in range(int(cfg["episodes"])))
+        scenes = sorted((f, k) for f in run_split_families(res, cfg, split)
+                        for k in range(int(cfg["episodes"])))
         for g, row in rows.items():
             v = variant_of(row["members"][0])
             if groups.setdefault(v, g) != g:

@@ -52,7 +52,12 @@ GLOSSARY = {
     "LK": "lane keeping (1 if the ego stays near a lane centre)",
     "RC": "route completion [%] (Bench2Drive)",
     "DS": "driving score: RC × the infraction penalties (Bench2Drive), 0-100",
-    "success": "share of routes completed with no infraction (Bench2Drive)",
+    "success": "share of routes completed (RC ≥ 99 %) with no infraction (Bench2Drive), and, "
+               "in a must-act family, with its required manoeuvre done",
+    "man.": "required-manoeuvre check of a must-act family (blocked_lane, overtake): 1 if the "
+            "ego ends ahead of the vehicles it must pass (interPlan's ego_sorts_obstacle)",
+    "must_act": "the split of the families whose success needs the manoeuvre: staying in "
+                "lane fails them",
     "CR": "closed-loop plan collision rate [%] in adversarial scenes, at 1 / 2 / 3 s",
     "RCE": "relative corruption error [%]: the relative degradation of a metric under a "
            "noise; positive is worse",
@@ -443,7 +448,7 @@ def ablation_markdown(eo: dict | None, ec: dict | None,
         h = "" if not math.isfinite(h) else f" ± {scale * h:.{nd}f}"
         return f"{scale * st['mean']:.{nd}f}{h}"
 
-    splits = [s for s in ("held_out", "long_tail", "adversarial")
+    splits = [s for s in ("held_out", "long_tail", "adversarial", "must_act")
               if ec and s in ec.get("over_seeds", {})]
     head = ["variant", "seeds", "L2 avg [m]", "L2 avg, LT [m]", "CEGR, L2 [%]"]
     head += [f"{s}: PDMS (0-1)" for s in splits] + [f"{s}: success (0-1)" for s in splits]

@@ -59,7 +59,7 @@ class StudyConfig:
     hybrid: bool = True
     """Also run each learned variant with its modes chosen by the PDM score (``+pdm``)."""
     rule_planners: tuple[str, ...] = ("expert", "pdm_closed", "idm", "constant_velocity")
-    splits: tuple[str, ...] = ("held_out", "long_tail", "adversarial")
+    splits: tuple[str, ...] = ("held_out", "long_tail", "adversarial", "must_act")
     """Closed-loop test splits."""
     workers: int = 2
     """Processes for generation, training (one run per process, one torch thread each) and

@@ -18,7 +18,12 @@ array operations over vehicles and vehicle pairs (no per-vehicle Python loop on 
 - **lane changes**: MOBIL (incentive with politeness and keep-right bias, safety criterion
   on the new follower), executed by switching the route onto the neighbour lane;
 - **scripted events** for the scenario catalogue: forced lane changes (cut-ins), hard
-  brakes and target-speed changes (stop-and-go).
+  brakes, target-speed changes (stop-and-go) and stalled vehicles;
+- **obstacles** (stalled vehicles, sim.scenarios' must-act families): a vehicle blocked
+  by one stops ``ExpertConfig.pass_room`` further back than behind a moving leader, may
+  start a lane change at any speed (MOBIL's safety criterion still holds), and while the
+  change is under way may creep up to 0.5 m behind the obstacle, steering out of its band.
+  Without an obstacle in the scene none of this acts.
 
 Commands are ``(steer, accel)`` for :class:`sim.vehicle.LowLevelController`; what the
 vehicles do is what MuJoCo makes of them.
@@ -125,6 +130,11 @@ class ExpertConfig:
     """How far ahead along its path a vehicle looks for leaders and curves [m]."""
     stuck_time: float = 8.0
     """A vehicle yielding at standstill this long takes the right of way [s]."""
+    pass_room: float = 6.0
+    """Extra gap a vehicle keeps behind a stalled vehicle, room to steer round it [m]."""
+    blocked_within: float = 40.0
+    """A stalled vehicle this close ahead (bumper gap) blocks a vehicle: it may then
+    change lanes from any speed [m]."""
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -145,6 +155,9 @@ class Event:
         ``min_gap_to`` along that vehicle's path.
         ``brake``: brake at ``decel`` until the speed is at most ``speed``, then hold it.
         ``speed``: set the desired speed to ``speed`` (comfortable IDM acceleration).
+        ``stall``: the vehicle stands still for the whole scene, braked (a stalled or parked
+        vehicle, or one of an accident): an obstacle that the other experts pass (see
+        :class:`Experts`, "obstacles"); ``time`` must be 0.
 
     The events of one vehicle fire in their list order: each waits for the one before it.
     """
@@ -162,7 +175,7 @@ class Event:
     done: bool = field(default=False, compare=False)
     fired_at: float = field(default=math.nan, compare=False)
 
-    KINDS = ("lane_change", "brake", "speed")
+    KINDS = ("lane_change", "brake", "speed", "stall")
 
     def __post_init__(self) -> None:
         if self.kind not in self.KINDS:
@@ -173,6 +186,9 @@ class Event:
             raise ValueError(f"Event.decel must be in (0, 8] m/s^2, got {self.decel}")
         if self.time < 0 or self.speed < 0 or self.duration < 0:
             raise ValueError("Event.time, speed and duration must be non-negative")
+        if self.kind == "stall" and self.time != 0:
+            raise ValueError(f"Event.time must be 0 for a stall (an obstacle for the whole "
+                             f"scene), got {self.time}")
 
 
 # --- the map's conflicts -------------------------------------------------------------------
@@ -467,6 +483,14 @@ class Experts:
         self.forced_lc: dict[int, Event] = {}
         self._mobil_now = False
         self.yielding = np.zeros(self.n, dtype=bool)
+        self.static = np.zeros(self.n, dtype=bool)  # stalled vehicles: obstacles
+        for e in self.events:
+            if e.kind == "stall":
+                self.static[e.vehicle] = True
+                self.v_override[e.vehicle] = 0.0
+                e.done, e.fired_at = True, 0.0
+        self.any_static = bool(self.static.any())
+        self.blocked = np.zeros(self.n, dtype=bool)  # a stalled vehicle just ahead
 
     def predict(self, st: VehicleStates, steps: int, every: int = 1
                 ) -> tuple[np.ndarray, np.ndarray]:
@@ -574,7 +598,15 @@ class Experts:
         for i, ev in self.forced_lc.items():  # waiting for a gap: drop back to make one
             if self.time - ev.time > 1.5:
                 v0[i] *= 0.75
-        gap, dv = self._leader(rel, v)
+        gap, dv, lead = self._leader(rel, v)
+        if self.any_static:  # room to steer round a stalled vehicle, used once steering
+            behind_static = self.static[lead] & (gap < 1e4)
+            self.blocked = behind_static & (gap < c.blocked_within)
+            changing = self.time < self.lc_t0 + self.lc_T
+            # Steering out, it may creep up to 0.5 m behind (its jam gap): each metre it
+            # rolls turns it further out of the obstacle's band.
+            gap = np.where(behind_static, np.where(changing, gap + d.min_gap - 0.5,
+                                                   gap - c.pass_room), gap)
         # The route end and the yield points act as stopped leaders.
         end_gap = self.paths.end - self.paths.progress() - self.length / 2
         y_gap = self._yield_gap(st, v)
@@ -594,6 +626,8 @@ class Experts:
             accel = np.where(active, np.minimum(accel, -self.brake_decel), accel)
         stopped = (v < 0.3) & self.yielding
         self.waiting = np.where(stopped, self.waiting + self.dt, 0.0)
+        if self.any_static:  # a stalled vehicle stays braked
+            accel = np.where(self.static, -c.max_decel, accel)
         return np.clip(accel, -c.max_decel, d.max_accel)
 
     def _band_overlap(self, rel: Relations, horizon: float = 1.0) -> np.ndarray:
@@ -606,8 +640,10 @@ class Experts:
         hi_j = np.maximum(rel.lat, lat_f) + self.width[None, :] / 2
         return (lo_j < hi_i[:, None] + 0.25) & (hi_j > lo_i[:, None] - 0.25)
 
-    def _leader(self, rel: Relations, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Bumper gap to and closing speed on the nearest vehicle ahead in each path's band."""
+    def _leader(self, rel: Relations, v: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Bumper gap to, closing speed on and index of the nearest vehicle ahead in each
+        path's band (gap 1e4 where there is none)."""
         own_along = np.diag(rel.along)
         ahead = rel.along - own_along[:, None]
         gap = ahead - (self.length[:, None] + self.length[None, :]) / 2
@@ -617,7 +653,7 @@ class Experts:
         g = gap[self._rows, j]
         dv = v - rel.v_along[self._rows, j]
         found = np.isfinite(g)
-        return np.where(found, g, 1e4), np.where(found, dv, 0.0)
+        return np.where(found, g, 1e4), np.where(found, dv, 0.0), j
 
     # --- right of way ---------------------------------------------------------------------------
     def _conflict_lanes(self, k: int = 3) -> tuple[np.ndarray, np.ndarray]:
@@ -706,6 +742,8 @@ class Experts:
         own_along = np.diag(rel.along)
         ahead = rel.along - own_along[:, None]
         gaps = ahead - (self.length[:, None] + self.length[None, :]) / 2  # >0 j ahead of i
+        if self.any_static:  # the gap the IDM keeps to a stalled leader (see _accel)
+            gaps = gaps - c.pass_room * self.static[None, :]
         back_gaps = -ahead - (self.length[:, None] + self.length[None, :]) / 2
         lane_now = self.paths.current_lane()
         # Distance to the end of the current lane: the first route lane ending ahead.
@@ -716,7 +754,7 @@ class Experts:
         near = (np.abs(ahead) < 25.0) & (np.abs(rel.lat) < 1.5 * w) & rel.in_window & ~self._eye
         busy = np.any(near & changing[None, :], axis=1)  # a neighbour is changing lanes
         free = ~self._in_lane_change() & (lane_end > v * d.lane_change_duration + 15.0)
-        free &= ~self.yielding & ~busy & (v > 5.0)
+        free &= ~self.yielding & ~busy & ((v > 5.0) | self.blocked)
         if not np.any(free):
             return
         same = (np.abs(rel.lat) < w / 2) & rel.same_dir & rel.in_window & ~self._eye
@@ -782,8 +820,11 @@ class Experts:
                 continue
             dur = ev.duration if ev is not None and ev.duration > 0 else float(
                 d.lane_change_duration[i])
-            # At least 25 m long, longer for long vehicles (a truck's rear swings out).
+            # At least 25 m long, longer for long vehicles (a truck's rear swings out); out
+            # from behind a stalled vehicle, at most 4 s (it may start from a standstill).
             dur = max(dur, max(25.0, 4.0 * self.length[i]) / max(float(v[i]), 1.0))
+            if self.blocked[i]:
+                dur = min(dur, 4.0)
             self._start_lane_change(int(i), side, route, st, dur)
             blocked |= near[i] | near[:, i]
             if ev is not None and ev.side == side:

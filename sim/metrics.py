@@ -306,6 +306,24 @@ def route_arclength(line: np.ndarray, xy: np.ndarray, yaw: np.ndarray | None = N
     return np.where(ok, sg, s)
 
 
+def passed(line: np.ndarray, r: Rollout, targets: tuple[int, ...] | list[int]) -> float:
+    """The ``pass`` check of a must-act family (sim.scenarios.Family.check; interPlan's
+    ``ego_sorts_obstacle``): 1 if at the last frame the ego's rear bumper is ahead of every
+    target's front bumper along the route centreline ``line``, else 0. Waiting behind a
+    stalled vehicle, or following a slow one to the end, scores 0."""
+    if not len(targets):
+        raise ValueError("passed: a pass check needs at least one target vehicle")
+    k = np.asarray(targets, dtype=int)
+    if k.min() < 1 or k.max() >= r.xy.shape[1]:
+        raise ValueError(f"passed: targets {list(k)} must be other vehicles (1..N-1)")
+    xy = np.concatenate([r.xy[-1, :1], r.xy[-1, k]])
+    yaw = np.concatenate([r.yaw[-1, :1], r.yaw[-1, k]])
+    s = route_arclength(line, xy, yaw)
+    rear = s[0] - r.size[0, 0] / 2
+    fronts = s[1:] + r.size[k, 0] / 2
+    return float(np.all(rear > fronts))
+
+
 def ego_progress(progress: float, reference: float) -> float:
     """EP: progress divided by the larger of the reference planner's and the ego's own,
     clipped to [0, 1]; 1 when that maximum is at most 5 m."""
@@ -364,14 +382,24 @@ def driving_score(rc: float, infractions: list[str], off_route_fraction: float =
     return rc * math.prod(PENALTY[k] for k in infractions) * (1.0 - off_route_fraction)
 
 
+SUCCESS_RC = 99.0
+"""Route completion [%] at or above which a route counts as completed for success
+(docs/metrics.md, a stated departure from Bench2Drive's 100 %): the last 1 % of the route
+(about a metre) is forgiven, as the timeout forgives the last 0.5 m."""
+
+
 def score_rollout(graph: LaneGraph, r: Rollout, reference_progress: float | None = None,
                   goal_s: float | None = None, timeout: bool = False,
-                  route_lanes: list[int] | None = None) -> dict:
+                  route_lanes: list[int] | None = None, check: str = "",
+                  targets: tuple[int, ...] = ()) -> dict:
     """Every closed-loop metric of one rollout. ``reference_progress`` [m] is the EP
     reference (the PDM-Closed planner's progress on the same scene; the ego's own when
     None); ``goal_s`` [m] the arclength along the route polyline where the route ends for
     RC (its last point when None); ``timeout`` marks a route not finished in its time;
-    ``route_lanes`` the lanes that count as on the route (the route's own when None)."""
+    ``route_lanes`` the lanes that count as on the route (the route's own when None);
+    ``check`` the scene family's required-manoeuvre check (sim.scenarios.CHECKS) on the
+    vehicles ``targets``: its result is the sub-score ``manoeuvre`` (absent without a
+    check), and success needs it."""
     events = collisions(graph, r)
     nc = no_collision(events)
     dac = float(drivable_frames(graph, r).all())
@@ -393,7 +421,11 @@ def score_rollout(graph: LaneGraph, r: Rollout, reference_progress: float | None
                     for e in events if e["at_fault"]] + (["static_collision"] if dac < 1 else [])
                    + (["timeout"] if timeout else []))
     ds = driving_score(rc, infractions, float(1.0 - on_route.mean()))
+    if check not in ("", "pass"):
+        raise ValueError(f"score_rollout: unknown check {check!r}; known: '', 'pass'")
+    manoeuvre = {"manoeuvre": passed(line, r, targets)} if check == "pass" else {}
+    ok = rc >= SUCCESS_RC and not infractions and manoeuvre.get("manoeuvre", 1.0) == 1.0
     return {"pdms": pdms(nc, dac, ttc, ep, c), "nc": nc, "dac": dac, "ttc": ttc, "ep": ep,
             "c": c, "lk": lane_keeping(graph, r), "ddc": driving_direction(graph, r),
             "progress": progress, "rc": rc, "ds": ds, "infractions": infractions,
-            "success": bool(rc >= 99.0 and not infractions), "collisions": events}
+            **manoeuvre, "success": bool(ok), "collisions": events}

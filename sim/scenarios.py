@@ -105,9 +105,13 @@ class Scenario:
     arms: tuple[int, int] = (-1, -1)
     """Entry and exit arm of the ego (intersections and roundabouts), else -1."""
     seed: int = 0
+    targets: tuple[int, ...] = ()
+    """The vehicles the ego must end up ahead of (the ``pass`` check of a must-act family,
+    sim.metrics.passed): a stalled obstacle, a slow vehicle to overtake."""
 
     def to_dict(self) -> dict:
-        return {
+        extra = {"targets": list(self.targets)} if self.targets else {}
+        return extra | {
             "family": self.family, "intent": self.intent, "seed": self.seed,
             "map": {f.name: getattr(self.map, f.name) for f in fields(self.map)},
             "classes": list(self.classes),
@@ -149,6 +153,7 @@ class _Scene:
         self.events: list[Event] = []
         self.overrides: dict[int, dict[str, float]] = {}
         self.arms = (-1, -1)
+        self.targets: tuple[int, ...] = ()
         self._placed: list[tuple[np.ndarray, float, float, float]] = []
         self.n_target = int(rng.integers(cfg.vehicles[0], cfg.vehicles[1] + 1))
 
@@ -238,7 +243,8 @@ class _Scene:
 
     def build(self, seed: int) -> Scenario:
         return Scenario(self.family, self.intent, self.mcfg, self.classes, self.spawns,
-                        self.routes, self.events, self.overrides, self.arms, seed)
+                        self.routes, self.events, self.overrides, self.arms, seed,
+                        tuple(self.targets))
 
 
 class SceneDrawError(Exception):
@@ -330,6 +336,22 @@ class Family:
     intent: Intent | None = None
     """What its episodes must show; None: judged by collisions, not by a manoeuvre (the
     adversarial families)."""
+    check: str = ""
+    """The required-manoeuvre check inside closed-loop success (CHECKS): ``"pass"`` the
+    ego ends ahead of the scene's targets (interPlan's ``ego_sorts_obstacle``); ``""`` none
+    (staying in lane can succeed). A family with a check is a *must-act* family."""
+
+
+CHECKS = ("", "pass")
+"""The required-manoeuvre checks a family can carry (Family.check, sim.metrics)."""
+
+
+class SceneSpecError(ValueError):
+    """A family's drawn parameters cannot make a valid scene (no neighbour lane, an
+    obstacle beyond the route's end): refused, never replaced by an easier scene."""
+
+    def __init__(self, family: str, name: str, why: str) -> None:
+        super().__init__(f"family {family}: {name}: {why}")
 
 
 CATALOGUE: dict[str, Family] = {}
@@ -338,16 +360,20 @@ FAMILIES: dict[str, Callable[[np.random.Generator, ScenarioConfig], _Scene]] = {
 
 
 def register(name: str, weight: float, *, adversarial: bool = False, long_tail: bool = False,
-             abilities: tuple[str, ...] = (), intent: Intent | None = None) -> Callable:
+             abilities: tuple[str, ...] = (), intent: Intent | None = None,
+             check: str = "") -> Callable:
     """Register a family's scene builder with its properties (see Family)."""
     unknown = [a for a in abilities if a not in ABILITY_NAMES]
-    if unknown or weight < 0 or name in CATALOGUE or (intent is None) != adversarial:
+    if (unknown or weight < 0 or name in CATALOGUE or (intent is None) != adversarial
+            or check not in CHECKS):
         raise ValueError(f"register({name!r}): unknown abilities {unknown}, a negative "
-                         f"weight, a second registration, or an intent missing (every "
-                         f"non-adversarial family needs one) or given to an adversarial one")
+                         f"weight, a second registration, a check not in {CHECKS}, or an "
+                         f"intent missing (every non-adversarial family needs one) or "
+                         f"given to an adversarial one")
 
     def deco(fn: Callable[[np.random.Generator, ScenarioConfig], _Scene]) -> Callable:
-        CATALOGUE[name] = Family(fn, weight, adversarial, long_tail, tuple(abilities), intent)
+        CATALOGUE[name] = Family(fn, weight, adversarial, long_tail, tuple(abilities), intent,
+                                 check)
         FAMILIES[name] = fn
         return fn
     return deco
@@ -356,7 +382,7 @@ def register(name: str, weight: float, *, adversarial: bool = False, long_tail: 
 # --- families --------------------------------------------------------------------------------
 
 
-@register("cruise", 0.29, intent=Intent(("cruise",)))
+@register("cruise", 0.27, intent=Intent(("cruise",)))
 def cruise(rng: np.random.Generator, cfg: ScenarioConfig) -> _Scene:
     """The ego drives on along its lane; the map may be a highway, an intersection (ego
     straight through), a merge (ego on the main road), or a U-turn road or a roundabout that
@@ -454,10 +480,13 @@ def lane_change(rng: np.random.Generator, cfg: ScenarioConfig) -> _Scene:
     return scene
 
 
-@register("overtake", 0.04, long_tail=True, abilities=("overtaking",),
-          intent=Intent(("overtake",)))
+@register("overtake", 0.03, long_tail=True, abilities=("overtaking",),
+          intent=Intent(("overtake", "lane_change")), check="pass")
 def overtake(rng: np.random.Generator, cfg: ScenarioConfig) -> _Scene:
-    """A slow vehicle ahead in the ego's lane; the left lane is free: the ego passes it."""
+    """A slow truck or van ahead in the ego's lane keeps its lane and its speed (a third
+    to a half of the limit) to the scene's end; the left lane is free. The ego, far enough
+    behind that no pass starts before the hand-over, must end ahead of it (check
+    ``pass``): following it all the way falls short of the goal."""
     mcfg = MapConfig(family="straight", lanes_per_direction=2, length=600.0,
                      speed_limit=float(rng.choice([14.0, 15.0, 16.0])))
     scene = _Scene("overtake", "overtake", mcfg, rng, cfg)
@@ -467,16 +496,88 @@ def overtake(rng: np.random.Generator, cfg: ScenarioConfig) -> _Scene:
     left = g.lanes[right].left
     s0 = float(rng.uniform(20, 40))
     _ego_on(scene, right, s0, speed_frac=0.9)
+    # The ego's expert passes when its leader holds it up (an eager MOBIL), but not before
+    # the hand-over: the slow vehicle starts beyond its sensing range.
     scene.overrides[0] = {"lane_change_threshold": 0.05, "politeness": 0.1,
                           "speed_factor": 1.0, "lane_change_duration": 3.5}
-    slow = scene.put(right, s0 + float(rng.uniform(30, 40)), str(rng.choice(["truck", "van"])),
-                     speed=0.45 * mcfg.speed_limit)
+    v_slow = float(rng.uniform(0.35, 0.5)) * mcfg.speed_limit
+    slow = scene.put(right, s0 + float(rng.uniform(75, 90)), str(rng.choice(["truck", "van"])),
+                     speed=v_slow)
     _need(slow, "slow")
-    scene.events.append(Event(time=0.0, vehicle=slow, kind="speed",
-                              speed=float(rng.uniform(0.35, 0.5)) * mcfg.speed_limit))
+    scene.events.append(Event(time=0.0, vehicle=slow, kind="speed", speed=v_slow))
     scene.no_lane_change(slow)
+    scene.targets = (slow,)
+    # Others behind in the ego's lane meet the same slow vehicle and pass it too.
+    for _ in range(int(rng.integers(1, 4))):
+        scene.put(right, s0 - float(rng.uniform(15, 60)), "car")
     scene.fill(_road_lanes(g), keep_clear=lambda la, s: la in (left, right) and
-               -40 < s - s0 < 260)
+               -70 < s - s0 < 300)
+    return scene
+
+
+DENSITIES = {"low": (0, 1), "medium": (2, 3), "high": (3, 4)}
+"""Vehicles in each neighbour lane over the 190 m from 150 m behind a blocked stretch to
+40 m past it, per drawn density (interPlan's low / medium / high)."""
+
+
+def _stalled(scene: _Scene, lane: int, s: float, accident: bool) -> list[int]:
+    """A stalled car, van or truck at (lane, s), or an accident: two cars, the second
+    nose-to-tail 1.3 m behind the first and pushed 0.4 m aside. Returns their indices."""
+    rng = scene.rng
+    if not accident:
+        j = _need(scene.put(lane, s, str(rng.choice(["car", "van", "truck"])), speed=0.0,
+                            route=[lane], gap=2.0), "stalled vehicle")
+        out = [j]
+    else:
+        a = _need(scene.put(lane, s, "car", speed=0.0, route=[lane], gap=0.6), "accident")
+        b = _need(scene.put(lane, s - VEHICLE_CLASSES["car"].length - 1.3, "car", speed=0.0,
+                            route=[lane], gap=0.6), "accident")
+        scene.spawns[b] = Spawn(lane=lane, s=scene.spawns[b].s, speed=0.0,
+                                d=float(rng.choice([-0.4, 0.4])))
+        out = [a, b]
+    for j in out:
+        scene.events.append(Event(time=0.0, vehicle=j, kind="stall"))
+        scene.no_lane_change(j)
+    return out
+
+
+@register("blocked_lane", 0.03, long_tail=True, abilities=("overtaking",),
+          intent=Intent(("lane_change", "overtake"), measure="lane_shift"), check="pass")
+def blocked_lane(rng: np.random.Generator, cfg: ScenarioConfig) -> _Scene:
+    """A stalled vehicle or an accident (two cars) blocks the ego's lane 45-80 m ahead,
+    with traffic in the neighbour lane at a drawn density (DENSITIES); the ego must get
+    past it (check ``pass``: interPlan's accident and stalled-vehicle scenes). Vehicles
+    behind the ego in its lane meet the same obstacle."""
+    scene = _Scene("blocked_lane", "lane_change", _highway(rng), rng, cfg)
+    g = scene.graph
+    lane = int(rng.choice(_forward(g)))
+    ln = g.lanes[lane]
+    if ln.left < 0 and ln.right < 0:
+        raise SceneSpecError("blocked_lane", "map.lanes_per_direction",
+                             "the ego's lane has no neighbour lane to pass in")
+    s0 = float(rng.uniform(20, 60))
+    s_obs = s0 + float(rng.uniform(45, 80))
+    route = scene.random_route(lane, s0)
+    if s_obs + 40.0 > sum(g.lanes[k].length for k in route):
+        raise SceneSpecError("blocked_lane", "obstacle s",
+                             f"the obstacle at {s_obs:.0f} m lies beyond the route's end")
+    _ego_on(scene, lane, s0, speed_frac=0.8, route=route)
+    # The ego's expert keeps its lane through the hand-over (no keep-right change before
+    # it), then changes to a neighbour lane as soon as MOBIL's safety criterion allows.
+    scene.no_lane_change(0)
+    side = -1 if ln.right >= 0 else 1
+    scene.events.append(Event(time=float(rng.uniform(2.5, 4.0)), vehicle=0, kind="lane_change",
+                              side=side))
+    scene.targets = tuple(_stalled(scene, lane, s_obs, accident=bool(rng.uniform() < 0.3)))
+    density = str(rng.choice(list(DENSITIES)))
+    lo, hi = DENSITIES[density]
+    for _side, nb in _adjacent(g, lane):
+        for _ in range(int(rng.integers(lo, hi + 1))):
+            scene.put(nb, s_obs + float(rng.uniform(-150, 40)), scene.other_class())
+    for _ in range(int(rng.integers(1, 4))):  # behind the ego: blocked too
+        scene.put(lane, s0 - float(rng.uniform(15, 60)), "car")
+    scene.fill(_road_lanes(g), keep_clear=lambda la, s: (la == lane and -20 < s - s0 < 150)
+               or (la != lane and -160 < s - s_obs < 50))
     return scene
 
 
@@ -750,13 +851,16 @@ ADVERSARIAL = tuple(n for n, f in CATALOGUE.items() if f.adversarial)
 as the ego's scene in training."""
 LONG_TAIL = tuple(n for n, f in CATALOGUE.items() if f.long_tail)
 """The families of rare ego manoeuvres (the closed-loop long-tail split)."""
+MUST_ACT = tuple(n for n, f in CATALOGUE.items() if f.check)
+"""The must-act families: success needs the manoeuvre (Family.check), so staying in lane
+fails them."""
 ABILITIES = {a: tuple(n for n, f in CATALOGUE.items() if a in f.abilities)
              for a in ABILITY_NAMES}
 """Ability -> the families that test it."""
 
 FAMILY_NAMES = ("blind_spot", "cruise", "cut_in", "follow", "hard_brake", "intersection_left",
                 "intersection_right", "intersection_straight", "lane_change", "merge",
-                "overtake", "roundabout", "uturn", "lane_weave")
+                "overtake", "roundabout", "uturn", "lane_weave", "blocked_lane")
 """Every family in a fixed order: a family's index here is a sample's ``family`` field and
 part of eval-closed's test-scene seeds. A new family is appended, never inserted, so stored
 datasets and test scenes keep their meaning (the first 13 are the sorted names of format

@@ -82,19 +82,24 @@ def test_an_edited_number_or_result_file_fails(tmp_path):
 
 
 def test_the_committed_protocol_units_are_one_run_of_the_committed_protocol():
-    """results/final-v1/units (the protocol run under way, results/README.md): every unit
-    is of the committed protocol file (editing it mid-run fails here), from one commit, one
+    """results/final-v1/units (results/README.md): every unit is of the protocol as it
+    resolved at the run's commit (the copy results/final-v1/protocol.toml, hashed as
+    written: later catalogue and config defaults do not enter it), from one commit, one
     code and one set of demonstrations; every planner drove every scene of every condition
     (test, test-dense, dev); and the README names the commit and counts the units there."""
-    from experiments.protocol import conditions, load_protocol, protocol_hash, protocol_units
+    import hashlib
+    import tomllib
+
+    from experiments.protocol import conditions, load_protocol, protocol_units
 
     cfg = load_protocol()
     folder = ROOT / "results" / cfg.name / "units"
     units = {p.stem: json.loads(p.read_text()) for p in sorted(folder.glob("*.json"))}
-    if not units:
-        return
+    assert units, f"{folder}: the committed units are missing"
     assert set(units) <= set(protocol_units(cfg))
-    assert {u["protocol_sha256"] for u in units.values()} == {protocol_hash(cfg)}
+    written = tomllib.loads((folder.parent / "protocol.toml").read_text())
+    resolved = hashlib.sha256(json.dumps(written, sort_keys=True, default=str).encode())
+    assert {u["protocol_sha256"] for u in units.values()} == {resolved.hexdigest()}
     assert len({u["code_sha256"] for u in units.values()}) == 1
     assert len({u["provenance"]["commit"] for u in units.values()}) == 1
     assert not any(u["provenance"]["dirty"] for u in units.values())

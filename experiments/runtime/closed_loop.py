@@ -52,7 +52,7 @@ from sim.metrics import Rollout, route_arclength, score_rollout
 from sim.perception import History, NoiseConfig, SampleConfig, build_sample, route_polyline
 from sim.roads import candidate_lanes
 from sim.routes import check_mode, planner_route, road_route
-from sim.scenarios import Scenario, ScenarioConfig, graph_for
+from sim.scenarios import CATALOGUE, Scenario, ScenarioConfig, graph_for
 from sim.schema import COL
 from sim.vehicle import CLASS_IDS, VEHICLE_CLASSES, ActuatorFault, VehiclePerturbation
 from sim.world import World
@@ -203,6 +203,13 @@ class EpisodeResult:
                     "size": self.size.tolist()},
             "plans": [{"time": t, "poses": np.round(p, 3).tolist()} for t, p in self.plans],
         }
+
+
+def _check(scn: Scenario) -> str:
+    """The required-manoeuvre check of the scene's family ('' for a scene outside the
+    catalogue, such as a demo scene)."""
+    fam = CATALOGUE.get(scn.family)
+    return fam.check if fam is not None else ""
 
 
 def _check_plan(traj: Trajectory) -> None:
@@ -512,7 +519,8 @@ class Episode:
             on_route |= road_route(graph, route).lanes
         scores = score_rollout(graph, r, reference_progress=self.reference_progress,
                                goal_s=self.goal_s, timeout=s_end < self.goal_s - 0.5,
-                               route_lanes=sorted(on_route))
+                               route_lanes=sorted(on_route), check=_check(self.scn),
+                               targets=self.scn.targets)
         timings = self.timings
         timings["scoring"] += time.perf_counter() - t0
         timings["simulated"] = float(times[-1])

@@ -1,0 +1,155 @@
+"""The must-act families (sim.scenarios: success needs the manoeuvre): the ``pass`` check on
+hand-built rollouts that pass and that stay in lane, success built on it, the stalled
+vehicles of the experts, the refusal of a scene that cannot be made, and real scenes where
+the privileged expert passes and lane following does not."""
+
+import numpy as np
+import pytest
+
+from experiments.eval_closed import SPLITS, family_rows, must_act_markdown, scene_seed
+from experiments.runtime.closed_loop import ClosedLoopConfig, run_closed_loop
+from planners.registry import make_planner
+from sim.episode import run_episode
+from sim.experts import Event
+from sim.metrics import Rollout, passed, score_rollout
+from sim.perception import route_polyline
+from sim.roads import MapConfig, build_map
+from sim.scenarios import (
+    CATALOGUE,
+    CHECKS,
+    MUST_ACT,
+    SceneSpecError,
+    ScenarioConfig,
+    sample_scenario,
+)
+from sim.schema import COL
+
+CAR, TRUCK = (4.5, 1.9), (9.0, 2.5)
+
+
+@pytest.fixture(scope="module")
+def road():
+    return build_map(MapConfig(family="straight", length=200.0, lanes_per_direction=2))
+
+
+def _rollout(ego_x, ego_y, others, sizes):
+    """Ego track (x(t), y(t)) and others [(x(t), y)] heading +x; lane 0 is y = -1.75."""
+    F = len(ego_x)
+    xy = np.stack([np.stack([ego_x, ego_y], -1)]
+                  + [np.stack([np.broadcast_to(x, F), np.full(F, y)], -1) for x, y in others], 1)
+    n = xy.shape[1]
+    speed = np.vstack([np.gradient(xy[:, i, 0], 0.1) for i in range(n)]).T
+    return Rollout(time=np.arange(F) * 0.1, xy=xy.astype(float), yaw=np.zeros((F, n)),
+                   speed=speed, valid=np.ones((F, n), bool), size=np.array(sizes, float),
+                   route=[0])
+
+
+def _lane_change_past(x_obs, F=150):
+    """The ego drives at 10 m/s from x = 20, moves to the left lane before the obstacle
+    and ends ahead of it."""
+    x = 20.0 + 10.0 * np.arange(F) * 0.1
+    y = -1.75 - 3.5 * np.clip((x - (x_obs - 35.0)) / 25.0, 0.0, 1.0)
+    return x, y
+
+
+def test_pass_check_counts_only_an_ego_ahead_of_the_target(road):
+    line = route_polyline(road, [0])
+    F = 150
+    # Staying in lane behind a stalled truck at x = 100: stops 8 m behind it.
+    x_stay = np.minimum(20.0 + 10.0 * np.arange(F) * 0.1, 100.0 - 4.5 - 2.25 - 8.0)
+    stay = _rollout(x_stay, np.full(F, -1.75), [(100.0, -1.75)], [CAR, TRUCK])
+    assert passed(line, stay, (1,)) == 0.0
+    # Round it in the neighbour lane to x = 170: ahead.
+    x, y = _lane_change_past(100.0)
+    assert passed(line, _rollout(x, y, [(100.0, -1.75)], [CAR, TRUCK]), (1,)) == 1.0
+    # Alongside it (the rear bumper not yet past its front) is not ahead.
+    side = _rollout(np.full(F, 103.0), np.full(F, -5.25), [(100.0, -1.75)], [CAR, TRUCK])
+    assert passed(line, side, (1,)) == 0.0
+    # A slow vehicle followed to the end of the run (it keeps 20 m ahead): not passed.
+    t = np.arange(F) * 0.1
+    follow = _rollout(30.0 + 6.0 * t, np.full(F, -1.75), [(55.0 + 6.0 * t, -1.75)],
+                      [CAR, TRUCK])
+    assert passed(line, follow, (1,)) == 0.0
+    # Every target must be behind: an accident of two, one of them still ahead.
+    two = _rollout(x, y, [(100.0, -1.75), (190.0, -1.75)], [CAR, CAR, CAR])
+    assert passed(line, two, (1,)) == 1.0 and passed(line, two, (1, 2)) == 0.0
+    with pytest.raises(ValueError, match="target"):
+        passed(line, two, ())
+    with pytest.raises(ValueError, match="other vehicles"):
+        passed(line, two, (0,))
+
+
+def test_success_needs_the_check_and_the_sub_score_is_named(road):
+    F = 150
+    x_stay = np.minimum(20.0 + 10.0 * np.arange(F) * 0.1, 85.0)
+    stay = _rollout(x_stay, np.full(F, -1.75), [(100.0, -1.75)], [CAR, TRUCK])
+    # The goal at x = 80 is reached without passing: complete, no infraction...
+    plain = score_rollout(road, stay, goal_s=80.0)
+    assert plain["success"] and "manoeuvre" not in plain
+    # ... and still no success once the family requires the pass.
+    checked = score_rollout(road, stay, goal_s=80.0, check="pass", targets=(1,))
+    assert checked["rc"] == 100.0 and not checked["infractions"]
+    assert checked["manoeuvre"] == 0.0 and not checked["success"]
+    x, y = _lane_change_past(100.0)
+    done = score_rollout(road, _rollout(x, y, [(100.0, -1.75)], [CAR, TRUCK]), goal_s=140.0,
+                         check="pass", targets=(1,), route_lanes=[0, 2])
+    assert done["manoeuvre"] == 1.0 and done["success"], done["infractions"]
+    with pytest.raises(ValueError, match="check"):
+        score_rollout(road, stay, check="wheelie", targets=(1,))
+
+
+def test_must_act_families_are_registered_with_a_check_and_a_split():
+    assert set(MUST_ACT) == {n for n, f in CATALOGUE.items() if f.check}
+    assert {"blocked_lane", "overtake"} <= set(MUST_ACT)
+    assert SPLITS["must_act"] == MUST_ACT
+    assert all(CATALOGUE[n].check in CHECKS for n in CATALOGUE)
+    # Tail weights in the ego's mix (each at most 3 %).
+    cfg = ScenarioConfig()
+    names, w = cfg.mix()
+    for n in MUST_ACT:
+        assert 0 < w[names.index(n)] <= 0.03
+
+
+def test_stall_event_is_checked():
+    with pytest.raises(ValueError, match="stall"):
+        Event(time=1.0, vehicle=1, kind="stall")
+    Event(time=0.0, vehicle=1, kind="stall")
+
+
+def test_blocked_lane_refuses_a_road_without_a_neighbour_lane(monkeypatch):
+    import sim.scenarios as scenarios
+
+    one_lane = MapConfig(family="straight", lanes_per_direction=1, length=500.0)
+    monkeypatch.setattr(scenarios, "_highway", lambda rng, *a, **k: one_lane)
+    with pytest.raises(SceneSpecError, match="blocked_lane: map.lanes_per_direction"):
+        sample_scenario(ScenarioConfig(), 3, "blocked_lane")
+
+
+@pytest.mark.parametrize("family", ["blocked_lane", "overtake"])
+def test_a_dev_scene_is_solved_by_the_expert_and_failed_by_lane_following(family):
+    """Real MuJoCo episodes of a dev scene: the expert ends ahead of the targets with no
+    infraction; IDM (lane following, no lane change) completes no pass. The stalled
+    vehicles never move, and the ego's expert starts no lane change before the hand-over
+    (the manoeuvre happens in the part that is scored)."""
+    cfg = ClosedLoopConfig()
+    scn = sample_scenario(cfg.scenario, scene_seed(7000, family, 0), family)
+    assert scn.targets and all(0 < j < len(scn.classes) for j in scn.targets)
+    ref = run_episode(scn, cfg.scenario)
+    warm = ref.time <= cfg.warmup
+    assert ref.ego_routes[-1][0] > int(np.flatnonzero(warm)[-1])  # changed after hand-over
+    stalled = [e.vehicle for e in scn.events if e.kind == "stall"]
+    assert (family == "blocked_lane") == bool(stalled)
+    if stalled:
+        assert np.abs(ref.states[:, stalled, COL["speed"]]).max() < 0.2
+        moved = np.linalg.norm(ref.states[-1, stalled, :2] - ref.states[0, stalled, :2], axis=1)
+        assert moved.max() < 0.3
+    expert = run_closed_loop(scn, make_planner("expert"), cfg, reference=ref)
+    idm = run_closed_loop(scn, make_planner("idm"), cfg, reference=ref)
+    assert expert.scores["manoeuvre"] == 1.0 and expert.scores["success"], expert.scores
+    assert idm.scores["manoeuvre"] == 0.0 and not idm.scores["success"]
+    # The family table reads the check from the episode records.
+    recs = [dict(r.summary(), k=0) for r in (expert, idm)]
+    rows = family_rows(recs, (family,))
+    assert rows["expert"]["manoeuvre"] == 1.0 and rows["idm"]["manoeuvre"] == 0.0
+    text = "\n".join(must_act_markdown({"must_act_families": {family: rows}}))
+    assert f"| {family} | idm | 1 | 0.00 | 0.00 |" in text
