@@ -602,7 +602,7 @@ class Experts:
         if self.any_static:  # room to steer round a stalled vehicle, used once steering
             behind_static = self.static[lead] & (gap < 1e4)
             self.blocked = behind_static & (gap < c.blocked_within)
-            changing = self.time < self.lc_t0 + self.lc_T
+            changing = self._changing()
             # Steering out, it may creep up to 0.5 m behind (its jam gap): each metre it
             # rolls turns it further out of the obstacle's band.
             gap = np.where(behind_static, np.where(changing, gap + d.min_gap - 0.5,
@@ -731,6 +731,10 @@ class Experts:
         self.lc_o0[i] = t[0] * r[1] - t[1] * r[0]
         self.lc_t0[i], self.lc_T[i] = self.time, duration
         self.lane_changes[i, 0 if side > 0 else 1] += 1
+
+    def _changing(self) -> np.ndarray:
+        """(N,) a lane change is under way (its lateral move not yet done)."""
+        return self.time < self.lc_t0 + self.lc_T
 
     def _in_lane_change(self) -> np.ndarray:
         return self.time < self.lc_t0 + self.lc_T + self.cfg.lane_change_cooldown

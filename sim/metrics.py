@@ -306,6 +306,11 @@ def route_arclength(line: np.ndarray, xy: np.ndarray, yaw: np.ndarray | None = N
     return np.where(ok, sg, s)
 
 
+CHECKS = ("", "pass")
+"""The required-manoeuvre checks a scene family can carry (sim.scenarios.Family.check):
+``""`` none, ``"pass"`` :func:`passed`."""
+
+
 def passed(line: np.ndarray, r: Rollout, targets: tuple[int, ...] | list[int]) -> float:
     """The ``pass`` check of a must-act family (sim.scenarios.Family.check; interPlan's
     ``ego_sorts_obstacle``): 1 if at the last frame the ego's rear bumper is ahead of every
@@ -397,7 +402,7 @@ def score_rollout(graph: LaneGraph, r: Rollout, reference_progress: float | None
     None); ``goal_s`` [m] the arclength along the route polyline where the route ends for
     RC (its last point when None); ``timeout`` marks a route not finished in its time;
     ``route_lanes`` the lanes that count as on the route (the route's own when None);
-    ``check`` the scene family's required-manoeuvre check (sim.scenarios.CHECKS) on the
+    ``check`` the scene family's required-manoeuvre check (:data:`CHECKS`) on the
     vehicles ``targets``: its result is the sub-score ``manoeuvre`` (absent without a
     check), and success needs it."""
     events = collisions(graph, r)
@@ -421,8 +426,8 @@ def score_rollout(graph: LaneGraph, r: Rollout, reference_progress: float | None
                     for e in events if e["at_fault"]] + (["static_collision"] if dac < 1 else [])
                    + (["timeout"] if timeout else []))
     ds = driving_score(rc, infractions, float(1.0 - on_route.mean()))
-    if check not in ("", "pass"):
-        raise ValueError(f"score_rollout: unknown check {check!r}; known: '', 'pass'")
+    if check not in CHECKS:
+        raise ValueError(f"score_rollout: unknown check {check!r}; known: {CHECKS}")
     manoeuvre = {"manoeuvre": passed(line, r, targets)} if check == "pass" else {}
     ok = rc >= SUCCESS_RC and not infractions and manoeuvre.get("manoeuvre", 1.0) == 1.0
     return {"pdms": pdms(nc, dac, ttc, ep, c), "nc": nc, "dac": dac, "ttc": ttc, "ep": ep,

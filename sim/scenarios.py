@@ -17,6 +17,7 @@ from typing import Callable
 import numpy as np
 
 from sim.experts import DriverDistribution, Event, ExpertConfig, random_route
+from sim.metrics import CHECKS
 from sim.roads import LaneGraph, MapConfig, build_map
 from sim.vehicle import VEHICLE_CLASSES
 from sim.world import Spawn, WorldConfig
@@ -340,10 +341,6 @@ class Family:
     """The required-manoeuvre check inside closed-loop success (CHECKS): ``"pass"`` the
     ego ends ahead of the scene's targets (interPlan's ``ego_sorts_obstacle``); ``""`` none
     (staying in lane can succeed). A family with a check is a *must-act* family."""
-
-
-CHECKS = ("", "pass")
-"""The required-manoeuvre checks a family can carry (Family.check, sim.metrics)."""
 
 
 class SceneSpecError(ValueError):

@@ -18,8 +18,8 @@ from sim.scenarios import (
     CATALOGUE,
     CHECKS,
     MUST_ACT,
-    SceneSpecError,
     ScenarioConfig,
+    SceneSpecError,
     sample_scenario,
 )
 from sim.schema import COL
