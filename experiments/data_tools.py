@@ -122,6 +122,7 @@ def dataset_stats(root: Path) -> dict:
     ep_ego = {m: int(np.sum(scenes["scene_labels"][:, 0] == k)) for k, m in enumerate(MANOEUVRES)}
     ep_oth = {m: int(np.sum(scenes["scene_labels"][:, 1:] == k)) for k, m in enumerate(MANOEUVRES)}
     split_samples = {s: len(DatasetReader(root, s, verify=False)) for s in ("train", "val", "test")}
+    must_act = must_act_counts(scenes)
     return {
         "root": str(root),
         "scenes": int(man["counts"]["scenes"]),
@@ -135,12 +136,34 @@ def dataset_stats(root: Path) -> dict:
         "sample_manoeuvres": {"ego": ego_hist, "others": oth_hist},
         "episode_manoeuvres": {"ego": ep_ego, "others": ep_oth},
         "rare": rare,
+        "must_act": must_act,
         "expert_quality": {
             "collision_scenes": int(scenes["scene_collision"].sum()),
             "offroad_vehicles": int(scenes["scene_offroad"].sum()),
             "comfort": float(scenes["scene_comfort"].mean()),
         },
     }
+
+
+def must_act_counts(scenes: dict[str, np.ndarray]) -> dict[str, dict]:
+    """Per must-act manoeuvre (sim.labels.PASS_KINDS): the ego's and the others' passes in
+    a dataset's scene logs (``DatasetReader.scenes()``), and others : ego."""
+    from sim.labels import PASS_KINDS, passes
+    from sim.roads import MapConfig
+    from sim.scenarios import graph_for
+
+    counts = {k: {"ego": 0, "others": 0} for k in PASS_KINDS}
+    for k, text in enumerate(scenes["scene_json"]):
+        scene = json.loads(str(text))
+        n = int((scenes["scene_cls"][k] >= 0).sum())
+        for kind, _, i in passes(graph_for(MapConfig(**scene["map"])), scene,
+                                 scenes["scene_states"][k, :, :n], scenes["scene_valid"][k, :, :n],
+                                 scenes["scene_size"][k, :n]):
+            counts[kind]["ego" if i == 0 else "others"] += 1
+    for c in counts.values():
+        c["ratio"] = c["others"] / c["ego"] if c["ego"] else (math.inf if c["others"] else
+                                                               math.nan)
+    return counts
 
 
 def stats_markdown(st: dict) -> str:
@@ -165,6 +188,14 @@ def stats_markdown(st: dict) -> str:
     lines += ["", "\"–\": undefined (no ego sample of that manoeuvre, so no ratio to it); "
               "rate ratio: the manoeuvre's share among the others' samples over its share "
               "among the ego's."]
+    if "must_act" in st:
+        lines += ["", *header("must-act manoeuvre (whole episode)", "ego", "others",
+                              "others / ego")]
+        for kind, c in st["must_act"].items():
+            lines.append(f"| {kind} | {c['ego']} | {c['others']} | {cell(c['ratio'], 1)} |")
+        lines += ["", "A pass: a vehicle that starts behind a stalled (pass_stalled) or slow "
+                  "(pass_slow) vehicle in its lane and ends ahead of it, drawing level with "
+                  "it within 60 m of the ego (sim.labels.passes)."]
     q = st["expert_quality"]
     lines += ["", f"Expert quality: {q['collision_scenes']} scenes with a collision, "
               f"{q['offroad_vehicles']} off-road vehicles, comfort held "

@@ -10,7 +10,9 @@ import math
 import numpy as np
 
 from sim.episode import EpisodeLog
-from sim.metrics import comfort_flags
+from sim.geometry import polyline_project
+from sim.metrics import comfort_flags, route_arclength
+from sim.perception import route_polyline
 from sim.roads import LaneGraph, candidate_lanes
 from sim.scenarios import CATALOGUE, graph_for
 from sim.schema import COL
@@ -157,4 +159,72 @@ def check_intent(log: EpisodeLog) -> dict:
         out["arms"], out["intended_arms"] = list(arms), list(scn.arms)
         ok = ok and tuple(arms) == tuple(scn.arms)
     out["ok"] = bool(ok)
+    return out
+
+
+# --- the must-act manoeuvres, by every vehicle -------------------------------------------------
+
+PASS_KINDS = ("pass_stalled", "pass_slow")
+"""The must-act manoeuvres counted for every vehicle (:func:`passes`): getting past a
+stalled vehicle (blocked_lane's manoeuvre) and past a slow one (overtake's)."""
+SLOW_SHARE = 0.6
+"""A vehicle held (by a speed event from the start, with no lane changes) below this share
+of its lane's speed limit is a slow vehicle to pass."""
+
+
+def held_vehicles(scene: dict, graph: LaneGraph) -> dict[int, str]:
+    """{vehicle: kind} of a scene's vehicles that others must get past (``scene``: the
+    Scenario's ``to_dict``): ``pass_stalled`` for a stall event, ``pass_slow`` for a speed
+    event at time 0 below SLOW_SHARE of its lane's limit on a vehicle that never changes
+    lanes (the overtake family's slow vehicle, and the ones of other scenes)."""
+    out: dict[int, str] = {}
+    for e in scene["events"]:
+        j = int(e["vehicle"])
+        if j == 0:
+            continue
+        if e["kind"] == "stall":
+            out[j] = "pass_stalled"
+        elif (e["kind"] == "speed" and e["time"] == 0.0 and j not in out
+              and scene["overrides"].get(str(j), {}).get("lane_change_threshold", 0) >= 99
+              and e["speed"] < SLOW_SHARE * graph.lanes[scene["spawns"][j][0]].speed_limit):
+            out[j] = "pass_slow"
+    return out
+
+
+def passes(graph: LaneGraph, scene: dict, states: np.ndarray, valid: np.ndarray,
+           size: np.ndarray, radius: float = 60.0) -> list[tuple[str, int, int]]:
+    """Every (kind, held vehicle j, passing vehicle i) of an episode: i starts behind j in
+    j's lane (within 1.75 m of its centreline, at most 150 m back), ends with its rear
+    bumper ahead of j's front bumper along j's lane route, and draws level with j within
+    ``radius`` m of the ego (inside the ego's samples), so the pass is a demonstration a
+    sample can hold (the ego's own passes always are). ``states`` (F, N, C), ``valid``
+    (F, N), ``size`` (N, 2) as a log or a shard's scene arrays hold them. A vehicle passing
+    two held vehicles of one kind (the two cars of an accident) counts once."""
+    out, seen = [], set()
+    yaw_c = COL["yaw"]
+    for j, kind in held_vehicles(scene, graph).items():
+        line = route_polyline(graph, scene["routes"][j])
+        ok = valid[:, j]
+        if not ok.any():
+            continue
+        f0, f1 = int(np.argmax(ok)), int(len(ok) - 1 - np.argmax(ok[::-1]))
+        for i in range(states.shape[1]):
+            if i == j or not (valid[f0, i] and valid[f1, i]) or size[i, 0] <= 0:
+                continue
+            s0, d0 = polyline_project(line, states[f0, [i, j], :2])
+            reach = (size[i, 0] + size[j, 0]) / 2
+            if not (abs(d0[0]) < 1.75 and -150.0 < s0[0] - s0[1] < -reach):
+                continue
+            s1 = route_arclength(line, states[f1, [i, j], :2], states[f1, [i, j], yaw_c])
+            if s1[0] - size[i, 0] / 2 <= s1[1] + size[j, 0] / 2:
+                continue
+            # Where i drew level with j: the first frame with i's centre past j's.
+            frames = np.arange(f0, f1 + 1)
+            s_i = route_arclength(line, states[frames, i, :2], states[frames, i, yaw_c])
+            s_j = route_arclength(line, states[frames, j, :2], states[frames, j, yaw_c])
+            f = int(frames[np.argmax(s_i >= s_j)])
+            near = i == 0 or np.linalg.norm(states[f, i, :2] - states[f, 0, :2]) <= radius
+            if near and (kind, i) not in seen:  # an accident of two is one obstacle
+                seen.add((kind, i))
+                out.append((kind, j, i))
     return out

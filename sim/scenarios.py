@@ -395,6 +395,7 @@ def cruise(rng: np.random.Generator, cfg: ScenarioConfig) -> _Scene:
 
         def clear(ln: int, s: float) -> bool:  # nobody just ahead in the ego's lane
             return ln == ego_lane and 0 < s - scene.spawns[0].s < 50
+        _others_meet(scene, ego_lane)
         scene.fill(_road_lanes(g), keep_clear=clear)
     elif kind == "intersection":
         scene = _intersection_scene("cruise", "cruise", "straight", rng, cfg)
@@ -434,6 +435,49 @@ def _slow_leader(scene: _Scene, lane: int, s0: float) -> None:
     scene.no_lane_change(lead)
 
 
+def _held(scene: _Scene, lane: int, s: float, stalled: bool, behind: tuple[float, float],
+          followers: int) -> None:
+    """A stalled vehicle, or a slow one (0.35-0.5 of the limit, no lane changes), at
+    (lane, s) with ``followers`` cars U(``behind``) metres behind it in its lane."""
+    rng, limit = scene.rng, scene.graph.lanes[lane].speed_limit
+    v = 0.0 if stalled else float(rng.uniform(0.35, 0.5)) * limit
+    cls = str(rng.choice(["car", "van"] if stalled else ["car", "van", "truck"]))
+    j = scene.put(lane, s, cls, speed=v, route=[lane] if stalled else None, gap=2.0)
+    if j is None:
+        return
+    scene.events.append(Event(time=0.0, vehicle=j, kind="stall") if stalled else
+                        Event(time=0.0, vehicle=j, kind="speed", speed=v))
+    scene.no_lane_change(j)
+    for _ in range(followers):
+        scene.put(lane, s - float(rng.uniform(*behind)), "car")
+
+
+def _others_meet(scene: _Scene, ego_lane: int) -> None:
+    """The situations of the must-act families for the other vehicles of a highway scene,
+    so their demonstrations of those manoeuvres outnumber the ego's (the counts:
+    sim.labels.passes, ``fump data stats``), each with probability 1/2 and 1-3 cars behind
+    the held vehicle: a stalled vehicle on an oncoming lane 60-110 m ahead of the ego (its
+    followers 35-80 m behind it, room to brake), a slow vehicle on an oncoming lane 60-100 m
+    ahead (followers 20-45 m behind), and a slow vehicle on a same-direction lane beside the
+    ego's, 25-50 m ahead (followers 15-40 m behind). Placed before the random fill, so the
+    fill keeps clear of them. Oncoming lanes run the other way: "ahead of the ego" is lower
+    s on them."""
+    g, rng = scene.graph, scene.rng
+    ego_xy = g.lanes[ego_lane].to_xy(np.array(scene.spawns[0].s))
+    oncoming = [ln.id for ln in g.lanes if ln.kind == "road" and ln.id != ego_lane
+                and math.cos(ln.headings[0]) < -0.5 and (ln.left >= 0 or ln.right >= 0)]
+    for stalled, ahead, behind in ((True, (60, 110), (35, 80)), (False, (60, 100), (20, 45))):
+        if oncoming and rng.uniform() < 0.5:
+            lane = int(rng.choice(oncoming))
+            s_here = float(g.lanes[lane].project(ego_xy[None])[0][0])
+            _held(scene, lane, s_here - float(rng.uniform(*ahead)), stalled, behind,
+                  int(rng.integers(1, 4)))
+    beside = [nb for _, nb in _adjacent(g, ego_lane)]
+    if beside and rng.uniform() < 0.5:
+        _held(scene, int(rng.choice(beside)), scene.spawns[0].s + float(rng.uniform(25, 50)),
+              False, (15, 40), int(rng.integers(1, 4)))
+
+
 @register("follow", 0.20, intent=Intent(("stop_and_go",)))
 def follow(rng: np.random.Generator, cfg: ScenarioConfig) -> _Scene:
     """Car following in stop-and-go traffic: the leader stops and goes on twice."""
@@ -453,6 +497,7 @@ def follow(rng: np.random.Generator, cfg: ScenarioConfig) -> _Scene:
                      Event(time=t3, vehicle=lead, kind="speed", speed=float(rng.uniform(0, 2)))]
     scene.no_lane_change(0)
     scene.no_lane_change(lead)
+    _others_meet(scene, lane)
     scene.fill(_road_lanes(g), keep_clear=lambda ln, s: ln == lane)
     return scene
 

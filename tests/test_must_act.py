@@ -11,6 +11,7 @@ from experiments.runtime.closed_loop import ClosedLoopConfig, run_closed_loop
 from planners.registry import make_planner
 from sim.episode import run_episode
 from sim.experts import Event
+from sim.labels import held_vehicles, passes
 from sim.metrics import Rollout, passed, score_rollout
 from sim.perception import route_polyline
 from sim.roads import MapConfig, build_map
@@ -20,6 +21,7 @@ from sim.scenarios import (
     MUST_ACT,
     ScenarioConfig,
     SceneSpecError,
+    graph_for,
     sample_scenario,
 )
 from sim.schema import COL
@@ -147,9 +149,37 @@ def test_a_dev_scene_is_solved_by_the_expert_and_failed_by_lane_following(family
     idm = run_closed_loop(scn, make_planner("idm"), cfg, reference=ref)
     assert expert.scores["manoeuvre"] == 1.0 and expert.scores["success"], expert.scores
     assert idm.scores["manoeuvre"] == 0.0 and not idm.scores["success"]
+    # The data's pass counter agrees with the check on both logs.
+    kind = "pass_stalled" if stalled else "pass_slow"
+    g = graph_for(scn.map)
+
+    def ego_passes(log):
+        return [p for p in passes(g, scn.to_dict(), log.states, log.valid, log.size)
+                if p[2] == 0]
+    assert [p[0] for p in ego_passes(ref)] == [kind] and not ego_passes(idm.log)
     # The family table reads the check from the episode records.
     recs = [dict(r.summary(), k=0) for r in (expert, idm)]
     rows = family_rows(recs, (family,))
     assert rows["expert"]["manoeuvre"] == 1.0 and rows["idm"]["manoeuvre"] == 0.0
     text = "\n".join(must_act_markdown({"must_act_families": {family: rows}}))
     assert f"| {family} | idm | 1 | 0.00 | 0.00 |" in text
+
+
+def test_the_other_vehicles_meet_the_must_act_situations_in_other_families():
+    """Highway scenes of other families hold stalled and slow vehicles for the others
+    (sim.scenarios._others_meet): on real follow scenes the others pass them, the ego (kept
+    in its lane) never, and the held vehicles are read back from the scene record."""
+    cfg = ScenarioConfig()
+    found = {"pass_stalled": 0, "pass_slow": 0}
+    for k in range(4):
+        scn = sample_scenario(cfg, scene_seed(7000, "follow", k), "follow")
+        g = graph_for(scn.map)
+        held = held_vehicles(scn.to_dict(), g)
+        stalled = {e.vehicle for e in scn.events if e.kind == "stall"}
+        assert stalled == {j for j, kind in held.items() if kind == "pass_stalled"}
+        log = run_episode(scn, cfg)
+        assert len(log.contacts) == 0
+        for kind, j, i in passes(g, scn.to_dict(), log.states, log.valid, log.size):
+            assert i != 0 and held[j] == kind
+            found[kind] += 1
+    assert found["pass_stalled"] > 0 and found["pass_slow"] > 0, found
