@@ -311,22 +311,30 @@ CHECKS = ("", "pass")
 ``""`` none, ``"pass"`` :func:`passed`."""
 
 
+def ahead_of(line: np.ndarray, xy: np.ndarray, yaw: np.ndarray, size: np.ndarray,
+             targets: tuple[int, ...] | list[int]) -> np.ndarray:
+    """(F,) per frame: the ego's rear bumper is ahead of every target's front bumper along
+    the route centreline ``line`` (xy (F, N, 2), yaw (F, N), size (N, 2))."""
+    if not len(targets):
+        raise ValueError("the pass check needs at least one target vehicle")
+    k = np.asarray(targets, dtype=int)
+    if k.min() < 1 or k.max() >= xy.shape[1]:
+        raise ValueError(f"the pass check: targets {list(k)} must be other vehicles (1..N-1)")
+    idx = np.concatenate([[0], k])
+    F = xy.shape[0]
+    s = route_arclength(line, xy[:, idx].reshape(-1, 2), yaw[:, idx].reshape(-1)
+                        ).reshape(F, len(idx))
+    rear = s[:, 0] - size[0, 0] / 2
+    fronts = s[:, 1:] + size[k, 0] / 2
+    return np.all(rear[:, None] > fronts, axis=1)
+
+
 def passed(line: np.ndarray, r: Rollout, targets: tuple[int, ...] | list[int]) -> float:
     """The ``pass`` check of a must-act family (sim.scenarios.Family.check; interPlan's
     ``ego_sorts_obstacle``): 1 if at the last frame the ego's rear bumper is ahead of every
     target's front bumper along the route centreline ``line``, else 0. Waiting behind a
     stalled vehicle, or following a slow one to the end, scores 0."""
-    if not len(targets):
-        raise ValueError("passed: a pass check needs at least one target vehicle")
-    k = np.asarray(targets, dtype=int)
-    if k.min() < 1 or k.max() >= r.xy.shape[1]:
-        raise ValueError(f"passed: targets {list(k)} must be other vehicles (1..N-1)")
-    xy = np.concatenate([r.xy[-1, :1], r.xy[-1, k]])
-    yaw = np.concatenate([r.yaw[-1, :1], r.yaw[-1, k]])
-    s = route_arclength(line, xy, yaw)
-    rear = s[0] - r.size[0, 0] / 2
-    fronts = s[1:] + r.size[k, 0] / 2
-    return float(np.all(rear > fronts))
+    return float(ahead_of(line, r.xy[-1:], r.yaw[-1:], r.size, targets)[0])
 
 
 def ego_progress(progress: float, reference: float) -> float:

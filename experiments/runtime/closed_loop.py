@@ -48,7 +48,7 @@ from planners.base import (
     unprivileged,
 )
 from sim.episode import EpisodeLog, Recorder, make_experts, rollout, run_episode
-from sim.metrics import Rollout, route_arclength, score_rollout
+from sim.metrics import Rollout, ahead_of, route_arclength, score_rollout
 from sim.perception import History, NoiseConfig, SampleConfig, build_sample, route_polyline
 from sim.roads import candidate_lanes
 from sim.routes import check_mode, planner_route, road_route
@@ -380,7 +380,14 @@ class Episode:
         self.line = route_polyline(graph, self.route)  # navigation command, route progress
         ref_states = self.reference.states
         s_ref = route_arclength(self.line, ref_states[:, 0, :2], ref_states[:, 0, COL["yaw"]])
-        self.goal_s = float(s_ref[min(int(round(cfg.goal_time * sc.log_hz)), len(s_ref) - 1)])
+        f_goal = min(int(round(cfg.goal_time * sc.log_hz)), len(s_ref) - 1)
+        self.check = _check(scn)
+        if self.check == "pass":  # the goal lies past the manoeuvre, where the expert did it
+            done = ahead_of(self.line, ref_states[:, :, :2], ref_states[:, :, COL["yaw"]],
+                            self.reference.size, scn.targets)
+            after = np.flatnonzero(done[f_goal:])
+            f_goal += int(after[0]) if len(after) else 0
+        self.goal_s = float(s_ref[f_goal])
 
         self.dt = dt = sc.world.dt_ctrl
         self.every_log = int(round(1.0 / (sc.log_hz * dt)))
@@ -415,8 +422,13 @@ class Episode:
         cfg, tracker = self.cfg, self.tracker
         if i > self.i_warm and isinstance(tracker, MPCTracker) and tracker.last_solution:
             self.predictions.append((i * self.dt, tracker.last_solution["x"][:, :2].copy()))
-        return bool(cfg.stop_at_goal and i > self.i_warm
-                    and route_arclength(self.line, st.xy[:1], st.yaw[:1])[0] >= self.goal_s)
+        if not (cfg.stop_at_goal and i > self.i_warm
+                and route_arclength(self.line, st.xy[:1], st.yaw[:1])[0] >= self.goal_s):
+            return False
+        # A must-act scene ends at the goal only with its manoeuvre done (a slow vehicle
+        # may still be ahead of an ego that reached the goal later than the expert).
+        return self.check != "pass" or bool(ahead_of(self.line, st.xy[None], st.yaw[None],
+                                                      self.world.size, self.scn.targets)[0])
 
     def plan(self, i: int, st):
         """At a replanning step after the warm-up: the plan request and its answer."""
@@ -519,7 +531,7 @@ class Episode:
             on_route |= road_route(graph, route).lanes
         scores = score_rollout(graph, r, reference_progress=self.reference_progress,
                                goal_s=self.goal_s, timeout=s_end < self.goal_s - 0.5,
-                               route_lanes=sorted(on_route), check=_check(self.scn),
+                               route_lanes=sorted(on_route), check=self.check,
                                targets=self.scn.targets)
         timings = self.timings
         timings["scoring"] += time.perf_counter() - t0
