@@ -193,9 +193,10 @@ def stats_markdown(st: dict) -> str:
                               "others / ego")]
         for kind, c in st["must_act"].items():
             lines.append(f"| {kind} | {c['ego']} | {c['others']} | {cell(c['ratio'], 1)} |")
-        lines += ["", "A pass: a vehicle that starts behind a stalled (pass_stalled) or slow "
-                  "(pass_slow) vehicle in its lane and ends ahead of it, drawing level with "
-                  "it within 60 m of the ego (sim.labels.passes)."]
+        lines += ["", "A pass: a vehicle that starts behind a stalled (pass_stalled), slow "
+                  "(pass_slow) or edge-parked (pass_parked) vehicle in its lane and ends "
+                  "ahead of it, drawing level with it within 60 m of the ego "
+                  "(sim.labels.passes)."]
     q = st["expert_quality"]
     lines += ["", f"Expert quality: {q['collision_scenes']} scenes with a collision, "
               f"{q['offroad_vehicles']} off-road vehicles, comfort held "

@@ -22,7 +22,11 @@ array operations over vehicles and vehicle pairs (no per-vehicle Python loop on 
 - **obstacles** (stalled vehicles, sim.scenarios' must-act families): a vehicle blocked
   by one stops ``ExpertConfig.pass_room`` further back than behind a moving leader, may
   start a lane change at any speed (MOBIL's safety criterion still holds), and while the
-  change is under way may creep up to 0.5 m behind the obstacle, steering out of its band.
+  change is under way may creep up to 0.5 m behind the obstacle, steering out of its band;
+  an obstacle reaching only partly into the lane (a parked vehicle) is *nudged* round
+  instead: the vehicle shifts its path sideways just enough to clear it by
+  ``ExpertConfig.nudge_margin`` (at most ``max_nudge``, within the lane or across its
+  marking), and the obstacle stops being its leader once its footprint is clear.
   Without an obstacle in the scene none of this acts.
 
 Commands are ``(steer, accel)`` for :class:`sim.vehicle.LowLevelController`; what the
@@ -135,6 +139,16 @@ class ExpertConfig:
     blocked_within: float = 40.0
     """A stalled vehicle this close ahead (bumper gap) blocks a vehicle: it may then
     change lanes from any speed [m]."""
+    nudge_within: float = 35.0
+    """A vehicle starts nudging round a stalled vehicle that reaches into its lane this far
+    ahead (bumper gap) [m]."""
+    nudge_margin: float = 0.5
+    """Lateral clearance a nudge leaves between the two footprints [m]."""
+    max_nudge: float = 1.2
+    """Largest sideways shift of a nudge from the lane's centreline [m]: an obstacle that
+    needs more blocks the lane (a lane change, or a stop)."""
+    nudge_rate: float = 0.8
+    """Speed at which the nudge's offset moves out and back [m/s]."""
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -491,6 +505,9 @@ class Experts:
                 e.done, e.fired_at = True, 0.0
         self.any_static = bool(self.static.any())
         self.blocked = np.zeros(self.n, dtype=bool)  # a stalled vehicle just ahead
+        self.nudge = np.zeros(self.n)  # sideways shift of the path now [m, + left]
+        self.nudge_j = np.full(self.n, -1)  # the obstacle being nudged round, else -1
+        self.nudgeable = np.zeros((self.n, self.n), dtype=bool)  # [i, j]: i can nudge j
 
     def predict(self, st: VehicleStates, steps: int, every: int = 1
                 ) -> tuple[np.ndarray, np.ndarray]:
@@ -526,6 +543,8 @@ class Experts:
         self.paths.locate(st.xy)
         rel = self.relations(st)
         self._fire_events(st, rel)
+        if self.any_static:
+            self._nudge(rel)
         if self._mobil_now or self.steps % self.cfg.mobil_period == 0:
             self._mobil(st, rel)
             self._mobil_now = False
@@ -569,7 +588,7 @@ class Experts:
         speed = np.maximum(st.speed, 0.0)
         look = np.maximum(c.min_lookahead, c.lookahead_time * speed)
         target, tan = p.point_at(p.progress() + look)
-        off = self._offset(self.time + look / np.maximum(speed, 2.0))
+        off = self._offset(self.time + look / np.maximum(speed, 2.0)) + self.nudge
         target = target + off[:, None] * np.stack([-tan[:, 1], tan[:, 0]], 1)
         d = target - rear
         x = heading[:, 0] * d[:, 0] + heading[:, 1] * d[:, 1]
@@ -600,7 +619,8 @@ class Experts:
                 v0[i] *= 0.75
         gap, dv, lead = self._leader(rel, v)
         if self.any_static:  # room to steer round a stalled vehicle, used once steering
-            behind_static = self.static[lead] & (gap < 1e4)
+            behind_static = (self.static[lead] & (gap < 1e4)
+                             & ~self.nudgeable[self._rows, lead])
             self.blocked = behind_static & (gap < c.blocked_within)
             changing = self._changing()
             # Steering out, it may creep up to 0.5 m behind (its jam gap): each metre it
@@ -648,12 +668,39 @@ class Experts:
         ahead = rel.along - own_along[:, None]
         gap = ahead - (self.length[:, None] + self.length[None, :]) / 2
         cand = (ahead > 0) & rel.in_window & self._band_overlap(rel) & ~self._eye
+        if self.any_static:  # a nudgeable obstacle leads until the footprints are clear
+            clear = np.abs(np.diag(rel.lat)[:, None] - rel.lat) > (
+                self.width[:, None] + self.width[None, :]) / 2 + 0.15
+            cand &= ~(self.nudgeable & clear)
         gap = np.where(cand, gap, np.inf)
         j = np.argmin(gap, axis=1)
         g = gap[self._rows, j]
         dv = v - rel.v_along[self._rows, j]
         found = np.isfinite(g)
         return np.where(found, g, 1e4), np.where(found, dv, 0.0), j
+
+    def _nudge(self, rel: Relations) -> None:
+        """Each vehicle's sideways shift round the nearest stalled vehicle that reaches
+        into its lane (ahead, or alongside until it is past): the shift that clears it by
+        ``nudge_margin``, where that is at most ``max_nudge``; none during a lane change.
+        The shift moves at ``nudge_rate`` towards its target."""
+        c = self.cfg
+        ahead = rel.along - np.diag(rel.along)[:, None]
+        reach = (self.length[:, None] + self.length[None, :]) / 2
+        both = (self.width[:, None] + self.width[None, :]) / 2 + c.nudge_margin
+        right = rel.lat < 0  # the obstacle's side of the path
+        need = np.where(right, rel.lat + both, rel.lat - both)
+        cand = (self.static[None, :] & ~self.static[:, None] & ~self._eye & rel.in_window
+                & rel.same_dir & (ahead > -reach - 1.0) & np.where(right, need > 0, need < 0))
+        self.nudgeable = cand & (np.abs(need) <= c.max_nudge)
+        key = np.where(cand & (ahead - reach < c.nudge_within), ahead, np.inf)
+        j = np.argmin(key, axis=1)
+        n = need[self._rows, j]
+        ok = (np.isfinite(key[self._rows, j]) & self.nudgeable[self._rows, j]
+              & ~self._changing())
+        self.nudge_j = np.where(ok, j, -1)
+        step = c.nudge_rate * self.dt
+        self.nudge += np.clip(np.where(ok, n, 0.0) - self.nudge, -step, step)
 
     # --- right of way ---------------------------------------------------------------------------
     def _conflict_lanes(self, k: int = 3) -> tuple[np.ndarray, np.ndarray]:
@@ -762,6 +809,8 @@ class Experts:
         if not np.any(free):
             return
         same = (np.abs(rel.lat) < w / 2) & rel.same_dir & rel.in_window & ~self._eye
+        if self.any_static:  # an obstacle nudged round does not hold the lane up
+            same &= ~self.nudgeable
 
         def idm(vv, gap, dv, who):
             return interaction(vv, gap, dv, d.max_accel[who], d.comfort_decel[who],

@@ -110,13 +110,17 @@ def episode_labels(log: EpisodeLog) -> list[str]:
 
 
 def episode_quality(log: EpisodeLog) -> dict:
-    """Collisions, off-road and comfort of every vehicle of an episode."""
+    """Collisions, off-road and comfort of every vehicle of an episode. Stalled vehicles
+    (stall events) are placed obstacles, never driven: a car parked half on the kerb
+    (sim.scenarios._parked) is not an off-road vehicle."""
     comfort = comfort_flags(log.time, log.states[..., :2].transpose(1, 0, 2),
                             log.states[..., COL["yaw"]].T)["all"].T  # (F, N)
+    driven = np.ones(log.n, dtype=bool)
+    driven[[e.vehicle for e in log.scenario.events if e.kind == "stall"]] = False
     return {
         "collision": bool(len(log.contacts) > 0),
         "collision_pairs": sorted({(int(i), int(j)) for _, i, j in log.contacts}),
-        "offroad_vehicles": [int(i) for i in np.flatnonzero(log.offroad.any(axis=0))],
+        "offroad_vehicles": [int(i) for i in np.flatnonzero(log.offroad.any(axis=0) & driven)],
         "comfort_fraction": float(comfort.mean()),
         "comfort_fraction_ego": float(comfort[:, 0].mean()),
     }
@@ -164,9 +168,13 @@ def check_intent(log: EpisodeLog) -> dict:
 
 # --- the must-act manoeuvres, by every vehicle -------------------------------------------------
 
-PASS_KINDS = ("pass_stalled", "pass_slow")
+PASS_KINDS = ("pass_stalled", "pass_slow", "pass_parked")
 """The must-act manoeuvres counted for every vehicle (:func:`passes`): getting past a
-stalled vehicle (blocked_lane's manoeuvre) and past a slow one (overtake's)."""
+stalled vehicle (blocked_lane's manoeuvre), past a slow one (overtake's) and past a vehicle
+parked on the lane's edge (parked_nudge's nudge)."""
+PARKED_OFFSET = 1.0
+"""A stalled vehicle whose spawn sits further than this off its lane's centreline [m] is
+parked on the edge (sim.scenarios._parked), not stalled in the lane."""
 SLOW_SHARE = 0.6
 """A vehicle held (by a speed event from the start, with no lane changes) below this share
 of its lane's speed limit is a slow vehicle to pass."""
@@ -174,7 +182,8 @@ of its lane's speed limit is a slow vehicle to pass."""
 
 def held_vehicles(scene: dict, graph: LaneGraph) -> dict[int, str]:
     """{vehicle: kind} of a scene's vehicles that others must get past (``scene``: the
-    Scenario's ``to_dict``): ``pass_stalled`` for a stall event, ``pass_slow`` for a speed
+    Scenario's ``to_dict``): ``pass_stalled`` for a stall event (``pass_parked`` where the
+    vehicle is parked on the lane's edge, PARKED_OFFSET), ``pass_slow`` for a speed
     event at time 0 below SLOW_SHARE of its lane's limit on a vehicle that never changes
     lanes (the overtake family's slow vehicle, and the ones of other scenes)."""
     out: dict[int, str] = {}
@@ -183,7 +192,8 @@ def held_vehicles(scene: dict, graph: LaneGraph) -> dict[int, str]:
         if j == 0:
             continue
         if e["kind"] == "stall":
-            out[j] = "pass_stalled"
+            parked = abs(scene["spawns"][j][3]) > PARKED_OFFSET
+            out[j] = "pass_parked" if parked else "pass_stalled"
         elif (e["kind"] == "speed" and e["time"] == 0.0 and j not in out
               and scene["overrides"].get(str(j), {}).get("lane_change_threshold", 0) >= 99
               and e["speed"] < SLOW_SHARE * graph.lanes[scene["spawns"][j][0]].speed_limit):

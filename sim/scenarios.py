@@ -379,7 +379,7 @@ def register(name: str, weight: float, *, adversarial: bool = False, long_tail: 
 # --- families --------------------------------------------------------------------------------
 
 
-@register("cruise", 0.27, intent=Intent(("cruise",)))
+@register("cruise", 0.24, intent=Intent(("cruise",)))
 def cruise(rng: np.random.Generator, cfg: ScenarioConfig) -> _Scene:
     """The ego drives on along its lane; the map may be a highway, an intersection (ego
     straight through), a merge (ego on the main road), or a U-turn road or a roundabout that
@@ -459,8 +459,9 @@ def _others_meet(scene: _Scene, ego_lane: int) -> None:
     the held vehicle: a stalled vehicle on an oncoming lane 60-110 m ahead of the ego (its
     followers 35-80 m behind it, room to brake), a slow vehicle on an oncoming lane 60-100 m
     ahead (followers 20-45 m behind), and a slow vehicle on a same-direction lane beside the
-    ego's, 25-50 m ahead (followers 15-40 m behind). Placed before the random fill, so the
-    fill keeps clear of them. Oncoming lanes run the other way: "ahead of the ego" is lower
+    ego's, 25-50 m ahead (followers 15-40 m behind), and a vehicle parked on the kerb of the
+    oncoming direction reaching into its lane (parked_nudge's), 60-100 m ahead (followers
+    25-70 m behind). Placed before the random fill, so the fill keeps clear of them. Oncoming lanes run the other way: "ahead of the ego" is lower
     s on them."""
     g, rng = scene.graph, scene.rng
     ego_xy = g.lanes[ego_lane].to_xy(np.array(scene.spawns[0].s))
@@ -476,6 +477,14 @@ def _others_meet(scene: _Scene, ego_lane: int) -> None:
     if beside and rng.uniform() < 0.5:
         _held(scene, int(rng.choice(beside)), scene.spawns[0].s + float(rng.uniform(25, 50)),
               False, (15, 40), int(rng.integers(1, 4)))
+    kerb = [i for i in oncoming if g.lanes[i].right < 0]
+    if kerb and rng.uniform() < 0.5:
+        lane = kerb[0]
+        s_here = float(g.lanes[lane].project(ego_xy[None])[0][0])
+        s = s_here - float(rng.uniform(60, 100))
+        if _parked(scene, lane, s, float(rng.uniform(*NUDGE_REACH))) is not None:
+            for _ in range(int(rng.integers(1, 4))):
+                scene.put(lane, s - float(rng.uniform(25, 70)), "car")
 
 
 @register("follow", 0.20, intent=Intent(("stop_and_go",)))
@@ -617,6 +626,69 @@ def blocked_lane(rng: np.random.Generator, cfg: ScenarioConfig) -> _Scene:
         for _ in range(int(rng.integers(lo, hi + 1))):
             scene.put(nb, s_obs + float(rng.uniform(-150, 40)), scene.other_class())
     for _ in range(int(rng.integers(1, 4))):  # behind the ego: blocked too
+        scene.put(lane, s0 - float(rng.uniform(15, 60)), "car")
+    scene.fill(_road_lanes(g), keep_clear=lambda la, s: (la == lane and -20 < s - s0 < 150)
+               or (la != lane and -160 < s - s_obs < 50))
+    return scene
+
+
+def _parked(scene: _Scene, lane: int, s: float, reach: float) -> int | None:
+    """A parked car or van at (lane, s) on the lane's right edge, reaching ``reach`` metres
+    into the lane (the rest of it on the shoulder); a stalled vehicle that a nudge gets
+    round. Returns its index (None where the place is taken)."""
+    cls = str(scene.rng.choice(["car", "car", "van"]))
+    w = scene.graph.lanes[lane].width
+    j = scene.put(lane, s, cls, speed=0.0, route=[lane], gap=2.0)
+    if j is None:
+        return None
+    # Its centre stays on the lane (a van reaches at least 1.08 m in, not 1.0 m).
+    d = max(-(w / 2 + VEHICLE_CLASSES[cls].width / 2 - reach), -(w / 2 - 0.05))
+    scene.spawns[j] = Spawn(lane=lane, s=scene.spawns[j].s, speed=0.0, d=float(d))
+    scene.events.append(Event(time=0.0, vehicle=j, kind="stall"))
+    scene.no_lane_change(j)
+    return j
+
+
+NUDGE_REACH = (1.0, 1.5)
+"""How far a parked vehicle of ``parked_nudge`` reaches into the lane [m] (a van, whose
+centre must stay on the lane, at least 1.08 m): from 1.0 m a
+vehicle keeping the lane's centre hits it or stops (a car's half-width plus IDM's band
+margin is 1.18 m from the centre, the edge 1.75 m), up to 1.5 m the expert's nudge clears
+it (ExpertConfig.max_nudge)."""
+
+
+@register("parked_nudge", 0.03, long_tail=True, abilities=("overtaking",),
+          intent=Intent(("cruise", "stop_and_go", "lane_change", "overtake")), check="pass")
+def parked_nudge(rng: np.random.Generator, cfg: ScenarioConfig) -> _Scene:
+    """One or two parked vehicles on the right edge of the ego's lane, 45-80 m ahead, reach
+    1.0-1.5 m into it (NUDGE_REACH); the ego must get past them (check ``pass``) with a
+    sideways shift, within its lane or across the marking (interPlan's nudge scenes).
+    Traffic in the neighbour lane at a drawn density; cars behind the ego meet the same
+    parked vehicles."""
+    scene = _Scene("parked_nudge", "cruise", _highway(rng), rng, cfg)
+    g = scene.graph
+    lane = next(i for i in _forward(g) if g.lanes[i].right < 0)
+    s0 = float(rng.uniform(20, 60))
+    s_obs = s0 + float(rng.uniform(45, 80))
+    route = scene.random_route(lane, s0)
+    if s_obs + 40.0 > sum(g.lanes[k].length for k in route):
+        raise SceneSpecError("parked_nudge", "obstacle s",
+                             f"the parked vehicle at {s_obs:.0f} m lies beyond the route's end")
+    _ego_on(scene, lane, s0, speed_frac=0.8, route=route)
+    scene.no_lane_change(0)  # the manoeuvre is the nudge, not a lane change
+    first = _need(_parked(scene, lane, s_obs, float(rng.uniform(*NUDGE_REACH))),
+                  "parked vehicle")
+    targets = [first]
+    if rng.uniform() < 0.3:  # a second one further on
+        j = _parked(scene, lane, s_obs + float(rng.uniform(12, 25)),
+                    float(rng.uniform(*NUDGE_REACH)))
+        targets += [j] if j is not None else []
+    scene.targets = tuple(targets)
+    lo, hi = DENSITIES[str(rng.choice(list(DENSITIES)))]
+    for _side, nb in _adjacent(g, lane):
+        for _ in range(int(rng.integers(lo, hi + 1))):
+            scene.put(nb, s_obs + float(rng.uniform(-150, 40)), scene.other_class())
+    for _ in range(int(rng.integers(1, 4))):  # behind the ego: they nudge too
         scene.put(lane, s0 - float(rng.uniform(15, 60)), "car")
     scene.fill(_road_lanes(g), keep_clear=lambda la, s: (la == lane and -20 < s - s0 < 150)
                or (la != lane and -160 < s - s_obs < 50))
@@ -902,7 +974,8 @@ ABILITIES = {a: tuple(n for n, f in CATALOGUE.items() if a in f.abilities)
 
 FAMILY_NAMES = ("blind_spot", "cruise", "cut_in", "follow", "hard_brake", "intersection_left",
                 "intersection_right", "intersection_straight", "lane_change", "merge",
-                "overtake", "roundabout", "uturn", "lane_weave", "blocked_lane")
+                "overtake", "roundabout", "uturn", "lane_weave", "blocked_lane",
+                "parked_nudge")
 """Every family in a fixed order: a family's index here is a sample's ``family`` field and
 part of eval-closed's test-scene seeds. A new family is appended, never inserted, so stored
 datasets and test scenes keep their meaning (the first 13 are the sorted names of format

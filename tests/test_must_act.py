@@ -11,7 +11,7 @@ from experiments.runtime.closed_loop import ClosedLoopConfig, run_closed_loop
 from planners.registry import make_planner
 from sim.episode import run_episode
 from sim.experts import Event
-from sim.labels import held_vehicles, passes
+from sim.labels import PASS_KINDS, held_vehicles, passes
 from sim.metrics import Rollout, passed, score_rollout
 from sim.perception import route_polyline
 from sim.roads import MapConfig, build_map
@@ -102,7 +102,7 @@ def test_success_needs_the_check_and_the_sub_score_is_named(road):
 
 def test_must_act_families_are_registered_with_a_check_and_a_split():
     assert set(MUST_ACT) == {n for n, f in CATALOGUE.items() if f.check}
-    assert {"blocked_lane", "overtake"} <= set(MUST_ACT)
+    assert {"blocked_lane", "overtake", "parked_nudge"} <= set(MUST_ACT)
     assert SPLITS["must_act"] == MUST_ACT
     assert all(CATALOGUE[n].check in CHECKS for n in CATALOGUE)
     # Tail weights in the ego's mix (each at most 3 %).
@@ -127,20 +127,31 @@ def test_blocked_lane_refuses_a_road_without_a_neighbour_lane(monkeypatch):
         sample_scenario(ScenarioConfig(), 3, "blocked_lane")
 
 
-@pytest.mark.parametrize("family", ["blocked_lane", "overtake"])
+def _ego_offset(scn, log):
+    """(F,) the ego's signed offset from its first lane's centreline [m, + left]."""
+    lane = graph_for(scn.map).lanes[scn.spawns[0].lane]
+    return lane.project(log.states[:, 0, :2])[1]
+
+
+@pytest.mark.parametrize("family", ["blocked_lane", "overtake", "parked_nudge"])
 def test_a_dev_scene_is_solved_by_the_expert_and_failed_by_lane_following(family):
     """Real MuJoCo episodes of a dev scene: the expert ends ahead of the targets with no
     infraction; IDM (lane following, no lane change) completes no pass. The stalled
-    vehicles never move, and the ego's expert starts no lane change before the hand-over
-    (the manoeuvre happens in the part that is scored)."""
+    vehicles never move, and the ego's expert starts its manoeuvre (a lane change, or the
+    nudge's sideways shift) only after the hand-over, in the part that is scored."""
     cfg = ClosedLoopConfig()
     scn = sample_scenario(cfg.scenario, scene_seed(7000, family, 0), family)
     assert scn.targets and all(0 < j < len(scn.classes) for j in scn.targets)
     ref = run_episode(scn, cfg.scenario)
     warm = ref.time <= cfg.warmup
-    assert ref.ego_routes[-1][0] > int(np.flatnonzero(warm)[-1])  # changed after hand-over
+    if family == "parked_nudge":  # in its lane throughout, shifted round the parked car
+        assert len(ref.ego_routes) == 1
+        off = _ego_offset(scn, ref)
+        assert np.abs(off[warm]).max() < 0.1 and 0.3 < off.max() < 1.3, off.max()
+    else:
+        assert ref.ego_routes[-1][0] > int(np.flatnonzero(warm)[-1])  # after hand-over
     stalled = [e.vehicle for e in scn.events if e.kind == "stall"]
-    assert (family == "blocked_lane") == bool(stalled)
+    assert (family != "overtake") == bool(stalled)
     if stalled:
         assert np.abs(ref.states[:, stalled, COL["speed"]]).max() < 0.2
         moved = np.linalg.norm(ref.states[-1, stalled, :2] - ref.states[0, stalled, :2], axis=1)
@@ -150,13 +161,14 @@ def test_a_dev_scene_is_solved_by_the_expert_and_failed_by_lane_following(family
     assert expert.scores["manoeuvre"] == 1.0 and expert.scores["success"], expert.scores
     assert idm.scores["manoeuvre"] == 0.0 and not idm.scores["success"]
     # The data's pass counter agrees with the check on both logs.
-    kind = "pass_stalled" if stalled else "pass_slow"
+    kind = {"blocked_lane": "pass_stalled", "overtake": "pass_slow",
+            "parked_nudge": "pass_parked"}[family]
     g = graph_for(scn.map)
 
     def ego_passes(log):
         return [p for p in passes(g, scn.to_dict(), log.states, log.valid, log.size)
                 if p[2] == 0]
-    assert [p[0] for p in ego_passes(ref)] == [kind] and not ego_passes(idm.log)
+    assert {p[0] for p in ego_passes(ref)} == {kind} and not ego_passes(idm.log)
     # The family table reads the check from the episode records.
     recs = [dict(r.summary(), k=0) for r in (expert, idm)]
     rows = family_rows(recs, (family,))
@@ -170,16 +182,57 @@ def test_the_other_vehicles_meet_the_must_act_situations_in_other_families():
     (sim.scenarios._others_meet): on real follow scenes the others pass them, the ego (kept
     in its lane) never, and the held vehicles are read back from the scene record."""
     cfg = ScenarioConfig()
-    found = {"pass_stalled": 0, "pass_slow": 0}
+    found = dict.fromkeys(PASS_KINDS, 0)
     for k in range(4):
         scn = sample_scenario(cfg, scene_seed(7000, "follow", k), "follow")
         g = graph_for(scn.map)
         held = held_vehicles(scn.to_dict(), g)
         stalled = {e.vehicle for e in scn.events if e.kind == "stall"}
-        assert stalled == {j for j, kind in held.items() if kind == "pass_stalled"}
+        assert stalled == {j for j, kind in held.items() if kind != "pass_slow"}
         log = run_episode(scn, cfg)
         assert len(log.contacts) == 0
         for kind, j, i in passes(g, scn.to_dict(), log.states, log.valid, log.size):
             assert i != 0 and held[j] == kind
             found[kind] += 1
-    assert found["pass_stalled"] > 0 and found["pass_slow"] > 0, found
+    assert all(n > 0 for n in found.values()), found
+
+
+def _parked_scene(reach: float):
+    """A hand-built scene: the ego at 12 m/s in the right lane of a straight two-lane road
+    (no lane changes), a car parked on the lane's edge 60 m ahead reaching ``reach`` m
+    into the lane."""
+    from sim.scenarios import Scenario
+    from sim.world import Spawn
+
+    mcfg = MapConfig(family="straight", lanes_per_direction=2, length=300.0)
+    g = graph_for(mcfg)
+    lane = next(ln.id for ln in g.lanes if ln.kind == "road" and ln.right < 0
+                and np.cos(ln.headings[0]) > 0.5)
+    d = -(g.lanes[lane].width / 2 + 1.85 / 2 - reach)
+    return Scenario("demo", "cruise", mcfg, ["car", "car"],
+                    [Spawn(lane, 20.0, 12.0), Spawn(lane, 80.0, 0.0, d)], [[lane], [lane]],
+                    [Event(time=0.0, vehicle=1, kind="stall")],
+                    {0: {"lane_change_threshold": 99.0}}, targets=(1,))
+
+
+def test_the_expert_nudges_round_a_parked_car_only_when_a_nudge_clears_it():
+    """Reaching 1.2 m into the lane, the parked car is passed with a sideways shift that
+    leaves the nudge margin (0.5 m) and stays under max_nudge (1.2 m), no contact and no
+    lane change; reaching 2.2 m (a 1.9 m shift needed) it blocks the lane: the ego, kept
+    in its lane, stops behind it without touching it."""
+    cfg = ScenarioConfig(vehicles=(2, 2))
+    scn = _parked_scene(1.2)
+    log = run_episode(scn, cfg)
+    assert len(log.contacts) == 0 and len(log.ego_routes) == 1
+    off = _ego_offset(scn, log)
+    assert 0.5 < off.max() < 1.25, off.max()
+    line = route_polyline(graph_for(scn.map), scn.routes[0])
+    r = Rollout(time=log.time, xy=log.states[:, :, :2], yaw=log.states[:, :, COL["yaw"]],
+                speed=log.states[:, :, COL["speed"]], valid=log.valid, size=log.size,
+                route=scn.routes[0])
+    assert passed(line, r, (1,)) == 1.0
+    assert abs(off[-1]) < 0.2  # back on the centreline once past
+    blocked = _parked_scene(2.2)
+    log = run_episode(blocked, cfg)
+    assert len(log.contacts) == 0 and np.abs(_ego_offset(blocked, log)).max() < 0.1
+    assert log.states[-1, 0, COL["speed"]] < 0.3 and log.states[-1, 0, 0] < 80.0 - 4.0
