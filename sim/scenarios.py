@@ -461,15 +461,20 @@ def _others_meet(scene: _Scene, ego_lane: int) -> None:
     ahead (followers 20-45 m behind), and a slow vehicle on a same-direction lane beside the
     ego's, 25-50 m ahead (followers 15-40 m behind), and a vehicle parked on the kerb of the
     oncoming direction reaching into its lane (parked_nudge's), 60-100 m ahead (followers
-    25-70 m behind). Placed before the random fill, so the fill keeps clear of them. Oncoming lanes run the other way: "ahead of the ego" is lower
-    s on them."""
+    25-70 m behind); each on a lane of its own, so no follower meets two. Placed before
+    the random fill, so the fill keeps clear of them. Oncoming lanes run the other way:
+    "ahead of the ego" is lower s on them."""
     g, rng = scene.graph, scene.rng
     ego_xy = g.lanes[ego_lane].to_xy(np.array(scene.spawns[0].s))
     oncoming = [ln.id for ln in g.lanes if ln.kind == "road" and ln.id != ego_lane
                 and math.cos(ln.headings[0]) < -0.5 and (ln.left >= 0 or ln.right >= 0)]
+    taken: set[int] = set()  # one held situation per lane (a follower must not meet two)
     for stalled, ahead, behind in ((True, (60, 110), (35, 80)), (False, (60, 100), (20, 45))):
         if oncoming and rng.uniform() < 0.5:
             lane = int(rng.choice(oncoming))
+            if lane in taken:
+                continue
+            taken.add(lane)
             s_here = float(g.lanes[lane].project(ego_xy[None])[0][0])
             _held(scene, lane, s_here - float(rng.uniform(*ahead)), stalled, behind,
                   int(rng.integers(1, 4)))
@@ -477,7 +482,7 @@ def _others_meet(scene: _Scene, ego_lane: int) -> None:
     if beside and rng.uniform() < 0.5:
         _held(scene, int(rng.choice(beside)), scene.spawns[0].s + float(rng.uniform(25, 50)),
               False, (15, 40), int(rng.integers(1, 4)))
-    kerb = [i for i in oncoming if g.lanes[i].right < 0]
+    kerb = [i for i in oncoming if g.lanes[i].right < 0 and i not in taken]
     if kerb and rng.uniform() < 0.5:
         lane = kerb[0]
         s_here = float(g.lanes[lane].project(ego_xy[None])[0][0])

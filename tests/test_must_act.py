@@ -178,12 +178,12 @@ def test_a_dev_scene_is_solved_by_the_expert_and_failed_by_lane_following(family
 
 
 def test_the_other_vehicles_meet_the_must_act_situations_in_other_families():
-    """Highway scenes of other families hold stalled and slow vehicles for the others
+    """Highway scenes of other families hold stalled, slow and parked vehicles for the others
     (sim.scenarios._others_meet): on real follow scenes the others pass them, the ego (kept
     in its lane) never, and the held vehicles are read back from the scene record."""
     cfg = ScenarioConfig()
     found = dict.fromkeys(PASS_KINDS, 0)
-    for k in range(4):
+    for k in range(6):
         scn = sample_scenario(cfg, scene_seed(7000, "follow", k), "follow")
         g = graph_for(scn.map)
         held = held_vehicles(scn.to_dict(), g)
