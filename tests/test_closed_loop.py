@@ -281,19 +281,21 @@ def test_scored_learned_planner_picks_the_best_pdm_mode(tmp_path):
 
 
 def test_a_learned_planner_trained_here_keeps_its_lane_on_a_straight_road(tmp_path):
-    """The smallest honest "it drives" check: an ego_only model trained for a few hundred
-    steps on six short cruise/follow scenes, through the MPC in MuJoCo on a straight road for
-    10 s, stays on the drivable area with its body inside its lane (|offset| + half its
-    width <= half the lane width), and keeps moving."""
+    """The smallest honest "it drives" check: an ego_only model trained for 600 steps on
+    twelve short cruise/follow scenes, through the MPC in MuJoCo on a straight road for 10 s,
+    stays on the drivable area with its body inside its lane (|offset| + half its width <=
+    half the lane width), and keeps moving. (Six scenes and 300 steps sufficed until the
+    must-act catalogue changed one of the six: the model then swayed 0.99 m, over the
+    0.83 m margin; with twelve and 600 it stays within 0.12-0.55 m on four test scenes.)"""
     from experiments.generate import GenerateConfig, generate
     from experiments.train import TrainConfig, train
     from models.fump import ModelConfig
 
     sc = ScenarioConfig(duration=12.0, ego_mix={"cruise": 1.0, "follow": 1.0})
     data = tmp_path / "data"
-    generate(GenerateConfig(scenes=6, scenes_per_shard=3, seed=5, split=(0.84, 0.16, 0.0),
+    generate(GenerateConfig(scenes=12, scenes_per_shard=6, seed=5, split=(0.84, 0.16, 0.0),
                             scenario=sc), data, progress=False)
-    cfg = TrainConfig(data=str(data), steps=300, batch_size=16, warmup=20, log_every=50,
+    cfg = TrainConfig(data=str(data), steps=600, batch_size=16, warmup=20, log_every=50,
                       val_every=150, model=ModelConfig(variant="ego_only", d_model=32, heads=4))
     train(cfg, tmp_path / "run", progress=False)
     planner = make_planner(str(tmp_path / "run" / "best.pt"))
