@@ -4,7 +4,10 @@ Every planner drives the ego of the same held-out scenes (seeds derived from ``s
 never from a dataset's seeds); the scenes are grouped into the splits of the issue:
 
 - ``held_out``: every non-adversarial family;
-- ``long_tail``: the families of the rare ego manoeuvres;
+- ``long_tail``: with ``tail_data``, the held-out scenes whose reference expert's ego
+  trajectory falls in the k smallest OPTICS clusters of that dataset's training futures
+  (experiments.long_tail; docs/metrics.md); without it, the families of the rare ego
+  manoeuvres (``LONG_TAIL``, the definition of the runs before the OPTICS split);
 - ``adversarial``: cut-ins, hard brakes ahead, blind-spot intrusions, lane weaves;
 - ``must_act``: the families whose success needs the manoeuvre (a required-manoeuvre
   check, sim.scenarios.Family.check: staying in lane fails them).
@@ -28,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
+from experiments import long_tail as tails
 from experiments.config import (
     CONFIG_DIR,
     check_resume,
@@ -97,6 +101,12 @@ class EvalClosedConfig:
     """Where the learned planners run (physics and MPC stay on the CPU): auto (CUDA where a
     GPU is visible, else the CPU), cpu or cuda (bf16 autocast; models.device)."""
     closed_loop: ClosedLoopConfig = ClosedLoopConfig()
+    tail_data: str = ""
+    """A dataset whose training split's ego futures define the long-tail clusters: the
+    long_tail split is then the held-out scenes in the tail (experiments.long_tail); empty:
+    the long_tail split is the rare families (LONG_TAIL)."""
+    tail: tails.TailConfig = tails.TailConfig()
+    """How the long-tail clusters are found (with tail_data)."""
     animate: tuple[str, ...] = ()
     """Episodes drawn as GIFs, as "planner:family[:k]" (k = 0 when left out)."""
 
@@ -130,7 +140,18 @@ class EvalClosedConfig:
 
     @property
     def families(self) -> list[str]:
-        return sorted({f for s in self.splits for f in SPLITS[s]})
+        """The families driven: every split's, the held-out ones for the OPTICS tail."""
+        optics = self.tail_data and "long_tail" in self.splits
+        return sorted({f for s in self.splits for f in SPLITS[s]}
+                      | (set(SPLITS["held_out"]) if optics else set()))
+
+
+def in_split(r: dict, split: str) -> bool:
+    """Whether an episode record belongs to a split: the long_tail split by the record's
+    OPTICS flag where it has one (a run with tail_data), every split else by its family."""
+    if split == "long_tail" and "long_tail" in r:
+        return bool(r["long_tail"])
+    return r["family"] in SPLITS[split]
 
 
 def scene_seed(root: int, family: str, k: int) -> int:
@@ -143,9 +164,10 @@ def scene_seed(root: int, family: str, k: int) -> int:
 _WORKER: dict = {}
 
 
-def _init_worker(cfg: EvalClosedConfig) -> None:
+def _init_worker(cfg: EvalClosedConfig, tail: tails.TailModel | None = None) -> None:
     import torch
 
+    _WORKER["tail"] = tail
     if _WORKER.get("cfg") == cfg:  # this process has the planners already
         return
 
@@ -170,6 +192,9 @@ def _run_scene(task: tuple[str, int, tuple[str, ...], float | None]) -> list[dic
     f0 = int(round(cl.warmup * cl.scenario.log_hz))  # the hand-over frame (EpisodeResult)
     ref_changes = lane_changes(graph, road, ref.states[f0:, 0, :2],
                                ref.states[f0:, 0, COL["yaw"]])
+    every = int(round(cl.sample.step * cl.scenario.log_hz))
+    windows = tails.ego_windows(ref.states, f0, every, cl.sample.future)
+    tail = _WORKER.get("tail")
     out = []
     for p, spec in zip(_WORKER["planners"], _WORKER["specs"], strict=True):
         if p.name not in todo:
@@ -188,7 +213,10 @@ def _run_scene(task: tuple[str, int, tuple[str, ...], float | None]) -> list[dic
         rec.update(k=k, reference_progress=ref_progress, train_seed=p.seed,
                    recipe=recipe, recipe_fields=recipe_fields, spec=spec,
                    predictions=[{"time": t, "xy": np.round(x, 2).tolist()}
-                                for t, x in r.predictions[::5]])
+                                for t, x in r.predictions[::5]],
+                   reference_windows=np.round(windows, 2).tolist())
+        if tail is not None:
+            rec["long_tail"] = tail.in_tail(windows)
         out.append(rec)
     return out
 
@@ -204,7 +232,11 @@ def aggregate(records: list[dict], cfg: EvalClosedConfig) -> dict:
     planner: abilities and their mean."""
     planners = list(dict.fromkeys(r["planner"] for r in records))
     out: dict = {"splits": split_tables(records, cfg.splits), "abilities": {},
-                 "split_families": {s: list(SPLITS[s]) for s in cfg.splits}}
+                 "split_families": {s: list(SPLITS[s]) for s in cfg.splits},
+                 "split_scenes": {s: sorted({(r["family"], r["k"]) for r in records
+                                             if in_split(r, s)}) for s in cfg.splits}}
+    if "long_tail" in cfg.splits:
+        out["long_tail"] = tail_summary(records, cfg)
     for p in planners:
         ab = {}
         for name, fams in ABILITIES.items():
@@ -227,6 +259,20 @@ def aggregate(records: list[dict], cfg: EvalClosedConfig) -> dict:
     return out
 
 
+def tail_summary(records: list[dict], cfg: EvalClosedConfig) -> dict:
+    """The long_tail split's definition, size (scenes, and their share of the held-out
+    scenes driven) and family mix."""
+    held = {(r["family"], r["k"]) for r in records if r["family"] in SPLITS["held_out"]}
+    tail = sorted({(r["family"], r["k"]) for r in records if in_split(r, "long_tail")})
+    mix: dict[str, int] = {}
+    for f, _ in tail:
+        mix[f] = mix.get(f, 0) + 1
+    return {"definition": "optics" if cfg.tail_data else "families",
+            "data": cfg.tail_data or None, "scenes": len(tail), "held_out_scenes": len(held),
+            "share": len(tail) / len(held) if held else None,
+            "families": dict(sorted(mix.items(), key=lambda x: -x[1]))}
+
+
 def run_split_families(res: dict, cfg: dict, split: str) -> tuple[str, ...]:
     """The families of ``split`` in a finished run (its ``eval_closed.json`` and
     ``config.json``): as the run recorded them (``split_families``), or, for a run from
@@ -244,20 +290,27 @@ def split_tables(records: list[dict], splits: tuple[str, ...]) -> dict:
     """{split: {planner: row}}: per planner the mean sub-scores, success and collision rates,
     failures and lane changes over the split's episodes (the records need their scores,
     collisions, planner_failures and tracker_fallbacks)."""
-    return {split: family_rows(records, SPLITS[split]) for split in splits}
+    return {split: rows_of(records, lambda r, s=split: in_split(r, s)) for split in splits}
 
 
 def family_rows(records: list[dict], families: tuple[str, ...]) -> dict:
     """{planner: row} over the episodes of ``families`` (split_tables' rows)."""
-    planners = list(dict.fromkeys(r["planner"] for r in records))
     fams = set(families)
+    return rows_of(records, lambda r: r["family"] in fams)
+
+
+def rows_of(records: list[dict], keep: Callable[[dict], bool]) -> dict:
+    """{planner: row} over the episodes that ``keep`` selects (split_tables' rows)."""
+    planners = list(dict.fromkeys(r["planner"] for r in records))
     table = {}
     for p in planners:
-        rs = sorted((r for r in records if r["planner"] == p and r["family"] in fams),
+        rs = sorted((r for r in records if r["planner"] == p and keep(r)),
                     key=lambda r: (r["family"], r["k"]))
         if not rs:
             continue
         row = {k: float(np.mean([r["scores"][k] for r in rs])) for k in SCORE_KEYS}
+        if all("c_run" in r["scores"] for r in rs):  # episodes since per-plan comfort
+            row["c_run"] = float(np.mean([r["scores"]["c_run"] for r in rs]))
         # Per scene, in (family, k) order: what single-seed comparisons test over.
         row["values"] = {k: [float(r["scores"][k]) for r in rs]
                          for k in ("pdms", "success", "dac")}
@@ -470,10 +523,9 @@ def over_seeds(records: list[dict], cfg: EvalClosedConfig) -> dict:
     group = seed_grouping(records)
     groups = dict.fromkeys(group(r) for r in seeded)
     for split in cfg.splits:
-        fams = set(SPLITS[split])
         table = {}
         for g in groups:
-            rs = [r for r in seeded if group(r) == g and r["family"] in fams]
+            rs = [r for r in seeded if group(r) == g and in_split(r, split)]
             seeds = sorted({r["train_seed"] for r in rs})
             if len(seeds) < 2:
                 continue
@@ -551,25 +603,39 @@ def must_act_families(records: list[dict]) -> dict:
             if any(r["family"] == fam for r in records)}
 
 
+def split_note(res: dict, split: str) -> str:
+    """What a split's heading says it holds: its families, or for the OPTICS long tail its
+    size, share and family mix."""
+    lt = res.get("long_tail", {})
+    if split != "long_tail" or lt.get("definition") != "optics":
+        return ", ".join(SPLITS[split])
+    share = f"{100 * lt['share']:.0f} %" if lt["share"] is not None else "–"
+    mix = ", ".join(f"{f} {n}" for f, n in lt["families"].items()) or "none"
+    return (f"OPTICS tail: {lt['scenes']} of {lt['held_out_scenes']} held-out scenes, "
+            f"{share}; {mix}")
+
+
 def markdown(res: dict) -> str:
     lines = ["# Closed-loop evaluation", ""]
     if "split" in res:
         lines += [f"Scenes: the **{res['split']}** split (root seed {res['root_seed']}).", ""]
     if "route" in res:
         lines += [f"Route: `{res['route']}`, {ROUTE_NOTES[res['route']]}.", ""]
-    lines += ["Scores (PDMS and its sub-scores NC, DAC, TTC, EP, C, LK, DDC; the required "
+    lines += ["Scores (PDMS and its sub-scores NC, DAC, TTC, EP, C, LK, DDC; C run, the whole "
+             "run's comfort, beside C, the mean of each plan's own comfort; the required "
              "manoeuvre's check, man.; success and the collision rates as shares of the "
              "episodes) are in [0, 1]; RC in % and DS in 0-100; n: episodes. man. is the "
              "mean over the episodes of must-act families (– where the split has "
              "none); success includes it.", ""]
     for split, table in res["splits"].items():
-        lines += [f"## {split} ({', '.join(SPLITS[split])})", "",
-                  *header("planner", "n", "PDMS", "NC", "DAC", "TTC", "EP", "C", "LK", "DDC",
-                          "RC [%]", "DS", "man.", "success", "collisions", "at fault",
+        lines += [f"## {split} ({split_note(res, split)})", "",
+                  *header("planner", "n", "PDMS", "NC", "DAC", "TTC", "EP", "C", "C run", "LK",
+                          "DDC", "RC [%]", "DS", "man.", "success", "collisions", "at fault",
                           "planner failures")]
         for p, r in table.items():
             vals = " | ".join(cell(r.get(k), nd) for k, nd in (
-                ("pdms", 3), ("nc", 2), ("dac", 2), ("ttc", 2), ("ep", 2), ("c", 2), ("lk", 2),
+                ("pdms", 3), ("nc", 2), ("dac", 2), ("ttc", 2), ("ep", 2), ("c", 2),
+                ("c_run", 2), ("lk", 2),
                 ("ddc", 2), ("rc", 1), ("ds", 1), ("manoeuvre", 2), ("success", 2),
                 ("collision_rate", 2), ("at_fault_rate", 2)))
             lines.append(f"| {labelled(p, res)} | {r['episodes']} | {vals} | "
@@ -783,7 +849,12 @@ def run_eval_closed(cfg: EvalClosedConfig, out: Path, workers: int = 1,
 
     from experiments.runtime.tasks import run_tasks
 
-    for recs in run_tasks(_run_scene, todo, workers, init=_init_worker, initargs=(cfg,),
+    tail = None
+    if cfg.tail_data and "long_tail" in cfg.splits and todo:
+        tail = tails.fit_on_data(cfg.tail_data, cfg.tail)
+        _init_worker(cfg, tail)
+        write_json(out / "tail.json", tail.info())
+    for recs in run_tasks(_run_scene, todo, workers, init=_init_worker, initargs=(cfg, tail),
                           backend=backend, address=address,
                           describe=lambda t: f"scene {t[0]} #{t[1]} (seed "
                                              f"{scene_seed(cfg.seed, t[0], t[1])})"):
@@ -797,6 +868,8 @@ def run_eval_closed(cfg: EvalClosedConfig, out: Path, workers: int = 1,
     res["wall_s"] = wall
     res["workers"] = workers
     res["scenes"] = len(tasks)
+    if (out / "tail.json").exists() and "long_tail" in res:
+        res["long_tail"]["clusters"] = json.loads((out / "tail.json").read_text())
     res["split"] = split
     res["root_seed"] = cfg.seed
     res["route"] = cfg.closed_loop.route

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from experiments import long_tail
 from experiments.config import save_toml, write_atomic, write_json
 from experiments.metrics import (
     cegr,
@@ -70,14 +71,17 @@ def long_tail_split(fut: np.ndarray, valid: np.ndarray, k: int, min_samples: int
     """Indices of the LT samples: OPTICS on the flattened expert ego futures (N, T, 2) of
     the samples with a complete future; clusters ranked by size, the k smallest kept (never
     the largest: at most all clusters but one)."""
-    from sklearn.cluster import OPTICS
-
     full = np.flatnonzero(valid.all(-1))
     if len(full) < 2 * min_samples:
         return np.zeros(0, int), {"clusters": 0}
-    optics = (OPTICS(min_samples=min_samples, cluster_method="dbscan", eps=eps) if eps > 0
-              else OPTICS(min_samples=min_samples))
-    labels = optics.fit(fut[full, :, :2].reshape(len(full), -1)).labels_
+    if eps > 0:  # the closed loop's clusters too (experiments.long_tail)
+        labels, _ = long_tail.fit(fut[full, :, :2], long_tail.TailConfig(
+            clusters=k, min_samples=min_samples, eps=eps, max_samples=max(len(full), 10)))
+    else:
+        from sklearn.cluster import OPTICS
+
+        labels = OPTICS(min_samples=min_samples).fit(
+            fut[full, :, :2].reshape(len(full), -1)).labels_
     ids, sizes = np.unique(labels[labels >= 0], return_counts=True)
     order = ids[np.argsort(sizes, kind="stable")]
     keep = order[: min(k, len(order) - 1)]

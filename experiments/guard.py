@@ -132,8 +132,10 @@ def per_seed_scene_of_results(res: dict, cfg: dict) -> dict[str, dict[int, dict[
     out: dict[str, dict[int, dict[tuple, dict]]] = {}
     groups: dict[str, str] = {}
     for split, rows in res.get("over_seeds", {}).items():
-        scenes = sorted((f, k) for f in run_split_families(res, cfg, split)
-                        for k in range(int(cfg["episodes"])))
+        scenes = ([tuple(sc) for sc in res["split_scenes"][split]]
+                  if split in res.get("split_scenes", {}) else
+                  sorted((f, k) for f in run_split_families(res, cfg, split)
+                         for k in range(int(cfg["episodes"]))))
         for g, row in rows.items():
             v = variant_of(row["members"][0])
             if groups.setdefault(v, g) != g:

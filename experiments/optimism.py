@@ -90,8 +90,8 @@ def summarise(results: Path, chosen: int = 3, n_boot: int = 10_000) -> dict:
     tests = []
     for s, recs in subs.items():
         for k in KEYS:
-            _, _, ref = endpoint_table(recs, SPLITS["held_out"], k, "ego_only")
-            _, _, cand = endpoint_table(recs, SPLITS["held_out"], k, "fump")
+            _, _, ref = endpoint_table(recs, "held_out", k, "ego_only")
+            _, _, cand = endpoint_table(recs, "held_out", k, "fump")
             tests.append({"subset": s, "key": k, **paired_bootstrap(ref, cand, n_boot=n_boot)})
     family = correct_family(tests)
     return {"results": str(results), "chosen": chosen, "scenes": scenes, "rows": rows,

@@ -118,16 +118,17 @@ def load_protocol(path: str | Path | None = None, overrides: list[str] | None = 
 # --- statistics ----------------------------------------------------------------------------------
 
 
-def endpoint_table(records: list[dict], split_families: tuple[str, ...], key: str,
+def endpoint_table(records: list[dict], split: str, key: str,
                    variant: str) -> tuple[list[int], list[tuple], np.ndarray]:
-    """(seeds, scenes, outcomes (seeds, scenes)) of a variant on one split's scenes."""
+    """(seeds, scenes, outcomes (seeds, scenes)) of a variant on one split's scenes
+    (eval_closed.in_split: the OPTICS tail by the records' flags where they have them)."""
+    from experiments.eval_closed import in_split
     from experiments.guard import per_seed_scene
 
-    fams = set(split_families)
-    rows = [r for r in records if r["family"] in fams]
+    rows = [r for r in records if in_split(r, split)]
     table = per_seed_scene(rows).get(variant, {})
     if not table:
-        raise ValueError(f"protocol: no episodes of {variant} on {sorted(fams)}")
+        raise ValueError(f"protocol: no episodes of {variant} on the {split} split")
     seeds = sorted(table)
     scenes = sorted(next(iter(table.values())))
     for s in seeds:
@@ -140,14 +141,13 @@ def primary_endpoints(records: list[dict], cfg: ProtocolConfig, n_boot: int = 10
                       ) -> dict:
     """The treatment against the baseline on every endpoint: the two-level bootstrap, Holm
     over the endpoints, the detectable difference and the seeds each target needs."""
-    from experiments.eval_closed import SPLITS
     from experiments.stats import components, detectable, paired_bootstrap, seeds_needed
 
     rows = []
     for e, target in zip(cfg.endpoints, cfg.targets, strict=True):
         split, _, key = e.partition("/")
-        _, scenes, ref = endpoint_table(records, SPLITS[split], key, cfg.baseline)
-        _, scenes_t, cand = endpoint_table(records, SPLITS[split], key, cfg.treatment)
+        _, scenes, ref = endpoint_table(records, split, key, cfg.baseline)
+        _, scenes_t, cand = endpoint_table(records, split, key, cfg.treatment)
         if scenes != scenes_t:
             raise ValueError(f"protocol: {cfg.treatment} and {cfg.baseline} drove other "
                              f"scenes of {split}")

@@ -120,7 +120,7 @@ def _tag(noise: str, level: float | None) -> str:
 
 def _closed(cfg: RobustnessConfig, out: Path, workers: int, progress: bool) -> dict:
     """{tag: {split: {planner: {metric: (mean, ci95)}}}} from one eval-closed per condition."""
-    from experiments.eval_closed import SPLITS, EvalClosedConfig, run_eval_closed
+    from experiments.eval_closed import EvalClosedConfig, in_split, run_eval_closed
 
     res: dict = {}
     for noise, level in conditions(cfg):
@@ -141,11 +141,10 @@ def _closed(cfg: RobustnessConfig, out: Path, workers: int, progress: bool) -> d
         names = sorted(spec_of, key=lambda n: order.get(spec_of[n], len(order)))
         res[tag] = {}
         for split in cfg.splits:
-            fams = set(SPLITS[split])
             table = {}
             for name in names:
                 rs = sorted((r for r in records if r["planner"] == name
-                             and r["family"] in fams), key=lambda r: (r["family"], r["k"]))
+                             and in_split(r, split)), key=lambda r: (r["family"], r["k"]))
                 vals = {"pdms": [r["scores"]["pdms"] for r in rs],
                         "success": [float(r["scores"]["success"]) for r in rs],
                         "collision_rate": [float(bool(r["collisions"])) for r in rs]}

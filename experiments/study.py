@@ -253,7 +253,7 @@ def run_study(cfg: StudyConfig, out: Path, progress: bool = True) -> dict:
         if cfg.hybrid else ()
     ec_cfg = EvalClosedConfig(planners=tuple(cfg.rule_planners) + tuple(ckpts) + hybrids,
                               splits=cfg.splits, episodes=cfg.episodes,
-                              closed_loop=cfg.closed_loop,
+                              closed_loop=cfg.closed_loop, tail_data=str(data),
                               animate=(f"{animate_name}:{cfg.animate_family}",))
     ec = run_eval_closed(ec_cfg, out / "eval-closed", workers=cfg.workers, progress=progress,
                          backend=cfg.backend, address=cfg.address or None)
