@@ -347,8 +347,21 @@ def ego_progress(progress: float, reference: float) -> float:
 
 
 def comfort(r: Rollout) -> float:
-    """C: 1 if every comfort bound holds over the whole run (comfort_flags)."""
+    """The whole run's comfort (``c_run``): 1 if every comfort bound holds over the executed
+    run (comfort_flags)."""
     return float(comfort_flags(r.time, r.xy[:, 0], r.yaw[:, 0])["all"].all())
+
+
+PLAN_COMFORT_HORIZON = 4.0
+"""NAVSIM judges a plan's comfort over its 4 s horizon [s]."""
+
+
+def plan_comfort(time: np.ndarray, xy: np.ndarray, yaw: np.ndarray) -> float:
+    """One plan's comfort as NAVSIM v1 judges it: 1 if every comfort bound holds along the
+    plan's own trajectory (time (F,) from the plan's start, xy (F, 2), yaw (F,); sampled at
+    the log rate from the current state over at most PLAN_COMFORT_HORIZON)."""
+    keep = time <= time[0] + PLAN_COMFORT_HORIZON + 1e-9
+    return float(comfort_flags(time[keep], xy[keep], yaw[keep])["all"].all())
 
 
 def lane_keeping(graph: LaneGraph, r: Rollout) -> float:
@@ -404,7 +417,8 @@ SUCCESS_RC = 99.0
 def score_rollout(graph: LaneGraph, r: Rollout, reference_progress: float | None = None,
                   goal_s: float | None = None, timeout: bool = False,
                   route_lanes: list[int] | None = None, check: str = "",
-                  targets: tuple[int, ...] = ()) -> dict:
+                  targets: tuple[int, ...] = (), plan_comforts: list[float] | None = None
+                  ) -> dict:
     """Every closed-loop metric of one rollout. ``reference_progress`` [m] is the EP
     reference (the PDM-Closed planner's progress on the same scene; the ego's own when
     None); ``goal_s`` [m] the arclength along the route polyline where the route ends for
@@ -412,7 +426,10 @@ def score_rollout(graph: LaneGraph, r: Rollout, reference_progress: float | None
     ``route_lanes`` the lanes that count as on the route (the route's own when None);
     ``check`` the scene family's required-manoeuvre check (:data:`CHECKS`) on the
     vehicles ``targets``: its result is the sub-score ``manoeuvre`` (absent without a
-    check), and success needs it."""
+    check), and success needs it. ``plan_comforts``: each plan's comfort
+    (:func:`plan_comfort`); C, in PDMS, is their mean, and the whole run's comfort is the
+    sub-score ``c_run``; without plans (a planner that answers with commands) C is the
+    whole run's."""
     events = collisions(graph, r)
     nc = no_collision(events)
     dac = float(drivable_frames(graph, r).all())
@@ -421,7 +438,8 @@ def score_rollout(graph: LaneGraph, r: Rollout, reference_progress: float | None
     s = route_arclength(line, r.xy[:, 0], r.yaw[:, 0])
     progress = float(s[-1] - s[0])
     ep = ego_progress(progress, progress if reference_progress is None else reference_progress)
-    c = comfort(r)
+    c_run = comfort(r)
+    c = float(np.mean(plan_comforts)) if plan_comforts else c_run
     end = float(polyline_arclength(line)[-1]) if goal_s is None else float(goal_s)
     length = end - float(s[0])
     # A goal within a metre of the start leaves nothing to drive: complete.
@@ -439,6 +457,7 @@ def score_rollout(graph: LaneGraph, r: Rollout, reference_progress: float | None
     manoeuvre = {"manoeuvre": passed(line, r, targets)} if check == "pass" else {}
     ok = rc >= SUCCESS_RC and not infractions and manoeuvre.get("manoeuvre", 1.0) == 1.0
     return {"pdms": pdms(nc, dac, ttc, ep, c), "nc": nc, "dac": dac, "ttc": ttc, "ep": ep,
-            "c": c, "lk": lane_keeping(graph, r), "ddc": driving_direction(graph, r),
+            "c": c, "c_run": c_run, "lk": lane_keeping(graph, r),
+            "ddc": driving_direction(graph, r),
             "progress": progress, "rc": rc, "ds": ds, "infractions": infractions,
             **manoeuvre, "success": bool(ok), "collisions": events}

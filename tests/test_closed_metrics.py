@@ -214,3 +214,38 @@ def test_event_onset_and_collisions_within_a_horizon():
     cols = [{"time": 6.0}]
     assert not collided_within(cols, 4.5, 1.0) and collided_within(cols, 4.5, 2.0)
     assert not collided_within(cols, 6.5, 3.0)
+
+
+def test_comfort_is_judged_per_plan_and_the_whole_run_apart(road):
+    """NAVSIM's C: each plan on its own trajectory. A plan at constant speed is
+    comfortable, one that stops from 10 m/s within 1.5 s is not; the episode's C is the
+    share of comfortable plans, and the whole run's comfort is the sub-score c_run (here a
+    run of alternating 1 m/s^2 and -3 m/s^2 pieces, each plan smooth on its own, whose
+    switches break the jerk bound: C 1, c_run 0)."""
+    from experiments.runtime.closed_loop import _plan_comfort
+    from mpc.reference import Reference
+    from sim.metrics import plan_comfort
+
+    cruise = np.c_[10.0 * 0.5 * np.arange(1, 9), np.zeros((8, 2))]
+    ref = Reference.from_plan(cruise, 0.5, np.zeros(2), 0.0, 3.0, speed=10.0)
+    assert _plan_comfort(ref, 3.0, 0.1) == 1.0
+    tt = 0.1 * np.arange(16)
+    x = 10.0 * tt - 10.0 / 3.0 * tt ** 2  # 10 m/s to 0 in 1.5 s: -6.7 m/s^2
+    stop = np.c_[x[5::5], np.zeros((3, 2))]
+    assert _plan_comfort(Reference.from_plan(stop, 0.5, np.zeros(2), 0.0, 0.0, speed=10.0),
+                         0.0, 0.1) == 0.0
+    # Only the first 4 s of a plan count.
+    t = 0.1 * np.arange(61)
+    late = np.where(t < 4.5, 10.0 * t, 45.0 + 10.0 * (t - 4.5) - 4.0 * (t - 4.5) ** 2)
+    assert plan_comfort(t, np.c_[late, np.zeros_like(t)], np.zeros_like(t)) == 1.0
+    # A run of pieces: +1 m/s^2 and -3 m/s^2 alternating every 0.5 s.
+    acc = np.where((np.arange(150) // 5) % 2 == 0, 1.0, -3.0)
+    v = 10.0 + np.cumsum(acc) * 0.1
+    xs = 20.0 + np.cumsum(v) * 0.1
+    r = rollout([(xs, -1.75, 0.0, v)])
+    s = score_rollout(road, r, plan_comforts=[1.0] * 30)
+    assert s["c_run"] == 0.0 and s["c"] == 1.0
+    assert s["pdms"] == pytest.approx(pdms(s["nc"], s["dac"], s["ttc"], s["ep"], 1.0))
+    half = score_rollout(road, r, plan_comforts=[1.0, 0.0, 1.0, 0.0])
+    assert half["c"] == 0.5 and half["c_run"] == 0.0
+    assert score_rollout(road, r)["c"] == 0.0  # no plans (commands): the whole run's

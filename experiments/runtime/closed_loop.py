@@ -48,7 +48,14 @@ from planners.base import (
     unprivileged,
 )
 from sim.episode import EpisodeLog, Recorder, make_experts, rollout, run_episode
-from sim.metrics import Rollout, ahead_of, route_arclength, score_rollout
+from sim.metrics import (
+    PLAN_COMFORT_HORIZON,
+    Rollout,
+    ahead_of,
+    plan_comfort,
+    route_arclength,
+    score_rollout,
+)
 from sim.perception import History, NoiseConfig, SampleConfig, build_sample, route_polyline
 from sim.roads import candidate_lanes
 from sim.routes import check_mode, planner_route, road_route
@@ -210,6 +217,15 @@ def _check(scn: Scenario) -> str:
     catalogue, such as a demo scene)."""
     fam = CATALOGUE.get(scn.family)
     return fam.check if fam is not None else ""
+
+
+def _plan_comfort(ref: Reference, t: float, dt: float) -> float:
+    """A plan's comfort (sim.metrics.plan_comfort) along the reference the tracker is handed
+    (the spline from the ego's current state through the plan's poses), at the log step."""
+    end = min(float(ref.times[-1]), t + PLAN_COMFORT_HORIZON)
+    tt = t + dt * np.arange(int(np.floor((end - t) / dt + 1e-9)) + 1)
+    s = ref.sample(tt, ascending=True)
+    return plan_comfort(tt - t, s[:, :2], s[:, 2])
 
 
 def _check_plan(traj: Trajectory) -> None:
@@ -407,6 +423,7 @@ class Episode:
         self.agent_controls: dict[int, Command] = {}
         self.failures: list[tuple[float, str]] = []
         self.plans: list[tuple[float, np.ndarray]] = []
+        self.plan_comforts: list[float] = []  # each plan's own comfort (NAVSIM's C)
         self.plan_dt = math.nan
         self.predictions: list[tuple[float, np.ndarray]] = []
         self.timings = dict.fromkeys(("physics", "traffic", "observation", "planner",
@@ -475,6 +492,8 @@ class Episode:
                                                           float(pose[2]), t,
                                                           max(float(st.speed[0]), 0.0))
                 self.plans.append((t, self.reference_traj.poses.copy()))
+                self.plan_comforts.append(_plan_comfort(self.reference_traj, t,
+                                                        self.every_log * self.dt))
                 self.plan_dt = float(answer.dt)
         except PlanningFailure as e:  # declared: recorded and scored; anything else raises
             self.failures.append((t, f"{type(e).__name__}: {e}"))
@@ -532,7 +551,7 @@ class Episode:
         scores = score_rollout(graph, r, reference_progress=self.reference_progress,
                                goal_s=self.goal_s, timeout=s_end < self.goal_s - 0.5,
                                route_lanes=sorted(on_route), check=self.check,
-                               targets=self.scn.targets)
+                               targets=self.scn.targets, plan_comforts=self.plan_comforts)
         timings = self.timings
         timings["scoring"] += time.perf_counter() - t0
         timings["simulated"] = float(times[-1])
