@@ -38,6 +38,9 @@ GLOSSARY = {
            "vehicle's logged box within the horizon",
     "LT split": "long-tail split: samples of the k smallest OPTICS clusters of the expert ego "
                 "futures (rare manoeuvres)",
+    "long_tail": "closed-loop long-tail split: the held-out scenes whose reference expert's "
+                 "ego trajectory has a 3 s window in the k smallest OPTICS clusters of the "
+                 "training futures (before tail data was given: the rare families)",
     "CEGR": "motion-data efficiency (the paper's): relative gain over the ego-only model, "
             "discounted by the share of the extra (other-vehicle) demonstrations used [%]",
     "PDMS": "predictive driver model score (NAVSIM v1), 0-1: NC × DAC × (5 TTC + 5 EP + "
@@ -48,13 +51,17 @@ GLOSSARY = {
     "TTC": "time-to-collision compliance (1 if no collision is predicted within 0.9 s at "
            "constant velocity)",
     "EP": "ego progress: route progress relative to PDM-Closed's on the same scene, 0-1",
-    "C": "comfort (1 if acceleration, jerk and yaw-rate limits hold)",
+    "C": "comfort as NAVSIM judges it: the mean over the episode's plans of 1 if the "
+         "acceleration, jerk and yaw-rate limits hold along the plan's own 4 s trajectory "
+         "(the whole run's, for a planner that answers with commands)",
+    "C run": "the whole executed run's comfort (1 if the limits hold over the run)",
     "LK": "lane keeping (1 if the ego stays near a lane centre)",
     "RC": "route completion [%] (Bench2Drive)",
     "DS": "driving score: RC × the infraction penalties (Bench2Drive), 0-100",
     "success": "share of routes completed (RC ≥ 99 %) with no infraction (Bench2Drive), and, "
                "in a must-act family, with its required manoeuvre done",
-    "man.": "required-manoeuvre check of a must-act family (blocked_lane, overtake): 1 if the "
+    "man.": "required-manoeuvre check of a must-act family (blocked_lane, overtake, "
+            "parked_nudge): 1 if the "
             "ego ends ahead of the vehicles it must pass (interPlan's ego_sorts_obstacle)",
     "must_act": "the split of the families whose success needs the manoeuvre: staying in "
                 "lane fails them",
@@ -151,7 +158,7 @@ CLAIMS = (
     ("pdms", "Closed loop, held-out scenes: PDMS", "0-1", "closed", "held_out", "pdms", True),
     ("success", "Closed loop, held-out scenes: success rate", "0-1", "closed", "held_out",
      "success", True),
-    ("lt_pdms", "Closed loop, long-tail families: PDMS", "0-1", "closed", "long_tail", "pdms",
+    ("lt_pdms", "Closed loop, long-tail scenes: PDMS", "0-1", "closed", "long_tail", "pdms",
      True),
     ("adv_cr", "Adversarial scenes: plan collision rate, mean of 1 / 2 / 3 s", "%", "adv",
      None, None, False),

@@ -104,7 +104,7 @@ class ScoredLearnedPlanner(Planner):
     needs_context = True
 
     def __init__(self, learned: LearnedPlanner, name: str | None = None) -> None:
-        self.learned, self.scorer = learned, PDMClosed()
+        self.learned, self.scorer = learned, PDMClosed(all_lanes=True)  # progress: own lane
         self.name, self.seed, self.dt = name or f"{learned.name}+pdm", learned.seed, learned.dt
         self.train_config, self.sample_route = learned.train_config, learned.sample_route
 

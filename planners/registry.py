@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-RULE_PLANNERS = ("expert", "pdm_closed", "idm", "constant_velocity")
+RULE_PLANNERS = ("expert", "pdm_closed", "pdm_closed_all_lanes", "idm", "constant_velocity")
 """The rule-based planners by name."""
 SPEC_SUFFIXES = ("+pdm", "+oracle")
 """Checkpoint spec suffixes: ``+pdm`` picks its modes by the PDM score; ``+oracle`` gives
@@ -80,9 +80,10 @@ def make_planner(spec: str, use_command: bool = True, device: str = "cpu",
     """A planner from its spec, called ``name`` (default: its base name); a learned one runs
     on ``device``."""
     from planners.base import ConstantVelocity
-    from planners.rules import ExpertPlanner, LaneFollower, PDMClosed
+    from planners.rules import ExpertPlanner, LaneFollower, PDMClosed, PDMClosedAllLanes
 
-    rules = {"expert": ExpertPlanner, "pdm_closed": PDMClosed, "idm": LaneFollower,
+    rules = {"expert": ExpertPlanner, "pdm_closed": PDMClosed,
+             "pdm_closed_all_lanes": PDMClosedAllLanes, "idm": LaneFollower,
              "constant_velocity": ConstantVelocity}
     if spec in rules:
         planner = rules[spec]()

@@ -4,11 +4,15 @@ route, ego pose); they plan in the ego frame of the sample like every other plan
 
 PDM-Closed (Dauner et al., "Parting with Misconceptions about Learning-based Vehicle Motion
 Planning", 2023) follows the route centreline and ±1 m offsets of it, each with IDM at
-several target speeds, forecasts the other agents at constant velocity, scores every
-proposal with the PDM formula and executes the best one. Given a road-level route
-(sim.routes), it proposes along the centreline of every lane of the ego's roadblock, so it
-chooses its own lane changes from what it perceives. The lane follower is the same
-code with one proposal (no offset, the full target speed) and no scoring.
+five target speeds (15 proposals), forecasts the other agents at constant velocity over
+4 s, scores every proposal with the PDM formula and executes the best one. As in
+tuplan_garage, the centreline is found once, at the episode's first plan, by a lane-graph
+search over the route's roadblocks from the ego's lane (sim.routes.centreline_lanes:
+successors only), so PDM-Closed changes lanes only by its ±1 m offsets. ``pdm_closed_all_
+lanes`` is this project's earlier variant: given a road-level route it proposes along the
+centreline of every lane of the ego's roadblock at every plan, so it chooses its own lane
+changes. The lane follower is the same code with one proposal (no offset, the full target
+speed) and no scoring.
 """
 
 from __future__ import annotations
@@ -31,7 +35,7 @@ from sim.metrics import (
     pdms,
     ttc_frames,
 )
-from sim.routes import RoadRoute, current_lane, reference_lanes, roadblocks
+from sim.routes import RoadRoute, centreline_lanes, current_lane, reference_lanes, roadblocks
 from sim.vehicle import CLASS_NAMES, VEHICLE_CLASSES, rear_to_centre
 
 
@@ -107,9 +111,12 @@ class PDMClosed(Planner):
             returned is its first ``future`` steps of ``dt``.
         score: False runs the first proposal unscored (the lane follower).
         lane_change_cost: subtracted from the PDM score of every proposal on another lane
-            than the ego's (a road-level route, where the proposals follow every lane of
-            the ego's roadblock): a lane change must gain that much; twice that from
-            every proposal on a lane that ends ahead (:meth:`lane_costs`).
+            than the ego's (``all_lanes``, where the proposals follow every lane of the
+            ego's roadblock): a lane change must gain that much; twice that from every
+            proposal on a lane that ends ahead (:meth:`lane_costs`).
+        all_lanes: with a road-level route, propose along every lane of the ego's
+            roadblock at every plan (``pdm_closed_all_lanes``); else along the one
+            centreline found at the first plan (tuplan_garage's PDM-Closed).
     """
 
     name = "pdm_closed"
@@ -119,13 +126,16 @@ class PDMClosed(Planner):
                  speed_factors: tuple[float, ...] = (1.0, 0.8, 0.6, 0.4, 0.2),
                  horizon: float = 4.0, sim_dt: float = 0.1, future: int = 6, dt: float = 0.5,
                  idm: IDMParams = IDMParams(), score: bool = True,
-                 score_every: int = 2, lane_change_cost: float = 0.1) -> None:
+                 score_every: int = 2, lane_change_cost: float = 0.1,
+                 all_lanes: bool = False) -> None:
         if future * dt > horizon + 1e-9:
             raise ValueError("PDMClosed: the horizon must cover future * dt")
         self.offsets, self.factors = tuple(offsets), tuple(speed_factors)
         self.horizon, self.sim_dt, self.future, self.dt = horizon, sim_dt, future, dt
         self.idm, self.score, self.score_every = idm, score, score_every
-        self.lane_change_cost = lane_change_cost
+        self.lane_change_cost, self.all_lanes = lane_change_cost, all_lanes
+        self._centreline: list[int] | None = None
+        """The lanes of the centreline, found at the episode's first plan."""
         self._paths: RoutePaths | None = None
         self._target: int | None = None
         """The lane a lane change under way is bound for (road-level routes)."""
@@ -134,16 +144,22 @@ class PDMClosed(Planner):
     def reset(self) -> None:
         self._paths = None
         self._target = None
+        self._centreline = None
 
     def lane_routes(self, ctx: PlanContext) -> list[list[int]]:
         """The lane sequences the proposals follow, the ego's current lane first: the lane
         route itself, or with a road-level route (sim.routes.RoadRoute) the lanes of the
         ego's roadblock within one lane change of it (their centrelines less than 1.5 lane
-        widths away), nearest first, each continued along the roadblocks."""
+        widths away), nearest first, each continued along the roadblocks; without
+        ``all_lanes`` the one centreline found at the episode's first plan."""
         if not isinstance(ctx.route, RoadRoute):
             return [list(ctx.route)]
         g, road, pose = ctx.graph, ctx.route, np.asarray(ctx.pose, float)
         cur = current_lane(g, road.lanes, pose[:2], float(pose[2]))
+        if not self.all_lanes:
+            if self._centreline is None:
+                self._centreline = centreline_lanes(g, road, cur)
+            return [self._centreline]
         block = roadblocks(g)
         near = {}
         for k in sorted(road.lanes):
@@ -346,13 +362,25 @@ class PDMClosed(Planner):
         return Trajectory(poses[best, every::every][:self.future], self.dt)
 
 
+class PDMClosedAllLanes(PDMClosed):
+    """PDM-Closed proposing along every lane of the ego's roadblock at every plan (this
+    project's variant before the tuplan_garage centreline; it changes lanes itself)."""
+
+    name = "pdm_closed_all_lanes"
+
+    def __init__(self, **kw) -> None:
+        super().__init__(all_lanes=True, **kw)
+
+
 class LaneFollower(PDMClosed):
-    """IDM on the route centreline at the allowed speed: PDM-Closed's first proposal alone."""
+    """IDM along the ego's current lane, continued along the route's roadblocks, at the
+    allowed speed: PDM-Closed's first proposal alone."""
 
     name = "idm"
 
     def __init__(self, **kw) -> None:
-        super().__init__(offsets=(0.0,), speed_factors=(1.0,), score=False, **kw)
+        super().__init__(offsets=(0.0,), speed_factors=(1.0,), score=False, all_lanes=True,
+                         **kw)
 
 
 class ExpertPlanner(Planner):

@@ -165,6 +165,35 @@ def reference_lanes(graph: LaneGraph, road: RoadRoute, lane: int) -> list[int]:
     return out
 
 
+def centreline_lanes(graph: LaneGraph, road: RoadRoute, lane: int) -> list[int]:
+    """PDM-Closed's centreline (tuplan_garage's lane-graph search over the route): from
+    ``lane``, successors only (no lane change), through the route's roadblocks as far as
+    any sequence reaches; of the sequences reaching furthest the shortest, then the one of
+    the lowest lane ids. Where the lane cannot reach the route's next roadblock the
+    sequence ends there, as the search's does."""
+    block = roadblocks(graph)
+    if lane not in road.lanes:
+        raise ValueError(f"centreline_lanes: lane {lane} is not on the route")
+    start = road.blocks.index(int(block[lane]))
+    best: tuple = ()
+
+    def key(seq: list[int]) -> tuple:
+        return (-len(seq), sum(graph.lanes[k].length for k in seq), seq)
+
+    stack = [[int(lane)]]
+    while stack:
+        seq = stack.pop()
+        i = start + len(seq) - 1
+        nxt = ([s for s in graph.lanes[seq[-1]].successors if block[s] == road.blocks[i + 1]]
+               if i + 1 < len(road.blocks) else [])
+        if not nxt:
+            if not best or key(seq) < key(list(best)):
+                best = tuple(seq)
+            continue
+        stack.extend(seq + [int(s)] for s in nxt)
+    return list(best)
+
+
 LANE_HOLD_FRAMES = 5
 """A lane counts as taken once a vehicle has been in it this many log frames running (a
 lane change's midpoint does not count twice)."""

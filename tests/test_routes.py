@@ -14,12 +14,13 @@ from models.fump import VARIANTS, ModelConfig, build
 from models.geometry import along_route
 from models.synthetic import synthetic_batch
 from planners.base import PlanContext
-from planners.rules import PDMClosed
+from planners.rules import PDMClosed, PDMClosedAllLanes
 from sim.episode import run_episode
 from sim.perception import History, SampleConfig, build_sample, map_pieces
 from sim.roads import MapConfig, build_map
 from sim.routes import (
     RoadRoute,
+    centreline_lanes,
     current_lane,
     planner_route,
     reference_lanes,
@@ -167,8 +168,10 @@ def test_every_variant_can_decode_a_plan_into_the_next_lane():
 
 
 def test_pdm_closed_proposes_along_every_lane_of_the_road():
-    """With a road route on a three-lane road the proposals follow each forward lane's
-    centreline (the ego's first) and end on it; with the lane route only the ego's lane."""
+    """With a road route on a three-lane road the all-lanes variant's proposals follow each
+    forward lane's centreline (the ego's first) and end on it; with the lane route only the
+    ego's lane. tuplan_garage's PDM-Closed follows one centreline, the ego's lane continued
+    by the lane-graph search, found at the first plan and kept: 15 proposals."""
     g = build_map(MapConfig(family="straight", lanes_per_direction=3, length=300.0))
     fwd = [ln.id for ln in g.lanes if ln.centerline[-1, 0] > ln.centerline[0, 0]]
     ego = next(k for k in fwd if g.lanes[k].left >= 0 and g.lanes[k].right >= 0)
@@ -176,7 +179,7 @@ def test_pdm_closed_proposes_along_every_lane_of_the_road():
     hist = _history(g, xy, 0.0)
     road = road_route(g, [ego])
     sample = build_sample(hist, 11, 0, g, SampleConfig(), route=road)
-    pdm = PDMClosed()
+    pdm = PDMClosedAllLanes()
     ctx = PlanContext(graph=g, route=road, pose=np.array([xy[0], xy[1], 0.0]))
     routes = pdm.lane_routes(ctx)
     assert [r[0] for r in routes][0] == ego and {r[0] for r in routes} == set(fwd)
@@ -194,17 +197,46 @@ def test_pdm_closed_proposes_along_every_lane_of_the_road():
     PDMClosed().proposals(sample, lane_ctx)
     assert PDMClosed().lane_routes(lane_ctx) == [[ego]]
     assert reference_lanes(g, road, ego) == [ego]
+    one = PDMClosed()
+    poses, info = one.proposals(sample, ctx)
+    assert one.lane_routes(ctx) == [centreline_lanes(g, road, ego)] == [[ego]]
+    assert len(poses) == 15 and set(info["lane"]) == {0}
+    beside = g.lanes[ego].left  # the ego has moved a lane over: the centreline stays
+    moved = PlanContext(graph=g, route=road, pose=np.r_[g.lanes[beside].to_xy(np.array(80.0)),
+                                                        0.0])
+    assert one.lane_routes(moved) == [[ego]]
+    one.reset()
+    assert one.lane_routes(moved) == [[beside]]
+
+
+def test_the_centreline_search_goes_furthest_along_the_route():
+    """On an intersection map the search from an incoming lane takes the connector of the
+    route's next roadblock (successors only); from any lane of the route it is a chain of
+    successors starting there."""
+    g = build_map(MapConfig(family="intersection", lanes_per_direction=2, length=200.0))
+    start = next(ln.id for ln in g.lanes if ln.kind == "road" and any(
+        g.lanes[s].turn == "left" for s in ln.successors))
+    left = next(s for s in g.lanes[start].successors if g.lanes[s].turn == "left")
+    route = [start, left, g.lanes[left].successors[0]]
+    road = road_route(g, route)
+    assert centreline_lanes(g, road, start) == route
+    for k in road.lanes:  # from any lane of the route: a successor chain from it
+        seq = centreline_lanes(g, road, k)
+        assert seq[0] == k
+        assert all(b in g.lanes[a].successors for a, b in zip(seq[:-1], seq[1:], strict=True))
+    with pytest.raises(ValueError, match="not on the route"):
+        centreline_lanes(g, road, next(ln.id for ln in g.lanes if ln.id not in road.lanes))
 
 
 def test_pdm_closed_merges_with_the_road_route_where_its_lane_ends():
-    """A merge scene, whose ramp lane ends in a taper: with the road route PDM-Closed
-    leaves the acceleration lane for the main-road lane beside it, before the taper (no
-    expert picks the lane), and completes the route without an infraction."""
+    """A merge scene, whose ramp lane ends in a taper: with the road route the all-lanes
+    PDM-Closed leaves the acceleration lane for the main-road lane beside it, before the
+    taper (no expert picks the lane), and completes the route without an infraction."""
     cfg = ClosedLoopConfig()
     scn = sample_scenario(cfg.scenario, 2, "merge")
     g = graph_for(scn.map)
     road = road_route(g, scn.routes[0])
-    res = run_closed_loop(scn, PDMClosed(), cfg)
+    res = run_closed_loop(scn, PDMClosedAllLanes(), cfg)
     assert res.scores["success"], res.scores["infractions"]
     st = res.log.states
     lanes = {current_lane(g, road.lanes, st[f, 0, :2], float(st[f, 0, COL["yaw"]]))
