@@ -188,7 +188,7 @@ def _run_scene(task: tuple[str, int, tuple[str, ...], float | None]) -> list[dic
     scn = sample_scenario(cl.scenario, scene_seed(cfg.seed, family, k), family)
     ref = run_episode(scn, cl.scenario)
     graph = graph_for(scn.map)
-    road = road_route(graph, scn.routes[0])
+    road = road_route(graph, scn.ego_route)
     f0 = int(round(cl.warmup * cl.scenario.log_hz))  # the hand-over frame (EpisodeResult)
     ref_changes = lane_changes(graph, road, ref.states[f0:, 0, :2],
                                ref.states[f0:, 0, COL["yaw"]])

@@ -60,9 +60,9 @@ GLOSSARY = {
     "DS": "driving score: RC × the infraction penalties (Bench2Drive), 0-100",
     "success": "share of routes completed (RC ≥ 99 %) with no infraction (Bench2Drive), and, "
                "in a must-act family, with its required manoeuvre done",
-    "man.": "required-manoeuvre check of a must-act family (blocked_lane, overtake, "
-            "parked_nudge): 1 if the "
-            "ego ends ahead of the vehicles it must pass (interPlan's ego_sorts_obstacle)",
+    "man.": "required-manoeuvre check of a must-act family: 1 if the ego ends ahead of the "
+            "vehicles it must pass (blocked_lane, overtake, parked_nudge; interPlan's "
+            "ego_sorts_obstacle), or in the route's next roadblock (route_lane_change)",
     "must_act": "the split of the families whose success needs the manoeuvre: staying in "
                 "lane fails them",
     "CR": "closed-loop plan collision rate [%] in adversarial scenes, at 1 / 2 / 3 s",

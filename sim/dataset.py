@@ -63,7 +63,7 @@ def episode_samples(log: EpisodeLog, cfg: SampleConfig, scene: int,
     step = int(round(cfg.step / dt))
     out: dict[str, list] = {k: [] for k in SAMPLE_KEYS + META_KEYS}
     family = FAMILY_NAMES.index(log.scenario.family)
-    initial = list(log.scenario.routes[0])
+    initial = log.scenario.ego_route
     for f in frames:
         expert = log.ego_route_at(f)
         smp = build_sample(hist, f, 0, graph, cfg,

@@ -166,7 +166,9 @@ class Event:
         ``force`` the MOBIL safety check is skipped (cut-ins), ``duration`` overrides the
         driver's lane-change duration, and ``min_gap_to`` / ``min_gap`` make it wait until
         the vehicle is at least ``min_gap`` metres (bumper to bumper) ahead of vehicle
-        ``min_gap_to`` along that vehicle's path.
+        ``min_gap_to`` along that vehicle's path; ``route`` is the lane route taken after
+        the change (it must start on that neighbour lane; empty: the old route's movement
+        continued from the neighbour lane), for a change that a turn ahead needs.
         ``brake``: brake at ``decel`` until the speed is at most ``speed``, then hold it.
         ``speed``: set the desired speed to ``speed`` (comfortable IDM acceleration).
         ``stall``: the vehicle stands still for the whole scene, braked (a stalled or parked
@@ -186,6 +188,7 @@ class Event:
     speed: float = 0.0
     min_gap_to: int = -1
     min_gap: float = 0.0
+    route: tuple[int, ...] = ()
     done: bool = field(default=False, compare=False)
     fired_at: float = field(default=math.nan, compare=False)
 
@@ -615,9 +618,18 @@ class Experts:
         v = np.maximum(st.speed, 0.0)
         v0 = np.maximum(self.desired_speed(st), 0.0)
         for i, ev in self.forced_lc.items():  # waiting for a gap: drop back to make one
-            if self.time - ev.time > 1.5:
-                v0[i] *= 0.75
+            waited = self.time - ev.time
+            if waited > 1.5:  # and further after 3 s (a follower level with it goes by)
+                v0[i] *= 0.75 if waited <= 3.0 else 0.5
         gap, dv, lead = self._leader(rel, v)
+        for i, ev in self.forced_lc.items():  # a turn ahead needs the change: wait for a
+            if ev.route:  # gap before the lane's end rather than drive on past the turn
+                prog = self.paths.progress()[i]
+                s1 = self.paths.lane_s1[i]
+                stop = float(np.min(s1[s1 > prog], initial=np.inf)) - prog - (
+                    self.length[i] / 2 + 2.0)
+                if stop < gap[i]:  # a stopped leader there
+                    gap[i], dv[i] = stop, v[i]
         if self.any_static:  # room to steer round a stalled vehicle, used once steering
             behind_static = (self.static[lead] & (gap < 1e4)
                              & ~self.nudgeable[self._rows, lead])
@@ -869,6 +881,8 @@ class Experts:
             side = int(best_side[i])
             ev = self.forced_lc.get(int(i))
             route = self._lane_change_target(int(i), side)
+            if ev is not None and ev.route and ev.side == side:
+                route = list(ev.route) if route and route[0] == ev.route[0] else None
             if route is None:
                 continue
             dur = ev.duration if ev is not None and ev.duration > 0 else float(
@@ -876,7 +890,7 @@ class Experts:
             # At least 25 m long, longer for long vehicles (a truck's rear swings out); out
             # from behind a stalled vehicle, at most 4 s (it may start from a standstill).
             dur = max(dur, max(25.0, 4.0 * self.length[i]) / max(float(v[i]), 1.0))
-            if self.blocked[i]:
+            if self.blocked[i] or (ev is not None and ev.route):
                 dur = min(dur, 4.0)
             self._start_lane_change(int(i), side, route, st, dur)
             blocked |= near[i] | near[:, i]

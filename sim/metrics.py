@@ -22,6 +22,7 @@ from sim.geometry import (
 )
 from sim.perception import route_polyline
 from sim.roads import LaneGraph
+from sim.routes import current_lane, road_route, roadblocks
 
 # --- comfort (docs/metrics.md bounds) -------------------------------------------------------
 
@@ -306,9 +307,9 @@ def route_arclength(line: np.ndarray, xy: np.ndarray, yaw: np.ndarray | None = N
     return np.where(ok, sg, s)
 
 
-CHECKS = ("", "pass")
+CHECKS = ("", "pass", "lane")
 """The required-manoeuvre checks a scene family can carry (sim.scenarios.Family.check):
-``""`` none, ``"pass"`` :func:`passed`."""
+``""`` none, ``"pass"`` :func:`passed`, ``"lane"`` :func:`reached_next_roadblock`."""
 
 
 def ahead_of(line: np.ndarray, xy: np.ndarray, yaw: np.ndarray, size: np.ndarray,
@@ -335,6 +336,30 @@ def passed(line: np.ndarray, r: Rollout, targets: tuple[int, ...] | list[int]) -
     target's front bumper along the route centreline ``line``, else 0. Waiting behind a
     stalled vehicle, or following a slow one to the end, scores 0."""
     return float(ahead_of(line, r.xy[-1:], r.yaw[-1:], r.size, targets)[0])
+
+
+def in_next_roadblock(graph: LaneGraph, route: list[int], xy: np.ndarray, yaw: np.ndarray
+                      ) -> np.ndarray:
+    """(F,) per frame: the ego (xy (F, 2), yaw (F,)) is in a lane of a roadblock of its
+    route past the first, within half a lane width of that lane's centreline."""
+    road = road_route(graph, route)
+    block = roadblocks(graph)
+    out = np.zeros(len(xy), dtype=bool)
+    for f in range(len(xy)):
+        lane = current_lane(graph, road.lanes, xy[f], float(yaw[f]))
+        ln = graph.lanes[lane]
+        _, d = ln.project(xy[f][None])
+        out[f] = road.blocks.index(int(block[lane])) > 0 and abs(float(d[0])) <= ln.width / 2
+    return out
+
+
+def reached_next_roadblock(graph: LaneGraph, r: Rollout) -> float:
+    """The ``lane`` check of a must-act family (interPlan's ``lane_changes_to_goal``, read
+    on the route's roadblocks): 1 if at the last frame the ego is in a lane of a roadblock
+    of its route past the first (the turn that only another lane of the first reaches),
+    within half a lane width of its centreline, else 0. Staying in the lane it started in
+    goes on elsewhere and scores 0."""
+    return float(in_next_roadblock(graph, r.route, r.xy[-1:, 0], r.yaw[-1:, 0])[0])
 
 
 def ego_progress(progress: float, reference: float) -> float:
@@ -454,7 +479,8 @@ def score_rollout(graph: LaneGraph, r: Rollout, reference_progress: float | None
     ds = driving_score(rc, infractions, float(1.0 - on_route.mean()))
     if check not in CHECKS:
         raise ValueError(f"score_rollout: unknown check {check!r}; known: {CHECKS}")
-    manoeuvre = {"manoeuvre": passed(line, r, targets)} if check == "pass" else {}
+    manoeuvre = ({"manoeuvre": passed(line, r, targets)} if check == "pass" else
+                 {"manoeuvre": reached_next_roadblock(graph, r)} if check == "lane" else {})
     ok = rc >= SUCCESS_RC and not infractions and manoeuvre.get("manoeuvre", 1.0) == 1.0
     return {"pdms": pdms(nc, dac, ttc, ep, c), "nc": nc, "dac": dac, "ttc": ttc, "ep": ep,
             "c": c, "c_run": c_run, "lk": lane_keeping(graph, r),

@@ -109,20 +109,42 @@ class Scenario:
     targets: tuple[int, ...] = ()
     """The vehicles the ego must end up ahead of (the ``pass`` check of a must-act family,
     sim.metrics.passed): a stalled obstacle, a slow vehicle to overtake."""
+    plan_route: tuple[int, ...] = ()
+    """The ego's route as the planners are told it and as it is scored, where it differs
+    from the lane route its expert starts on (``routes[0]``): a turn that only another lane
+    reaches (route_lane_change; the expert's scripted lane change takes it). Empty: the
+    expert's own route."""
+
+    @property
+    def ego_route(self) -> list[int]:
+        """The ego's route for the planners and the scores (plan_route, else routes[0])."""
+        return list(self.plan_route or self.routes[0])
 
     def to_dict(self) -> dict:
         extra = {"targets": list(self.targets)} if self.targets else {}
+        if self.plan_route:
+            extra["plan_route"] = list(self.plan_route)
         return extra | {
             "family": self.family, "intent": self.intent, "seed": self.seed,
             "map": {f.name: getattr(self.map, f.name) for f in fields(self.map)},
             "classes": list(self.classes),
             "spawns": [[sp.lane, sp.s, sp.speed, sp.d] for sp in self.spawns],
             "routes": [list(map(int, r)) for r in self.routes],
-            "events": [{f.name: getattr(e, f.name) for f in fields(e)
-                        if f.name not in ("done", "fired_at")} for e in self.events],
+            "events": [_event_dict(e) for e in self.events],
             "overrides": {str(k): v for k, v in self.overrides.items()},
             "arms": list(self.arms),
         }
+
+
+def _event_dict(e: Event) -> dict:
+    """An event's fields for the scene record (its run state left out, and its ``route``
+    only where it has one, so records of events without one are as before)."""
+    out = {f.name: getattr(e, f.name) for f in fields(e) if f.name not in ("done", "fired_at")}
+    if out["route"]:
+        out["route"] = list(out["route"])
+    else:
+        del out["route"]
+    return out
 
 
 _GRAPHS: dict[MapConfig, LaneGraph] = {}
@@ -155,6 +177,7 @@ class _Scene:
         self.overrides: dict[int, dict[str, float]] = {}
         self.arms = (-1, -1)
         self.targets: tuple[int, ...] = ()
+        self.plan_route: tuple[int, ...] = ()
         self._placed: list[tuple[np.ndarray, float, float, float]] = []
         self.n_target = int(rng.integers(cfg.vehicles[0], cfg.vehicles[1] + 1))
 
@@ -245,7 +268,7 @@ class _Scene:
     def build(self, seed: int) -> Scenario:
         return Scenario(self.family, self.intent, self.mcfg, self.classes, self.spawns,
                         self.routes, self.events, self.overrides, self.arms, seed,
-                        tuple(self.targets))
+                        tuple(self.targets), tuple(self.plan_route))
 
 
 class SceneDrawError(Exception):
@@ -379,7 +402,7 @@ def register(name: str, weight: float, *, adversarial: bool = False, long_tail: 
 # --- families --------------------------------------------------------------------------------
 
 
-@register("cruise", 0.24, intent=Intent(("cruise",)))
+@register("cruise", 0.21, intent=Intent(("cruise",)))
 def cruise(rng: np.random.Generator, cfg: ScenarioConfig) -> _Scene:
     """The ego drives on along its lane; the map may be a highway, an intersection (ego
     straight through), a merge (ego on the main road), or a U-turn road or a roundabout that
@@ -765,6 +788,62 @@ def _intersection_scene(family: str, intent: str, turn: str, rng: np.random.Gene
     return scene
 
 
+ROUTE_CHANGE_DISTANCE = (80.0, 130.0)
+"""How far before the junction route_lane_change's ego starts [m] (the drawn distance
+within which the lane change must be made)."""
+
+
+@register("route_lane_change", 0.03, long_tail=True, abilities=("give_way",),
+          intent=Intent(("turn_left", "turn_right", "lane_change")), check="lane")
+def route_lane_change(rng: np.random.Generator, cfg: ScenarioConfig) -> _Scene:
+    """The route turns at the junction ahead, and only the neighbour lane has the turn
+    (a two-lane approach: the left lane turns left or goes straight on, the right lane
+    turns right or goes straight on): the ego, 80-130 m before the junction in the other
+    lane, must change lanes to make the turn (check ``lane``: it ends in a lane of the
+    route's next roadblock; interPlan's lane changes to a goal lane). The neighbour lane's
+    traffic at a drawn density (DENSITIES). The ego's expert keeps its lane through the
+    hand-over, then changes as soon as MOBIL's safety criterion allows, onto the turning
+    route (Event.route); the planners are told that route (Scenario.plan_route)."""
+    mcfg = MapConfig(family="intersection", lanes_per_direction=2, length=200.0,
+                     speed_limit=float(rng.choice([11.0, 12.0, 13.0])))
+    scene = _Scene("route_lane_change", "lane_change", mcfg, rng, cfg)
+    g = scene.graph
+    arm = int(rng.integers(4))
+    turn = str(rng.choice(["left", "right"]))
+
+    def conn(lane: int, kind: str) -> int | None:
+        return next((s for s in g.lanes[lane].successors if g.lanes[s].turn == kind), None)
+    goal = next((k for k in _arm_lanes(g, arm, incoming=True) if conn(k, turn) is not None),
+                None)
+    if goal is None:
+        raise SceneSpecError("route_lane_change", "map", f"no {turn} turn on arm {arm}")
+    start = g.lanes[goal].right if turn == "left" else g.lanes[goal].left
+    if start < 0 or conn(start, turn) is not None or conn(start, "straight") is None:
+        raise SceneSpecError("route_lane_change", "map.lanes_per_direction",
+                             f"no lane beside the {turn}-turn lane that lacks the turn")
+    turning = conn(goal, turn)
+    plan = [goal, turning] + scene.random_route(g.lanes[turning].successors[0], 0.0)
+    straight = conn(start, "straight")
+    ln = g.lanes[start]
+    s0 = ln.length - float(rng.uniform(*ROUTE_CHANGE_DISTANCE))
+    _ego_on(scene, start, s0, speed_frac=0.8,
+            route=[start, straight] + scene.random_route(g.lanes[straight].successors[0], 0.0))
+    scene.plan_route = tuple(plan)
+    scene.arms = (arm, g.lanes[turning].arm)
+    scene.no_lane_change(0)
+    scene.events.append(Event(time=float(rng.uniform(2.2, 3.0)), vehicle=0, kind="lane_change",
+                              side=1 if goal == ln.left else -1, route=tuple(plan)))
+    lo, hi = DENSITIES[str(rng.choice(list(DENSITIES)))]
+    for _ in range(int(rng.integers(lo, hi + 1))):
+        scene.put(goal, s0 + float(rng.uniform(-60, 60)), "car")
+    incoming = [i for k in range(4) for i in _arm_lanes(g, k, True)]
+    outgoing = [i for k in range(4) for i in _arm_lanes(g, k, False)]
+    scene.fill(incoming, margin_end=20.0, margin_start=15.0, share=0.75,
+               keep_clear=lambda la, s: la in (start, goal) and -70 < s - s0 < 80)
+    scene.fill(outgoing, margin_end=20.0, margin_start=15.0)
+    return scene
+
+
 @register("intersection_left", 0.035, long_tail=True, abilities=("give_way",),
           intent=Intent(("turn_left",), math.pi / 2, math.radians(20)))
 def intersection_left(rng: np.random.Generator, cfg: ScenarioConfig) -> _Scene:
@@ -980,7 +1059,7 @@ ABILITIES = {a: tuple(n for n, f in CATALOGUE.items() if a in f.abilities)
 FAMILY_NAMES = ("blind_spot", "cruise", "cut_in", "follow", "hard_brake", "intersection_left",
                 "intersection_right", "intersection_straight", "lane_change", "merge",
                 "overtake", "roundabout", "uturn", "lane_weave", "blocked_lane",
-                "parked_nudge")
+                "parked_nudge", "route_lane_change")
 """Every family in a fixed order: a family's index here is a sample's ``family`` field and
 part of eval-closed's test-scene seeds. A new family is appended, never inserted, so stored
 datasets and test scenes keep their meaning (the first 13 are the sorted names of format

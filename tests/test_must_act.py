@@ -133,7 +133,8 @@ def _ego_offset(scn, log):
     return lane.project(log.states[:, 0, :2])[1]
 
 
-@pytest.mark.parametrize("family", ["blocked_lane", "overtake", "parked_nudge"])
+@pytest.mark.parametrize("family", ["blocked_lane", "overtake", "parked_nudge",
+                                    "route_lane_change"])
 def test_a_dev_scene_is_solved_by_the_expert_and_failed_by_lane_following(family):
     """Real MuJoCo episodes of a dev scene: the expert ends ahead of the targets with no
     infraction; IDM (lane following, no lane change) completes no pass. The stalled
@@ -141,7 +142,8 @@ def test_a_dev_scene_is_solved_by_the_expert_and_failed_by_lane_following(family
     nudge's sideways shift) only after the hand-over, in the part that is scored."""
     cfg = ClosedLoopConfig()
     scn = sample_scenario(cfg.scenario, scene_seed(7000, family, 0), family)
-    assert scn.targets and all(0 < j < len(scn.classes) for j in scn.targets)
+    lane_check = CATALOGUE[family].check == "lane"
+    assert lane_check or (scn.targets and all(0 < j < len(scn.classes) for j in scn.targets))
     ref = run_episode(scn, cfg.scenario)
     warm = ref.time <= cfg.warmup
     if family == "parked_nudge":  # in its lane throughout, shifted round the parked car
@@ -151,7 +153,7 @@ def test_a_dev_scene_is_solved_by_the_expert_and_failed_by_lane_following(family
     else:
         assert ref.ego_routes[-1][0] > int(np.flatnonzero(warm)[-1])  # after hand-over
     stalled = [e.vehicle for e in scn.events if e.kind == "stall"]
-    assert (family != "overtake") == bool(stalled)
+    assert (family in ("blocked_lane", "parked_nudge")) == bool(stalled)
     if stalled:
         assert np.abs(ref.states[:, stalled, COL["speed"]]).max() < 0.2
         moved = np.linalg.norm(ref.states[-1, stalled, :2] - ref.states[0, stalled, :2], axis=1)
@@ -162,13 +164,16 @@ def test_a_dev_scene_is_solved_by_the_expert_and_failed_by_lane_following(family
     assert idm.scores["manoeuvre"] == 0.0 and not idm.scores["success"]
     # The data's pass counter agrees with the check on both logs.
     kind = {"blocked_lane": "pass_stalled", "overtake": "pass_slow",
-            "parked_nudge": "pass_parked"}[family]
+            "parked_nudge": "pass_parked"}.get(family)
     g = graph_for(scn.map)
 
     def ego_passes(log):
         return [p for p in passes(g, scn.to_dict(), log.states, log.valid, log.size)
                 if p[2] == 0]
-    assert {p[0] for p in ego_passes(ref)} == {kind} and not ego_passes(idm.log)
+    assert {p[0] for p in ego_passes(ref)} == ({kind} if kind else set())
+    assert not ego_passes(idm.log)
+    if lane_check:  # the expert took the turning route; the scene's own route went on
+        assert ref.ego_routes[-1][1] == list(scn.plan_route) != list(scn.routes[0])
     # The family table reads the check from the episode records.
     recs = [dict(r.summary(), k=0) for r in (expert, idm)]
     rows = family_rows(recs, (family,))
@@ -236,3 +241,38 @@ def test_the_expert_nudges_round_a_parked_car_only_when_a_nudge_clears_it():
     log = run_episode(blocked, cfg)
     assert len(log.contacts) == 0 and np.abs(_ego_offset(blocked, log)).max() < 0.1
     assert log.states[-1, 0, COL["speed"]] < 0.3 and log.states[-1, 0, 0] < 80.0 - 4.0
+
+
+def test_lane_check_needs_the_route_s_next_roadblock():
+    """The ``lane`` check (route_lane_change) on hand-built runs through a junction whose
+    left turn only the left lane has: going straight on from the right lane scores 0 (and
+    fails success although nothing was hit), turning left from the left lane scores 1, and
+    stopping in the right lane before the junction scores 0."""
+    from sim.metrics import reached_next_roadblock
+
+    g = build_map(MapConfig(family="intersection", lanes_per_direction=2, length=200.0))
+    left_lane = next(ln.id for ln in g.lanes if ln.kind == "road" and ln.arm == 0 and any(
+        g.lanes[s].turn == "left" for s in ln.successors))
+    turn = next(s for s in g.lanes[left_lane].successors if g.lanes[s].turn == "left")
+    right_lane = g.lanes[left_lane].right
+    ahead = next(s for s in g.lanes[right_lane].successors if g.lanes[s].turn == "straight")
+    route = [left_lane, turn, g.lanes[turn].successors[0]]
+
+    def along(lanes, start=150.0):
+        pts = np.concatenate([g.lanes[k].centerline for k in lanes])
+        pts = pts[np.linalg.norm(pts - g.lanes[lanes[0]].to_xy(np.array(start)), axis=1).argmin():]
+        pts = pts[::10]
+        yaw = np.arctan2(*np.diff(pts, axis=0).T[::-1])
+        pts = pts[1:]
+        F = len(pts)
+        return Rollout(time=np.arange(F) * 0.1, xy=pts[:, None], yaw=yaw[:, None],
+                       speed=np.full((F, 1), 8.0), valid=np.ones((F, 1), bool),
+                       size=np.array([CAR]), route=route)
+    straight = along([right_lane, ahead, g.lanes[ahead].successors[0]])
+    turned = along(route)
+    assert reached_next_roadblock(g, straight) == 0.0
+    assert reached_next_roadblock(g, turned) == 1.0
+    stopped = along([right_lane], start=150.0)
+    assert reached_next_roadblock(g, stopped) == 0.0
+    s = score_rollout(g, straight, check="lane")
+    assert s["manoeuvre"] == 0.0 and not s["success"]

@@ -52,6 +52,7 @@ from sim.metrics import (
     PLAN_COMFORT_HORIZON,
     Rollout,
     ahead_of,
+    in_next_roadblock,
     plan_comfort,
     route_arclength,
     score_rollout,
@@ -392,15 +393,14 @@ class Episode:
         self.experts = make_experts(scn, world, sc, np.random.default_rng([scn.seed, 1]))
         self.noise_rng = np.random.default_rng([scn.seed, 2])
         self.tracker = make_tracker(cfg.tracker, params)
-        self.route = list(scn.routes[0])
+        self.route = scn.ego_route  # the planners' route (a plan_route where there is one)
         self.line = route_polyline(graph, self.route)  # navigation command, route progress
         ref_states = self.reference.states
         s_ref = route_arclength(self.line, ref_states[:, 0, :2], ref_states[:, 0, COL["yaw"]])
         f_goal = min(int(round(cfg.goal_time * sc.log_hz)), len(s_ref) - 1)
         self.check = _check(scn)
-        if self.check == "pass":  # the goal lies past the manoeuvre, where the expert did it
-            done = ahead_of(self.line, ref_states[:, :, :2], ref_states[:, :, COL["yaw"]],
-                            self.reference.size, scn.targets)
+        if self.check:  # the goal lies past the manoeuvre, where the expert did it
+            done = self._done(ref_states[:, :, :2], ref_states[:, :, COL["yaw"]])
             after = np.flatnonzero(done[f_goal:])
             f_goal += int(after[0]) if len(after) else 0
         self.goal_s = float(s_ref[f_goal])
@@ -416,7 +416,7 @@ class Episode:
                             self.every_log * dt)
         self.others = np.arange(1, world.n)
 
-        self.live = list(self.route)  # the ego expert's route now (its lane changes switch it)
+        self.live = list(scn.routes[0])  # the ego expert's route now (its lane changes switch it)
         self.ego_routes: list[tuple[int, list[int]]] = []
         self.reference_traj: Reference | None = None
         self.control: Command | None = None  # a low-level command, held to the next request
@@ -444,8 +444,15 @@ class Episode:
             return False
         # A must-act scene ends at the goal only with its manoeuvre done (a slow vehicle
         # may still be ahead of an ego that reached the goal later than the expert).
-        return self.check != "pass" or bool(ahead_of(self.line, st.xy[None], st.yaw[None],
-                                                      self.world.size, self.scn.targets)[0])
+        return not self.check or bool(self._done(st.xy[None], st.yaw[None])[0])
+
+    def _done(self, xy: np.ndarray, yaw: np.ndarray) -> np.ndarray:
+        """(F,) per frame of every vehicle's poses (xy (F, N, 2), yaw (F, N)): the scene's
+        required manoeuvre is done (sim.metrics: the pass check, or the ego in the route's
+        next roadblock)."""
+        if self.check == "pass":
+            return ahead_of(self.line, xy, yaw, self.reference.size, self.scn.targets)
+        return in_next_roadblock(self.graph, self.route, xy[:, 0], yaw[:, 0])
 
     def plan(self, i: int, st):
         """At a replanning step after the warm-up: the plan request and its answer."""
