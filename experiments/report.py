@@ -53,7 +53,7 @@ GLOSSARY = {
     "EP": "ego progress: route progress relative to PDM-Closed's on the same scene, 0-1",
     "C": "comfort as NAVSIM judges it: the mean over the episode's plans of 1 if the "
          "acceleration, jerk and yaw-rate limits hold along the plan's own 4 s trajectory "
-         "(the whole run's, for a planner that answers with commands)",
+         "(the whole run's, for an agent that answers with commands)",
     "C run": "the whole executed run's comfort (1 if the limits hold over the run)",
     "LK": "lane keeping (1 if the ego stays near a lane centre)",
     "RC": "route completion [%] (Bench2Drive)",
