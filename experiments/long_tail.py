@@ -71,9 +71,11 @@ class TailModel:
         x = np.asarray(x, float).reshape(len(x), -1)
         if not len(x) or not len(self.core):
             return np.full(len(x), -1)
-        d2 = ((x[:, None, :] - self.core[None, :, :]) ** 2).sum(-1)
+        # |x - c|^2 = |x|^2 + |c|^2 - 2 x.c: (M, C), never (M, C, D)
+        d2 = ((x * x).sum(1)[:, None] + (self.core * self.core).sum(1)[None, :]
+              - 2.0 * x @ self.core.T)
         j = np.argmin(d2, axis=1)
-        near = d2[np.arange(len(x)), j] <= self.eps ** 2
+        near = d2[np.arange(len(x)), j] <= self.eps ** 2 + 1e-9
         return np.where(near, self.core_label[j], -1)
 
     def in_tail(self, windows: np.ndarray) -> bool:
