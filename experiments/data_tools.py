@@ -146,19 +146,22 @@ def dataset_stats(root: Path) -> dict:
 
 
 def must_act_counts(scenes: dict[str, np.ndarray]) -> dict[str, dict]:
-    """Per must-act manoeuvre (sim.labels.PASS_KINDS): the ego's and the others' passes in
-    a dataset's scene logs (``DatasetReader.scenes()``), and others : ego."""
-    from sim.labels import PASS_KINDS, passes
+    """Per must-act manoeuvre (sim.labels.PASS_KINDS and ROUTE_CHANGE): the ego's and the
+    others' passes and route-required lane changes in a dataset's scene logs
+    (``DatasetReader.scenes()``), and others : ego."""
+    from sim.labels import PASS_KINDS, ROUTE_CHANGE, passes, route_changes
     from sim.roads import MapConfig
     from sim.scenarios import graph_for
 
-    counts = {k: {"ego": 0, "others": 0} for k in PASS_KINDS}
+    counts = {k: {"ego": 0, "others": 0} for k in (*PASS_KINDS, ROUTE_CHANGE)}
     for k, text in enumerate(scenes["scene_json"]):
         scene = json.loads(str(text))
         n = int((scenes["scene_cls"][k] >= 0).sum())
-        for kind, _, i in passes(graph_for(MapConfig(**scene["map"])), scene,
-                                 scenes["scene_states"][k, :, :n], scenes["scene_valid"][k, :, :n],
-                                 scenes["scene_size"][k, :n]):
+        g = graph_for(MapConfig(**scene["map"]))
+        states, valid = scenes["scene_states"][k, :, :n], scenes["scene_valid"][k, :, :n]
+        found = [(kind, i) for kind, _, i in passes(g, scene, states, valid,
+                                                     scenes["scene_size"][k, :n])]
+        for kind, i in found + route_changes(g, scene, states, valid):
             counts[kind]["ego" if i == 0 else "others"] += 1
     for c in counts.values():
         c["ratio"] = c["others"] / c["ego"] if c["ego"] else (math.inf if c["others"] else
@@ -196,7 +199,9 @@ def stats_markdown(st: dict) -> str:
         lines += ["", "A pass: a vehicle that starts behind a stalled (pass_stalled), slow "
                   "(pass_slow) or edge-parked (pass_parked) vehicle in its lane and ends "
                   "ahead of it, drawing level with it within 60 m of the ego "
-                  "(sim.labels.passes)."]
+                  "(sim.labels.passes). A route change: a lane change that the route's turn "
+                  "needs, made, and the turn entered within 60 m of the ego "
+                  "(sim.labels.route_changes)."]
     q = st["expert_quality"]
     lines += ["", f"Expert quality: {q['collision_scenes']} scenes with a collision, "
               f"{q['offroad_vehicles']} off-road vehicles, comfort held "

@@ -11,7 +11,7 @@ import numpy as np
 
 from sim.episode import EpisodeLog
 from sim.geometry import polyline_project
-from sim.metrics import comfort_flags, route_arclength
+from sim.metrics import comfort_flags, in_next_roadblock, route_arclength
 from sim.perception import route_polyline
 from sim.roads import LaneGraph, candidate_lanes
 from sim.scenarios import CATALOGUE, graph_for
@@ -237,4 +237,36 @@ def passes(graph: LaneGraph, scene: dict, states: np.ndarray, valid: np.ndarray,
             if near and (kind, i) not in seen:  # an accident of two is one obstacle
                 seen.add((kind, i))
                 out.append((kind, j, i))
+    return out
+
+
+ROUTE_CHANGE = "route_change"
+"""The must-act manoeuvre of route_lane_change, counted for every vehicle
+(:func:`route_changes`): a lane change that the route's turn needs, made, and the turn
+taken."""
+
+
+def route_changes(graph: LaneGraph, scene: dict, states: np.ndarray, valid: np.ndarray,
+                  radius: float = 60.0) -> list[tuple[str, int]]:
+    """Every (ROUTE_CHANGE, vehicle i) of an episode: i has a scripted lane change onto a
+    turning route (an event with a ``route``: route_lane_change's ego, the others of
+    sim.scenarios._route_changers) and ends in a lane of that route past its first
+    roadblock (sim.metrics.in_next_roadblock), having entered it within ``radius`` m of
+    the ego (the ego's own always count). ``states`` (F, N, C), ``valid`` (F, N)."""
+    yaw_c = COL["yaw"]
+    out = []
+    for e in scene["events"]:
+        route = e.get("route")
+        if e["kind"] != "lane_change" or not route:
+            continue
+        i = int(e["vehicle"])
+        ok = np.flatnonzero(valid[:, i])
+        if not len(ok):
+            continue
+        inside = in_next_roadblock(graph, list(route), states[ok, i, :2], states[ok, i, yaw_c])
+        if not inside[-1]:
+            continue
+        f = int(ok[np.argmax(inside)])
+        if i == 0 or np.linalg.norm(states[f, i, :2] - states[f, 0, :2]) <= radius:
+            out.append((ROUTE_CHANGE, i))
     return out

@@ -780,12 +780,55 @@ def _intersection_scene(family: str, intent: str, turn: str, rng: np.random.Gene
     _ego_on(scene, lid, max(ln.length - dist, 5.0), speed_frac=0.8, route=route)
     scene.arms = (arm, g.lanes[conn].arm)
     scene.no_lane_change(0)
+    if mcfg.lanes_per_direction == 2:  # the others meet route_lane_change's situation
+        _route_changers(scene, int(rng.integers(3, 5)))
     incoming = [i for k in range(4) for i in _arm_lanes(g, k, True)]
     outgoing = [i for k in range(4) for i in _arm_lanes(g, k, False)]
     # Most others come towards the junction.
     scene.fill(incoming, margin_end=20.0, margin_start=15.0, share=0.75)
     scene.fill(outgoing, margin_end=20.0, margin_start=15.0)
     return scene
+
+
+def _turn_lanes(g: LaneGraph, arm: int, turn: str) -> tuple[int, int, int, int] | None:
+    """On a two-lane approach of ``arm``: the lane with the ``turn``, its turn connector,
+    the lane beside it that lacks the turn, and that lane's straight connector; None
+    where the approach has no such pair."""
+    def conn(lane: int, kind: str) -> int | None:
+        return next((s for s in g.lanes[lane].successors if g.lanes[s].turn == kind), None)
+    goal = next((k for k in _arm_lanes(g, arm, incoming=True) if conn(k, turn) is not None),
+                None)
+    if goal is None:
+        return None
+    start = g.lanes[goal].right if turn == "left" else g.lanes[goal].left
+    if start < 0 or conn(start, turn) is not None or conn(start, "straight") is None:
+        return None
+    return goal, int(conn(goal, turn)), start, int(conn(start, "straight"))
+
+
+def _route_changers(scene: _Scene, n: int) -> None:
+    """Up to ``n`` other vehicles whose route turns where only the neighbour lane has the
+    turn (route_lane_change's manoeuvre, for the others): each 60-110 m before the junction
+    on a random approach, in the lane without the turn, with a scripted change onto the
+    turning route 0.5-3 s in (Event.route); counted by sim.labels.route_changes."""
+    g, rng = scene.graph, scene.rng
+    for _ in range(n):
+        arm, turn = int(rng.integers(4)), str(rng.choice(["left", "right"]))
+        dist, t0 = float(rng.uniform(60, 110)), float(rng.uniform(0.5, 3.0))
+        lanes = _turn_lanes(g, arm, turn)
+        if lanes is None:
+            continue
+        goal, turning, start, straight = lanes
+        plan = [goal, turning] + scene.random_route(g.lanes[turning].successors[0], 0.0)
+        j = scene.put(start, g.lanes[start].length - dist, "car", speed=0.7 * g.lanes[
+            start].speed_limit, route=[start, straight] + scene.random_route(
+            g.lanes[straight].successors[0], 0.0))
+        if j is None:
+            continue
+        side = 1 if goal == g.lanes[start].left else -1
+        scene.events.append(Event(time=t0, vehicle=j, kind="lane_change", side=side,
+                                  route=tuple(plan)))
+        scene.no_lane_change(j)
 
 
 ROUTE_CHANGE_DISTANCE = (80.0, 130.0)
@@ -810,20 +853,12 @@ def route_lane_change(rng: np.random.Generator, cfg: ScenarioConfig) -> _Scene:
     g = scene.graph
     arm = int(rng.integers(4))
     turn = str(rng.choice(["left", "right"]))
-
-    def conn(lane: int, kind: str) -> int | None:
-        return next((s for s in g.lanes[lane].successors if g.lanes[s].turn == kind), None)
-    goal = next((k for k in _arm_lanes(g, arm, incoming=True) if conn(k, turn) is not None),
-                None)
-    if goal is None:
-        raise SceneSpecError("route_lane_change", "map", f"no {turn} turn on arm {arm}")
-    start = g.lanes[goal].right if turn == "left" else g.lanes[goal].left
-    if start < 0 or conn(start, turn) is not None or conn(start, "straight") is None:
+    lanes = _turn_lanes(g, arm, turn)
+    if lanes is None:
         raise SceneSpecError("route_lane_change", "map.lanes_per_direction",
-                             f"no lane beside the {turn}-turn lane that lacks the turn")
-    turning = conn(goal, turn)
+                             f"no lane beside the {turn}-turn lane of arm {arm} that lacks it")
+    goal, turning, start, straight = lanes
     plan = [goal, turning] + scene.random_route(g.lanes[turning].successors[0], 0.0)
-    straight = conn(start, "straight")
     ln = g.lanes[start]
     s0 = ln.length - float(rng.uniform(*ROUTE_CHANGE_DISTANCE))
     _ego_on(scene, start, s0, speed_frac=0.8,

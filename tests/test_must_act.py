@@ -276,3 +276,29 @@ def test_lane_check_needs_the_route_s_next_roadblock():
     assert reached_next_roadblock(g, stopped) == 0.0
     s = score_rollout(g, straight, check="lane")
     assert s["manoeuvre"] == 0.0 and not s["success"]
+
+
+def test_the_other_vehicles_make_route_lane_changes_at_two_lane_junctions():
+    """Two-lane intersection scenes hold other vehicles whose route turns where only the
+    neighbour lane has the turn (sim.scenarios._route_changers): on real scenes they change
+    lanes and take the turn without a contact, and sim.labels.route_changes counts them;
+    the ego of a route_lane_change scene counts as the ego."""
+    from sim.labels import ROUTE_CHANGE, route_changes
+
+    cfg = ScenarioConfig()
+    counted = 0
+    for seed in (500, 501):
+        scn = sample_scenario(cfg, seed, "intersection_left")
+        assert scn.map.lanes_per_direction == 2
+        changers = {e.vehicle for e in scn.events if e.route}
+        assert len(changers) >= 2 and 0 not in changers
+        log = run_episode(scn, cfg)
+        assert len(log.contacts) == 0
+        found = route_changes(graph_for(scn.map), scn.to_dict(), log.states, log.valid)
+        assert all(kind == ROUTE_CHANGE and i in changers for kind, i in found)
+        counted += len(found)
+    assert counted >= 2
+    scn = sample_scenario(cfg, scene_seed(7000, "route_lane_change", 1), "route_lane_change")
+    log = run_episode(scn, cfg)
+    assert (ROUTE_CHANGE, 0) in route_changes(graph_for(scn.map), scn.to_dict(), log.states,
+                                               log.valid)
