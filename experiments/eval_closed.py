@@ -25,6 +25,7 @@ from __future__ import annotations
 import json
 import math
 import time
+from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -263,14 +264,12 @@ def tail_summary(records: list[dict], cfg: EvalClosedConfig) -> dict:
     """The long_tail split's definition, size (scenes, and their share of the held-out
     scenes driven) and family mix."""
     held = {(r["family"], r["k"]) for r in records if r["family"] in SPLITS["held_out"]}
-    tail = sorted({(r["family"], r["k"]) for r in records if in_split(r, "long_tail")})
-    mix: dict[str, int] = {}
-    for f, _ in tail:
-        mix[f] = mix.get(f, 0) + 1
+    tail = {(r["family"], r["k"]) for r in records if in_split(r, "long_tail")}
+    mix = Counter(f for f, _ in sorted(tail))
     return {"definition": "optics" if cfg.tail_data else "families",
             "data": cfg.tail_data or None, "scenes": len(tail), "held_out_scenes": len(held),
             "share": len(tail) / len(held) if held else None,
-            "families": dict(sorted(mix.items(), key=lambda x: -x[1]))}
+            "families": dict(mix.most_common())}
 
 
 def run_split_families(res: dict, cfg: dict, split: str) -> tuple[str, ...]:

@@ -622,14 +622,12 @@ class Experts:
             if waited > 1.5:  # and further after 3 s (a follower level with it goes by)
                 v0[i] *= 0.75 if waited <= 3.0 else 0.5
         gap, dv, lead = self._leader(rel, v)
-        for i, ev in self.forced_lc.items():  # a turn ahead needs the change: wait for a
-            if ev.route:  # gap before the lane's end rather than drive on past the turn
-                prog = self.paths.progress()[i]
-                s1 = self.paths.lane_s1[i]
-                stop = float(np.min(s1[s1 > prog], initial=np.inf)) - prog - (
-                    self.length[i] / 2 + 2.0)
-                if stop < gap[i]:  # a stopped leader there
-                    gap[i], dv[i] = stop, v[i]
+        waiting = [i for i, ev in self.forced_lc.items() if ev.route]
+        if waiting:  # a turn ahead needs the change: wait for a gap before the lane's end
+            i = np.array(waiting)  # rather than drive on past the turn
+            stop = self._lane_end()[i] - (self.length[i] / 2 + 2.0)
+            near = stop < gap[i]  # a stopped leader there
+            gap[i[near]], dv[i[near]] = stop[near], v[i[near]]
         if self.any_static:  # room to steer round a stalled vehicle, used once steering
             behind_static = (self.static[lead] & (gap < 1e4)
                              & ~self.nudgeable[self._rows, lead])
@@ -791,6 +789,13 @@ class Experts:
         self.lc_t0[i], self.lc_T[i] = self.time, duration
         self.lane_changes[i, 0 if side > 0 else 1] += 1
 
+    def _lane_end(self) -> np.ndarray:
+        """(N,) distance to the end of each vehicle's current lane: the first route lane
+        ending ahead [m]."""
+        prog = self.paths.progress()
+        return np.min(np.where(self.paths.lane_s1 > prog[:, None], self.paths.lane_s1, np.inf),
+                      axis=1) - prog
+
     def _changing(self) -> np.ndarray:
         """(N,) a lane change is under way (its lateral move not yet done)."""
         return self.time < self.lc_t0 + self.lc_T
@@ -809,10 +814,7 @@ class Experts:
             gaps = gaps - c.pass_room * self.static[None, :]
         back_gaps = -ahead - (self.length[:, None] + self.length[None, :]) / 2
         lane_now = self.paths.current_lane()
-        # Distance to the end of the current lane: the first route lane ending ahead.
-        prog = self.paths.progress()
-        lane_end = np.min(np.where(self.paths.lane_s1 > prog[:, None], self.paths.lane_s1,
-                                   np.inf), axis=1) - prog
+        lane_end = self._lane_end()
         changing = self.time < self.lc_t0 + self.lc_T + 0.5
         near = (np.abs(ahead) < 25.0) & (np.abs(rel.lat) < 1.5 * w) & rel.in_window & ~self._eye
         busy = np.any(near & changing[None, :], axis=1)  # a neighbour is changing lanes

@@ -599,6 +599,38 @@ DENSITIES = {"low": (0, 1), "medium": (2, 3), "high": (3, 4)}
 40 m past it, per drawn density (interPlan's low / medium / high)."""
 
 
+def _ego_before_obstacle(scene: _Scene, lane: int, what: str) -> tuple[float, float]:
+    """The ego on ``lane`` at s0 ~ U(20, 60), 0.8 of the limit, kept in its lane, and the
+    place s0 + U(45, 80) of the obstacle ahead: (s0, s_obs). An obstacle less than 40 m
+    before the ego route's end is refused (SceneSpecError naming the family)."""
+    rng, g = scene.rng, scene.graph
+    s0 = float(rng.uniform(20, 60))
+    s_obs = s0 + float(rng.uniform(45, 80))
+    route = scene.random_route(lane, s0)
+    if s_obs + 40.0 > sum(g.lanes[k].length for k in route):
+        raise SceneSpecError(scene.family, "obstacle s",
+                             f"the {what} at {s_obs:.0f} m lies beyond the route's end")
+    _ego_on(scene, lane, s0, speed_frac=0.8, route=route)
+    scene.no_lane_change(0)
+    return s0, s_obs
+
+
+def _traffic_round_obstacle(scene: _Scene, lane: int, s0: float, s_obs: float) -> None:
+    """Each neighbour lane of ``lane`` at a drawn density (DENSITIES) over 150 m behind to
+    40 m past the obstacle at s_obs, 1-3 cars behind the ego (at s0) that meet the same
+    obstacle, and the random fill kept clear of both stretches."""
+    rng = scene.rng
+    lo, hi = DENSITIES[str(rng.choice(list(DENSITIES)))]
+    for _side, nb in _adjacent(scene.graph, lane):
+        for _ in range(int(rng.integers(lo, hi + 1))):
+            scene.put(nb, s_obs + float(rng.uniform(-150, 40)), scene.other_class())
+    for _ in range(int(rng.integers(1, 4))):
+        scene.put(lane, s0 - float(rng.uniform(15, 60)), "car")
+    scene.fill(_road_lanes(scene.graph),
+               keep_clear=lambda la, s: (la == lane and -20 < s - s0 < 150)
+               or (la != lane and -160 < s - s_obs < 50))
+
+
 def _stalled(scene: _Scene, lane: int, s: float, accident: bool) -> list[int]:
     """A stalled car, van or truck at (lane, s), or an accident: two cars, the second
     nose-to-tail 1.3 m behind the first and pushed 0.4 m aside. Returns their indices."""
@@ -634,29 +666,14 @@ def blocked_lane(rng: np.random.Generator, cfg: ScenarioConfig) -> _Scene:
     if ln.left < 0 and ln.right < 0:
         raise SceneSpecError("blocked_lane", "map.lanes_per_direction",
                              "the ego's lane has no neighbour lane to pass in")
-    s0 = float(rng.uniform(20, 60))
-    s_obs = s0 + float(rng.uniform(45, 80))
-    route = scene.random_route(lane, s0)
-    if s_obs + 40.0 > sum(g.lanes[k].length for k in route):
-        raise SceneSpecError("blocked_lane", "obstacle s",
-                             f"the obstacle at {s_obs:.0f} m lies beyond the route's end")
-    _ego_on(scene, lane, s0, speed_frac=0.8, route=route)
     # The ego's expert keeps its lane through the hand-over (no keep-right change before
     # it), then changes to a neighbour lane as soon as MOBIL's safety criterion allows.
-    scene.no_lane_change(0)
+    s0, s_obs = _ego_before_obstacle(scene, lane, "obstacle")
     side = -1 if ln.right >= 0 else 1
     scene.events.append(Event(time=float(rng.uniform(2.5, 4.0)), vehicle=0, kind="lane_change",
                               side=side))
     scene.targets = tuple(_stalled(scene, lane, s_obs, accident=bool(rng.uniform() < 0.3)))
-    density = str(rng.choice(list(DENSITIES)))
-    lo, hi = DENSITIES[density]
-    for _side, nb in _adjacent(g, lane):
-        for _ in range(int(rng.integers(lo, hi + 1))):
-            scene.put(nb, s_obs + float(rng.uniform(-150, 40)), scene.other_class())
-    for _ in range(int(rng.integers(1, 4))):  # behind the ego: blocked too
-        scene.put(lane, s0 - float(rng.uniform(15, 60)), "car")
-    scene.fill(_road_lanes(g), keep_clear=lambda la, s: (la == lane and -20 < s - s0 < 150)
-               or (la != lane and -160 < s - s_obs < 50))
+    _traffic_round_obstacle(scene, lane, s0, s_obs)
     return scene
 
 
@@ -696,14 +713,7 @@ def parked_nudge(rng: np.random.Generator, cfg: ScenarioConfig) -> _Scene:
     scene = _Scene("parked_nudge", "cruise", _highway(rng), rng, cfg)
     g = scene.graph
     lane = next(i for i in _forward(g) if g.lanes[i].right < 0)
-    s0 = float(rng.uniform(20, 60))
-    s_obs = s0 + float(rng.uniform(45, 80))
-    route = scene.random_route(lane, s0)
-    if s_obs + 40.0 > sum(g.lanes[k].length for k in route):
-        raise SceneSpecError("parked_nudge", "obstacle s",
-                             f"the parked vehicle at {s_obs:.0f} m lies beyond the route's end")
-    _ego_on(scene, lane, s0, speed_frac=0.8, route=route)
-    scene.no_lane_change(0)  # the manoeuvre is the nudge, not a lane change
+    s0, s_obs = _ego_before_obstacle(scene, lane, "parked vehicle")  # the nudge, no change
     first = _need(_parked(scene, lane, s_obs, float(rng.uniform(*NUDGE_REACH))),
                   "parked vehicle")
     targets = [first]
@@ -712,14 +722,7 @@ def parked_nudge(rng: np.random.Generator, cfg: ScenarioConfig) -> _Scene:
                     float(rng.uniform(*NUDGE_REACH)))
         targets += [j] if j is not None else []
     scene.targets = tuple(targets)
-    lo, hi = DENSITIES[str(rng.choice(list(DENSITIES)))]
-    for _side, nb in _adjacent(g, lane):
-        for _ in range(int(rng.integers(lo, hi + 1))):
-            scene.put(nb, s_obs + float(rng.uniform(-150, 40)), scene.other_class())
-    for _ in range(int(rng.integers(1, 4))):  # behind the ego: they nudge too
-        scene.put(lane, s0 - float(rng.uniform(15, 60)), "car")
-    scene.fill(_road_lanes(g), keep_clear=lambda la, s: (la == lane and -20 < s - s0 < 150)
-               or (la != lane and -160 < s - s_obs < 50))
+    _traffic_round_obstacle(scene, lane, s0, s_obs)
     return scene
 
 
