@@ -146,14 +146,14 @@ def dataset_stats(root: Path) -> dict:
 
 
 def must_act_counts(scenes: dict[str, np.ndarray]) -> dict[str, dict]:
-    """Per must-act manoeuvre (sim.labels.PASS_KINDS and ROUTE_CHANGE): the ego's and the
-    others' passes and route-required lane changes in a dataset's scene logs
+    """Per must-act manoeuvre (sim.labels.PASS_KINDS, ROUTE_CHANGE and LANE_DROP): the
+    ego's and the others' passes and route-required lane changes in a dataset's scene logs
     (``DatasetReader.scenes()``), and others : ego."""
-    from sim.labels import PASS_KINDS, ROUTE_CHANGE, passes, route_changes
+    from sim.labels import LANE_DROP, PASS_KINDS, ROUTE_CHANGE, passes, route_changes
     from sim.roads import MapConfig
     from sim.scenarios import graph_for
 
-    counts = {k: {"ego": 0, "others": 0} for k in (*PASS_KINDS, ROUTE_CHANGE)}
+    counts = {k: {"ego": 0, "others": 0} for k in (*PASS_KINDS, ROUTE_CHANGE, LANE_DROP)}
     for k, text in enumerate(scenes["scene_json"]):
         scene = json.loads(str(text))
         n = int((scenes["scene_cls"][k] >= 0).sum())

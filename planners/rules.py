@@ -35,6 +35,7 @@ from sim.metrics import (
     pdms,
     ttc_frames,
 )
+from sim.roads import is_lane_drop
 from sim.routes import RoadRoute, centreline_lanes, current_lane, reference_lanes, roadblocks
 from sim.vehicle import CLASS_NAMES, VEHICLE_CLASSES, rear_to_centre
 
@@ -174,15 +175,16 @@ class PDMClosed(Planner):
         """What each of :meth:`lane_routes` costs in score: ``lane_change_cost`` for every
         lane but the preferred one (the ego's, or the lane a change under way is bound
         for: a change once begun is kept, not dithered), and twice that more for a lane
-        that ends ahead (it merges into another through a taper), so a gap on a lane that
-        goes on is taken early, as MOBIL would, not waited for at the end of the taper."""
+        that ends ahead (it merges into another through a taper, or a lane drop), so a gap
+        on a lane that goes on is taken early, as MOBIL would, not waited for at the end."""
         routes = self._paths.routes if self._paths is not None else [[]]
         if len(routes) == 1:
             return np.zeros(1)
         g = require_context(self, ctx).graph
         firsts = [r[0] for r in routes]
         pref = firsts.index(self._target) if self._target in firsts else 0
-        ends = np.array([any(g.lanes[k].turn == "merge" for k in r) for r in routes])
+        ends = np.array([any(g.lanes[k].turn == "merge" for k in r) or is_lane_drop(g, r[-1])
+                         for r in routes])
         return self.lane_change_cost * ((np.arange(len(routes)) != pref) + 2.0 * ends)
 
     def _paths_ahead(self, sample: dict, ctx: PlanContext | None
@@ -202,8 +204,15 @@ class PDMClosed(Planner):
         idx = p.window(np.arange(-int(10 / sp), int(AHEAD / sp)))
         ego = VEHICLE_CLASSES[CLASS_NAMES[int(np.asarray(sample["agent_class"])[0])]]
         lr = rear_to_centre(ego.wheelbase)
-        return [_Path(to_frame(p.points[i, idx[i]], pose[:2], float(pose[2])),
-                      p.limit[i, idx[i]], self.idm, lr) for i in range(len(routes))], pose
+        ego_len = float(np.asarray(sample["agent_size"])[0, 0])
+        out = []
+        for i, route in enumerate(routes):
+            limit = p.limit[i, idx[i]]
+            if is_lane_drop(ctx.graph, route[-1]):  # a lane that ends: stop before its end
+                limit = np.where(p.s[i, idx[i]] > p.end[i] - ego_len / 2 - 1.0, 0.0, limit)
+            out.append(_Path(to_frame(p.points[i, idx[i]], pose[:2], float(pose[2])), limit,
+                             self.idm, lr))
+        return out, pose
 
     def proposals(self, sample: dict, context: PlanContext | None
                   ) -> tuple[np.ndarray, dict]:

@@ -43,7 +43,7 @@ import numpy as np
 
 from sim.geometry import polyline_arclength
 from sim.idm import idm_plus, interaction
-from sim.roads import LaneGraph
+from sim.roads import LaneGraph, is_lane_drop
 from sim.vehicle import bicycle_step, rear_to_centre
 from sim.world import VehicleStates
 
@@ -149,6 +149,20 @@ class ExpertConfig:
     needs more blocks the lane (a lane change, or a stop)."""
     nudge_rate: float = 0.8
     """Speed at which the nudge's offset moves out and back [m/s]."""
+    pass_within: float = 30.0
+    """On a road with one lane per direction, a vehicle held by a stalled vehicle this close
+    ahead (bumper gap) that no nudge clears passes it through the oncoming lane once the
+    gap to the oncoming traffic allows (Experts._oncoming_pass) [m]."""
+    pass_margin: float = 25.0
+    """The gap acceptance of such a pass: every oncoming vehicle is at least this much
+    further away than the pass's length plus what it covers meanwhile [m]."""
+    oncoming_room: float = 6.0
+    """What such a vehicle waits further back than ``pass_room`` [m]."""
+    pass_rate: float = 1.5
+    """Speed at which the sideways shift of such a pass moves out and back [m/s]."""
+    zipper_within: float = 40.0
+    """Beside a lane that ends, a vehicle lets in the vehicles of that lane within this
+    distance of its end [m] (a zipper merge, Experts._zipper)."""
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -269,6 +283,33 @@ def conflict_table(graph: LaneGraph, threshold: float = 2.6) -> ConflictTable:
 
 
 # --- routes --------------------------------------------------------------------------------
+
+
+def oncoming_lanes(graph: LaneGraph) -> np.ndarray:
+    """(L,) for each road lane without a same-direction neighbour, the lane of the other
+    direction along its left edge (one lane width to its left, heading the other way),
+    else -1: the lanes of roads with one lane per direction, where a stalled vehicle is
+    passed through the oncoming lane. Computed once per graph (``graph.derived``)."""
+    key = ("oncoming",)
+    if key in graph.derived:
+        return graph.derived[key]  # type: ignore[return-value]
+    out = np.full(len(graph.lanes), -1)
+    for ln in graph.lanes:
+        if ln.kind != "road" or ln.left >= 0 or ln.right >= 0:
+            continue
+        mid = ln.to_xy(np.array([ln.length / 2]), ln.width)  # one lane width to the left
+        for other in graph.lanes:
+            if other.kind != "road" or other.id == ln.id:
+                continue
+            s, dd = other.project(mid)
+            if not (0.0 < s[0] < other.length and abs(dd[0]) < 0.3):
+                continue
+            if math.cos(float(other.heading_at(s)[0] - ln.heading_at(
+                    np.array([ln.length / 2]))[0])) < -0.5:
+                out[ln.id] = other.id
+    out.flags.writeable = False
+    graph.derived[key] = out
+    return out
 
 
 def random_route(graph: LaneGraph, start: int, rng: np.random.Generator,
@@ -511,6 +552,14 @@ class Experts:
         self.nudge = np.zeros(self.n)  # sideways shift of the path now [m, + left]
         self.nudge_j = np.full(self.n, -1)  # the obstacle being nudged round, else -1
         self.nudgeable = np.zeros((self.n, self.n), dtype=bool)  # [i, j]: i can nudge j
+        # Lane drops: +1 / -1 where a lane's left / right neighbour ends (is_lane_drop).
+        self.drop_side = np.array([(1 if ln.left >= 0 and is_lane_drop(graph, ln.left) else
+                                    -1 if ln.right >= 0 and is_lane_drop(graph, ln.right)
+                                    else 0) for ln in graph.lanes])
+        self.any_drop = bool(self.drop_side.any())
+        # Roads with one lane per direction: the oncoming lane beside each lane, else -1.
+        self.oncoming = oncoming_lanes(graph)
+        self.passing = np.full(self.n, -1)  # the stalled vehicle passed through it, else -1
 
     def predict(self, st: VehicleStates, steps: int, every: int = 1
                 ) -> tuple[np.ndarray, np.ndarray]:
@@ -541,6 +590,7 @@ class Experts:
     def commands(self, st: VehicleStates) -> np.ndarray:
         """(N, 2) steer [rad] and accel [m/s^2] commands for the current states."""
         self.time = st.time
+        self._xy, self._yaw, self._speed = st.xy, st.yaw, st.speed
         if self.steps == 0:
             self.paths.locate_global(st.xy)
         self.paths.locate(st.xy)
@@ -622,6 +672,8 @@ class Experts:
             if waited > 1.5:  # and further after 3 s (a follower level with it goes by)
                 v0[i] *= 0.75 if waited <= 3.0 else 0.5
         gap, dv, lead = self._leader(rel, v)
+        if self.any_drop:
+            self._zipper(rel, v, gap, dv)
         waiting = [i for i, ev in self.forced_lc.items() if ev.route]
         if waiting:  # a turn ahead needs the change: wait for a gap before the lane's end
             i = np.array(waiting)  # rather than drive on past the turn
@@ -629,14 +681,19 @@ class Experts:
             near = stop < gap[i]  # a stopped leader there
             gap[i[near]], dv[i[near]] = stop[near], v[i[near]]
         if self.any_static:  # room to steer round a stalled vehicle, used once steering
+            passing = (self.passing >= 0) & (lead == self.passing)
             behind_static = (self.static[lead] & (gap < 1e4)
-                             & ~self.nudgeable[self._rows, lead])
+                             & (~self.nudgeable[self._rows, lead] | passing))
             self.blocked = behind_static & (gap < c.blocked_within)
-            changing = self._changing()
+            changing = self._changing() | passing
+            # On a road with one lane per direction it waits further back: room to steer
+            # out into the oncoming lane from a standstill.
+            room = c.pass_room + c.oncoming_room * (self.oncoming[self.paths.current_lane()]
+                                                    >= 0)
             # Steering out, it may creep up to 0.5 m behind (its jam gap): each metre it
             # rolls turns it further out of the obstacle's band.
             gap = np.where(behind_static, np.where(changing, gap + d.min_gap - 0.5,
-                                                   gap - c.pass_room), gap)
+                                                   gap - room), gap)
         # The route end and the yield points act as stopped leaders.
         end_gap = self.paths.end - self.paths.progress() - self.length / 2
         y_gap = self._yield_gap(st, v)
@@ -659,6 +716,31 @@ class Experts:
         if self.any_static:  # a stalled vehicle stays braked
             accel = np.where(self.static, -c.max_decel, accel)
         return np.clip(accel, -c.max_decel, d.max_accel)
+
+    def _zipper(self, rel: Relations, v: np.ndarray, gap: np.ndarray, dv: np.ndarray) -> None:
+        """Beside a lane that ends, each vehicle lets in the nearest vehicle ahead of it in
+        that lane within ``zipper_within`` m of its end (gap and dv updated in place): it
+        keeps its IDM gap to that vehicle as to a leader, so one car from the ending lane
+        goes in ahead of each car of the lane that goes on (a zipper merge). The vehicle
+        let in is seen by its position, whoever drives it."""
+        w = self.graph.config.lane_width
+        p = self.paths
+        lane = p.current_lane()
+        side = self.drop_side[lane]  # (N,) where each vehicle's lane has a drop beside it
+        if not side.any():
+            return
+        ahead = rel.along - np.diag(rel.along)[:, None]
+        end = np.min(np.where(p.lane_s1 > p.progress()[:, None], p.lane_s1, np.inf), axis=1)
+        to_end = end - p.progress()  # the lane beside ends where this vehicle's lane does
+        g = ahead - (self.length[:, None] + self.length[None, :]) / 2
+        cand = ((side[:, None] != 0) & (np.abs(rel.lat - side[:, None] * w) < w / 2)
+                & rel.same_dir & rel.in_window & ~self._eye & (g > 0.5)
+                & (ahead < to_end[:, None]) & (ahead > to_end[:, None] - self.cfg.zipper_within))
+        g = np.where(cand, g, np.inf)
+        j = np.argmin(g, axis=1)
+        let_in = np.isfinite(g[self._rows, j]) & (g[self._rows, j] < gap)
+        gap[let_in] = g[self._rows, j][let_in]
+        dv[let_in] = (v - v[j])[let_in]
 
     def _band_overlap(self, rel: Relations, horizon: float = 1.0) -> np.ndarray:
         """(N, N) j's footprint (now or ``horizon`` s ahead) overlaps i's swept band."""
@@ -709,8 +791,73 @@ class Experts:
         ok = (np.isfinite(key[self._rows, j]) & self.nudgeable[self._rows, j]
               & ~self._changing())
         self.nudge_j = np.where(ok, j, -1)
-        step = c.nudge_rate * self.dt
-        self.nudge += np.clip(np.where(ok, n, 0.0) - self.nudge, -step, step)
+        target = np.where(ok, n, 0.0)
+        rate = np.full(self.n, c.nudge_rate)
+        if (self.oncoming[self.paths.current_lane()] >= 0).any():
+            shift = self._oncoming_pass(rel, ahead, reach, both, cand, key)
+            passing = self.passing >= 0
+            target = np.where(passing, shift, target)
+            rate = np.where(passing | (np.abs(self.nudge) > c.max_nudge), c.pass_rate, rate)
+        step = rate * self.dt
+        self.nudge += np.clip(target - self.nudge, -step, step)
+
+    def _oncoming_pass(self, rel: Relations, ahead: np.ndarray, reach: np.ndarray,
+                       both: np.ndarray, cand: np.ndarray, key: np.ndarray) -> np.ndarray:
+        """Passes through the oncoming lane on roads with one lane per direction (oncoming_
+        overtake): a vehicle whose nearest stalled vehicle ahead in its lane (``cand``,
+        ``key`` from _nudge) is within ``pass_within`` and needs more than ``max_nudge``
+        starts one when every oncoming vehicle ahead is further than the pass's length D
+        (to 6 m past the obstacle) plus what it covers in the pass's time (from the
+        vehicle's speed at its comfortable acceleration) plus ``pass_margin`` (5 m for a
+        stalled one); a vehicle
+        behind one that passes may follow it out (its IDM keeps the gap); the pass ends
+        once the vehicle is 2 m past the obstacle. Updates ``self.passing`` and the
+        obstacles it may steer round (``nudgeable``); returns (N,) the sideways shift of
+        each pass (to the left: the footprints clear by ``nudge_margin``, at most one
+        lane width)."""
+        c, d = self.cfg, self.d
+        rows, w = self._rows, self.graph.config.lane_width
+        lane = self.paths.current_lane()
+        # The obstacle passed is the last of the stalled vehicles ahead in the lane that
+        # follow each other within 25 m (the two cars of an accident are one obstacle).
+        j = np.argmin(key, axis=1)
+        order = np.argsort(np.where(cand, ahead, np.inf), axis=1)
+        for i in np.flatnonzero(np.isfinite(key[rows, j]) & (self.passing < 0)):
+            for k in order[i, 1:]:
+                if not cand[i, k] or ahead[i, k] - ahead[i, j[i]] > reach[i, k] + 25.0:
+                    break
+                j[i] = k
+        j = np.where(self.passing >= 0, self.passing, j)
+        a_ij = ahead[rows, j]
+        done = (self.passing >= 0) & (a_ij < -(reach[rows, j] + 2.0))
+        self.passing[done] = -1
+        gap = a_ij - reach[rows, j]
+        held = (np.isfinite(key[rows, j]) & cand[rows, j] & ~self.nudgeable[rows, j]
+                & (self.oncoming[lane] >= 0) & (gap < c.pass_within) & (self.passing < 0)
+                & ~self.static & ~self._changing())
+        for i in np.flatnonzero(held):
+            v = max(float(self._speed[i]), 0.0)
+            dist = max(float(a_ij[i]), 0.0) + float(reach[i, j[i]]) + 6.0
+            acc = float(d.comfort_decel[i]) * 0.6
+            t_pass = (-v + math.sqrt(v * v + 2 * acc * dist)) / acc
+            rel_xy = self._xy - self._xy[i]
+            fwd = np.array([math.cos(self._yaw[i]), math.sin(self._yaw[i])])
+            along = rel_xy @ fwd
+            opposite = np.cos(self._yaw - self._yaw[i]) < -0.5
+            onc = opposite & (lane == self.oncoming[lane[i]])
+            v_k = np.maximum(self._speed, 0.0)
+            need = dist + v_k * t_pass + np.where(self.static, 5.0, c.pass_margin)
+            conflict = onc & (along > -reach[i]) & (along - reach[i] < need)
+            conflict[i] = False
+            if not conflict.any():
+                self.passing[i] = j[i]
+        passing = self.passing >= 0
+        jj = np.maximum(self.passing, 0)
+        # Round every stalled vehicle from here to the last one: each clear by the margin.
+        group = cand & passing[:, None] & (ahead <= ahead[rows, jj][:, None] + 0.1)
+        self.nudgeable |= group
+        shift = np.max(np.where(group, rel.lat + both, 0.0), axis=1)
+        return np.where(passing, np.minimum(shift, w), 0.0)
 
     # --- right of way ---------------------------------------------------------------------------
     def _conflict_lanes(self, k: int = 3) -> tuple[np.ndarray, np.ndarray]:
@@ -885,6 +1032,8 @@ class Experts:
             route = self._lane_change_target(int(i), side)
             if ev is not None and ev.route and ev.side == side:
                 route = list(ev.route) if route and route[0] == ev.route[0] else None
+            elif route is not None and is_lane_drop(self.graph, route[-1]):
+                continue  # never by choice into a lane that ends
             if route is None:
                 continue
             dur = ev.duration if ev is not None and ev.duration > 0 else float(

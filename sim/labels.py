@@ -10,10 +10,11 @@ import math
 import numpy as np
 
 from sim.episode import EpisodeLog
+from sim.experts import oncoming_lanes
 from sim.geometry import polyline_project
 from sim.metrics import comfort_flags, in_next_roadblock, route_arclength
 from sim.perception import route_polyline
-from sim.roads import LaneGraph, candidate_lanes
+from sim.roads import LaneGraph, candidate_lanes, is_lane_drop
 from sim.scenarios import CATALOGUE, graph_for
 from sim.schema import COL
 
@@ -168,10 +169,11 @@ def check_intent(log: EpisodeLog) -> dict:
 
 # --- the must-act manoeuvres, by every vehicle -------------------------------------------------
 
-PASS_KINDS = ("pass_stalled", "pass_slow", "pass_parked")
+PASS_KINDS = ("pass_stalled", "pass_slow", "pass_parked", "pass_oncoming")
 """The must-act manoeuvres counted for every vehicle (:func:`passes`): getting past a
-stalled vehicle (blocked_lane's manoeuvre), past a slow one (overtake's) and past a vehicle
-parked on the lane's edge (parked_nudge's nudge)."""
+stalled vehicle (blocked_lane's manoeuvre), past a slow one (overtake's), past a vehicle
+parked on the lane's edge (parked_nudge's nudge) and past a stalled vehicle on a road with
+one lane per direction, through the oncoming lane (oncoming_overtake's)."""
 PARKED_OFFSET = 1.0
 """A stalled vehicle whose spawn sits further than this off its lane's centreline [m] is
 parked on the edge (sim.scenarios._parked), not stalled in the lane."""
@@ -183,7 +185,9 @@ of its lane's speed limit is a slow vehicle to pass."""
 def held_vehicles(scene: dict, graph: LaneGraph) -> dict[int, str]:
     """{vehicle: kind} of a scene's vehicles that others must get past (``scene``: the
     Scenario's ``to_dict``): ``pass_stalled`` for a stall event (``pass_parked`` where the
-    vehicle is parked on the lane's edge, PARKED_OFFSET), ``pass_slow`` for a speed
+    vehicle is parked on the lane's edge, PARKED_OFFSET; ``pass_oncoming`` where its lane
+    has an oncoming lane beside it and no neighbour, sim.experts.oncoming_lanes),
+    ``pass_slow`` for a speed
     event at time 0 below SLOW_SHARE of its lane's limit on a vehicle that never changes
     lanes (the overtake family's slow vehicle, and the ones of other scenes)."""
     out: dict[int, str] = {}
@@ -193,7 +197,8 @@ def held_vehicles(scene: dict, graph: LaneGraph) -> dict[int, str]:
             continue
         if e["kind"] == "stall":
             parked = abs(scene["spawns"][j][3]) > PARKED_OFFSET
-            out[j] = "pass_parked" if parked else "pass_stalled"
+            lone = oncoming_lanes(graph)[int(scene["spawns"][j][0])] >= 0
+            out[j] = "pass_parked" if parked else "pass_oncoming" if lone else "pass_stalled"
         elif (e["kind"] == "speed" and e["time"] == 0.0 and j not in out
               and scene["overrides"].get(str(j), {}).get("lane_change_threshold", 0) >= 99
               and e["speed"] < SLOW_SHARE * graph.lanes[scene["spawns"][j][0]].speed_limit):
@@ -201,15 +206,30 @@ def held_vehicles(scene: dict, graph: LaneGraph) -> dict[int, str]:
     return out
 
 
+NEAR_FRAMES = 30
+"""Frames (3 s at the logs' 10 Hz: a sample's future, sim.perception.SampleConfig) before a
+moment of a manoeuvre within which a sample can hold it in an agent's future."""
+
+
+def _near_ego(states: np.ndarray, i: int, f: int, radius: float) -> bool:
+    """Vehicle i is within ``radius`` m of the ego at frame f or in the NEAR_FRAMES before
+    it: a sample of the ego taken then holds frame f in i's future (i is one of its
+    agents, sim.perception.SampleConfig.agent_radius)."""
+    lo = max(f - NEAR_FRAMES, 0)
+    d = np.linalg.norm(states[lo:f + 1, i, :2] - states[lo:f + 1, 0, :2], axis=-1)
+    return i == 0 or bool((d <= radius).any())
+
+
 def passes(graph: LaneGraph, scene: dict, states: np.ndarray, valid: np.ndarray,
            size: np.ndarray, radius: float = 60.0) -> list[tuple[str, int, int]]:
     """Every (kind, held vehicle j, passing vehicle i) of an episode: i starts behind j in
     j's lane (within 1.75 m of its centreline, at most 150 m back), ends with its rear
-    bumper ahead of j's front bumper along j's lane route, and draws level with j within
-    ``radius`` m of the ego (inside the ego's samples), so the pass is a demonstration a
-    sample can hold (the ego's own passes always are). ``states`` (F, N, C), ``valid``
-    (F, N), ``size`` (N, 2) as a log or a shard's scene arrays hold them. A vehicle passing
-    two held vehicles of one kind (the two cars of an accident) counts once."""
+    bumper ahead of j's front bumper along j's lane route, and is within ``radius`` m of
+    the ego when it draws level with j or in the 3 s before (_near_ego), so the pass is a
+    demonstration a sample can hold (the ego's own passes always are). ``states``
+    (F, N, C), ``valid`` (F, N), ``size`` (N, 2) as a log or a shard's scene arrays hold
+    them. A vehicle passing two held vehicles of one kind (the two cars of an accident)
+    counts once."""
     out, seen = [], set()
     yaw_c = COL["yaw"]
     for j, kind in held_vehicles(scene, graph).items():
@@ -233,8 +253,8 @@ def passes(graph: LaneGraph, scene: dict, states: np.ndarray, valid: np.ndarray,
             s_i = route_arclength(line, states[frames, i, :2], states[frames, i, yaw_c])
             s_j = route_arclength(line, states[frames, j, :2], states[frames, j, yaw_c])
             f = int(frames[np.argmax(s_i >= s_j)])
-            near = i == 0 or np.linalg.norm(states[f, i, :2] - states[f, 0, :2]) <= radius
-            if near and (kind, i) not in seen:  # an accident of two is one obstacle
+            # An accident of two is one obstacle.
+            if _near_ego(states, i, f, radius) and (kind, i) not in seen:
                 seen.add((kind, i))
                 out.append((kind, j, i))
     return out
@@ -246,13 +266,21 @@ ROUTE_CHANGE = "route_change"
 taken."""
 
 
+LANE_DROP = "lane_drop"
+"""The must-act manoeuvre of lane_drop, counted for every vehicle (:func:`route_changes`):
+the change out of a lane that ends (sim.roads.is_lane_drop), made before its end."""
+
+
 def route_changes(graph: LaneGraph, scene: dict, states: np.ndarray, valid: np.ndarray,
                   radius: float = 60.0) -> list[tuple[str, int]]:
-    """Every (ROUTE_CHANGE, vehicle i) of an episode: i has a scripted lane change onto a
-    turning route (an event with a ``route``: route_lane_change's ego, the others of
-    sim.scenarios._route_changers) and ends in a lane of that route past its first
-    roadblock (sim.metrics.in_next_roadblock), having entered it within ``radius`` m of
-    the ego (the ego's own always count). ``states`` (F, N, C), ``valid`` (F, N)."""
+    """Every (kind, vehicle i) of an episode's route-required lane changes: i has a
+    scripted lane change onto another route (an event with a ``route``: the egos of
+    route_lane_change and lane_drop, the others of sim.scenarios._route_changers and
+    _dropper) and ends in a lane of that route past its first roadblock
+    (sim.metrics.in_next_roadblock), within ``radius`` m of the ego when it entered it or
+    in the 3 s before (_near_ego; the ego's own always count). The kind is LANE_DROP
+    where i's own route ends in a lane drop, else ROUTE_CHANGE. ``states`` (F, N, C),
+    ``valid`` (F, N)."""
     yaw_c = COL["yaw"]
     out = []
     for e in scene["events"]:
@@ -267,6 +295,7 @@ def route_changes(graph: LaneGraph, scene: dict, states: np.ndarray, valid: np.n
         if not inside[-1]:
             continue
         f = int(ok[np.argmax(inside)])
-        if i == 0 or np.linalg.norm(states[f, i, :2] - states[f, 0, :2]) <= radius:
-            out.append((ROUTE_CHANGE, i))
+        if _near_ego(states, i, f, radius):
+            drop = is_lane_drop(graph, int(scene["routes"][i][-1]))
+            out.append((LANE_DROP if drop else ROUTE_CHANGE, i))
     return out

@@ -495,6 +495,15 @@ def candidate_lanes(graph: "LaneGraph", route: list[int]) -> list[int]:
     return sorted(out)
 
 
+def is_lane_drop(graph: "LaneGraph", lane: int) -> bool:
+    """``lane`` ends (no successor) beside a lane that goes on: a lane drop, left only by
+    a lane change (map family ``lane_drop``). The last lanes at a map's edge end beside
+    lanes that end too, and the merge map's acceleration lane goes on into its taper."""
+    ln = graph.lanes[lane]
+    return (ln.kind == "road" and not ln.successors
+            and any(nb >= 0 and graph.lanes[nb].successors for nb in (ln.left, ln.right)))
+
+
 class _Builder:
     """Collects lanes while a map family is being built."""
 
@@ -729,6 +738,40 @@ def uturn(cfg: MapConfig) -> LaneGraph:
     return b.build(areas=[disc])
 
 
+def lane_drop(cfg: MapConfig) -> LaneGraph:
+    """A straight two-way road on which each direction's outer lane ends halfway (a lane
+    drop): from ``length / 2`` on, a direction has one lane fewer. The outer lane has no
+    successor; a 30 m taper after its end is paved (drivable) but no lane. Each direction
+    is split where its outer lane ends, so neighbours span the same stretch."""
+    if cfg.lanes_per_direction < 2:
+        raise ValueError("MapConfig.lanes_per_direction must be >= 2 for a lane drop (the "
+                         "outer lane ends beside another)")
+    b = _Builder(cfg)
+    n, w, L = cfg.lanes_per_direction, cfg.lane_width, cfg.length
+    xd, taper = L / 2, 30.0
+    areas = []
+    for sign in (1, -1):  # forward along +x (right of the axis), backward along -x
+        pieces = []
+        for x0, x1, m in ((0.0, xd, n), (xd, L, n - 1)):
+            start = x0 if sign > 0 else L - x0
+            seg, sh = chain((start, 0.0), 0.0 if sign > 0 else math.pi, [("line", x1 - x0)])
+            row = []
+            for i in range(m):
+                left = MapType.SOLID if i == 0 else MapType.DASHED
+                right = MapType.EDGE if i == m - 1 else MapType.DASHED
+                row.append(b.add(offset(seg, sh, -(i + 0.5) * w), left, right))
+            for i in range(m - 1):
+                b.neighbours(row[i], row[i + 1])
+            pieces.append(row)
+        for i in range(n - 1):
+            b.link(pieces[0][i], pieces[1][i])
+        x_end = xd if sign > 0 else L - xd
+        inner, outer = -sign * (n - 1) * w, -sign * n * w
+        areas.append(np.array([[x_end, inner], [x_end, outer],
+                               [x_end + sign * taper, inner]]))
+    return b.build(areas=areas)
+
+
 MAP_FAMILIES: dict[str, Callable[[MapConfig], LaneGraph]] = {
     "straight": straight_road,
     "curve": curved_road,
@@ -736,6 +779,7 @@ MAP_FAMILIES: dict[str, Callable[[MapConfig], LaneGraph]] = {
     "roundabout": roundabout,
     "merge": merge,
     "uturn": uturn,
+    "lane_drop": lane_drop,
 }
 """Registered map families: name -> builder."""
 

@@ -16,9 +16,9 @@ from typing import Callable
 
 import numpy as np
 
-from sim.experts import DriverDistribution, Event, ExpertConfig, random_route
+from sim.experts import DriverDistribution, Event, ExpertConfig, oncoming_lanes, random_route
 from sim.metrics import CHECKS
-from sim.roads import LaneGraph, MapConfig, build_map
+from sim.roads import LaneGraph, MapConfig, build_map, is_lane_drop
 from sim.vehicle import VEHICLE_CLASSES
 from sim.world import Spawn, WorldConfig
 
@@ -405,10 +405,13 @@ def register(name: str, weight: float, *, adversarial: bool = False, long_tail: 
 @register("cruise", 0.21, intent=Intent(("cruise",)))
 def cruise(rng: np.random.Generator, cfg: ScenarioConfig) -> _Scene:
     """The ego drives on along its lane; the map may be a highway, an intersection (ego
-    straight through), a merge (ego on the main road), or a U-turn road or a roundabout that
-    the ego leaves slowly behind a slow leader while the others turn round behind it."""
+    straight through), a merge (ego on the main road), a lane drop (the ego beside the lane
+    that ends, the others changing out of it), a road with one lane per direction (the
+    others passing a stalled vehicle through the ego's lane once it has gone by), or a
+    U-turn road or a roundabout that the ego leaves slowly behind a slow leader while the
+    others turn round behind it."""
     kind = rng.choice(["highway", "highway", "intersection", "merge", "uturn", "uturn",
-                       "roundabout"])
+                       "roundabout", "lane_drop", "two_lane", "two_lane"])
     if kind == "highway":
         scene = _Scene("cruise", "cruise", _highway(rng), rng, cfg)
         g = scene.graph
@@ -430,6 +433,19 @@ def cruise(rng: np.random.Generator, cfg: ScenarioConfig) -> _Scene:
                 and math.cos(ln.headings[0]) > 0.5]
         _ego_on(scene, int(rng.choice(main)), float(rng.uniform(30, 100)))
         _merge_others(scene)
+    elif kind == "lane_drop":  # the others change out of the lane beside the ego's
+        scene, fwd, bwd = _lane_drop_scene("cruise", "cruise", rng, cfg)
+        beside = scene.graph.lanes[fwd].left
+        s0 = scene.graph.lanes[beside].length - float(rng.uniform(*LANE_DROP_DISTANCE))
+        _ego_on(scene, beside, s0)
+        _drop_traffic(scene, fwd, bwd, s0, (-30.0, 50.0))
+    elif kind == "two_lane":  # the others pass a stalled vehicle through the ego's lane
+        scene = _Scene("cruise", "cruise", _two_lane(rng), rng, cfg)
+        lane = _forward(scene.graph)[0]
+        _ego_on(scene, lane, float(rng.uniform(40, 80)))
+        _oncoming_others(scene, lane)
+        s_ego = scene.spawns[0].s  # nobody behind the ego in its lane, nobody just ahead
+        scene.fill([lane], share=0.5, keep_clear=lambda la, s: s - s_ego < 50)
     elif kind == "uturn":
         scene = _Scene("cruise", "cruise", MapConfig(family="uturn", length=250.0,
                                                      lanes_per_direction=2), rng, cfg)
@@ -539,7 +555,7 @@ def follow(rng: np.random.Generator, cfg: ScenarioConfig) -> _Scene:
     return scene
 
 
-@register("lane_change", 0.10, abilities=("overtaking",),
+@register("lane_change", 0.07, abilities=("overtaking",),
           intent=Intent(("lane_change",), measure="lane_shift"))
 def lane_change(rng: np.random.Generator, cfg: ScenarioConfig) -> _Scene:
     """The ego changes to a neighbour lane when the gap allows (a navigation demand)."""
@@ -599,12 +615,13 @@ DENSITIES = {"low": (0, 1), "medium": (2, 3), "high": (3, 4)}
 40 m past it, per drawn density (interPlan's low / medium / high)."""
 
 
-def _ego_before_obstacle(scene: _Scene, lane: int, what: str) -> tuple[float, float]:
-    """The ego on ``lane`` at s0 ~ U(20, 60), 0.8 of the limit, kept in its lane, and the
-    place s0 + U(45, 80) of the obstacle ahead: (s0, s_obs). An obstacle less than 40 m
-    before the ego route's end is refused (SceneSpecError naming the family)."""
+def _ego_before_obstacle(scene: _Scene, lane: int, what: str,
+                         start: tuple[float, float] = (20.0, 60.0)) -> tuple[float, float]:
+    """The ego on ``lane`` at s0 ~ U(``start``), 0.8 of the limit, kept in its lane, and
+    the place s0 + U(45, 80) of the obstacle ahead: (s0, s_obs). An obstacle less than
+    40 m before the ego route's end is refused (SceneSpecError naming the family)."""
     rng, g = scene.rng, scene.graph
-    s0 = float(rng.uniform(20, 60))
+    s0 = float(rng.uniform(*start))
     s_obs = s0 + float(rng.uniform(45, 80))
     route = scene.random_route(lane, s0)
     if s_obs + 40.0 > sum(g.lanes[k].length for k in route):
@@ -675,6 +692,64 @@ def blocked_lane(rng: np.random.Generator, cfg: ScenarioConfig) -> _Scene:
     scene.targets = tuple(_stalled(scene, lane, s_obs, accident=bool(rng.uniform() < 0.3)))
     _traffic_round_obstacle(scene, lane, s0, s_obs)
     return scene
+
+
+def _two_lane(rng: np.random.Generator) -> MapConfig:
+    """A straight road with one lane per direction (oncoming_overtake's)."""
+    return MapConfig(family="straight", lanes_per_direction=1, length=600.0,
+                     speed_limit=float(rng.choice([12.0, 13.0, 14.0])))
+
+
+ONCOMING_DENSITIES = {"low": (0, 1), "medium": (2, 2), "high": (3, 4)}
+"""Oncoming vehicles of oncoming_overtake that reach the ego's obstacle before the gap
+(within 60 m beyond it when the ego starts), per drawn density; after the gap (260-400 m
+beyond) come 0, 1 and 2 more."""
+
+
+@register("oncoming_overtake", 0.02, long_tail=True, abilities=("overtaking",),
+          intent=Intent(("cruise", "stop_and_go", "lane_change", "overtake")), check="pass")
+def oncoming_overtake(rng: np.random.Generator, cfg: ScenarioConfig) -> _Scene:
+    """A stalled vehicle or an accident blocks the ego's lane 45-80 m ahead on a road with
+    one lane per direction: the ego must get past it (check ``pass``) through the oncoming
+    lane, when the gap in the oncoming traffic allows (interPlan's overtakes with oncoming
+    traffic; driving-direction compliance is waived, docs/metrics.md). The oncoming traffic
+    at a drawn density (ONCOMING_DENSITIES) reaches the obstacle before one gap long
+    enough for the pass, and more comes after it. The others meet the same: the oncoming
+    traffic a vehicle stalled in its lane 70-90 m behind the ego's obstacle, passed
+    through the ego's lane behind the ego's queue, and 2-3 cars behind the ego the ego's
+    obstacle. Every expert passes by the same rule (Experts._oncoming_pass)."""
+    scene = _Scene("oncoming_overtake", "overtake", _two_lane(rng), rng, cfg)
+    g = scene.graph
+    lane = _forward(g)[0]
+    back = int(oncoming_lanes(g)[lane])
+    s0, s_obs = _ego_before_obstacle(scene, lane, "obstacle", start=(100.0, 140.0))
+    scene.targets = tuple(_stalled(scene, lane, s_obs, accident=bool(rng.uniform() < 0.3)))
+    x_obs = float(g.lanes[lane].to_xy(np.array(s_obs))[0])
+    s_back = g.lanes[back].length - x_obs  # the backward lane's s level with the obstacle
+    density = str(rng.choice(list(ONCOMING_DENSITIES)))
+    lo, hi = ONCOMING_DENSITIES[density]
+    for _ in range(int(rng.integers(lo, hi + 1))):
+        scene.put(back, s_back - float(rng.uniform(-20, 60)), "car")
+    for _ in range(list(ONCOMING_DENSITIES).index(density)):
+        scene.put(back, s_back - float(rng.uniform(260, 400)), scene.other_class())
+    _stalled(scene, back, s_back + float(rng.uniform(70, 90)), accident=False)
+    for _ in range(int(rng.integers(2, 4))):
+        scene.put(lane, s0 - float(rng.uniform(15, 50)), "car")
+    return scene
+
+
+def _oncoming_others(scene: _Scene, ego_lane: int) -> None:
+    """oncoming_overtake's situation for the others on a road with one lane per direction:
+    a vehicle stalled in the oncoming lane 50-90 m ahead of the ego with 2-4 cars 12-60 m
+    behind it, who wait for the ego to go by and then pass it through the ego's lane (kept
+    empty behind the ego by the caller)."""
+    g, rng = scene.graph, scene.rng
+    back = int(oncoming_lanes(g)[ego_lane])
+    x0 = float(g.lanes[ego_lane].to_xy(np.array(scene.spawns[0].s))[0])
+    s = g.lanes[back].length - x0 - float(rng.uniform(50, 90))
+    _stalled(scene, back, s, accident=False)
+    for _ in range(int(rng.integers(2, 5))):
+        scene.put(back, s - float(rng.uniform(12, 60)), "car")
 
 
 def _parked(scene: _Scene, lane: int, s: float, reach: float) -> int | None:
@@ -882,6 +957,88 @@ def route_lane_change(rng: np.random.Generator, cfg: ScenarioConfig) -> _Scene:
     return scene
 
 
+LANE_DROP_DISTANCE = (60.0, 110.0)
+"""How far before its lane's end lane_drop's ego starts [m]."""
+
+
+def _dropper(scene: _Scene, lane: int, s: float, t0: float, speed: float | None = None,
+             ego: bool = False) -> int | None:
+    """A vehicle at (lane, s) on a lane that ends, with a scripted change ``t0`` s in onto
+    the lane beside it and on (Event.route; the change waits for a gap, dropping back, and
+    before the lane's end); counted by sim.labels.route_changes as LANE_DROP. Returns its
+    index (None where the place is taken)."""
+    g = scene.graph
+    plan = scene.random_route(g.lanes[lane].left, s)
+    if ego:
+        j = _ego_on(scene, lane, s, speed_frac=0.8, route=[lane])
+        scene.plan_route = tuple(plan)
+    else:
+        j = scene.put(lane, s, "car", speed=speed, route=[lane])
+        if j is None:
+            return None
+    scene.events.append(Event(time=t0, vehicle=j, kind="lane_change", side=1,
+                              route=tuple(plan)))
+    scene.no_lane_change(j)
+    return j
+
+
+def _lane_drop_scene(family: str, intent: str, rng: np.random.Generator,
+                     cfg: ScenarioConfig) -> tuple[_Scene, int, int]:
+    """A scene on a lane-drop map (2-3 lanes per direction, 400 m): the scene, and the lane
+    that ends in the forward and in the backward direction."""
+    mcfg = MapConfig(family="lane_drop", lanes_per_direction=int(rng.integers(2, 4)),
+                     length=400.0, speed_limit=float(rng.choice([12.0, 13.0, 14.0, 15.0])))
+    scene = _Scene(family, intent, mcfg, rng, cfg)
+    g = scene.graph
+    drops = [ln.id for ln in g.lanes if is_lane_drop(g, ln.id)]  # each direction's outer lane
+    fwd, bwd = sorted(drops, key=lambda i: -math.cos(g.lanes[i].headings[0]))
+    return scene, fwd, bwd
+
+
+def _drop_traffic(scene: _Scene, fwd: int, bwd: int, s0: float,
+                  droppers: tuple[float, float]) -> None:
+    """Traffic round both lane drops of a lane-drop scene whose ego is at s0 (forward lanes
+    share their arclength): each lane beside a drop at a drawn density (DENSITIES) over the
+    150 m before its end; 1-3 cars on the forward drop U(``droppers``) metres from the ego
+    (at most 45 m before its end) and 2-3 on the backward drop 40-110 m before its end,
+    each changing out of it (_dropper); the random fill kept off both drops."""
+    g, rng = scene.graph, scene.rng
+    lo, hi = DENSITIES[str(rng.choice(list(DENSITIES)))]
+    for drop in (fwd, bwd):
+        end = g.lanes[drop].length
+        for _ in range(int(rng.integers(lo, hi + 1))):
+            scene.put(g.lanes[drop].left, end - float(rng.uniform(5, 150)), scene.other_class())
+    end = g.lanes[fwd].length
+    for _ in range(int(rng.integers(1, 4))):
+        s = s0 + float(rng.uniform(*droppers))
+        if s < end - 45.0:
+            _dropper(scene, fwd, s, float(rng.uniform(0.5, 3.0)))
+    b_end = g.lanes[bwd].length
+    for _ in range(int(rng.integers(2, 4))):
+        _dropper(scene, bwd, b_end - float(rng.uniform(40, 110)), float(rng.uniform(0.5, 3.0)))
+    beside = g.lanes[fwd].left
+    scene.fill(_road_lanes(g), keep_clear=lambda la, s: la in (fwd, bwd) or (
+        la == beside and abs(s - s0) < 20))
+
+
+@register("lane_drop", 0.03, long_tail=True, abilities=("merging",),
+          intent=Intent(("lane_change",), measure="lane_shift"), check="lane")
+def lane_drop(rng: np.random.Generator, cfg: ScenarioConfig) -> _Scene:
+    """The ego's lane ends (a lane drop, map family ``lane_drop``) 60-110 m ahead
+    (LANE_DROP_DISTANCE): it must change into the lane beside it, whose traffic is at a
+    drawn density (DENSITIES), before the end (check ``lane``: it ends in a lane of the
+    roadblock past the drop). Staying in lane stops at the end. The ego's expert keeps
+    its lane through the hand-over, then changes as soon as MOBIL's safety criterion
+    allows (Event.route); the planners are told the route beside it (Scenario.plan_route).
+    The others meet the same drops (_drop_traffic: cars behind and ahead of the ego in its
+    lane, and on the oncoming direction's lane that ends at the same place)."""
+    scene, fwd, bwd = _lane_drop_scene("lane_drop", "lane_change", rng, cfg)
+    s0 = scene.graph.lanes[fwd].length - float(rng.uniform(*LANE_DROP_DISTANCE))
+    _dropper(scene, fwd, s0, float(rng.uniform(2.2, 3.0)), ego=True)
+    _drop_traffic(scene, fwd, bwd, s0, (-60.0, 40.0))
+    return scene
+
+
 @register("intersection_left", 0.035, long_tail=True, abilities=("give_way",),
           intent=Intent(("turn_left",), math.pi / 2, math.radians(20)))
 def intersection_left(rng: np.random.Generator, cfg: ScenarioConfig) -> _Scene:
@@ -896,7 +1053,7 @@ def intersection_right(rng: np.random.Generator, cfg: ScenarioConfig) -> _Scene:
     return _intersection_scene("intersection_right", "turn_right", "right", rng, cfg)
 
 
-@register("intersection_straight", 0.08, abilities=("give_way",),
+@register("intersection_straight", 0.06, abilities=("give_way",),
           intent=Intent(("cruise", "stop_and_go"), 0.0, math.radians(15)))
 def intersection_straight(rng: np.random.Generator, cfg: ScenarioConfig) -> _Scene:
     """The ego crosses an uncontrolled four-way intersection straight on."""
@@ -1097,7 +1254,7 @@ ABILITIES = {a: tuple(n for n, f in CATALOGUE.items() if a in f.abilities)
 FAMILY_NAMES = ("blind_spot", "cruise", "cut_in", "follow", "hard_brake", "intersection_left",
                 "intersection_right", "intersection_straight", "lane_change", "merge",
                 "overtake", "roundabout", "uturn", "lane_weave", "blocked_lane",
-                "parked_nudge", "route_lane_change")
+                "parked_nudge", "route_lane_change", "lane_drop", "oncoming_overtake")
 """Every family in a fixed order: a family's index here is a sample's ``family`` field and
 part of eval-closed's test-scene seeds. A new family is appended, never inserted, so stored
 datasets and test scenes keep their meaning (the first 13 are the sorted names of format

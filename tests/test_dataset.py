@@ -151,9 +151,14 @@ def test_torch_dataset_and_collate(small):
 
 @pytest.fixture(scope="module")
 def cruise_scene():
-    """A logged cruise episode's history, graph, sample config and clean sample at frame 40."""
+    """A logged cruise episode's history, graph, sample config and clean sample at frame 40:
+    the first seed from 3 whose cruise scene is a busy highway (the noise statistics need
+    many agents; a road with one lane per direction holds few)."""
     cfg = ScenarioConfig(duration=8.0)
-    log = run_episode(sample_scenario(cfg, 3, "cruise"), cfg)
+    scn = next(s for s in (sample_scenario(cfg, seed, "cruise") for seed in range(3, 40))
+               if s.map.family in ("straight", "curve") and s.map.lanes_per_direction > 1
+               and len(s.classes) >= 11)
+    log = run_episode(scn, cfg)
     hist = History(log.states, log.valid, log.size, log.cls, 0.1)
     g = graph_for(log.scenario.map)
     scfg = SampleConfig()

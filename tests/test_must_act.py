@@ -134,7 +134,7 @@ def _ego_offset(scn, log):
 
 
 @pytest.mark.parametrize("family", ["blocked_lane", "overtake", "parked_nudge",
-                                    "route_lane_change"])
+                                    "route_lane_change", "lane_drop", "oncoming_overtake"])
 def test_a_dev_scene_is_solved_by_the_expert_and_failed_by_lane_following(family):
     """Real MuJoCo episodes of a dev scene: the expert ends ahead of the targets with no
     infraction; IDM (lane following, no lane change) completes no pass. The stalled
@@ -150,10 +150,14 @@ def test_a_dev_scene_is_solved_by_the_expert_and_failed_by_lane_following(family
         assert len(ref.ego_routes) == 1
         off = _ego_offset(scn, ref)
         assert np.abs(off[warm]).max() < 0.1 and 0.3 < off.max() < 1.3, off.max()
+    elif family == "oncoming_overtake":  # out into the oncoming lane and back, no change
+        assert len(ref.ego_routes) == 1
+        off = _ego_offset(scn, ref)
+        assert np.abs(off[warm]).max() < 0.1 and 1.8 < off.max() < 3.5, off.max()
     else:
         assert ref.ego_routes[-1][0] > int(np.flatnonzero(warm)[-1])  # after hand-over
     stalled = [e.vehicle for e in scn.events if e.kind == "stall"]
-    assert (family in ("blocked_lane", "parked_nudge")) == bool(stalled)
+    assert (family in ("blocked_lane", "parked_nudge", "oncoming_overtake")) == bool(stalled)
     if stalled:
         assert np.abs(ref.states[:, stalled, COL["speed"]]).max() < 0.2
         moved = np.linalg.norm(ref.states[-1, stalled, :2] - ref.states[0, stalled, :2], axis=1)
@@ -164,7 +168,7 @@ def test_a_dev_scene_is_solved_by_the_expert_and_failed_by_lane_following(family
     assert idm.scores["manoeuvre"] == 0.0 and not idm.scores["success"]
     # The data's pass counter agrees with the check on both logs.
     kind = {"blocked_lane": "pass_stalled", "overtake": "pass_slow",
-            "parked_nudge": "pass_parked"}.get(family)
+            "parked_nudge": "pass_parked", "oncoming_overtake": "pass_oncoming"}.get(family)
     g = graph_for(scn.map)
 
     def ego_passes(log):
@@ -187,7 +191,7 @@ def test_the_other_vehicles_meet_the_must_act_situations_in_other_families():
     (sim.scenarios._others_meet): on real follow scenes the others pass them, the ego (kept
     in its lane) never, and the held vehicles are read back from the scene record."""
     cfg = ScenarioConfig()
-    found = dict.fromkeys(PASS_KINDS, 0)
+    found = dict.fromkeys(set(PASS_KINDS) - {"pass_oncoming"}, 0)  # two-lane roads: below
     for k in range(6):
         scn = sample_scenario(cfg, scene_seed(7000, "follow", k), "follow")
         g = graph_for(scn.map)
@@ -302,3 +306,165 @@ def test_the_other_vehicles_make_route_lane_changes_at_two_lane_junctions():
     log = run_episode(scn, cfg)
     assert (ROUTE_CHANGE, 0) in route_changes(graph_for(scn.map), scn.to_dict(), log.states,
                                                log.valid)
+
+
+def test_lane_drop_map_ends_one_lane_per_direction():
+    """The lane-drop map: in each direction the outer lane ends halfway with no successor
+    (sim.roads.is_lane_drop), the lane beside it goes on; a map's last lanes and the merge
+    map's acceleration lane are no lane drops; one lane per direction is refused."""
+    from sim.roads import is_lane_drop
+
+    for n in (2, 3):
+        g = build_map(MapConfig(family="lane_drop", lanes_per_direction=n, length=400.0))
+        drops = [ln for ln in g.lanes if is_lane_drop(g, ln.id)]
+        assert len(drops) == 2 and {round(float(np.cos(ln.headings[0]))) for ln in drops} == {
+            -1, 1}
+        for ln in drops:
+            assert ln.right < 0 and g.lanes[ln.left].successors and ln.length == 200.0
+            end = ln.centerline[-1]
+            inward = g.lanes[g.lanes[ln.left].successors[0]].centerline[0] - ln.centerline[-1]
+            # The 30 m taper after the end is paved; straight on past it is off the road.
+            ahead = np.array([np.cos(ln.headings[-1]), np.sin(ln.headings[-1])])
+            assert g.is_drivable((end + 5.0 * ahead + 0.2 * inward)[None])[0]
+            assert not g.is_drivable((end + 40.0 * ahead)[None])[0]
+    for family in ("straight", "merge"):
+        g = build_map(MapConfig(family=family, length=200.0))
+        assert not any(is_lane_drop(g, ln.id) for ln in g.lanes)
+    with pytest.raises(ValueError, match="lanes_per_direction"):
+        build_map(MapConfig(family="lane_drop", lanes_per_direction=1))
+
+
+def test_lane_check_on_a_lane_drop_needs_the_lane_beside_it():
+    """The ``lane`` check on hand-built lane-drop runs: the ego that stops at its lane's end
+    scores 0 (and fails success), the one that moves into the lane beside it and goes on
+    past the drop scores 1."""
+    from sim.metrics import reached_next_roadblock
+    from sim.roads import is_lane_drop
+
+    g = build_map(MapConfig(family="lane_drop", lanes_per_direction=2, length=400.0))
+    drop = next(ln for ln in g.lanes if is_lane_drop(g, ln.id) and np.cos(ln.headings[0]) > 0)
+    beside = g.lanes[drop.left]
+    route = [beside.id, beside.successors[0]]
+    F = 150
+    x = 100.0 + np.minimum(np.arange(F) * 1.0, 96.0 - 0.0)  # stops 4 m before the end
+    stay = Rollout(time=np.arange(F) * 0.1, xy=np.stack([x, np.full(F, -5.25)], -1)[:, None],
+                   yaw=np.zeros((F, 1)), speed=np.full((F, 1), 5.0),
+                   valid=np.ones((F, 1), bool), size=np.array([CAR]), route=route)
+    assert reached_next_roadblock(g, stay) == 0.0
+    s = score_rollout(g, stay, check="lane")
+    assert s["manoeuvre"] == 0.0 and not s["success"]
+    x = 100.0 + np.arange(F) * 1.0
+    y = -5.25 + 3.5 * np.clip((x - 140.0) / 30.0, 0.0, 1.0)
+    moved = Rollout(time=np.arange(F) * 0.1, xy=np.stack([x, y], -1)[:, None],
+                    yaw=np.zeros((F, 1)), speed=np.full((F, 1), 10.0),
+                    valid=np.ones((F, 1), bool), size=np.array([CAR]), route=route)
+    assert reached_next_roadblock(g, moved) == 1.0
+
+
+def test_the_others_change_out_of_a_lane_that_ends_and_never_into_one():
+    """On real lane-drop scenes (the cruise family's, the ego beside the drop) the others
+    change out of the lanes that end without a contact and are counted as LANE_DROP
+    (sim.labels.route_changes); a driver in the lane beside a drop, held up by a slow car,
+    never changes into the lane that ends (MOBIL's target must go on), though it is free."""
+    from sim.labels import LANE_DROP, route_changes
+    from sim.scenarios import Scenario
+    from sim.world import Spawn
+
+    cfg = ScenarioConfig()
+    counted = 0
+    for k in range(40):
+        scn = sample_scenario(cfg, scene_seed(7000, "cruise", k), "cruise")
+        if scn.map.family != "lane_drop":
+            continue
+        log = run_episode(scn, cfg)
+        assert len(log.contacts) == 0
+        found = route_changes(graph_for(scn.map), scn.to_dict(), log.states, log.valid)
+        assert all(kind == LANE_DROP and i != 0 for kind, i in found)
+        counted += len(found)
+    assert counted >= 2
+    mcfg = MapConfig(family="lane_drop", lanes_per_direction=2, length=400.0)
+    g = graph_for(mcfg)  # the only change open to the ego is into the lane that ends
+    mid = next(ln.id for ln in g.lanes if ln.kind == "road" and np.cos(ln.headings[0]) > 0
+               and ln.right >= 0)
+    scn = Scenario("demo", "cruise", mcfg, ["car", "truck"],
+                   [Spawn(mid, 100.0, 12.0), Spawn(mid, 125.0, 4.0)],
+                   [[mid, g.lanes[mid].successors[0]], [mid, g.lanes[mid].successors[0]]],
+                   [Event(time=0.0, vehicle=1, kind="speed", speed=4.0)],
+                   {0: {"lane_change_threshold": 0.0, "politeness": 0.0},
+                    1: {"lane_change_threshold": 99.0}})
+    log = run_episode(scn, ScenarioConfig(vehicles=(2, 2), duration=12.0))
+    drop = g.lanes[mid].right
+    assert all(r[0] != drop for _, r in log.ego_routes), log.ego_routes
+
+
+def _two_lane_scene(oncoming_x: float | None):
+    """A hand-built scene on a road with one lane per direction: the ego at 10 m/s at
+    x = 20, a car stalled in its lane at x = 80, and (at ``oncoming_x``) a car coming the
+    other way at 10 m/s."""
+    from sim.scenarios import Scenario
+    from sim.world import Spawn
+
+    mcfg = MapConfig(family="straight", lanes_per_direction=1, length=400.0)
+    g = graph_for(mcfg)
+    fwd = next(ln.id for ln in g.lanes if np.cos(ln.headings[0]) > 0.5)
+    back = next(ln.id for ln in g.lanes if ln.id != fwd)
+    spawns, routes = [Spawn(fwd, 20.0, 10.0), Spawn(fwd, 80.0, 0.0)], [[fwd], [fwd]]
+    if oncoming_x is not None:
+        spawns.append(Spawn(back, 400.0 - oncoming_x, 10.0))
+        routes.append([back])
+    return Scenario("demo", "overtake", mcfg, ["car"] * len(spawns), spawns, routes,
+                    [Event(time=0.0, vehicle=1, kind="stall")], targets=(1,))
+
+
+def test_the_expert_passes_through_the_oncoming_lane_when_the_gap_allows():
+    """On a road with one lane per direction (sim.experts.oncoming_lanes: each lane's
+    oncoming lane; none on a two-lane-per-direction road), a stalled car is passed through
+    the oncoming lane: at once on an empty road, and only after the oncoming car has gone
+    by when it comes (the ego waits behind the obstacle in its lane meanwhile), with no
+    contact and no lane change; the pass is counted as pass_oncoming."""
+    from sim.experts import oncoming_lanes
+
+    g1 = build_map(MapConfig(family="straight", lanes_per_direction=1, length=200.0))
+    assert sorted(oncoming_lanes(g1).tolist()) == [0, 1]
+    g2 = build_map(MapConfig(family="straight", lanes_per_direction=2, length=200.0))
+    assert (oncoming_lanes(g2) == -1).all()
+    cfg = ScenarioConfig(vehicles=(2, 3), duration=25.0)
+    starts = {}
+    for oncoming_x in (None, 150.0):
+        scn = _two_lane_scene(oncoming_x)
+        log = run_episode(scn, cfg)
+        assert len(log.contacts) == 0 and len(log.ego_routes) == 1
+        off = _ego_offset(scn, log)
+        assert 1.8 < off.max() < 3.5 and abs(off[-1]) < 0.5, off.max()
+        starts[oncoming_x] = float(log.time[np.argmax(off > 0.3)])
+        g = graph_for(scn.map)
+        line = route_polyline(g, scn.routes[0])
+        r = Rollout(time=log.time, xy=log.states[:, :, :2], yaw=log.states[:, :, COL["yaw"]],
+                    speed=log.states[:, :, COL["speed"]], valid=log.valid, size=log.size,
+                    route=scn.routes[0])
+        assert passed(line, r, (1,)) == 1.0
+        assert ("pass_oncoming", 1, 0) in passes(g, scn.to_dict(), log.states, log.valid,
+                                                 log.size)
+        if oncoming_x is not None:  # the oncoming car had gone by before the ego pulled out
+            f = int(np.argmax(off > 0.3))
+            assert log.states[f, 2, 0] < log.states[f, 0, 0]
+    assert starts[150.0] > starts[None] + 2.0, starts
+
+
+def test_the_others_pass_through_the_oncoming_lane_on_two_lane_roads():
+    """Cruise scenes on a road with one lane per direction hold a stalled vehicle in the
+    oncoming lane whose followers pass it through the ego's lane once the ego has gone by
+    (sim.scenarios._oncoming_others): on real scenes they do, without a contact, counted as
+    pass_oncoming of the others."""
+    cfg = ScenarioConfig()
+    counted = 0
+    for k in range(30):
+        scn = sample_scenario(cfg, scene_seed(7000, "cruise", k), "cruise")
+        if scn.map.lanes_per_direction != 1:
+            continue
+        log = run_episode(scn, cfg)
+        assert len(log.contacts) == 0
+        found = passes(graph_for(scn.map), scn.to_dict(), log.states, log.valid, log.size)
+        assert all(kind == "pass_oncoming" and i != 0 for kind, _, i in found)
+        counted += len(found)
+    assert counted >= 2

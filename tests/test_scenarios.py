@@ -23,9 +23,14 @@ NORMAL = sorted(set(FAMILIES) - set(ADVERSARIAL))
 
 @pytest.mark.parametrize("family", sorted(FAMILIES))
 def test_every_family_builds_a_valid_scene(family):
+    """A seeded scene of each family holds about the configured number of vehicles; on a
+    road with one lane per direction (oncoming_overtake's, cruise's) the families draw the
+    traffic themselves, its gaps set for the pass, and leave the rest unfilled: at least 4."""
     scn = sample_scenario(CFG, 7, family)
     assert scn.family == family and scn.classes[0] == "car"
-    assert CFG.vehicles[0] - 3 <= len(scn.classes) <= CFG.vehicles[1]
+    lowest = 4 if scn.map.lanes_per_direction == 1 and scn.map.family == "straight" else (
+        CFG.vehicles[0] - 3)
+    assert lowest <= len(scn.classes) <= CFG.vehicles[1]
     g = graph_for(scn.map)
     for route in scn.routes:
         for a, b in zip(route[:-1], route[1:], strict=False):
