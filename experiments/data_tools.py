@@ -197,11 +197,14 @@ def stats_markdown(st: dict) -> str:
         for kind, c in st["must_act"].items():
             lines.append(f"| {kind} | {c['ego']} | {c['others']} | {cell(c['ratio'], 1)} |")
         lines += ["", "A pass: a vehicle that starts behind a stalled (pass_stalled), slow "
-                  "(pass_slow) or edge-parked (pass_parked) vehicle in its lane and ends "
-                  "ahead of it, drawing level with it within 60 m of the ego "
-                  "(sim.labels.passes). A route change: a lane change that the route's turn "
-                  "needs, made, and the turn entered within 60 m of the ego "
-                  "(sim.labels.route_changes)."]
+                  "(pass_slow) or edge-parked (pass_parked) vehicle in its lane, or a "
+                  "stalled one on a road with one lane per direction (pass_oncoming), and "
+                  "ends ahead of it (sim.labels.passes). A route change: a lane change that "
+                  "the route's turn needs (route_change) or out of a lane that ends "
+                  "(lane_drop), made, and the next roadblock entered "
+                  "(sim.labels.route_changes). Each counts where the vehicle is within "
+                  "60 m of the ego at that moment or in the 3 s before (a sample then "
+                  "holds it in its future)."]
     q = st["expert_quality"]
     lines += ["", f"Expert quality: {q['collision_scenes']} scenes with a collision, "
               f"{q['offroad_vehicles']} off-road vehicles, comfort held "

@@ -809,12 +809,11 @@ class Experts:
         starts one when every oncoming vehicle ahead is further than the pass's length D
         (to 6 m past the obstacle) plus what it covers in the pass's time (from the
         vehicle's speed at its comfortable acceleration) plus ``pass_margin`` (5 m for a
-        stalled one); a vehicle
-        behind one that passes may follow it out (its IDM keeps the gap); the pass ends
-        once the vehicle is 2 m past the obstacle. Updates ``self.passing`` and the
-        obstacles it may steer round (``nudgeable``); returns (N,) the sideways shift of
-        each pass (to the left: the footprints clear by ``nudge_margin``, at most one
-        lane width)."""
+        stalled one); a vehicle behind one that passes may follow it out (its IDM keeps
+        the gap); the pass ends once the vehicle is 2 m past the obstacle. Updates
+        ``self.passing`` and the obstacles it may steer round (``nudgeable``); returns (N,)
+        the sideways shift of each pass (to the left: the footprints clear by
+        ``nudge_margin``, at most one lane width)."""
         c, d = self.cfg, self.d
         rows, w = self._rows, self.graph.config.lane_width
         lane = self.paths.current_lane()
@@ -822,7 +821,8 @@ class Experts:
         # follow each other within 25 m (the two cars of an accident are one obstacle).
         j = np.argmin(key, axis=1)
         order = np.argsort(np.where(cand, ahead, np.inf), axis=1)
-        for i in np.flatnonzero(np.isfinite(key[rows, j]) & (self.passing < 0)):
+        lone = self.oncoming[lane] >= 0
+        for i in np.flatnonzero(np.isfinite(key[rows, j]) & (self.passing < 0) & lone):
             for k in order[i, 1:]:
                 if not cand[i, k] or ahead[i, k] - ahead[i, j[i]] > reach[i, k] + 25.0:
                     break
@@ -832,25 +832,24 @@ class Experts:
         done = (self.passing >= 0) & (a_ij < -(reach[rows, j] + 2.0))
         self.passing[done] = -1
         gap = a_ij - reach[rows, j]
-        held = (np.isfinite(key[rows, j]) & cand[rows, j] & ~self.nudgeable[rows, j]
-                & (self.oncoming[lane] >= 0) & (gap < c.pass_within) & (self.passing < 0)
-                & ~self.static & ~self._changing())
-        for i in np.flatnonzero(held):
-            v = max(float(self._speed[i]), 0.0)
-            dist = max(float(a_ij[i]), 0.0) + float(reach[i, j[i]]) + 6.0
-            acc = float(d.comfort_decel[i]) * 0.6
-            t_pass = (-v + math.sqrt(v * v + 2 * acc * dist)) / acc
-            rel_xy = self._xy - self._xy[i]
-            fwd = np.array([math.cos(self._yaw[i]), math.sin(self._yaw[i])])
-            along = rel_xy @ fwd
-            opposite = np.cos(self._yaw - self._yaw[i]) < -0.5
-            onc = opposite & (lane == self.oncoming[lane[i]])
-            v_k = np.maximum(self._speed, 0.0)
-            need = dist + v_k * t_pass + np.where(self.static, 5.0, c.pass_margin)
-            conflict = onc & (along > -reach[i]) & (along - reach[i] < need)
-            conflict[i] = False
-            if not conflict.any():
-                self.passing[i] = j[i]
+        h = np.flatnonzero(np.isfinite(key[rows, j]) & cand[rows, j] & ~self.nudgeable[rows, j]
+                           & lone & (gap < c.pass_within) & (self.passing < 0)
+                           & ~self.static & ~self._changing())
+        if len(h):  # the gap acceptance of every held vehicle h against every vehicle
+            v = np.maximum(self._speed[h], 0.0)
+            dist = np.maximum(a_ij[h], 0.0) + reach[h, j[h]] + 6.0
+            acc = 0.6 * d.comfort_decel[h]
+            t_pass = (np.sqrt(v * v + 2 * acc * dist) - v) / acc
+            fwd = np.stack([np.cos(self._yaw[h]), np.sin(self._yaw[h])], 1)
+            along = np.einsum("hnk,hk->hn", self._xy[None] - self._xy[h][:, None], fwd)
+            opposite = np.cos(self._yaw[None] - self._yaw[h][:, None]) < -0.5
+            onc = opposite & (lane[None] == self.oncoming[lane[h]][:, None])
+            need = (dist[:, None] + np.maximum(self._speed, 0.0)[None] * t_pass[:, None]
+                    + np.where(self.static, 5.0, c.pass_margin)[None])
+            conflict = onc & (along > -reach[h]) & (along - reach[h] < need)
+            conflict[np.arange(len(h)), h] = False
+            go = h[~conflict.any(axis=1)]
+            self.passing[go] = j[go]
         passing = self.passing >= 0
         jj = np.maximum(self.passing, 0)
         # Round every stalled vehicle from here to the last one: each clear by the margin.

@@ -740,16 +740,18 @@ def oncoming_overtake(rng: np.random.Generator, cfg: ScenarioConfig) -> _Scene:
 
 def _oncoming_others(scene: _Scene, ego_lane: int) -> None:
     """oncoming_overtake's situation for the others on a road with one lane per direction:
-    a vehicle stalled in the oncoming lane 50-90 m ahead of the ego with 2-4 cars 12-60 m
-    behind it, who wait for the ego to go by and then pass it through the ego's lane (kept
-    empty behind the ego by the caller)."""
+    a vehicle stalled in the oncoming lane D ~ U(50, 90) m ahead of the ego with 2-4 cars
+    behind it, D + U(0, 40) m back, so that they reach it about when the ego has gone by
+    and pass it through the ego's lane (kept empty behind the ego by the caller) close
+    behind the ego."""
     g, rng = scene.graph, scene.rng
     back = int(oncoming_lanes(g)[ego_lane])
     x0 = float(g.lanes[ego_lane].to_xy(np.array(scene.spawns[0].s))[0])
-    s = g.lanes[back].length - x0 - float(rng.uniform(50, 90))
+    ahead = float(rng.uniform(50, 90))
+    s = g.lanes[back].length - x0 - ahead
     _stalled(scene, back, s, accident=False)
     for _ in range(int(rng.integers(2, 5))):
-        scene.put(back, s - float(rng.uniform(12, 60)), "car")
+        scene.put(back, s - ahead - float(rng.uniform(0, 40)), "car")
 
 
 def _parked(scene: _Scene, lane: int, s: float, reach: float) -> int | None:
@@ -999,8 +1001,8 @@ def _drop_traffic(scene: _Scene, fwd: int, bwd: int, s0: float,
                   droppers: tuple[float, float]) -> None:
     """Traffic round both lane drops of a lane-drop scene whose ego is at s0 (forward lanes
     share their arclength): each lane beside a drop at a drawn density (DENSITIES) over the
-    150 m before its end; 1-3 cars on the forward drop U(``droppers``) metres from the ego
-    (at most 45 m before its end) and 2-3 on the backward drop 40-110 m before its end,
+    150 m before its end; 2-4 cars on the forward drop U(``droppers``) metres from the ego
+    (at most 45 m before its end) and 3-4 on the backward drop 40-110 m before its end,
     each changing out of it (_dropper); the random fill kept off both drops."""
     g, rng = scene.graph, scene.rng
     lo, hi = DENSITIES[str(rng.choice(list(DENSITIES)))]
@@ -1009,12 +1011,12 @@ def _drop_traffic(scene: _Scene, fwd: int, bwd: int, s0: float,
         for _ in range(int(rng.integers(lo, hi + 1))):
             scene.put(g.lanes[drop].left, end - float(rng.uniform(5, 150)), scene.other_class())
     end = g.lanes[fwd].length
-    for _ in range(int(rng.integers(1, 4))):
+    for _ in range(int(rng.integers(2, 5))):
         s = s0 + float(rng.uniform(*droppers))
         if s < end - 45.0:
             _dropper(scene, fwd, s, float(rng.uniform(0.5, 3.0)))
     b_end = g.lanes[bwd].length
-    for _ in range(int(rng.integers(2, 4))):
+    for _ in range(int(rng.integers(3, 5))):
         _dropper(scene, bwd, b_end - float(rng.uniform(40, 110)), float(rng.uniform(0.5, 3.0)))
     beside = g.lanes[fwd].left
     scene.fill(_road_lanes(g), keep_clear=lambda la, s: la in (fwd, bwd) or (
