@@ -12,7 +12,9 @@ successors only), so PDM-Closed changes lanes only by its ±1 m offsets. ``pdm_c
 lanes`` is this project's earlier variant: given a road-level route it proposes along the
 centreline of every lane of the ego's roadblock at every plan, so it chooses its own lane
 changes. The lane follower is the same code with one proposal (no offset, the full target
-speed) and no scoring.
+speed) and no scoring. A path along a lane that ends (a lane drop, sim.roads.is_lane_drop)
+has speed limit 0 from half the ego's length and a metre before the end: IDM stops there,
+as a lane follower with no lane beyond it would.
 """
 
 from __future__ import annotations
