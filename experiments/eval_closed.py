@@ -88,8 +88,9 @@ class EvalClosedConfig:
     """What is evaluated closed-loop, on which scenes."""
 
     planners: tuple[str, ...] = ("expert", "pdm_closed", "idm", "constant_velocity")
-    """Rule-based planner names (expert, pdm_closed, idm, constant_velocity) or model
-    checkpoints (fump train's best.pt; ``best.pt+pdm``: its modes chosen by the PDM score)."""
+    """Rule-based planner names (expert, pdm_closed, pdm_closed_all_lanes, idm,
+    constant_velocity) or model checkpoints (fump train's last.pt, which the studies and the
+    protocol evaluate, or best.pt; ``last.pt+pdm``: its modes chosen by the PDM score)."""
     splits: tuple[str, ...] = ("held_out", "long_tail", "adversarial", "must_act")
     """Scenario splits driven: held_out, long_tail, adversarial, must_act (SPLITS)."""
     episodes: int = 2

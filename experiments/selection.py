@@ -1,12 +1,13 @@
 """Closed-loop model selection: score a model on a small fixed set of training scenes.
 
 Open-loop validation L2 cannot pick checkpoints for driving (it moved the other way as
-closed-loop driving improved, FACTS.md), so ``fump train --set select_every=N`` drives a
-few scenes of the dataset's *training* split (rebuilt from the generator config stored in
-its manifest, never the closed-loop test roots) through planner -> MPC -> MuJoCo every N
-steps and keeps ``best.pt`` by the mean PDMS there. The scenes are chosen once, one per
-family in the order of the training scenes (non-adversarial families first), and their
-expert reference runs are computed once and reused.
+closed-loop driving improved: docs/results.md, the notes before 2026-12-18), so
+``fump train --set select_every=N`` drives a few scenes of the dataset's *training* split
+(rebuilt from the generator config stored in its manifest, never the closed-loop test
+roots) through planner -> MPC -> MuJoCo every N steps and keeps ``best.pt`` by the mean
+PDMS there. The scenes are chosen once, one per family in the order of the training scenes
+(non-adversarial families first), and their expert reference runs are computed once and
+reused.
 """
 
 from __future__ import annotations

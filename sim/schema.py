@@ -101,7 +101,7 @@ SAMPLE = {
 
 META = {
     "scene": Field((), "int32", "-", "scene index in its dataset"),
-    "family": Field((), "int8", "-", "scenario family index (sorted family names)"),
+    "family": Field((), "int8", "-", "scenario family index (sim.scenarios.FAMILY_NAMES)"),
     "agent_label": Field(("A",), "int8", "-", "manoeuvre per agent over the window (-1 pad)"),
     "agent_id": Field(("A",), "int16", "-", "vehicle index in the scene (-1 pad)"),
     "time": Field((), "float32", "s", "sample time in the episode"),

@@ -8,7 +8,8 @@ Wheel geometry was chosen by measurement (``tests/test_vehicle.py`` and ``fump b
 spheres give one contact each and, under MuJoCo's pyramidal friction cone, almost no tyre slip
 below the friction limit, so steady cornering follows the kinematic bicycle L / tan(delta) to
 well under 1 % (measured 0.0-0.3 % at 5 m/s, delta 0.1-0.35 rad) while costing about half of
-a cylinder's two contacts (FACTS.md: 9,400 vs 4,875 steps/s for 10 cars at 5 ms). Above
+a cylinder's two contacts (9,400 vs 4,875 steps/s for 10 cars at 5 ms, `fump bench sim`
+on the 2-core machine). Above
 v^2 / R = mu * g the contact saturates and the car slides wide, which the tests show.
 """
 

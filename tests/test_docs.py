@@ -72,11 +72,13 @@ def test_cli_reference_is_the_parsers_help():
 
 
 def test_code_cites_the_in_repository_design_and_metrics():
-    """Docstrings cite docs/design.md and docs/metrics.md, which a clone has."""
+    """Docstrings cite docs/design.md, docs/metrics.md and docs/results.md, which a clone
+    has, never the founding drafts beside the repository (DESIGN, METRICS, FACTS, STYLE)."""
     bad = []
     for pkg in PACKAGES:
         for f in (ROOT / pkg).rglob("*.py"):
             text = f.read_text()
-            for m in re.finditer(r"(?<![/\w])(DESIGN|METRICS)\.md|" + re.escape(OUTSIDE), text):
+            for m in re.finditer(r"(?<![/\w])(DESIGN|METRICS|FACTS|STYLE)\.md|"
+                                 + re.escape(OUTSIDE), text):
                 bad.append(f"{f.relative_to(ROOT)}: {m.group(0)}")
     assert not bad, bad

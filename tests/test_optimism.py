@@ -3,6 +3,7 @@ are the protocol's findings, its dev subsets are the scenes they claim to be, an
 to read test scenes before the findings or a subset that leaves nothing."""
 from __future__ import annotations
 
+import functools
 import json
 import shutil
 from pathlib import Path
@@ -12,8 +13,15 @@ import pytest
 from experiments.optimism import subsets, summarise
 
 RESULTS = Path(__file__).resolve().parents[1] / "results" / "final-v1"
-needs_findings = pytest.mark.skipif(not (RESULTS / "findings.json").exists(),
-                                    reason="final-v1 has no findings yet")
+
+
+def needs_findings(fn):
+    """final-v1 is a sealed, committed record: a test that reads its findings fails (it
+    does not skip) when the file is gone."""
+    def wrapped(*args, **kwargs):
+        assert (RESULTS / "findings.json").exists(), f"{RESULTS}/findings.json is missing"
+        return fn(*args, **kwargs)
+    return functools.wraps(fn)(wrapped)
 
 
 @needs_findings
