@@ -23,7 +23,7 @@ run: setup
 	$(VENV)/bin/fump study --preset quick
 
 test: setup
-	$(PY) -m pytest -n 2  # two processes (pytest-xdist): 5.5 min instead of 10 here
+	$(PY) -m pytest -n 2  # two processes (pytest-xdist): about half the time of one
 
 lint: setup
 	$(VENV)/bin/ruff check .
