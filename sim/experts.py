@@ -26,8 +26,13 @@ array operations over vehicles and vehicle pairs (no per-vehicle Python loop on 
   an obstacle reaching only partly into the lane (a parked vehicle) is *nudged* round
   instead: the vehicle shifts its path sideways just enough to clear it by
   ``ExpertConfig.nudge_margin`` (at most ``max_nudge``, within the lane or across its
-  marking), and the obstacle stops being its leader once its footprint is clear.
-  Without an obstacle in the scene none of this acts.
+  marking), and the obstacle stops being its leader once its footprint is clear. On a
+  road with one lane per direction a stalled vehicle that no nudge clears is passed
+  through the oncoming lane once the gap to the oncoming traffic allows
+  (``Experts._oncoming_pass``). Without an obstacle in the scene none of this acts;
+- **lane drops** (sim.roads.is_lane_drop): a vehicle beside a lane that ends lets in the
+  nearest vehicle of that lane near its end (``Experts._zipper``), and MOBIL never changes
+  into such a lane by choice; elsewhere neither acts.
 
 Commands are ``(steer, accel)`` for :class:`sim.vehicle.LowLevelController`; what the
 vehicles do is what MuJoCo makes of them.
