@@ -1,4 +1,7 @@
-"""The Gymnasium environment over the closed loop: API check, determinism, bad actions."""
+"""The Gymnasium and dm_env environments over the closed loop: API checks, determinism,
+bad actions."""
+
+import unittest
 
 import numpy as np
 import pytest
@@ -98,3 +101,39 @@ def test_multi_agent_env_passes_pettingzoos_parallel_api_test():
         env.step({"vehicle_99": np.zeros(2)})
     obs, rew, term, trunc, _ = env.step({a: np.array([0.0, 0.0]) for a in env.agents})
     assert set(rew) == set(obs) and all(np.isfinite(r) for r in rew.values())
+
+
+dm_env = pytest.importorskip("dm_env")
+from dm_env import test_utils  # noqa: E402
+
+
+class TestDmDriveEnv(test_utils.EnvironmentTestMixin, unittest.TestCase):
+    """The closed loop as a dm_env.Environment (dm-control's interface) passes dm_env's own
+    contract tests: specs, reset, step on a fresh env, FIRST only after LAST; the mixin's
+    action (every pose at the action spec's minimum) ends episodes by leaving the road."""
+
+    def make_object_under_test(self):
+        from experiments.runtime.env import dm_drive_env
+
+        return dm_drive_env("plan", family="cruise", config=SHORT, seed=3)
+
+
+def test_dm_env_steps_are_the_gymnasium_steps():
+    """The dm_env adapter's transitions carry the Gymnasium env's observations and rewards
+    for the same seed and actions, and its termination has discount 0."""
+    from experiments.runtime.env import dm_drive_env
+
+    actions = [np.array([0.0, 0.3])] * 3
+    dm = dm_drive_env("control", family="cruise", config=SHORT, seed=11)
+    first = dm.reset()
+    assert first.first() and first.reward is None
+    gym_env = DriveEnv("control", family="cruise", config=SHORT)
+    obs, _ = gym_env.reset(seed=11)
+    assert np.array_equal(first.observation["agent_hist"], obs["agent_hist"])
+    for a in actions:
+        ts = dm.step(a)
+        obs, r, term, trunc, _ = gym_env.step(a)
+        assert ts.reward == r and np.array_equal(ts.observation["agent_hist"], obs["agent_hist"])
+        assert ts.discount == (0.0 if term else 1.0)
+    dm.close()
+    gym_env.close()

@@ -1,7 +1,10 @@
-"""Gymnasium and PettingZoo environments over the closed loop.
+"""Gymnasium, dm_env and PettingZoo environments over the closed loop.
 
 ``fump/Drive-v0`` (Gymnasium): the ego is the agent, the other vehicles are the reactive
-expert drivers; ``MultiDrive`` (PettingZoo, parallel API): every vehicle is an agent. Both
+expert drivers; ``DmDriveEnv``: the same environment as a ``dm_env.Environment`` (the
+interface of dm-control, which the project pins; its specs are the Gymnasium spaces'
+bounds, its steps the same steps); ``MultiDrive`` (PettingZoo, parallel API): every vehicle
+is an agent. All
 drive :func:`experiments.runtime.closed_loop.episode_steps`, the one closed-loop simulation loop, so
 an environment step is exactly a closed-loop replanning step (``ClosedLoopConfig.replan_hz``,
 default 2 Hz; up to the 10 Hz log rate).
@@ -220,6 +223,66 @@ class DriveEnv(gym.Env if gym is not None else object):
         if self.episode is not None:
             self.episode.close()
             self.episode = None
+
+
+def _dm_spec(box, name: str):
+    """The dm_env spec of a Gymnasium Box (bounded where the Box is)."""
+    from dm_env import specs
+
+    if np.isfinite(box.low).all() and np.isfinite(box.high).all():
+        return specs.BoundedArray(box.shape, box.dtype, box.low, box.high, name=name)
+    return specs.Array(box.shape, box.dtype, name=name)
+
+
+class DmDriveEnv:
+    """:class:`DriveEnv` as a ``dm_env.Environment`` (dm-control's interface; it passes
+    ``dm_env.test_utils.EnvironmentTestMixin``). The observation is the same dict of
+    arrays, the action the same plan or command; a termination (collision, off-road, goal)
+    ends with discount 0, the time limit with discount 1 (a truncation). ``reset`` draws
+    the next scene from the env's generator seeded by ``seed``; a step after the last one,
+    or on a fresh environment, starts the next episode (dm_env's contract).
+
+    Built by :func:`dm_drive_env` so that importing this module needs no dm_env."""
+
+
+def dm_drive_env(action_mode: str = "plan", family: str | None = None,
+                 config: ClosedLoopConfig | None = None, seed: int = 0):
+    """A :class:`DmDriveEnv` (a ``dm_env.Environment`` subclass made here, as dm_env is
+    imported only when one is asked for)."""
+    import dm_env
+
+    class _Env(dm_env.Environment, DmDriveEnv):
+        def __init__(self) -> None:
+            self.gym = DriveEnv(action_mode, family, config)
+            self._seed: int | None = seed
+            self._fresh = True
+
+        def reset(self) -> dm_env.TimeStep:
+            obs, _ = self.gym.reset(seed=self._seed)
+            self._seed = None  # later resets go on with the seeded generator
+            self._fresh = False
+            return dm_env.restart(obs)
+
+        def step(self, action) -> dm_env.TimeStep:
+            if self._fresh:
+                return self.reset()
+            obs, reward, term, trunc, _ = self.gym.step(action)
+            if term or trunc:
+                self._fresh = True
+                return (dm_env.termination(reward, obs) if term else
+                        dm_env.truncation(reward, obs))
+            return dm_env.transition(reward, obs)
+
+        def observation_spec(self):
+            return {k: _dm_spec(b, k) for k, b in self.gym.observation_space.spaces.items()}
+
+        def action_spec(self):
+            return _dm_spec(self.gym.action_space, "action")
+
+        def close(self) -> None:
+            self.gym.close()
+
+    return _Env()
 
 
 try:
