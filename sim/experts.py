@@ -735,8 +735,7 @@ class Experts:
         if not side.any():
             return
         ahead = rel.along - np.diag(rel.along)[:, None]
-        end = np.min(np.where(p.lane_s1 > p.progress()[:, None], p.lane_s1, np.inf), axis=1)
-        to_end = end - p.progress()  # the lane beside ends where this vehicle's lane does
+        to_end = self._lane_end()  # the lane beside ends where this vehicle's lane does
         g = ahead - (self.length[:, None] + self.length[None, :]) / 2
         cand = ((side[:, None] != 0) & (np.abs(rel.lat - side[:, None] * w) < w / 2)
                 & rel.same_dir & rel.in_window & ~self._eye & (g > 0.5)

@@ -963,8 +963,7 @@ LANE_DROP_DISTANCE = (60.0, 110.0)
 """How far before its lane's end lane_drop's ego starts [m]."""
 
 
-def _dropper(scene: _Scene, lane: int, s: float, t0: float, speed: float | None = None,
-             ego: bool = False) -> int | None:
+def _dropper(scene: _Scene, lane: int, s: float, t0: float, ego: bool = False) -> int | None:
     """A vehicle at (lane, s) on a lane that ends, with a scripted change ``t0`` s in onto
     the lane beside it and on (Event.route; the change waits for a gap, dropping back, and
     before the lane's end); counted by sim.labels.route_changes as LANE_DROP. Returns its
@@ -975,7 +974,7 @@ def _dropper(scene: _Scene, lane: int, s: float, t0: float, speed: float | None 
         j = _ego_on(scene, lane, s, speed_frac=0.8, route=[lane])
         scene.plan_route = tuple(plan)
     else:
-        j = scene.put(lane, s, "car", speed=speed, route=[lane])
+        j = scene.put(lane, s, "car", route=[lane])
         if j is None:
             return None
     scene.events.append(Event(time=t0, vehicle=j, kind="lane_change", side=1,
