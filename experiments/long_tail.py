@@ -30,7 +30,7 @@ class TailConfig:
     """How the closed loop's long-tail clusters are found (the open-loop split has its own
     fields, EvalOpenConfig's ``lt_clusters`` and ``optics_*``). The defaults were chosen on
     the dev scenes (root 7000, 10 per held-out family; tail data: 300 scenes of the default
-    mix; docs/results.md, 2026-12-24, the long-tail entry): the 4 smallest of 5 clusters at
+    mix; docs/results/2026-12-24-later.md): the 4 smallest of 5 clusters at
     eps 1 m, min_samples 20 hold 18 % of the scenes (U-turns, roundabouts, left turns)."""
 
     clusters: int = 4

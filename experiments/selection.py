@@ -1,7 +1,7 @@
 """Closed-loop model selection: score a model on a small fixed set of training scenes.
 
 Open-loop validation L2 cannot pick checkpoints for driving (it moved the other way as
-closed-loop driving improved: docs/results.md, the notes before 2026-12-18), so
+closed-loop driving improved: docs/results/before-2026-12-18.md), so
 ``fump train --set select_every=N`` drives a few scenes of the dataset's *training* split
 (rebuilt from the generator config stored in its manifest, never the closed-loop test
 roots) through planner -> MPC -> MuJoCo every N steps and keeps ``best.pt`` by the mean

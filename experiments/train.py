@@ -99,8 +99,8 @@ class TrainConfig:
     """Heading of a perturbation, uniform in +- this [rad]."""
     perturb_recover: float = 1.5
     """The perturbed ego's target is back on the expert path after this long [s] (a 3 s
-    recovery does not survive 2 Hz receding-horizon execution: docs/results.md,
-    "Recovery" in the notes before 2026-12-18)."""
+    recovery does not survive 2 Hz receding-horizon execution:
+    docs/results/before-2026-12-18.md, "Recovery")."""
     select_every: int = 0
     """Steps between closed-loop selection rounds (a multiple of val_every; 0: off, best.pt
     by validation L2)."""

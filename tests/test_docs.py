@@ -1,5 +1,6 @@
 """The README and docs/: links that resolve inside the repository, a command reference that
-is the parser's own --help, and a README short enough to be read."""
+is the parser's own --help, a README short enough to be read, and a record whose index
+names every entry."""
 from __future__ import annotations
 
 import re
@@ -8,7 +9,10 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md")),
+        *sorted((ROOT / "docs" / "results").glob("*.md"))]
+RECORD = ROOT / "docs" / "results.md"
+ENTRIES = ROOT / "docs" / "results"
 LINK = re.compile(r"\]\(([^)\s]+)\)")
 PACKAGES = ("sim", "models", "planners", "mpc", "experiments", "tests")
 OUTSIDE = "../" + "shared"
@@ -38,7 +42,7 @@ def test_relative_links_resolve_inside_the_repository(doc: Path):
 @pytest.mark.parametrize("doc", DOCS, ids=lambda p: p.name)
 def test_no_path_outside_the_repository_and_no_first_person(doc: Path):
     text = doc.read_text()
-    assert OUTSIDE not in text and "](../" not in text, f"{doc.name} points outside"
+    assert OUTSIDE not in text, f"{doc.name} points outside"
     first = re.findall(r"(?<![`\w])(I|I've|I'm|my|we|our|We|Our)(?![`\w'])", text)
     assert not first, f"{doc.name}: first person {sorted(set(first))}"
 
@@ -50,10 +54,57 @@ def test_the_link_check_catches_a_dead_link(tmp_path):
     assert not (doc.parent / "design.md").exists()
 
 
+def long_prose_lines(text: str, width: int = 100) -> list[str]:
+    """Lines of prose longer than `width` characters: tables (lines that start with `|`)
+    and fenced code blocks aside."""
+    out, code = [], False
+    for line in text.splitlines():
+        if line.startswith("```"):
+            code = not code
+        elif not code and not line.startswith("|") and len(line) > width:
+            out.append(line)
+    return out
+
+
 def test_readme_is_for_users():
     text = (ROOT / "README.md").read_text()
     assert len(text.splitlines()) <= 250
     assert "runs/guard/" not in text and "session" not in text
+    assert long_prose_lines(text) == []
+
+
+def test_the_prose_line_check_skips_tables_and_code():
+    long = "x" * 101
+    assert long_prose_lines(f"short\n{long}\n") == [long]
+    assert long_prose_lines(f"| {long} |\n```\n{long}\n```\n") == []
+
+
+def index_rows(text: str) -> list[list[str]]:
+    rows = [[c.strip() for c in line.strip().strip("|").split("|")]
+            for line in text.splitlines() if line.startswith("| [")]
+    return rows
+
+
+def test_the_record_is_an_index_over_one_file_per_entry():
+    """docs/results.md lists every file of docs/results/ once, newest first, each row with
+    its question, split and status (standing, superseded by a named entry, or historical);
+    each entry links back to the index, and the README links the standing answer's entry."""
+    rows = index_rows(RECORD.read_text())
+    linked = [re.search(r"\]\(results/([^)]+)\)", r[0]).group(1) for r in rows]
+    assert sorted(linked) == sorted(p.name for p in ENTRIES.glob("*.md"))
+    assert len(set(linked)) == len(linked)
+    dated = [n[:10] for n in linked if n[0].isdigit()]
+    assert dated == sorted(dated, reverse=True)
+    for row, name in zip(rows, linked):
+        assert len(row) == 4 and all(row), f"index row of {name} lacks a column"
+        status = row[3].strip("*")
+        assert status.startswith(("standing", "superseded by [", "partly superseded",
+                                  "historical")), f"{name}: status {row[3]!r}"
+        entry = (ENTRIES / name).read_text().splitlines()
+        assert entry[0].startswith("# ") and "](../results.md)" in entry[2], name
+    answer = [n for r, n in zip(rows, linked) if "the answer" in r[3]]
+    assert len(answer) == 1
+    assert f"](docs/results/{answer[0]})" in (ROOT / "README.md").read_text()
 
 
 def test_cli_reference_is_the_parsers_help():

@@ -494,9 +494,9 @@ def test_each_variant_overfits_32_samples(variant):
         # (best mode 0.096 m) but its scores pick the best mode on 47 % of the samples, so
         # the scored plan is 0.302 m, after 800 steps and after 1200 alike; at init seeds 1
         # and 2 it passes, and on the machines of earlier runs it passed. The cause is the
-        # mode-classification plateau of every variant (docs/results.md, "The plan scorer
-        # learns late"): the scores stay uniform for most of training and escape at a chaotic step,
-        # here too late. The fit check above still holds it, and so does a bound at the
+        # mode-classification plateau of every variant (docs/results/before-2026-12-18.md,
+        # "The plan scorer learns late"): the scores stay uniform for most of training and
+        # escape at a chaotic step, here too late. The fit check above still holds it, and so does a bound at the
         # measured scored plan: a regression beyond it fails instead of reading XFAIL.
         assert l2 < 0.4, f"ump_ecsa: scored plan {l2:.3f} m, beyond the plateau's 0.302 m"
         pytest.xfail(f"ump_ecsa: scored plan {l2:.3f} m, best mode {fit:.3f} m (known: "

@@ -115,11 +115,11 @@ def test_the_committed_protocol_units_are_one_run_of_the_committed_protocol():
             assert per_planner and all(len(s) == scenes for s in per_planner.values()), (
                 name, cond)
     commit = next(iter(units.values()))["provenance"]["commit"]
-    readme = (ROOT / "README.md").read_text()
+    readme = " ".join((ROOT / "README.md").read_text().split())  # prose, however wrapped
     assert f"at commit `{commit[:7]}`" in readme
     every = len(protocol_units(cfg))
     count = (f"all {every} units" if len(units) == every else f"({len(units)} of {every} so")
-    assert count in " ".join(readme.split())
+    assert count in readme
     assert f"add --detach <worktree> {commit[:7]}" in (ROOT / "results" / "README.md").read_text()
 
 
@@ -165,7 +165,8 @@ def test_the_readme_test_results_are_the_protocol_findings(tmp_path):
         return
     found = json.loads((folder / "findings.json").read_text())
     section = readme.split("### Test results", 1)[1].split("\n## ", 1)[0]
-    assert found["findings"] in " ".join(section.split())
+    quoted = section.replace("\n> ", "\n")  # the paragraph is a blockquote, wrapped
+    assert found["findings"] in " ".join(quoted.split())
     assert results_tables(found) in section
 
 
