@@ -56,13 +56,13 @@ _NUMBER = {"int": int, "float": float}
 def _field(p: argparse.ArgumentParser, flag: str, where: str, path: str, **kw) -> None:
     """A flag that sets config field ``path`` (dotted) of the dataclass ``where``
     (``"module:Class"``). Its type and its help come from the field's annotation and
-    docstring (experiments.config.field_source, read without importing the module); a
+    docstring (experiments.kit.config.field_source, read without importing the module); a
     tuple field repeats the flag, a bool one is a switch. Left out, the field keeps the
     config's value (``--config``, ``--set``, the preset)."""
     import ast
     import re
 
-    from experiments.config import field_source
+    from experiments.kit.config import field_source
 
     ann, doc, default = field_source(where, path)
     doc = re.sub(r":\w+:`([^`]*)`", r"\1", doc).replace("``", "")
@@ -144,62 +144,63 @@ class Command:
     """The exit code from the result (default 0)."""
 
 
-DEMO, GENERATE = "experiments.demo:DemoConfig", "experiments.generate:GenerateConfig"
-EVAL_CLOSED, ROBUSTNESS = ("experiments.eval_closed:EvalClosedConfig",
-                           "experiments.robustness:RobustnessConfig")
+DEMO, GENERATE = "experiments.stages.demo:DemoConfig", "experiments.stages.generate:GenerateConfig"
+EVAL_CLOSED, ROBUSTNESS = ("experiments.stages.eval_closed:EvalClosedConfig",
+                           "experiments.studies.robustness:RobustnessConfig")
 
 COMMANDS = (
     Command(
         "demo", "drive a dozen vehicles on a procedural map, headless",
-        run="experiments.demo:run_demo", config=DEMO,
+        run="experiments.stages.demo:run_demo", config=DEMO,
         fields=(("--family", "map.family",
                  {"help": "map family (straight, curve, intersection, roundabout, merge, "
                           "uturn)"}),
                 ("--vehicles", "vehicles"), ("--seed", "seed")),
         out="runs/demo-{cfg.map.family}-seed{cfg.seed}", out_help="run folder",
-        text="experiments.demo:summary_text",
+        text="experiments.stages.demo:summary_text",
         wrote="topdown.png, summary.json, config.toml, states.npy",
         example="fump demo --family intersection --vehicles 12 --seed 3 "
                 "--out runs/demo-intersection"),
     Command(
         "sysid", "identify the MPC model's parameters from MuJoCo runs",
-        run="experiments.sysid:main", options=(),
+        run="experiments.stages.sysid:main", options=(),
         args=(("--vehicle", {"default": "car", "help": "vehicle class"}),),
-        out="experiments.sysid:default_out",
+        out="experiments.stages.sysid:default_out",
         out_help="output JSON (default runs/sysid/<vehicle>.json; the MPC's own parameters "
                  "are mpc/params/<vehicle>.json)",
-        text="experiments.sysid:summary_text", example="fump sysid --vehicle car"),
+        text="experiments.stages.sysid:summary_text", example="fump sysid --vehicle car"),
     Command(
         "generate", "simulate expert scenes and write the demonstration dataset (resumable)",
-        run="experiments.generate:generate", config=GENERATE,
-        load="experiments.generate:load_generate",
+        run="experiments.stages.generate:generate", config=GENERATE,
+        load="experiments.stages.generate:load_generate",
         fields=(("--scenes", "scenes"), ("--seed", "seed")),
-        out="experiments.generate:default_out", out_help="dataset folder (rerun to resume)",
+        out="experiments.stages.generate:default_out", out_help="dataset folder (rerun to resume)",
         options=("config", "workers", "quiet", "backend"),
-        text="experiments.generate:summary_text",
+        text="experiments.stages.generate:summary_text",
         wrote="manifest.json, config.json, shard-*.npz",
         example="fump generate --scenes 200 --workers 2 --out data/demos"),
     Command(
         "data", "dataset statistics and plots (stats), expert quality over seeded episodes "
                 "of every family (quality)",
-        run="experiments.data_tools:run_data", config="experiments.data_tools:QualityConfig",
+        run="experiments.stages.data_tools:run_data",
+        config="experiments.stages.data_tools:QualityConfig",
         args=(("action", {"choices": ["stats", "quality"], "help": "what to compute"}),
               ("dataset", {"type": Path, "nargs": "?", "default": None,
                            "help": "dataset folder (stats)"})),
         fields=(("--episodes", "episodes"),),
-        out="experiments.data_tools:default_out", out_help="output folder",
-        text="experiments.data_tools:summary_text",
+        out="experiments.stages.data_tools:default_out", out_help="output folder",
+        text="experiments.stages.data_tools:summary_text",
         wrote="stats.json, stats.md, gallery.png, ego_futures.png, manoeuvres.png, "
               "quality.json, quality.md, config.toml",
         example="fump data stats data/demos"),
     Command(
         "train", "train a model variant on a generated dataset (resumable: rerun with the "
                  "same --out)",
-        run="experiments.train:train", config="experiments.train:TrainConfig",
+        run="experiments.stages.train:train", config="experiments.stages.train:TrainConfig",
         fields=(("--variant", "model.variant"), ("--data", "data"), ("--steps", "steps"),
                 ("--seed", "seed"), ("--device", "device")),
         out="runs/train-{cfg.model.variant}-seed{cfg.seed}", out_help="run folder",
-        text="experiments.train:summary_text",
+        text="experiments.stages.train:summary_text",
         wrote="last.pt, best.pt, metrics.csv, loss_curve.png, summary.json, config.toml",
         example="fump train --variant fump --data data/demos --steps 1500 --out runs/fump\n"
                 "  torchrun --standalone --nproc_per_node 2 -m experiments.cli train "
@@ -207,26 +208,28 @@ COMMANDS = (
     Command(
         "eval-open", "open-loop tables (L2, collisions, motion, LT split, CEGR) of "
                      "checkpoints and rule-based planners",
-        run="experiments.eval_open:run_eval_open", config="experiments.eval_open:EvalOpenConfig",
+        run="experiments.stages.eval_open:run_eval_open",
+        config="experiments.stages.eval_open:EvalOpenConfig",
         fields=(("checkpoints", "checkpoints", {"type": Path, "help": "model checkpoints"}),
                 ("--data", "data"), ("--device", "device")),
-        out="experiments.eval_open:default_out", out_help="output folder",
-        text="experiments.eval_open:markdown", wrote="eval_open.json, eval_open.md, config.toml",
+        out="experiments.stages.eval_open:default_out", out_help="output folder",
+        text="experiments.stages.eval_open:markdown",
+        wrote="eval_open.json, eval_open.md, config.toml",
         example="fump eval-open runs/*/last.pt --data data/demos --out runs/eval-open"),
     Command(
         "probe", "lateral-response probe of checkpoints: restoring fraction of a lateral "
                  "shift, yaw-rate bump response",
-        run="experiments.probe:run_probe", config="experiments.probe:ProbeConfig",
+        run="experiments.stages.probe:run_probe", config="experiments.stages.probe:ProbeConfig",
         fields=(("checkpoints", "checkpoints", {"type": Path, "help": "model checkpoints"}),
                 ("--data", "data"), ("--samples", "samples"),
                 ("--shift", "shift"), ("--yaw-rate", "yaw_rate"), ("--device", "device")),
         out="runs/probe", out_help="output folder", options=("config",),
-        text="experiments.probe:markdown", wrote="probe.json, probe.md",
+        text="experiments.stages.probe:markdown", wrote="probe.json, probe.md",
         example="fump probe runs/fump/last.pt --data data/demos"),
     Command(
         "eval-closed", "closed loop: planners -> tracking MPC -> MuJoCo among expert "
                        "traffic, PDMS / DS / success (resumable)",
-        run="experiments.eval_closed:run_eval_closed", config=EVAL_CLOSED,
+        run="experiments.stages.eval_closed:run_eval_closed", config=EVAL_CLOSED,
         fields=(("--planner", "planners"), ("--scenarios", "splits"),
                 ("--episodes", "episodes"), ("--seed", "seed"),
                 ("--tracker", "closed_loop.tracker"), ("--mode", "closed_loop.mode"),
@@ -234,7 +237,7 @@ COMMANDS = (
                 ("--tail-data", "tail_data")),
         out="runs/eval-closed-seed{cfg.seed}-n{cfg.episodes}",
         options=("config", "workers", "quiet", "backend"),
-        text="experiments.eval_closed:markdown",
+        text="experiments.stages.eval_closed:markdown",
         wrote="eval_closed.json, eval_closed.md, eval_closed.png, episodes/*.json, "
               "config.toml, *.gif",
         example="fump eval-closed --planner pdm_closed --planner runs/fump/last.pt "
@@ -242,12 +245,12 @@ COMMANDS = (
     Command(
         "robustness", "noise-injection study: every planner under perception and physics "
                       "noises at three severities, closed and open loop, RCE (resumable)",
-        run="experiments.robustness:run_robustness", config=ROBUSTNESS,
+        run="experiments.studies.robustness:run_robustness", config=ROBUSTNESS,
         fields=(("--planner", "planners"), ("--noise", "noises"), ("--levels", "levels"),
                 ("--scenarios", "splits"), ("--episodes", "episodes"), ("--data", "data"),
                 ("--open-scenes", "open_scenes"), ("--open-only", "open_only")),
         out="runs/robustness-n{cfg.episodes}", options=("config", "workers", "quiet"),
-        text="experiments.robustness:markdown",
+        text="experiments.studies.robustness:markdown",
         wrote="robustness.json, robustness.md, robustness.png, robustness-open.png, "
               "config.toml, closed/*-*/",
         example="fump robustness --planner pdm_closed --planner runs/fump/last.pt "
@@ -255,21 +258,21 @@ COMMANDS = (
     Command(
         "sweep", "one training recipe over a grid of config values: train every cell, "
                  "drive them all, one table (resumable)",
-        run="experiments.sweep:run_sweep", config="experiments.sweep:SweepConfig",
-        load="experiments.sweep:load_sweep",
+        run="experiments.studies.sweep:run_sweep", config="experiments.studies.sweep:SweepConfig",
+        load="experiments.studies.sweep:load_sweep",
         args=(("--train-config", {"default": None, "help": "TOML of the recipe every cell "
                                   "starts from (a run's config.toml)"}),),
         fields=(("--grid", "grid"), ("--seeds", "seeds"), ("--scenarios", "splits"),
                 ("--episodes", "episodes"), ("--oracle", "oracle")),
         out="runs/sweep", options=("config", "workers", "quiet"),
-        workers_help="closed-loop worker processes", text="experiments.sweep:markdown",
+        workers_help="closed-loop worker processes", text="experiments.studies.sweep:markdown",
         wrote="sweep.json, sweep.md, sweep.png, config.toml, */, closed/",
         example="fump sweep --train-config runs/fump/config.toml "
                 "--grid model.memory_gamma=0.2,0.4 --episodes 3 --out runs/sweep"),
     Command(
         "report", "the report (Findings, tables, glossary) from finished eval-open / "
                   "eval-closed / robustness / sweep runs",
-        run="experiments.report:build_report", options=(),
+        run="experiments.studies.report:build_report", options=(),
         args=(("--eval-open", {"type": Path, "default": None,
                                "help": "eval-open run folder or JSON"}),
               ("--eval-closed", {"type": Path, "default": None,
@@ -278,7 +281,7 @@ COMMANDS = (
               ("--sweep", {"dest": "sweeps", "metavar": "SWEEP", "type": Path, "action": "append",
                            "default": [],
                            "help": "sweep run folder (repeat)"})),
-        out="runs/report", out_help="report folder", text="experiments.report:summary_text",
+        out="runs/report", out_help="report folder", text="experiments.studies.report:summary_text",
         wrote="report.md, findings.json",
         example="fump report --eval-open runs/eval-open --eval-closed runs/closed "
                 "--out runs/report"),
@@ -286,26 +289,28 @@ COMMANDS = (
         "guard", "closed-loop guard of a training recipe: a candidate's eval-closed run "
                  "against a reference recipe's on the same scenes, per variant over the "
                  "training seeds",
-        run="experiments.guard:run_guard", config="experiments.guard:GuardConfig",
+        run="experiments.studies.guard:run_guard", config="experiments.studies.guard:GuardConfig",
         options=(),
         args=(("--reference", {"type": Path, "required": True, "help": "eval-closed run "
                                "folder of the reference recipe's checkpoints"}),
               ("--candidate", {"type": Path, "required": True, "help": "eval-closed run "
                                "folder of the candidate recipe's checkpoints"})),
         fields=(("--pdms-margin", "pdms_margin"), ("--success-margin", "success_margin")),
-        out="runs/guard", out_help="output folder", text="experiments.guard:markdown",
+        out="runs/guard", out_help="output folder", text="experiments.studies.guard:markdown",
         wrote="guard.json, guard.md", exit=lambda res: 0 if res["passed"] else 1,
         example="fump guard --reference runs/closed-v2 --candidate runs/closed-v3 "
                 "--out runs/guard-v3"),
     Command(
         "dagger", "closed-loop data for a learned planner: drive, label with the privileged "
                   "expert, fine-tune (resumable)",
-        run="experiments.dagger:run_dagger", config="experiments.dagger:DaggerConfig",
+        run="experiments.studies.dagger:run_dagger",
+        config="experiments.studies.dagger:DaggerConfig",
         fields=(("--checkpoint", "checkpoint"), ("--data", "data"), ("--rounds", "rounds"),
                 ("--scenes", "scenes"), ("--steps", "steps"), ("--beta", "beta"),
                 ("--scenes-from", "scenes_from"), ("--device", "device")),
-        out="experiments.dagger:default_out", options=("config", "workers", "quiet", "backend"),
-        workers_help="worker processes (collection)", text="experiments.dagger:markdown",
+        out="experiments.studies.dagger:default_out", options=("config", "workers", "quiet",
+        "backend"),
+        workers_help="worker processes (collection)", text="experiments.studies.dagger:markdown",
         wrote="dagger.json, dagger.md, dagger.png, config.toml, round-*/data, round-*/train",
         example="fump dagger --checkpoint runs/fump/last.pt --data data/demos --rounds 3 "
                 "--out runs/dagger-fump"),
@@ -313,28 +318,29 @@ COMMANDS = (
         "protocol", "the study's fixed protocol on the sealed test scenes: train every "
                     "variant x seeds, drive test and dev scenes, corrected statistics "
                     "(resumable)",
-        run="experiments.protocol:run_protocol", config="experiments.protocol:ProtocolConfig",
-        load="experiments.protocol:load_protocol",
+        run="experiments.studies.protocol:run_protocol",
+        config="experiments.studies.protocol:ProtocolConfig",
+        load="experiments.studies.protocol:load_protocol",
         config_help="protocol file (default experiments/configs/protocol.toml)",
         args=(("--unit", {"dest": "units", "metavar": "UNIT", "action": "append",
                           "default": [], "help": "run only this unit (repeat): references "
                           "or <variant>-s<seed>; default: every unit not yet in "
                           "results/<name>/units"}),),
-        out="runs/protocol-{cfg.name}", text="experiments.protocol:summary_text",
+        out="runs/protocol-{cfg.name}", text="experiments.studies.protocol:summary_text",
         example="fump protocol --config experiments/configs/protocol.toml --out runs/protocol"),
     Command(
         "study", "the whole study: data -> training -> open and closed loop -> report.md "
                  "(resumable)",
-        run="experiments.study:run_study", config="experiments.study:StudyConfig",
-        load="experiments.study:load_study",
+        run="experiments.studies.study:run_study", config="experiments.studies.study:StudyConfig",
+        load="experiments.studies.study:load_study",
         args=(("--preset", {"default": "quick", "help": "quick (~5 min here) or full (hours: "
                             "run it a stage at a time, --until)"}),),
         fields=(("--until", "until"), ("--workers", "workers")),
         out="runs/study-{preset}", options=("config", "quiet", "backend"),
-        text="experiments.study:summary_text", example="fump study --preset quick"),
+        text="experiments.studies.study:summary_text", example="fump study --preset quick"),
     Command(
         "bench", "benchmarks that print ratios to a same-run reference",
-        run="experiments.bench:run", options=(), out=None,
+        run="experiments.bench.main:run", options=(), out=None,
         args=(("target", {"choices": ["sim", "mpc", "generate", "model", "closed", "env",
                                       "gpu", "batching"],
                           "help": "what to benchmark (gpu: training and planning on the "
@@ -404,7 +410,7 @@ def run_command(cmd: Command, args: argparse.Namespace) -> int:
         cfg = _call(_resolve(cmd.load), path=getattr(args, "config", None),
                     overrides=_overrides(args), **given)
     elif cmd.config:
-        from experiments.config import load_config
+        from experiments.kit.config import load_config
 
         cfg = load_config(_resolve(cmd.config), getattr(args, "config", None), _overrides(args))
     out = getattr(args, "out", None) or _default_out(cmd, cfg, plain)
@@ -518,7 +524,7 @@ def _check_out(args: argparse.Namespace) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from experiments.runtime.tasks import TaskError
+    from experiments.closedloop.tasks import TaskError
 
     args = build_parser().parse_args(argv)
     before, absent = _entries(args), _absent_roots(args)
@@ -528,7 +534,7 @@ def main(argv: list[str] | None = None) -> int:
         code = args.func(args)
         out = getattr(args, "out", None)
         if code == 0 and out is not None and Path(out).is_dir():
-            from experiments.config import write_provenance
+            from experiments.kit.config import write_provenance
 
             write_provenance(out)  # the commit and package versions of the run
         return code

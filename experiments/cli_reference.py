@@ -11,7 +11,7 @@ import sys
 from pathlib import Path
 
 from experiments.cli import build_parser
-from experiments.tables import header
+from experiments.kit.tables import header
 
 DOC = Path(__file__).resolve().parents[1] / "docs" / "cli.md"
 WIDTH = 96

@@ -1,6 +1,6 @@
 """Data-parallel training where a step's result does not depend on how the batch is split.
 
-Under DDP (experiments.train, launched by ``torchrun``) every process holds a contiguous
+Under DDP (experiments.stages.train, launched by ``torchrun``) every process holds a contiguous
 slice of the global batch and the gradients are averaged over processes. Three things would
 still make a two-process step differ from a one-process step with the same global batch;
 each has a helper here, and outside ``torch.distributed`` each helper is the identity:

@@ -69,7 +69,7 @@ class LearnedPlanner(Planner):
             model, meta = load_checkpoint(model, **(overrides or {}))
             self.train_config = dict(meta.get("train_config", {}))
             self.sample_route = str(meta.get("sample_route", SAMPLE_ROUTE_BEFORE_V3))
-            # What the closed loop pools seeds by (experiments.recipes) reads this.
+            # What the closed loop pools seeds by (experiments.stages.recipes) reads this.
             self.seed = self.train_config.get("seed")
         self.model = model.eval().to(self.device)
         self.use_command = use_command

@@ -17,7 +17,7 @@ def long_straight():
 def tiny_data(tmp_path_factory):
     """Four short scenes, half train and half validation (a real generated dataset, shared
     by the training, device and guard tests)."""
-    from experiments.generate import GenerateConfig, generate
+    from experiments.stages.generate import GenerateConfig, generate
     from sim.scenarios import ScenarioConfig
 
     out = tmp_path_factory.mktemp("tiny") / "data"

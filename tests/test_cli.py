@@ -97,7 +97,7 @@ def test_missing_checkpoint_and_interrupt_are_one_line(tmp_path, capsys, monkeyp
     def interrupted(cfg, out):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr("experiments.probe.run_probe", interrupted)
+    monkeypatch.setattr("experiments.stages.probe.run_probe", interrupted)
     assert cli.main(["probe", "--data", str(tmp_path)]) == 130
     assert "rerun the same command to resume" in capsys.readouterr().err
 
@@ -118,8 +118,8 @@ def test_every_subcommand_has_a_description_an_example_and_help_for_every_flag()
 
 
 def test_study_presets_are_the_shipped_toml_files():
-    from experiments.config import load_config
-    from experiments.study import CONFIG_DIR, PRESETS, StudyConfig
+    from experiments.kit.config import load_config
+    from experiments.studies.study import CONFIG_DIR, PRESETS, StudyConfig
 
     assert sorted(p.name for p in CONFIG_DIR.glob("study-*.toml")) == [
         "study-full.toml", "study-quick.toml"]
@@ -136,9 +136,9 @@ def test_shipped_training_recipe_is_the_command_it_documents(recipe):
     import shlex
 
     from experiments.cli import _overrides, build_parser
-    from experiments.config import load_config
-    from experiments.study import CONFIG_DIR
-    from experiments.train import TrainConfig
+    from experiments.kit.config import load_config
+    from experiments.stages.train import TrainConfig
+    from experiments.studies.study import CONFIG_DIR
 
     path = CONFIG_DIR / recipe
     header = [line[1:].strip() for line in path.read_text().splitlines()
@@ -176,7 +176,8 @@ def test_config_field_flags_come_from_the_dataclasses():
                                       "--tracker", "stanley"])
     assert _overrides(args) == ['planners=["idm", "expert"]', 'closed_loop.tracker="stanley"']
     with pytest.raises(KeyError, match="no field 'stepz'"):
-        _field(argparse.ArgumentParser(), "--stepz", "experiments.train:TrainConfig", "stepz")
+        _field(argparse.ArgumentParser(), "--stepz", "experiments.stages.train:TrainConfig",
+               "stepz")
     code = ("import sys; from experiments.cli import build_parser; build_parser(); "
             "print(sorted(m for m in ('torch', 'mujoco') if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
@@ -207,7 +208,7 @@ def test_out_naming_an_existing_file_is_one_line_and_leaves_it(argv, tmp_path, c
 def test_sysid_never_writes_into_the_package_by_default():
     """Defect 7 (sysid): without --out the fit goes to a run folder; the MPC's own
     mpc/params/<vehicle>.json changes only when it is named."""
-    from experiments.sysid import default_out
+    from experiments.stages.sysid import default_out
     from mpc.model import PARAMS_DIR
 
     out = default_out("car")
@@ -253,8 +254,8 @@ def test_pictures_say_what_they_draw():
     demo's zoomed panel centres on the densest group of final positions."""
     import numpy as np
 
-    from experiments.data_tools import legend_label
-    from experiments.demo import ZOOM_M, zoom_centre
+    from experiments.stages.data_tools import legend_label
+    from experiments.stages.demo import ZOOM_M, zoom_centre
 
     assert legend_label("turn_left", 300, 4512) == "turn_left (300 drawn of 4,512)"
     assert legend_label("uturn", 117, 117) == "uturn (117)"

@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 import torch
 
-from experiments.eval_closed import SPLITS, EvalClosedConfig, run_eval_closed
-from experiments.runtime.closed_loop import ClosedLoopConfig, run_closed_loop
+from experiments.closedloop.loop import ClosedLoopConfig, run_closed_loop
+from experiments.closedloop.splits import SPLITS
+from experiments.stages.eval_closed import EvalClosedConfig, run_eval_closed
 from mpc.tracking import Command
 from planners.base import ConstantVelocity, PlanContext, Planner, Trajectory
 from planners.registry import make_planner
@@ -113,7 +114,7 @@ def test_a_planner_bug_stops_the_run_naming_planner_and_scene():
     """Defect 9: only declared PlanningFailures are scored; a KeyError in a planner stops
     the run with the planner, the scene and the time named, instead of reading as bad
     driving."""
-    from experiments.runtime.closed_loop import PlannerError
+    from experiments.closedloop.loop import PlannerError
 
     scn = sample_scenario(SHORT.scenario, 6, "cruise")
     with pytest.raises(PlannerError, match=r"planner buggy raised KeyError on scene cruise "
@@ -170,7 +171,7 @@ def test_route_goal_comes_from_the_reference_run():
 
 
 def _tiny_checkpoint(path, variant="fump", fmt=1, nan=False):
-    from experiments.config import to_dict
+    from experiments.kit.config import to_dict
     from models.fump import ModelConfig, build
 
     model = build(ModelConfig(variant=variant, d_model=16, heads=2))
@@ -215,7 +216,7 @@ def test_eval_closed_is_worker_count_independent(tmp_path):
     assert set(adv["table"]) == {"idm", "constant_velocity", "fump"}
     assert "Adversarial collisions" in md
     # Defect 5: both saved configs are accepted back by --config and are the run's config.
-    from experiments.config import load_config
+    from experiments.kit.config import load_config
 
     for name in ("config.json", "config.toml"):
         assert load_config(EvalClosedConfig, tmp_path / "w1" / name) == cfg, name
@@ -287,8 +288,8 @@ def test_a_learned_planner_trained_here_keeps_its_lane_on_a_straight_road(tmp_pa
     half the lane width), and keeps moving. (Six scenes and 300 steps sufficed until the
     must-act catalogue changed one of the six: the model then swayed 0.99 m, over the
     0.83 m margin; with twelve and 600 it stays within 0.12-0.55 m on four test scenes.)"""
-    from experiments.generate import GenerateConfig, generate
-    from experiments.train import TrainConfig, train
+    from experiments.stages.generate import GenerateConfig, generate
+    from experiments.stages.train import TrainConfig, train
     from models.fump import ModelConfig
 
     sc = ScenarioConfig(duration=12.0, ego_mix={"cruise": 1.0, "follow": 1.0})
@@ -330,7 +331,7 @@ def test_perfect_tracker_puts_the_ego_on_the_plan():
 
 def test_over_seeds_gives_mean_and_t_interval_of_per_seed_means():
     """Hand-made records: two training seeds of one variant on two held-out scenes each."""
-    from experiments.eval_closed import over_seeds
+    from experiments.stages.eval_closed import over_seeds
 
     def rec(name, seed, fam, pdms, success):
         return {"planner": name, "train_seed": seed, "family": fam,
@@ -353,7 +354,7 @@ def test_over_seeds_gives_mean_and_t_interval_of_per_seed_means():
 def test_over_seeds_keeps_recipes_and_checkpoint_files_apart():
     """Seeds group only within one training recipe and one checkpoint file: another
     dataset's model of the same variant, or last.pt beside best.pt, is its own row."""
-    from experiments.eval_closed import over_seeds
+    from experiments.stages.eval_closed import over_seeds
 
     def rec(seed, recipe, spec, pdms):
         return {"planner": "ego_only@x", "train_seed": seed, "recipe": recipe, "spec": spec,

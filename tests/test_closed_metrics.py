@@ -222,7 +222,7 @@ def test_comfort_is_judged_per_plan_and_the_whole_run_apart(road):
     share of comfortable plans, and the whole run's comfort is the sub-score c_run (here a
     run of alternating 1 m/s^2 and -3 m/s^2 pieces, each plan smooth on its own, whose
     switches break the jerk bound: C 1, c_run 0)."""
-    from experiments.runtime.closed_loop import _plan_comfort
+    from experiments.closedloop.loop import _plan_comfort
     from mpc.reference import Reference
     from sim.metrics import plan_comfort
 

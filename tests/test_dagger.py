@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 import torch
 
-from experiments.dagger import DaggerConfig, collect_scene, round_scenes, run_dagger
-from experiments.runtime.closed_loop import ClosedLoopConfig
-from experiments.train import init_weights
+from experiments.closedloop.loop import ClosedLoopConfig
+from experiments.stages.train import init_weights
+from experiments.studies.dagger import DaggerConfig, collect_scene, round_scenes, run_dagger
 from models.fump import FUMP, ModelConfig
 from planners.base import ConstantVelocity
 from sim.dataset import DatasetError, DatasetReader, episode_samples

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from experiments.generate import GenerateConfig, generate
+from experiments.stages.generate import GenerateConfig, generate
 from models.data import DemoDataset, collate
 from sim.dataset import FORMAT_VERSION, DatasetError, DatasetReader, demonstration_counts
 from sim.episode import run_episode
@@ -276,7 +276,7 @@ def test_disturbances_are_deterministic_and_their_windows_are_not_labels():
 def test_every_split_needs_a_scene_and_the_count_needed_is_the_smallest():
     """A split with a positive fraction and no scene cannot train (no validation samples):
     the check says how many scenes the seed needs, and that count is the smallest."""
-    from experiments.generate import GenerateConfig, check_splits
+    from experiments.stages.generate import GenerateConfig, check_splits
     from sim.shards import scenes_for_every_split, split_scenes
 
     for seed in (0, 1, 7):
@@ -303,7 +303,7 @@ def test_generate_refuses_too_few_scenes_before_simulating(tmp_path, capsys):
 
 
 def test_split_counts_are_printed_from_the_manifest(small):
-    from experiments.generate import split_counts_text
+    from experiments.stages.generate import split_counts_text
 
     man = json.loads((small / "manifest.json").read_text())
     text = split_counts_text(man)
@@ -317,10 +317,10 @@ def test_split_counts_are_printed_from_the_manifest(small):
 def test_the_default_data_folders_meet():
     """`fump generate` without --out writes where `fump train`, `eval-open` and `probe`
     look without --data."""
-    from experiments.eval_open import EvalOpenConfig
-    from experiments.generate import GenerateConfig, default_out
-    from experiments.probe import ProbeConfig
-    from experiments.train import TrainConfig
+    from experiments.stages.eval_open import EvalOpenConfig
+    from experiments.stages.generate import GenerateConfig, default_out
+    from experiments.stages.probe import ProbeConfig
+    from experiments.stages.train import TrainConfig
 
     default = str(default_out(GenerateConfig()))
     assert TrainConfig().data == EvalOpenConfig().data == ProbeConfig().data == default
@@ -328,6 +328,6 @@ def test_the_default_data_folders_meet():
 
 def test_a_datasets_saved_config_is_accepted_back(small):
     """Defect 5: generate's config.json is a --config file that gives the same dataset."""
-    from experiments.config import load_config
+    from experiments.kit.config import load_config
 
     assert load_config(GenerateConfig, small / "config.json") == SHORT

@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 import torch
 
-from experiments.bench_gpu import bench_gpu, markdown
+from experiments.bench.gpu import bench_gpu, markdown
 from experiments.cli import main
-from experiments.eval_closed import EvalClosedConfig
-from experiments.train import TrainConfig, train
+from experiments.stages.eval_closed import EvalClosedConfig
+from experiments.stages.train import TrainConfig, train
 from models.checkpoint import load_checkpoint
 from models.device import resolve_device
 from models.fump import ModelConfig
@@ -91,7 +91,7 @@ def test_batching_benchmark_measures_the_batch_difference():
     """fump bench batching's first part on two real closed-loop samples: the rows are there
     and the difference is small (torch's CPU kernels are not batch-invariant, so it need not
     be zero, but it is far below a millimetre)."""
-    from experiments.bench_batching import batch_invariance
+    from experiments.bench.batching import batch_invariance
 
     (row,) = batch_invariance(batch=2, variants=("ego_only",))
     assert row["variant"] == "ego_only" and row["ms_per_sample_1"] > 0
@@ -102,7 +102,7 @@ def test_time_to_driver_projects_each_shipped_recipe():
     """bench model's time to a driver: each recipe's parts from costs measured here with its
     own model (v2 and v3 share one, v4's is smaller, v5 adds the drivable-area loss); v3 (a
     third of the steps, no selection rounds) comes out faster than v2."""
-    from experiments.bench_models import time_to_driver, time_to_driver_markdown
+    from experiments.bench.models import time_to_driver, time_to_driver_markdown
 
     res = time_to_driver(variants=("ego_only",), steps=1)
     rows = {r["recipe"]: r for r in res["rows"]}

@@ -95,14 +95,14 @@ def test_the_record_is_an_index_over_one_file_per_entry():
     assert len(set(linked)) == len(linked)
     dated = [n[:10] for n in linked if n[0].isdigit()]
     assert dated == sorted(dated, reverse=True)
-    for row, name in zip(rows, linked):
+    for row, name in zip(rows, linked, strict=True):
         assert len(row) == 4 and all(row), f"index row of {name} lacks a column"
         status = row[3].strip("*")
         assert status.startswith(("standing", "superseded by [", "partly superseded",
                                   "historical")), f"{name}: status {row[3]!r}"
         entry = (ENTRIES / name).read_text().splitlines()
         assert entry[0].startswith("# ") and "](../results.md)" in entry[2], name
-    answer = [n for r, n in zip(rows, linked) if "the answer" in r[3]]
+    answer = [n for r, n in zip(rows, linked, strict=True) if "the answer" in r[3]]
     assert len(answer) == 1
     assert f"](docs/results/{answer[0]})" in (ROOT / "README.md").read_text()
 

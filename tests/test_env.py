@@ -8,8 +8,8 @@ import pytest
 
 gym = pytest.importorskip("gymnasium")
 
-from experiments.runtime.closed_loop import ClosedLoopConfig  # noqa: E402
-from experiments.runtime.env import DriveEnv  # noqa: E402  (importing it registers fump/Drive-v0)
+from experiments.closedloop.env import DriveEnv  # noqa: E402  (importing it registers fump/Drive-v0)
+from experiments.closedloop.loop import ClosedLoopConfig  # noqa: E402
 from sim.scenarios import ScenarioConfig  # noqa: E402
 
 SHORT = ClosedLoopConfig(scenario=ScenarioConfig(duration=8.0), goal_time=6.0)
@@ -83,7 +83,7 @@ def test_multi_agent_env_passes_pettingzoos_parallel_api_test():
     pytest.importorskip("pettingzoo")
     from pettingzoo.test import parallel_api_test
 
-    from experiments.runtime.env import MultiDriveEnv
+    from experiments.closedloop.env import MultiDriveEnv
 
     short = ClosedLoopConfig(scenario=ScenarioConfig(duration=6.0), goal_time=5.0)
     env = MultiDriveEnv(family="cruise", config=short)
@@ -113,7 +113,7 @@ class TestDmDriveEnv(test_utils.EnvironmentTestMixin, unittest.TestCase):
     action (every pose at the action spec's minimum) ends episodes by leaving the road."""
 
     def make_object_under_test(self):
-        from experiments.runtime.env import dm_drive_env
+        from experiments.closedloop.env import dm_drive_env
 
         return dm_drive_env("plan", family="cruise", config=SHORT, seed=3)
 
@@ -121,7 +121,7 @@ class TestDmDriveEnv(test_utils.EnvironmentTestMixin, unittest.TestCase):
 def test_dm_env_steps_are_the_gymnasium_steps():
     """The dm_env adapter's transitions carry the Gymnasium env's observations and rewards
     for the same seed and actions, and its termination has discount 0."""
-    from experiments.runtime.env import dm_drive_env
+    from experiments.closedloop.env import dm_drive_env
 
     actions = [np.array([0.0, 0.3])] * 3
     dm = dm_drive_env("control", family="cruise", config=SHORT, seed=11)

@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 import torch
 
-from experiments.eval_open import EvalOpenConfig, long_tail_split, over_seeds, run_eval_open
-from experiments.generate import GenerateConfig, generate
-from experiments.metrics import cegr, collision_rates, plan_collisions, rce, t_interval
-from experiments.train import TrainConfig, train
+from experiments.stages.eval_open import EvalOpenConfig, long_tail_split, over_seeds, run_eval_open
+from experiments.stages.generate import GenerateConfig, generate
+from experiments.stages.open_metrics import cegr, collision_rates, plan_collisions, rce, t_interval
+from experiments.stages.train import TrainConfig, train
 from models.checkpoint import load_model
 from models.fump import ModelConfig
 from planners.base import ConstantVelocity, Trajectory
@@ -237,7 +237,7 @@ def test_rce_and_t_interval_on_given_numbers():
 
 
 def test_error_bars_are_cut_at_the_metric_range():
-    from experiments.metrics import bounded_yerr
+    from experiments.stages.open_metrics import bounded_yerr
 
     yerr, cut = bounded_yerr([0.9, 0.5, 0.05, math.nan], [0.3, 0.1, math.nan, 0.2])
     # 0.9 ± 0.3: down by 0.3, up only to 1; 0.5 ± 0.1 whole; nan half-width or mean: none.

@@ -6,8 +6,8 @@ import json
 import pytest
 import torch
 
-from experiments.guard import GuardConfig, compare, markdown, run_guard
-from experiments.train import TrainConfig, train
+from experiments.stages.train import TrainConfig, train
+from experiments.studies.guard import GuardConfig, compare, markdown, run_guard
 from models.fump import ModelConfig
 
 SCENES = [("cruise", 0), ("cruise", 1), ("merge", 0), ("merge", 1)]
@@ -103,7 +103,7 @@ def test_a_committed_result_folder_is_a_guard_side():
     values, and guarded against itself every paired difference is 0 and it passes."""
     from pathlib import Path
 
-    from experiments.guard import _sides
+    from experiments.studies.guard import _sides
 
     root = Path(__file__).resolve().parents[1] / "results" / "dev-2026-12-18-road"
     cfg, sides = _sides(root)

@@ -1,4 +1,4 @@
-"""experiments.lane_choice on hand-built run folders: per-seed means, the oracle label, the
+"""experiments.studies.lane_choice on hand-built run folders: per-seed means, the oracle label, the
 paired tests with Holm, and refusals."""
 
 from __future__ import annotations
@@ -8,7 +8,7 @@ import json
 import numpy as np
 import pytest
 
-from experiments.lane_choice import markdown, summarise
+from experiments.studies.lane_choice import markdown, summarise
 
 
 def _run(path, route, seed=7000, success=None, live_route=None):
@@ -71,7 +71,7 @@ def test_lane_choice_reads_a_protocols_dev_condition_and_refuses_its_test_ones(t
     unknown one."""
     from pathlib import Path
 
-    from experiments.lane_choice import protocol_records
+    from experiments.studies.lane_choice import protocol_records
 
     results = Path(__file__).resolve().parents[1] / "results" / "final-v1"
     recs, seed, route = protocol_records(results, "dev")

@@ -88,6 +88,73 @@ def test_the_layers_import_downwards():
         assert imports(low, high) == [], f"{low}/ imports {high}/"
 
 
+ROOMS = {"kit": 0, "closedloop": 1, "stages": 2, "studies": 3, "bench": 3, "": 4}
+"""experiments/'s rooms, lowest first (docs/design.md): a module imports its own room or a
+lower one; studies and bench, on one floor, never each other. "" is the top: the CLI."""
+TOP = {"experiments.cli", "experiments.cli_reference"}
+
+
+def room_of(module: str) -> str:
+    parts = module.split(".")
+    if module in TOP:
+        return ""
+    assert len(parts) >= 2 and parts[1] in ROOMS, f"{module} lies in no room of {set(ROOMS)}"
+    return parts[1]
+
+
+def upward_arrows(graph: dict[str, set[str]]) -> list[tuple[str, str]]:
+    """Imports between experiments/'s modules that go up a floor or sideways into another
+    room (the package itself, which only pins the SIMD, is below every room)."""
+    out = []
+    for m, ts in graph.items():
+        if not m.startswith("experiments."):
+            continue
+        for t in ts:
+            if t == "experiments" or not t.startswith("experiments."):
+                continue
+            a, b = room_of(m), room_of(t)
+            if a != b and ROOMS[b] >= ROOMS[a]:
+                out.append((m, t))
+    return sorted(out)
+
+
+def test_experiments_is_in_rooms_with_no_upward_arrow():
+    graph = import_graph()
+    for m in graph:
+        if m.startswith("experiments.") and m.count(".") == 1 and m not in TOP:
+            assert m.split(".")[1] in ROOMS, f"{m}: a flat module outside the rooms"
+    assert upward_arrows(graph) == []
+
+
+def test_the_room_check_finds_an_upward_arrow():
+    graph = {"experiments.kit.tables": {"experiments.stages.train"},
+             "experiments.studies.guard": {"experiments.bench.main", "experiments.kit.stats"},
+             "experiments.stages.train": {"experiments.kit.config", "experiments"},
+             "experiments.cli": {"experiments.studies.guard"}}
+    assert upward_arrows(graph) == [("experiments.kit.tables", "experiments.stages.train"),
+                                    ("experiments.studies.guard", "experiments.bench.main")]
+
+
+def test_the_protocol_code_hash_covers_every_module_that_can_change_a_score():
+    """Every module the protocol reaches (its imports, transitively: the closed loop, the
+    scorer, training, the planners, the physics) is a file that code_hash reads, so a change
+    to any of them keeps the units before it apart from the ones after it."""
+    from experiments.studies.protocol import hashed_files
+
+    graph = import_graph()
+    seen, todo = set(), ["experiments.studies.protocol"]
+    while todo:
+        m = todo.pop()
+        if m not in seen:
+            seen.add(m)
+            todo += sorted(graph[m])
+    assert {"sim.metrics", "experiments.stages.eval_closed", "mpc.tracking"} <= seen
+    files = {f.relative_to(ROOT).as_posix() for f in hashed_files()}
+    for m in seen:
+        path = m.replace(".", "/")
+        assert f"{path}.py" in files or f"{path}/__init__.py" in files, f"{m} is not hashed"
+
+
 def test_sim_and_mpc_never_import_torch():
     for pkg in ("sim", "mpc"):
         for f in (ROOT / pkg).rglob("*.py"):
@@ -98,12 +165,12 @@ def test_sim_and_mpc_never_import_torch():
 
 
 def test_markdown_tables_have_one_writer():
-    """A table's rule is written by experiments.tables.header only, so it cannot be counted
+    """A table's rule is written by experiments.kit.tables.header only, so it cannot be counted
     wrong by hand (a string literal that starts with a rule, anywhere else, fails)."""
     found = []
     for pkg in PACKAGES:
         for f in (ROOT / pkg).rglob("*.py"):
-            if f.relative_to(ROOT).as_posix() == "experiments/tables.py":
+            if f.relative_to(ROOT).as_posix() == "experiments/kit/tables.py":
                 continue
             for node in ast.walk(ast.parse(f.read_text())):
                 if (isinstance(node, ast.Constant) and isinstance(node.value, str)

@@ -1,19 +1,13 @@
-"""The long tail (experiments.long_tail): OPTICS clusters on hand-made futures with a known
+"""The long tail (experiments.stages.long_tail): OPTICS clusters on hand-made futures with a known
 answer, the assignment of new trajectories, the model's file, the closed loop's reference
 windows against the samples' futures on a real log, and the split built from the flags."""
 
 import numpy as np
 import pytest
 
-from experiments import long_tail as lt
-from experiments.eval_closed import (
-    SPLITS,
-    EvalClosedConfig,
-    in_split,
-    split_note,
-    split_tables,
-    tail_summary,
-)
+from experiments.closedloop.splits import SPLITS, in_split
+from experiments.stages import long_tail as lt
+from experiments.stages.eval_closed import EvalClosedConfig, split_note, split_tables, tail_summary
 from sim.dataset import episode_samples
 from sim.episode import run_episode
 from sim.scenarios import ScenarioConfig, sample_scenario

@@ -496,8 +496,9 @@ def test_each_variant_overfits_32_samples(variant):
         # and 2 it passes, and on the machines of earlier runs it passed. The cause is the
         # mode-classification plateau of every variant (docs/results/before-2026-12-18.md,
         # "The plan scorer learns late"): the scores stay uniform for most of training and
-        # escape at a chaotic step, here too late. The fit check above still holds it, and so does a bound at the
-        # measured scored plan: a regression beyond it fails instead of reading XFAIL.
+        # escape at a chaotic step, here too late. The fit check above still holds it, and so
+        # does a bound at the measured scored plan: a regression beyond it fails instead of
+        # reading XFAIL.
         assert l2 < 0.4, f"ump_ecsa: scored plan {l2:.3f} m, beyond the plateau's 0.302 m"
         pytest.xfail(f"ump_ecsa: scored plan {l2:.3f} m, best mode {fit:.3f} m (known: "
                      f"the mode-score plateau)")
@@ -505,7 +506,7 @@ def test_each_variant_overfits_32_samples(variant):
 
 
 def test_model_benchmark_runs():
-    from experiments.bench_models import bench_models
+    from experiments.bench.models import bench_models
 
     res = bench_models(calls=2, train_steps=1, variants=("ad_mlp", "fump"),
                        cfg=ModelConfig(**SMALL))

@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from experiments.tracking_suite import manoeuvres, run_suite, suite_world
+from experiments.bench.tracking import manoeuvres, run_suite, suite_world
 from mpc.model import BicycleParams, discretise
 from mpc.reference import Reference
 from mpc.tracking import (

@@ -6,8 +6,9 @@ the privileged expert passes and lane following does not."""
 import numpy as np
 import pytest
 
-from experiments.eval_closed import SPLITS, family_rows, must_act_markdown, scene_seed
-from experiments.runtime.closed_loop import ClosedLoopConfig, run_closed_loop
+from experiments.closedloop.loop import ClosedLoopConfig, run_closed_loop
+from experiments.closedloop.splits import SPLITS, scene_seed
+from experiments.stages.eval_closed import family_rows, must_act_markdown
 from planners.registry import make_planner
 from sim.episode import run_episode
 from sim.experts import Event

@@ -1,4 +1,4 @@
-"""experiments.optimism on the committed protocol units (results/final-v1): its test rows
+"""experiments.studies.optimism on the committed protocol units (results/final-v1): its test rows
 are the protocol's findings, its dev subsets are the scenes they claim to be, and it refuses
 to read test scenes before the findings or a subset that leaves nothing."""
 from __future__ import annotations
@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from experiments.optimism import subsets, summarise
+from experiments.studies.optimism import subsets, summarise
 
 RESULTS = Path(__file__).resolve().parents[1] / "results" / "final-v1"
 
@@ -26,7 +26,7 @@ def needs_findings(fn):
 
 @needs_findings
 def test_the_test_rows_and_the_comparison_are_the_protocols_findings():
-    from experiments.protocol import planner_rows
+    from experiments.studies.protocol import planner_rows
 
     res = summarise(RESULTS, n_boot=2000)
     found = json.loads((RESULTS / "findings.json").read_text())

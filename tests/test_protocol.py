@@ -8,7 +8,7 @@ import json
 import numpy as np
 import pytest
 
-from experiments.protocol import (
+from experiments.studies.protocol import (
     ProtocolConfig,
     findings_paragraph,
     load_protocol,
@@ -54,7 +54,7 @@ def test_the_protocol_command_refuses_a_dev_seed_as_its_test_root(tmp_path, caps
 def _records(variant: str, seeds: int, scores) -> list[dict]:
     """Episodes of a learned variant on the held-out and long-tail families: scores(seed,
     scene) -> (pdms, success)."""
-    from experiments.eval_closed import SPLITS
+    from experiments.closedloop.splits import SPLITS
 
     fams = sorted(set(SPLITS["held_out"]) | set(SPLITS["long_tail"]))
     out = []
@@ -142,7 +142,7 @@ def test_a_miniature_protocol_runs_end_to_end(tmp_path):
     the test condition only, run in units over two "sessions" that share nothing but the
     results folder: the findings, the per-seed values and the split land there, and a
     rerun finds every unit and gives the same findings."""
-    from experiments.runtime.closed_loop import ClosedLoopConfig
+    from experiments.closedloop.loop import ClosedLoopConfig
     from sim.scenarios import ScenarioConfig
 
     cfg = ProtocolConfig(name="mini", episodes=1, data_scenes=4, workers=1,
@@ -219,7 +219,7 @@ def test_a_miniature_protocol_runs_end_to_end(tmp_path):
 
 def test_only_the_protocol_runs_the_sealed_test_scenes(tmp_path, capsys, monkeypatch):
     from experiments.cli import main
-    from experiments.eval_closed import scene_split, sealed_test_seed
+    from experiments.closedloop.splits import scene_split, sealed_test_seed
 
     seed = sealed_test_seed()
     assert seed == load_protocol().test_seed
@@ -235,7 +235,7 @@ def test_only_the_protocol_runs_the_sealed_test_scenes(tmp_path, capsys, monkeyp
 def test_a_run_folder_refuses_a_name_that_meant_another_planner(tmp_path):
     """eval-closed keeps episodes by planner name: a name that meant another checkpoint in
     an earlier call on the folder is refused (its episodes would pass for the new one's)."""
-    from experiments.eval_closed import check_names
+    from experiments.stages.eval_closed import check_names
 
     check_names(tmp_path, {"pdm_closed": "pdm_closed", "fump": "a/last.pt"})
     check_names(tmp_path, {"fump": "a/last.pt", "idm": "idm"})  # the same, and one added

@@ -6,8 +6,8 @@ import math
 import numpy as np
 import pytest
 
-from experiments.report import GLOSSARY, build_report, findings, findings_markdown
-from experiments.stats import compare
+from experiments.kit.stats import compare
+from experiments.studies.report import GLOSSARY, build_report, findings, findings_markdown
 
 
 def _ec(base_pdms, treat_pdms, base_cr, treat_cr):
@@ -101,10 +101,10 @@ def test_report_without_results_is_an_error(tmp_path):
 
 
 def test_miniature_sweep_end_to_end(tmp_path):
-    from experiments.generate import GenerateConfig, generate
-    from experiments.runtime.closed_loop import ClosedLoopConfig
-    from experiments.sweep import SweepConfig, cells, run_sweep
-    from experiments.train import TrainConfig
+    from experiments.closedloop.loop import ClosedLoopConfig
+    from experiments.stages.generate import GenerateConfig, generate
+    from experiments.stages.train import TrainConfig
+    from experiments.studies.sweep import SweepConfig, cells, run_sweep
     from models.fump import ModelConfig
     from sim.scenarios import ScenarioConfig
 
@@ -136,7 +136,7 @@ def test_miniature_sweep_end_to_end(tmp_path):
 
 
 def test_data_efficiency_compares_the_variants_at_each_number_of_scenes():
-    from experiments.report import data_efficiency, data_efficiency_markdown
+    from experiments.studies.report import data_efficiency, data_efficiency_markdown
 
     def row(variant, n, success):
         return {"values": {"model.variant": variant, "train_scenes": n},
@@ -158,7 +158,7 @@ def test_data_efficiency_compares_the_variants_at_each_number_of_scenes():
 
 
 def test_sweep_table_header_and_rows_have_the_same_columns():
-    from experiments.sweep import markdown
+    from experiments.studies.sweep import markdown
 
     row = {"values": {"model.variant": "fump", "train_scenes": 50}, "oracle": False,
            "seeds": 1, "train_scenes": 50, "val_l2_avg": [0.4, 0.01], "episodes": 30,
@@ -181,7 +181,7 @@ def _sweep_row(variant, n, success):
 
 
 def test_a_joined_sweep_reads_in_grid_order_with_all_scenes_last(tmp_path):
-    from experiments.sweep import interval_text, markdown, merge
+    from experiments.studies.sweep import interval_text, markdown, merge
 
     every = _sweep_row("fump", 0, [1.0] * 20)
     every["train_scenes"] = 652  # train_scenes = 0: every scene of the data
@@ -203,7 +203,7 @@ def test_a_joined_sweep_reads_in_grid_order_with_all_scenes_last(tmp_path):
 
 
 def test_a_sweep_counts_each_scene_once_when_an_episode_is_stored_under_two_names():
-    from experiments.sweep import episodes_by_spec
+    from experiments.studies.sweep import episodes_by_spec
 
     def ep(spec, family, k, pdms):
         return {"spec": spec, "family": family, "k": k, "scores": {"pdms": pdms}}
@@ -219,7 +219,7 @@ def test_a_sweep_counts_each_scene_once_when_an_episode_is_stored_under_two_name
 
 
 def test_sweeps_of_one_variant_each_join_into_one_data_efficiency_study(tmp_path):
-    from experiments.sweep import load_result, merge
+    from experiments.studies.sweep import load_result, merge
 
     def write(name, variant, rows, seed=7000):
         d = tmp_path / name

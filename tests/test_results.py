@@ -90,7 +90,7 @@ def test_the_committed_protocol_units_are_one_run_of_the_committed_protocol():
     import hashlib
     import tomllib
 
-    from experiments.protocol import conditions, load_protocol, protocol_units
+    from experiments.studies.protocol import conditions, load_protocol, protocol_units
 
     cfg = load_protocol()
     folder = ROOT / "results" / cfg.name / "units"
@@ -127,8 +127,8 @@ def test_the_protocol_dev_scenes_reproduce_the_committed_dev_runs():
     """The protocol trains recipe v5 on the same demonstrations (the same manifest sha256
     as data/road-n400) with the same seeds as results/dev-2026-12-21-v5: on the 30 held-out
     dev scenes both drove, its dev condition gives those runs' per-scene scores exactly."""
-    from experiments.guard import per_seed_scene_of_results
-    from experiments.protocol import load_protocol
+    from experiments.studies.guard import per_seed_scene_of_results
+    from experiments.studies.protocol import load_protocol
 
     cfg = load_protocol()
     dev = ROOT / "results" / "dev-2026-12-21-v5"
@@ -151,9 +151,9 @@ def test_the_protocol_dev_scenes_reproduce_the_committed_dev_runs():
 def test_the_readme_test_results_are_the_protocol_findings(tmp_path):
     """Once every unit of the protocol is in, its findings (results/<name>/findings.json)
     are in the README as the protocol prints them (the Findings paragraph and the tables of
-    experiments.protocol.results_tables), so a table cannot drift from its data; before
+    experiments.studies.protocol.results_tables), so a table cannot drift from its data; before
     that, the README reports no test figure."""
-    from experiments.protocol import load_protocol, protocol_units, results_tables
+    from experiments.studies.protocol import load_protocol, protocol_units, results_tables
 
     cfg = load_protocol()
     folder = ROOT / "results" / cfg.name
@@ -174,7 +174,7 @@ def test_the_protocol_findings_are_recomputed_from_its_units():
     """findings.json's answer (fump against ego_only on the test scenes, Holm over the
     primary endpoints) and findings.md are what the committed units give: the bootstrap is
     seeded, so recomputing them with this checkout's statistics reproduces every figure."""
-    from experiments.protocol import (
+    from experiments.studies.protocol import (
         findings_paragraph,
         load_protocol,
         primary_endpoints,

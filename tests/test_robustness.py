@@ -6,10 +6,16 @@ import math
 import numpy as np
 import pytest
 
-from experiments.generate import GenerateConfig, generate
-from experiments.robustness import NOISES, RobustnessConfig, conditions, corrupted, run_robustness
-from experiments.runtime.closed_loop import ClosedLoopConfig
-from experiments.train import TrainConfig, train
+from experiments.closedloop.loop import ClosedLoopConfig
+from experiments.stages.generate import GenerateConfig, generate
+from experiments.stages.train import TrainConfig, train
+from experiments.studies.robustness import (
+    NOISES,
+    RobustnessConfig,
+    conditions,
+    corrupted,
+    run_robustness,
+)
 from models.fump import ModelConfig
 from sim.scenarios import ScenarioConfig
 
@@ -91,7 +97,7 @@ def test_miniature_robustness_study(tmp_path):
 
 
 def test_rce_interval_is_paired_and_brackets_the_point_value():
-    from experiments.metrics import rce, rce_interval
+    from experiments.stages.open_metrics import rce, rce_interval
 
     rng = np.random.default_rng(0)
     clean = rng.uniform(0.5, 1.0, 40)
@@ -147,7 +153,7 @@ def test_open_only_study_over_two_training_seeds(tmp_path):
 
 
 def test_over_seeds_groups_checkpoints_by_variant_and_compares_them():
-    from experiments.robustness import over_seeds, over_seeds_markdown
+    from experiments.studies.robustness import over_seeds, over_seeds_markdown
 
     def r(mean):
         return {"mean": mean, "levels": [mean], "levels_ci": [[0, 0]], "mean_ci": [0, 0], "n": 5}
@@ -187,7 +193,7 @@ def test_over_seeds_groups_checkpoints_by_variant_and_compares_them():
 def test_over_seeds_keeps_training_recipes_apart():
     """Checkpoints of one variant from two recipes (say 100 and 200 training scenes) are two
     experiments, not four seeds of one; the comparison takes each variant's largest group."""
-    from experiments.robustness import over_seeds
+    from experiments.studies.robustness import over_seeds
 
     def r(mean):
         return {"mean": mean, "levels": [mean], "levels_ci": [[0, 0]], "mean_ci": [0, 0], "n": 5}

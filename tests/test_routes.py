@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from experiments.runtime.closed_loop import ClosedLoopConfig, check_route, run_closed_loop
+from experiments.closedloop.loop import ClosedLoopConfig, check_route, run_closed_loop
 from models.fump import VARIANTS, ModelConfig, build
 from models.geometry import along_route
 from models.synthetic import synthetic_batch

@@ -125,7 +125,7 @@ def test_comfort_flags_on_closed_form_trajectories():
 def test_family_indices_are_stable():
     # A sample's family field and eval-closed's test-scene seeds index FAMILY_NAMES: a new
     # family must be appended, so format-v2 datasets and stored test scenes keep their meaning.
-    from experiments.eval_closed import scene_seed
+    from experiments.closedloop.splits import scene_seed
     from sim.scenarios import FAMILY_NAMES
 
     v2 = ("blind_spot", "cruise", "cut_in", "follow", "hard_brake", "intersection_left",
@@ -136,7 +136,7 @@ def test_family_indices_are_stable():
 
 
 def test_one_registration_gives_the_mix_the_splits_and_the_abilities():
-    from experiments.eval_closed import SPLITS
+    from experiments.closedloop.splits import SPLITS
     from sim.scenarios import ABILITIES, CATALOGUE, DEFAULT_EGO_MIX, Intent, register
 
     for name, fam in CATALOGUE.items():

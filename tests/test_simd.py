@@ -45,7 +45,7 @@ def test_importing_sim_pins_numpy_and_torch_to_avx2():
 
 
 def test_the_provenance_of_a_run_names_its_simd_level():
-    from experiments.config import provenance
+    from experiments.kit.config import provenance
 
     simd = provenance()["simd"]
     assert simd["level"] in ("x86-64-v3", "native") and simd["machine"]

@@ -1,11 +1,11 @@
-"""experiments.stats on hand-made data with known answers."""
+"""experiments.kit.stats on hand-made data with known answers."""
 
 import math
 
 import numpy as np
 import pytest
 
-from experiments.stats import (
+from experiments.kit.stats import (
     components,
     detectable,
     diff_variance,
@@ -72,8 +72,8 @@ def test_welch_comparison_reports_what_it_could_detect():
     difference of the means; a non-significant claim prints it."""
     import math
 
-    from experiments.report import _sig
-    from experiments.stats import compare
+    from experiments.kit.stats import compare
+    from experiments.studies.report import _sig
 
     c = compare([0.0, 1.0, 2.0], [0.1, 1.1, 2.1], higher_is_better=True)
     se = math.sqrt(1.0 / 3 + 1.0 / 3)  # each side's variance is 1

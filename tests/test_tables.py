@@ -1,7 +1,7 @@
-"""The one home of number and table formatting (experiments.tables)."""
+"""The one home of number and table formatting (experiments.kit.tables)."""
 import pytest
 
-from experiments.tables import cell, header, row, signed_cell
+from experiments.kit.tables import cell, header, row, signed_cell
 
 
 def test_a_header_rule_has_one_column_per_name_and_rows_escape_pipes():

@@ -7,8 +7,8 @@ from pathlib import Path
 
 import pytest
 
-from experiments.generate import GenerateConfig, generate
-from experiments.runtime.tasks import TaskError, run_tasks
+from experiments.closedloop.tasks import TaskError, run_tasks
+from experiments.stages.generate import GenerateConfig, generate
 from sim.scenarios import ScenarioConfig
 
 

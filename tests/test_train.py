@@ -12,10 +12,10 @@ import pytest
 import torch
 
 from experiments.cli import main
-from experiments.config import save_toml
-from experiments.generate import GenerateConfig, generate
-from experiments.metrics import motion_metrics, plan_l2
-from experiments.train import TrainConfig, _train, batch_indices, lr_at, train
+from experiments.kit.config import save_toml
+from experiments.stages.generate import GenerateConfig, generate
+from experiments.stages.open_metrics import motion_metrics, plan_l2
+from experiments.stages.train import TrainConfig, _train, batch_indices, lr_at, train
 from models.checkpoint import load_model
 from models.fump import ModelConfig
 from models.parallel import BatchGenerator, rand
@@ -214,7 +214,7 @@ def test_closed_loop_selector_drives_training_scenes(tiny_data):
     """The real selector: scenes of the dataset's training split, one per family."""
     import json
 
-    from experiments.selection import ClosedLoopSelector
+    from experiments.stages.selection import ClosedLoopSelector
     from models.fump import FUMP
     from sim.scenarios import sample_scenario, scene_seed
 
@@ -228,7 +228,7 @@ def test_closed_loop_selector_drives_training_scenes(tiny_data):
 
 
 def test_train_scenes_keeps_the_first_scenes_of_the_train_split(tmp_path):
-    from experiments.train import Split
+    from experiments.stages.train import Split
     from sim.dataset import DatasetReader
 
     data = tmp_path / "data"
@@ -248,7 +248,7 @@ def test_train_scenes_keeps_the_first_scenes_of_the_train_split(tmp_path):
 def test_recipe_ignores_fields_at_their_default(tiny_data, tmp_path):
     # A checkpoint written before a TrainConfig field existed has the same recipe as one
     # with that field at its default; a non-default value is another recipe.
-    from experiments.recipes import recipe_identity
+    from experiments.stages.recipes import recipe_identity
     from planners.learned import LearnedPlanner
 
     a = train(replace(tiny_cfg(tiny_data), steps=2, val_every=2), tmp_path / "a",
@@ -288,9 +288,9 @@ def test_recipe_ignores_fields_at_their_default(tiny_data, tmp_path):
 
 
 def test_resume_check_fills_fields_added_since_and_names_the_differing_ones():
-    from experiments.config import check_resume, default_dict
-    from experiments.dagger import DaggerConfig
-    from experiments.eval_closed import EvalClosedConfig
+    from experiments.kit.config import check_resume, default_dict
+    from experiments.stages.eval_closed import EvalClosedConfig
+    from experiments.studies.dagger import DaggerConfig
 
     d = default_dict(EvalClosedConfig)
     old = {k: v for k, v in d.items() if k != "closed_loop"} | {
@@ -312,7 +312,7 @@ def test_ctrl_c_saves_the_steps_done_and_a_rerun_resumes_exactly(tiny_data, tmp_
     uninterrupted run's weights and loss curve; a third run says it has finished."""
     import signal
 
-    import experiments.train as tr
+    import experiments.stages.train as tr
 
     cfg = tiny_cfg(tiny_data)
     train(cfg, tmp_path / "full", progress=False)
@@ -349,7 +349,7 @@ def test_a_run_records_its_commit_and_versions_and_its_config_loads_back(tiny_da
     import json
 
     from experiments.cli import main
-    from experiments.config import load_config, provenance
+    from experiments.kit.config import load_config, provenance
 
     out = tmp_path / "run"
     assert main(["train", "--quiet", "--data", str(tiny_data), "--variant", "ego_only",

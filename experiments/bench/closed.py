@@ -1,0 +1,109 @@
+"""``fump bench closed``: closed-loop throughput with FUMP + MPC.
+
+Simulated seconds per wall second of whole episodes (reference run, observation building,
+FUMP at 2 Hz, the RTI MPC at 20 Hz, expert traffic, physics, scoring) with one worker and
+with two, the share of time in each part, and -- measured in the same run on the same
+scenes -- bare ``mj_step`` physics as the reference ratio. FUMP is the default-size model
+(the checkpoint given, else untrained weights: the cost is the same).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from concurrent.futures import ProcessPoolExecutor
+
+import mujoco
+import numpy as np
+
+from experiments.closedloop.loop import ClosedLoopConfig, run_closed_loop
+from experiments.kit.tables import header
+from sim.scenarios import graph_for, sample_scenario
+from sim.world import World
+
+FAMILIES = ("cruise", "intersection_left", "roundabout", "merge")
+
+
+def _planner(checkpoint: str | None):
+    import torch
+
+    from models.fump import ModelConfig, build
+    from planners.learned import LearnedPlanner
+
+    torch.set_num_threads(1)
+    if checkpoint:
+        return LearnedPlanner(checkpoint)
+    torch.manual_seed(0)
+    return LearnedPlanner(build(ModelConfig(variant="fump")))
+
+
+def _episodes(args: tuple[list[tuple[str, int]], str | None]) -> tuple[float, dict, float]:
+    scenes, checkpoint = args
+    cfg = ClosedLoopConfig()
+    planner = _planner(checkpoint)
+    timings: dict[str, float] = {}
+    sim = 0.0
+    t0 = time.perf_counter()
+    for fam, seed in scenes:
+        scn = sample_scenario(cfg.scenario, seed, fam)
+        r = run_closed_loop(scn, planner, cfg)
+        for k, v in r.timings.items():
+            timings[k] = timings.get(k, 0.0) + v
+        sim += cfg.scenario.duration
+    return sim, timings, time.perf_counter() - t0
+
+
+def bare_physics_rtf(scenes: list, cfg) -> float:
+    """Simulated seconds per wall second of bare ``mj_step`` calls over the scenes
+    (sim.scenarios.Scenario, from their spawns, actuators at rest): the reference the
+    generation and closed-loop benchmarks are read against."""
+    wall = 0.0
+    for scn in scenes:
+        world = World(graph_for(scn.map), scn.classes, cfg.world)
+        world.reset(scn.spawns)
+        m, d = world.model, world.data
+        t0 = time.perf_counter()
+        for _ in range(int(round(cfg.duration / cfg.world.dt_ctrl))):
+            mujoco.mj_step(m, d, nstep=cfg.world.substeps)
+        wall += time.perf_counter() - t0
+    return len(scenes) * cfg.duration / wall
+
+
+def bench_closed(per_worker: int = 2, checkpoint: str | None = None) -> dict:
+    scenes = [(FAMILIES[i % len(FAMILIES)], 100 + i) for i in range(2 * per_worker)]
+    cfg = ClosedLoopConfig()
+    raw = bare_physics_rtf([sample_scenario(cfg.scenario, seed, fam)
+                            for fam, seed in scenes[:per_worker]], cfg.scenario)
+    sim, timings, wall = _episodes((scenes[:per_worker], checkpoint))
+    sim_s = timings.pop("simulated")
+    inside = sum(timings.values())
+    with ProcessPoolExecutor(2) as pool:
+        t0 = time.perf_counter()
+        parts = list(pool.map(_episodes, [(scenes[:per_worker], checkpoint),
+                                          (scenes[per_worker:], checkpoint)]))
+        wall2 = time.perf_counter() - t0
+    sim2 = sum(p[0] for p in parts)
+    out = {"scenes_per_worker": per_worker, "rtf_1": sim / wall, "rtf_2": sim2 / wall2,
+           "rtf_per_worker_2": sim2 / wall2 / 2, "bare_physics_rtf": raw,
+           "shares": {k: v / wall for k, v in timings.items()},
+           "other_share": 1 - inside / wall, "simulated_s": sim_s}
+    which = f"checkpoint {checkpoint}" if checkpoint else "untrained"
+    print(f"Closed-loop benchmark: FUMP ({which}) at 2 Hz + RTI MPC at 20 Hz, "
+          f"{per_worker} x 20 s scenes per worker "
+          f"({', '.join(f for f, _ in scenes[:per_worker])}), {os.cpu_count()} cores, one "
+          f"thread per worker")
+    print(*header("run", "simulated s per wall s", "per worker"), sep="\n")
+    print(f"| bare physics (mj_step only, same scenes) | {raw:.1f} | - |")
+    print(f"| closed loop, 1 worker | {out['rtf_1']:.1f} | {out['rtf_1']:.1f} |")
+    print(f"| closed loop, 2 workers | {out['rtf_2']:.1f} | {out['rtf_per_worker_2']:.1f} |")
+    print("time shares (1 worker): " + ", ".join(
+        f"{k} {100 * v:.0f} %" for k, v in out["shares"].items())
+        + f", other (reference run, set-up) {100 * out['other_share']:.0f} %")
+    print(f"closed loop / bare physics: {out['rtf_1'] / raw:.3f}; target: >= 5x real time "
+          f"per worker")
+    return out
+
+
+if __name__ == "__main__":
+    np.set_printoptions(precision=3)
+    bench_closed()

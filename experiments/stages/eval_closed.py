@@ -1,0 +1,845 @@
+"""``fump eval-closed``: planners driven through the tracking MPC in MuJoCo, scored.
+
+Every planner drives the ego of the same held-out scenes (seeds derived from ``seed``,
+never from a dataset's seeds); the scenes are grouped into the splits of the issue:
+
+- ``held_out``: every non-adversarial family;
+- ``long_tail``: with ``tail_data``, the held-out scenes whose reference expert's ego
+  trajectory falls in the k smallest OPTICS clusters of that dataset's training futures
+  (experiments.stages.long_tail; docs/metrics.md); without it, the families of the rare ego
+  manoeuvres (``LONG_TAIL``, the definition of the runs before the OPTICS split);
+- ``adversarial``: cut-ins, hard brakes ahead, blind-spot intrusions, lane weaves;
+- ``must_act``: the families whose success needs the manoeuvre (a required-manoeuvre
+  check, sim.scenarios.Family.check: staying in lane fails them).
+
+A scene is one task: its reference run, then PDM-Closed (whose progress is every
+planner's EP reference on that scene, docs/metrics.md), then each planner. Tasks run in a
+process pool; every episode depends only on its scene seed (and torch runs one thread per
+process), so the results are the same with any number of workers. Each episode is written
+to ``episodes/<family>-<k>-<planner>.json`` as it finishes; a rerun on the same folder
+with the same config skips the scenes already done.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from experiments.closedloop.loop import (
+    ClosedLoopConfig,
+    EpisodeResult,
+    check_route,
+    run_closed_loop,
+)
+from experiments.closedloop.splits import SPLITS, in_split, scene_seed, scene_split
+from experiments.kit.config import (
+    check_resume,
+    default_dict,
+    save_toml,
+    to_dict,
+    write_json,
+)
+from experiments.kit.tables import cell, header
+from experiments.stages import long_tail as tails
+from experiments.stages.recipes import recipe_identity
+from models.device import DEVICES
+from planners.registry import (
+    RULE_PLANNERS,
+    SPEC_SUFFIXES,
+    is_spec,
+    make_planners,
+    variant_of,
+)
+from sim.files import write_atomic
+from sim.metrics import event_onset
+from sim.routes import lane_changes, road_route
+from sim.scenarios import (
+    ABILITIES,
+    ADVERSARIAL,
+    CATALOGUE,
+    FAMILIES,
+    MUST_ACT,
+    graph_for,
+    sample_scenario,
+)
+from sim.schema import COL
+
+REFERENCE = "pdm_closed"
+
+
+@dataclass(frozen=True)
+class EvalClosedConfig:
+    """What is evaluated closed-loop, on which scenes."""
+
+    planners: tuple[str, ...] = ("expert", "pdm_closed", "idm", "constant_velocity")
+    """Rule-based planner names (expert, pdm_closed, pdm_closed_all_lanes, idm,
+    constant_velocity) or model checkpoints (fump train's last.pt, which the studies and the
+    protocol evaluate, or best.pt; ``last.pt+pdm``: its modes chosen by the PDM score)."""
+    splits: tuple[str, ...] = ("held_out", "long_tail", "adversarial", "must_act")
+    """Scenario splits driven: held_out, long_tail, adversarial, must_act (SPLITS)."""
+    episodes: int = 2
+    """Scenes per family."""
+    seed: int = 7_000
+    """Root seed of the test scenes."""
+    use_command: bool = True
+    """Learned planners pick the best-scored mode that agrees with the navigation command."""
+    device: str = "cpu"
+    """Where the learned planners run (physics and MPC stay on the CPU): auto (CUDA where a
+    GPU is visible, else the CPU), cpu or cuda (bf16 autocast; models.device)."""
+    closed_loop: ClosedLoopConfig = ClosedLoopConfig()
+    tail_data: str = ""
+    """A dataset whose training split's ego futures define the long-tail clusters: the
+    long_tail split is then the held-out scenes in the tail (experiments.stages.long_tail); empty:
+    the long_tail split is the rare families (LONG_TAIL)."""
+    tail: tails.TailConfig = tails.TailConfig()
+    """How the long-tail clusters are found (with tail_data)."""
+    animate: tuple[str, ...] = ()
+    """Episodes drawn as GIFs, as "planner:family[:k]" (k = 0 when left out)."""
+
+    def __post_init__(self) -> None:
+        if not self.planners:
+            raise ValueError("EvalClosedConfig.planners is empty")
+        for p in self.planners:
+            if not is_spec(p):
+                raise ValueError(f"EvalClosedConfig.planners: {p!r} is neither a rule-based "
+                                 f"planner {RULE_PLANNERS} nor a checkpoint (*.pt, with "
+                                 f"optional suffixes {SPEC_SUFFIXES})")
+        for s in self.splits:
+            if s not in SPLITS:
+                raise ValueError(f"EvalClosedConfig.splits: unknown split {s!r}; known: "
+                                 f"{sorted(SPLITS)}")
+        if self.device not in DEVICES:
+            raise ValueError(f"EvalClosedConfig.device must be one of {DEVICES}, got "
+                             f"{self.device!r}")
+        if not 1 <= self.episodes <= 10_000:
+            raise ValueError(f"EvalClosedConfig.episodes must be >= 1, got {self.episodes}")
+        for a in self.animate:
+            parts = a.split(":")
+            if len(parts) not in (2, 3) or parts[1] not in FAMILIES:
+                raise ValueError(f"EvalClosedConfig.animate: {a!r} is not planner:family[:k]")
+            if parts[1] not in self.families:
+                raise ValueError(f"EvalClosedConfig.animate: {a!r}: family {parts[1]!r} is in "
+                                 f"none of the splits {list(self.splits)}")
+            if len(parts) == 3 and not (parts[2].isdigit() and int(parts[2]) < self.episodes):
+                raise ValueError(f"EvalClosedConfig.animate: {a!r}: k must be an episode "
+                                 f"index below episodes = {self.episodes}")
+
+    @property
+    def families(self) -> list[str]:
+        """The families driven: every split's, the held-out ones for the OPTICS tail."""
+        optics = self.tail_data and "long_tail" in self.splits
+        return sorted({f for s in self.splits for f in SPLITS[s]}
+                      | (set(SPLITS["held_out"]) if optics else set()))
+
+
+_WORKER: dict = {}
+
+
+def _init_worker(cfg: EvalClosedConfig, tail: tails.TailModel | None = None) -> None:
+    import torch
+
+    _WORKER["tail"] = tail
+    if _WORKER.get("cfg") == cfg:  # this process has the planners already
+        return
+
+    torch.set_num_threads(1)
+    specs = list(dict.fromkeys([REFERENCE, *cfg.planners]))
+    planners = make_planners(specs, cfg.use_command, cfg.device)
+    _WORKER.update(cfg=cfg, planners=planners, specs=specs)
+
+
+def _run_scene(task: tuple[str, int, tuple[str, ...], float | None]) -> list[dict]:
+    """The planners named in the task on one scene: [episode summary]. PDM-Closed first (the
+    EP reference) unless its progress on the scene is given (from its stored episode)."""
+    from sim.episode import run_episode
+
+    family, k, todo, ref_progress = task
+    cfg: EvalClosedConfig = _WORKER["cfg"]
+    cl = cfg.closed_loop
+    scn = sample_scenario(cl.scenario, scene_seed(cfg.seed, family, k), family)
+    ref = run_episode(scn, cl.scenario)
+    graph = graph_for(scn.map)
+    road = road_route(graph, scn.ego_route)
+    f0 = int(round(cl.warmup * cl.scenario.log_hz))  # the hand-over frame (EpisodeResult)
+    ref_changes = lane_changes(graph, road, ref.states[f0:, 0, :2],
+                               ref.states[f0:, 0, COL["yaw"]])
+    every = int(round(cl.sample.step * cl.scenario.log_hz))
+    windows = tails.ego_windows(ref.states, f0, every, cl.sample.future)
+    tail = _WORKER.get("tail")
+    out = []
+    for p, spec in zip(_WORKER["planners"], _WORKER["specs"], strict=True):
+        if p.name not in todo:
+            continue
+        r: EpisodeResult = run_closed_loop(scn, p, cl, reference=ref,
+                                           reference_progress=ref_progress)
+        if p.name == REFERENCE and ref_progress is None:  # its own EP is 1 by definition
+            ref_progress = r.scores["progress"]
+        rec = r.summary()
+        recipe, recipe_fields = recipe_identity(getattr(p, "train_config", None))
+        if r.start_frame != f0:
+            raise RuntimeError(f"hand-over at frame {r.start_frame}, expected {f0}")
+        rec.update(lane_changes=lane_changes(graph, road, r.log.states[f0:, 0, :2],
+                                             r.log.states[f0:, 0, COL["yaw"]]),
+                   reference_lane_changes=ref_changes)  # from the hand-over on, both
+        rec.update(k=k, reference_progress=ref_progress, train_seed=p.seed,
+                   recipe=recipe, recipe_fields=recipe_fields, spec=spec,
+                   predictions=[{"time": t, "xy": np.round(x, 2).tolist()}
+                                for t, x in r.predictions[::5]],
+                   reference_windows=np.round(windows, 2).tolist())
+        if tail is not None:
+            rec["long_tail"] = tail.in_tail(windows)
+        out.append(rec)
+    return out
+
+
+# --- aggregation -------------------------------------------------------------------------------
+
+
+SCORE_KEYS = ("pdms", "nc", "dac", "ttc", "ep", "c", "lk", "ddc", "rc", "ds")
+
+
+def aggregate(records: list[dict], cfg: EvalClosedConfig) -> dict:
+    """Per planner and split: mean sub-scores, success and collision rates, failures; per
+    planner: abilities and their mean."""
+    planners = list(dict.fromkeys(r["planner"] for r in records))
+    out: dict = {"splits": split_tables(records, cfg.splits), "abilities": {},
+                 "split_families": {s: list(SPLITS[s]) for s in cfg.splits},
+                 "split_scenes": {s: sorted({(r["family"], r["k"]) for r in records
+                                             if in_split(r, s)}) for s in cfg.splits}}
+    if "long_tail" in cfg.splits:
+        out["long_tail"] = tail_summary(records, cfg)
+    for p in planners:
+        ab = {}
+        for name, fams in ABILITIES.items():
+            rs = [r for r in records if r["planner"] == p and r["family"] in fams]
+            if rs:
+                ab[name] = float(np.mean([r["scores"]["success"] for r in rs]))
+        ab["mean"] = float(np.mean(list(ab.values()))) if ab else float("nan")
+        out["abilities"][p] = ab
+    out["must_act_families"] = must_act_families(records)
+    out["over_seeds"] = over_seeds(records, cfg)
+    out["adversarial_collisions"] = adversarial_collisions(records)
+    out["timing"] = {}
+    for p in planners:
+        rs = [r for r in records if r["planner"] == p]
+        tot = {k: sum(r["timings"][k] for r in rs) for k in rs[0]["timings"]}
+        sim_s = tot.pop("simulated")
+        wall = sum(tot.values())
+        out["timing"][p] = {"real_time_factor": sim_s / max(wall, 1e-9),
+                            "shares": {k: v / max(wall, 1e-9) for k, v in tot.items()}}
+    return out
+
+
+def tail_summary(records: list[dict], cfg: EvalClosedConfig) -> dict:
+    """The long_tail split's definition, size (scenes, and their share of the held-out
+    scenes driven) and family mix."""
+    held = {(r["family"], r["k"]) for r in records if r["family"] in SPLITS["held_out"]}
+    tail = {(r["family"], r["k"]) for r in records if in_split(r, "long_tail")}
+    mix = Counter(f for f, _ in sorted(tail))
+    return {"definition": "optics" if cfg.tail_data else "families",
+            "data": cfg.tail_data or None, "scenes": len(tail), "held_out_scenes": len(held),
+            "share": len(tail) / len(held) if held else None,
+            "families": dict(mix.most_common())}
+
+
+def run_split_families(res: dict, cfg: dict, split: str) -> tuple[str, ...]:
+    """The families of ``split`` in a finished run (its ``eval_closed.json`` and
+    ``config.json``): as the run recorded them (``split_families``), or, for a run from
+    before that record, the split's families that its catalogue had: those of its ego mix
+    and the test-only ones (weight 0), so a family added since is not read into it."""
+    if split in res.get("split_families", {}):
+        return tuple(res["split_families"][split])
+    mix = cfg.get("closed_loop", {}).get("scenario", {}).get("ego_mix")
+    if mix is None:
+        return SPLITS[split]
+    return tuple(f for f in SPLITS[split] if f in mix or CATALOGUE[f].weight == 0)
+
+
+def split_tables(records: list[dict], splits: tuple[str, ...]) -> dict:
+    """{split: {planner: row}}: per planner the mean sub-scores, success and collision rates,
+    failures and lane changes over the split's episodes (the records need their scores,
+    collisions, planner_failures and tracker_fallbacks)."""
+    return {split: rows_of(records, lambda r, s=split: in_split(r, s)) for split in splits}
+
+
+def family_rows(records: list[dict], families: tuple[str, ...]) -> dict:
+    """{planner: row} over the episodes of ``families`` (split_tables' rows)."""
+    fams = set(families)
+    return rows_of(records, lambda r: r["family"] in fams)
+
+
+def rows_of(records: list[dict], keep: Callable[[dict], bool]) -> dict:
+    """{planner: row} over the episodes that ``keep`` selects (split_tables' rows)."""
+    planners = list(dict.fromkeys(r["planner"] for r in records))
+    table = {}
+    for p in planners:
+        rs = sorted((r for r in records if r["planner"] == p and keep(r)),
+                    key=lambda r: (r["family"], r["k"]))
+        if not rs:
+            continue
+        row = {k: float(np.mean([r["scores"][k] for r in rs])) for k in SCORE_KEYS}
+        if all("c_run" in r["scores"] for r in rs):  # episodes since per-plan comfort
+            row["c_run"] = float(np.mean([r["scores"]["c_run"] for r in rs]))
+        # Per scene, in (family, k) order: what single-seed comparisons test over.
+        row["values"] = {k: [float(r["scores"][k]) for r in rs]
+                         for k in ("pdms", "success", "dac")}
+        checked = [r["scores"]["manoeuvre"] for r in rs if "manoeuvre" in r["scores"]]
+        row.update(
+            manoeuvre=float(np.mean(checked)) if checked else None,
+            manoeuvre_episodes=len(checked),
+            episodes=len(rs),
+            success=float(np.mean([r["scores"]["success"] for r in rs])),
+            collision_rate=float(np.mean([bool(r["collisions"]) for r in rs])),
+            at_fault_rate=float(np.mean([any(c["at_fault"] for c in r["collisions"])
+                                         for r in rs])),
+            planner_failure_episodes=int(sum(bool(r["planner_failures"]) for r in rs)),
+            planner_failures=int(sum(len(r["planner_failures"]) for r in rs)),
+            tracker_fallbacks=int(sum(r["tracker_fallbacks"] for r in rs)))
+        if all("lane_changes" in r for r in rs):  # episodes since road-level routes
+            changed = np.array([r["lane_changes"] > 0 for r in rs])
+            needed = np.array([r["reference_lane_changes"] > 0 for r in rs])
+            row.update(lane_change_rate=float(changed.mean()),
+                       needed_rate=float(needed.mean()),
+                       changed_when_needed=int((changed & needed).sum()),
+                       needed=int(needed.sum()),
+                       changed_unneeded=int((changed & ~needed).sum()))
+        table[p] = row
+    return table
+
+
+SEED_KEYS = ("pdms", "success", "dac")
+
+
+def seed_grouping(records: list[dict]) -> Callable[[dict], str]:
+    """The name of an episode's planner with its training seeds pooled: a learned planner's
+    variant up to ``@`` (``+pdm`` kept apart), its checkpoint file unless best.pt, and its
+    training recipe (the training config without the seed) where one name has several,
+    written as the fields that differ between them (``fump [train_scenes=100]``); a
+    rule-based planner's own name."""
+    def base(r: dict) -> str:
+        name = variant_of(r["planner"])
+        file = Path(r.get("spec") or "").stem
+        return name if file in ("best", "") else f"{name} ({file})"
+
+    recipes: dict[str, list] = {}
+    fields: dict[str, dict | None] = {}
+    for r in records:
+        if r.get("train_seed") is None:
+            continue
+        recipes.setdefault(base(r), [])
+        if r.get("recipe") is not None and r["recipe"] not in recipes[base(r)]:
+            recipes[base(r)].append(r["recipe"])
+            fields[r["recipe"]] = r.get("recipe_fields")
+
+    def label(name: str, recipe: str) -> str:
+        """What sets the recipe apart from its name's others ("train_scenes=100"), or its
+        hash where a record predates the recipes' fields."""
+        rs = recipes[name]
+        fs = [fields.get(x) for x in rs]
+        if all(f is not None for f in fs):
+            keys = sorted({k for f in fs for k in f})
+            diff = [k for k in keys if len({json.dumps(f.get(k), sort_keys=True)
+                                            for f in fs}) > 1]
+            own = fields[recipe]
+            if diff:
+                return ", ".join(f"{k}={json.dumps(own.get(k), default=str)}" for k in diff)
+        return f"recipe {rs.index(recipe) + 1} of {len(rs)}: {recipe}"
+
+    def group(r: dict) -> str:  # recipes of one name told apart: "fump [train_scenes=100]"
+        if r.get("train_seed") is None:
+            return r["planner"]
+        # An episode without a recorded recipe (an older run) joins its name's only recipe.
+        if len(recipes[base(r)]) <= 1 or r.get("recipe") is None:
+            return base(r)
+        return f"{base(r)} [{label(base(r), r['recipe'])}]"
+
+    return group
+
+
+def group_of_variant(sizes: dict[str, int], variant: str) -> str | None:
+    """Of seed_grouping's groups (name: its number of seeds), the variant's with the most
+    seeds: ``fump (last)`` for ``fump``, never ``fump+pdm``'s; None if it has none."""
+    cands = [g for g in sizes if g.split(" ")[0] == variant]
+    return max(cands, key=lambda g: sizes[g]) if cands else None
+
+
+THREAT_WINDOW = 3.0
+"""Plans emitted within this many seconds after a threat's onset are the adversarial
+table's plans [s]."""
+
+
+def threat_plan_collisions(r: dict) -> np.ndarray:
+    """(P, 3) sim.metrics.plan_collisions at 1 / 2 / 3 s of an adversarial episode's plans
+    emitted within THREAT_WINDOW of the threat's onset (sim.metrics.event_onset)."""
+    from sim.metrics import plan_collisions
+
+    onset = event_onset(r["events"])
+    plans = [(p["time"], np.asarray(p["poses"])) for p in r.get("plans", [])
+             if onset - 1e-9 <= p["time"] <= onset + THREAT_WINDOW + 1e-9]
+    log = r["log"]
+    return plan_collisions(plans, float(r.get("plan_dt") or 0.0), np.asarray(log["time"]),
+                           np.asarray(log["xy"]), np.asarray(log["yaw"]),
+                           np.asarray(log["size"]))
+
+
+def adversarial_collisions(records: list[dict]) -> dict:
+    """The adversarial collision table: per planner (training seeds pooled, see
+    :func:`seed_grouping`) and adversarial family, the plan collision rate at 1, 2 and 3 s
+    (:func:`threat_plan_collisions`: the share of plans made during the threat that collide
+    with the others' real motion within that horizon) and its mean over the horizons, and
+    the share of episodes with an ego collision after the onset; with two or more seeds
+    also the mean's 95 % t-interval over the per-seed values; and the relative reduction
+    of every ``fump*`` group against the ``ego_only*`` group of the same checkpoint file.
+    Episodes without recorded events or plan steps (older runs) are left out."""
+    from experiments.stages.open_metrics import t_interval
+    from sim.metrics import COLLISION_HORIZONS
+
+    rs = [r for r in records if r["family"] in ADVERSARIAL and r.get("events")
+          and r.get("plan_dt")]
+    group = seed_grouping(rs)
+    fams = [f for f in ADVERSARIAL if any(r["family"] == f for r in rs)]
+    per_ep = {id(r): threat_plan_collisions(r) for r in rs}
+    table: dict = {}
+    for g in dict.fromkeys(group(r) for r in rs):
+        row = {}
+        for fam in [*fams, "all"]:
+            sel = [r for r in rs if group(r) == g and fam in (r["family"], "all")]
+            if not sel:
+                continue
+            hits = np.concatenate([per_ep[id(r)] for r in sel]).astype(float)
+            if not len(hits):
+                continue
+            cell = {f"{h:g}s": float(hits[:, k].mean())
+                    for k, h in enumerate(COLLISION_HORIZONS)}
+            cell["avg"] = float(hits.mean())
+            cell["plans"] = len(hits)
+            cell["n"] = len(sel)
+            collided = {id(r): any(c["time"] >= event_onset(r["events"]) - 1e-9
+                                   for c in r["collisions"]) for r in sel}
+            cell["episodes_collided"] = float(np.mean(list(collided.values())))
+            seeds = sorted({r["train_seed"] for r in sel if r.get("train_seed") is not None})
+            if len(seeds) >= 2:
+                per = [np.concatenate([per_ep[id(r)] for r in sel if r["train_seed"] == sd]
+                                      ).mean() for sd in seeds]
+                cell["avg_ci95"] = t_interval(per)[1]
+                cell["seeds"] = len(seeds)
+                cell["per_seed"] = [float(v) for v in per]
+                cell["episodes_collided_per_seed"] = [
+                    float(np.mean([collided[id(r)] for r in sel if r["train_seed"] == sd]))
+                    for sd in seeds]
+            row[fam] = cell
+        table[g] = row
+    reduction: dict = {}
+    for g in table:
+        if not g.startswith("fump"):
+            continue
+        ref = "ego_only" + g[len("fump"):]
+        if ref in table:
+            reduction[f"{g} vs {ref}"] = {
+                fam: (None if table[ref][fam]["avg"] == 0 else
+                      100.0 * (table[ref][fam]["avg"] - table[g][fam]["avg"])
+                      / table[ref][fam]["avg"])
+                for fam in table[g] if fam in table[ref]}
+    return {"families": fams, "threat_window_s": THREAT_WINDOW, "table": table,
+            "reduction": reduction}
+
+
+def adversarial_markdown(adv: dict) -> list[str]:
+    """The adversarial collision table as markdown lines (empty without episodes)."""
+    if not adv.get("table"):
+        return []
+    fams = [*adv["families"], "all"]
+    lines = ["## Adversarial collisions (closed loop)", "",
+             "Plan collision rate [%] at 1 / 2 / 3 s (their mean in brackets): the share of "
+             f"the plans made in the {adv['threat_window_s']:g} s after the threat's onset "
+             "(the adversary's scripted lane change or brake firing) whose ego box, moved "
+             "along the plan, overlaps another vehicle as it really moved within that "
+             "horizon; the paper's metric, against the closed loop's futures. "
+             "**ep.**: the share of episodes [%] with an ego collision after the onset. "
+             "Learned planners pool their training seeds (± 95 % t-interval over the "
+             "per-seed means where there are two or more).", "",
+             *header("planner", *(f"{f}: 1 / 2 / 3 s (avg), ep. [%]" for f in fams),
+                     "episodes (all)")]
+    for g, row in adv["table"].items():
+        cells = []
+        for f in fams:
+            c = row.get(f)
+            if c is None:
+                cells.append("–")
+                continue
+            ci = f" ± {100 * c['avg_ci95']:.1f}" if "avg_ci95" in c else ""
+            cells.append(f"{100 * c['1s']:.1f} / {100 * c['2s']:.1f} / {100 * c['3s']:.1f} "
+                         f"({100 * c['avg']:.1f}{ci}), {100 * c['episodes_collided']:.0f}")
+        n = row["all"]["n"] if "all" in row else 0
+        lines.append(f"| {g} | " + " | ".join(cells) + f" | {n} |")
+    for name, red in adv.get("reduction", {}).items():
+        lines += ["", f"Relative reduction of the mean plan collision rate, {name} "
+                  "(positive: fewer collisions; – where the reference has none): "
+                  + ", ".join(f"{f} {'–' if v is None else f'{v:+.0f} %'}"
+                              for f, v in red.items()) + "."]
+    return lines + [""]
+
+
+def over_seeds(records: list[dict], cfg: EvalClosedConfig) -> dict:
+    """Per split, for every learned planner evaluated with >= 2 training seeds (its name up to
+    ``@``, ``+pdm`` kept apart, the checkpoint file unless best.pt, and its training recipe:
+    the training config without the seed): the per-seed means, their mean and 95 %
+    t-interval half-width (docs/metrics.md, Statistics)."""
+    from experiments.stages.open_metrics import t_interval
+
+    out: dict = {}
+    seeded = [r for r in records if r.get("train_seed") is not None]
+    group = seed_grouping(records)
+    groups = dict.fromkeys(group(r) for r in seeded)
+    for split in cfg.splits:
+        table = {}
+        for g in groups:
+            rs = [r for r in seeded if group(r) == g and in_split(r, split)]
+            seeds = sorted({r["train_seed"] for r in rs})
+            if len(seeds) < 2:
+                continue
+            row: dict = {"seeds": seeds, "episodes_per_seed": len(rs) // len(seeds),
+                         "members": sorted({r["planner"] for r in rs})}
+            for key in SEED_KEYS:
+                vals = np.array([np.mean([float(r["scores"][key]) for r in rs
+                                          if r["train_seed"] == sd]) for sd in seeds])
+                mean, half = t_interval(vals)
+                row[key] = {"mean": mean, "ci95": half, "values": vals.tolist()}
+            table[g] = row
+        if table:
+            out[split] = table
+    return out
+
+
+ROUTE_NOTES = {
+    "road": "the route's roadblocks; every planner but the expert chooses its own lanes",
+    "expert_lane": "**the expert's lane route, an oracle**: MOBIL, on every vehicle's true "
+                   "state, chooses each lane change, and the planner is handed the new lane",
+    "initial_lane": "the scene's initial lane route for the whole episode",
+}
+"""What each closed_loop.route tells the planners, as the reports say it."""
+
+
+def labelled(planner: str, res: dict) -> str:
+    """A table's planner cell: with the expert-lane route every contestant is an oracle
+    row (the expert is the reference either way)."""
+    oracle = res.get("route") == "expert_lane" and variant_of(planner) != "expert"
+    return f"{planner} (expert-lane oracle)" if oracle else planner
+
+
+def lane_change_markdown(res: dict) -> list[str]:
+    """How often each planner changed lanes (sim.routes.lane_changes, from the hand-over
+    on), and how often the reference run's expert did: where a change was needed."""
+    lines = []
+    for split, table in res["splits"].items():
+        rows = {p: r for p, r in table.items() if "lane_change_rate" in r}
+        if not rows:
+            continue
+        lines += [f"## {split}: lane changes (episodes)", "",
+                  *header("planner", "changed lanes", "the reference's expert did", "both",
+                          "changed where the expert did not")]
+        for p, r in rows.items():
+            n = r["episodes"]
+            lines.append(f"| {labelled(p, res)} | {round(r['lane_change_rate'] * n)} of {n} | "
+                         f"{r['needed']} | {r['changed_when_needed']} | "
+                         f"{r['changed_unneeded']} |")
+        lines.append("")
+    return lines
+
+
+def must_act_markdown(res: dict) -> list[str]:
+    """Per must-act family and planner: success, the required-manoeuvre check, PDMS (the
+    family table that a benchmark check reads: the expert must solve the family, the
+    trivial baselines must fail what they cannot do)."""
+    fams = res.get("must_act_families", {})
+    if not fams:
+        return []
+    lines = ["## Must-act families (success needs the manoeuvre)", "",
+             *header("family", "planner", "n", "success", "manoeuvre", "PDMS", "RC [%]",
+                     "collisions")]
+    for fam, table in fams.items():
+        for p, r in table.items():
+            lines.append(f"| {fam} | {labelled(p, res)} | {r['episodes']} | "
+                         f"{cell(r['success'], 2)} | {cell(r['manoeuvre'], 2)} | "
+                         f"{cell(r['pdms'], 3)} | {cell(r['rc'], 1)} | "
+                         f"{cell(r['collision_rate'], 2)} |")
+    return lines + [""]
+
+
+def must_act_families(records: list[dict]) -> dict:
+    """{family: {planner: row}} over the must-act families' episodes (split_tables' rows)."""
+    return {fam: family_rows(records, (fam,)) for fam in MUST_ACT
+            if any(r["family"] == fam for r in records)}
+
+
+def split_note(res: dict, split: str) -> str:
+    """What a split's heading says it holds: its families, or for the OPTICS long tail its
+    size, share and family mix."""
+    lt = res.get("long_tail", {})
+    if split != "long_tail" or lt.get("definition") != "optics":
+        return ", ".join(SPLITS[split])
+    share = f"{100 * lt['share']:.0f} %" if lt["share"] is not None else "–"
+    mix = ", ".join(f"{f} {n}" for f, n in lt["families"].items()) or "none"
+    return (f"OPTICS tail: {lt['scenes']} of {lt['held_out_scenes']} held-out scenes, "
+            f"{share}; {mix}")
+
+
+def markdown(res: dict) -> str:
+    lines = ["# Closed-loop evaluation", ""]
+    if "split" in res:
+        lines += [f"Scenes: the **{res['split']}** split (root seed {res['root_seed']}).", ""]
+    if "route" in res:
+        lines += [f"Route: `{res['route']}`, {ROUTE_NOTES[res['route']]}.", ""]
+    lines += ["Scores (PDMS and its sub-scores NC, DAC, TTC, EP, C, LK, DDC; C run, the whole "
+             "run's comfort, beside C, the mean of each plan's own comfort; the required "
+             "manoeuvre's check, man.; success and the collision rates as shares of the "
+             "episodes) are in [0, 1]; RC in % and DS in 0-100; n: episodes. man. is the "
+             "mean over the episodes of must-act families (– where the split has "
+             "none); success includes it.", ""]
+    for split, table in res["splits"].items():
+        lines += [f"## {split} ({split_note(res, split)})", "",
+                  *header("planner", "n", "PDMS", "NC", "DAC", "TTC", "EP", "C", "C run", "LK",
+                          "DDC", "RC [%]", "DS", "man.", "success", "collisions", "at fault",
+                          "planner failures")]
+        for p, r in table.items():
+            vals = " | ".join(cell(r.get(k), nd) for k, nd in (
+                ("pdms", 3), ("nc", 2), ("dac", 2), ("ttc", 2), ("ep", 2), ("c", 2),
+                ("c_run", 2), ("lk", 2),
+                ("ddc", 2), ("rc", 1), ("ds", 1), ("manoeuvre", 2), ("success", 2),
+                ("collision_rate", 2), ("at_fault_rate", 2)))
+            lines.append(f"| {labelled(p, res)} | {r['episodes']} | {vals} | "
+                         f"{r['planner_failures']} ({r['planner_failure_episodes']} ep.) |")
+        lines.append("")
+    for split, table in res.get("over_seeds", {}).items():
+        lines += [f"## {split}: learned planners over training seeds (mean ± 95 % t-interval "
+                  f"of the per-seed means)", "",
+                  *header("planner", "seeds", "scenes per seed", "PDMS", "success", "DAC")]
+        for g, r in table.items():
+            cells = " | ".join(f"{r[k]['mean']:.3f} ± {r[k]['ci95']:.3f}" for k in SEED_KEYS)
+            lines.append(f"| {labelled(g, res)} | {', '.join(map(str, r['seeds']))} | "
+                         f"{r['episodes_per_seed']} | {cells} |")
+        lines.append("")
+    lines += must_act_markdown(res)
+    lines += lane_change_markdown(res)
+    lines += adversarial_markdown(res.get("adversarial_collisions", {}))
+    names = list(ABILITIES) + ["mean"]
+    lines += ["## Abilities (success rate)", "", *header("planner", *names)]
+    for p, ab in res["abilities"].items():
+        lines.append(f"| {labelled(p, res)} | "
+                     + " | ".join(cell(ab.get(n), 2) for n in names) + " |")
+    lines += ["", "## Throughput (simulated s per wall s, one worker) and time shares", "",
+              *header("planner", "× real time", "physics", "traffic", "observation", "planner",
+                      "tracker", "scoring")]
+    for p, t in res["timing"].items():
+        sh = t["shares"]
+        lines.append(f"| {p} | {t['real_time_factor']:.1f} | " + " | ".join(
+            f"{100 * sh[k]:.0f} %" for k in ("physics", "traffic", "observation", "planner",
+                                              "tracker", "scoring")) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def plot(res: dict, path: Path) -> None:
+    """PDMS and success per split: one bar per planner, learned planners with two or more
+    training seeds pooled into one bar (mean of the per-seed means, 95 % t-interval over the
+    seeds), the others with a 95 % t-interval over the scenes; a zero bar is labelled "0",
+    a planner without episodes in a split "n/a"."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from experiments.stages.open_metrics import bounded_yerr, t_interval
+
+    splits = list(res["splits"])
+    seeded = {s: res.get("over_seeds", {}).get(s, {}) for s in splits}
+    members = {m for s in splits for r in seeded[s].values() for m in r.get("members", [])}
+    bars: list[tuple[str, dict]] = []  # (label, {split: {key: (mean, half)}})
+    for g in dict.fromkeys(g for s in splits for g in seeded[s]):
+        k_seeds = max(len(seeded[s][g]["seeds"]) for s in splits if g in seeded[s])
+        bars.append((f"{g} ({k_seeds} seeds)",
+                     {s: {k: (seeded[s][g][k]["mean"], seeded[s][g][k]["ci95"])
+                          for k in ("pdms", "success")} for s in splits if g in seeded[s]}))
+    for p in dict.fromkeys(p for s in splits for p in res["splits"][s]):
+        if p in members:
+            continue  # drawn pooled over its seeds
+        cells = {}
+        for s in splits:
+            row = res["splits"][s].get(p)
+            if row:
+                cells[s] = {k: (row[k], t_interval(row["values"][k])[1] if "values" in row
+                                else math.nan) for k in ("pdms", "success")}
+        bars.append((p, cells))
+    n = {s: max((r["episodes"] for r in res["splits"][s].values()), default=0) for s in splits}
+    fig, axes = plt.subplots(1, 2, figsize=(13, 4.2))
+    w = 0.8 / max(len(bars), 1)
+    clipped = False
+    for ax, key, title in ((axes[0], "pdms", "PDMS (0-1)"),
+                           (axes[1], "success", "success rate (0-1)")):
+        for i, (label, cells) in enumerate(bars):
+            x = np.arange(len(splits)) + (i - (len(bars) - 1) / 2) * w
+            m = np.array([cells.get(s, {}).get(key, (np.nan, np.nan))[0] for s in splits])
+            e = np.array([cells.get(s, {}).get(key, (np.nan, np.nan))[1] for s in splits])
+            yerr, cut = bounded_yerr(m, e)
+            clipped |= cut
+            bar = ax.bar(x, np.nan_to_num(m), w, yerr=yerr, capsize=2, label=label,
+                         error_kw={"lw": 0.8})
+            colour = bar.patches[0].get_facecolor()
+            for xi, mi in zip(x, m, strict=True):
+                if not np.isfinite(mi):
+                    ax.text(xi, 0.02, "n/a", ha="center", va="bottom", fontsize=6,
+                            rotation=90, color="0.4")
+                elif mi == 0:
+                    ax.text(xi, 0.02, "0", ha="center", va="bottom", fontsize=7, color=colour)
+        ax.set_xticks(np.arange(len(splits)), [f"{s}\n(n = {n[s]} scenes)" for s in splits])
+        ax.set_ylim(0, 1.08)
+        ax.set_ylabel(title)
+        ax.grid(axis="y", alpha=0.3)
+    axes[1].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0))
+    route = {"road": "road route (the planners choose their lanes)",
+             "expert_lane": "expert-lane route (an oracle: MOBIL's lane on the true state)",
+             "initial_lane": "the initial lane route"}.get(res.get("route", ""), "")
+    fig.suptitle("Closed loop through the MPC in MuJoCo" + (f", {route}" if route else "")
+                 + "; error bars: 95 % t-interval over the training seeds (pooled bars) or "
+                 "the scenes" + (", cut at the metric's range (0-1)" if clipped else ""),
+                 fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+# --- the run -----------------------------------------------------------------------------------
+
+
+def check_names(out: Path, named: dict[str, str]) -> None:
+    """A run folder keeps its episodes by planner name (:func:`_episode_path`), and a name is
+    the checkpoint's variant unless two of one variant drive together: a name that meant
+    another spec in an earlier call on this folder would take that planner's episodes for
+    this one's. Refused; ``planners.json`` keeps every name's spec."""
+    path = out / "planners.json"
+    known = json.loads(path.read_text()) if path.exists() else {}
+    for n, s in named.items():
+        if known.get(n, s) != s:
+            raise ValueError(f"the closed-loop run {out}: the planner name {n!r} is {s} now "
+                             f"and was {known[n]} in an earlier call, whose episodes are kept "
+                             f"under that name: use a new --out")
+    write_atomic(path, json.dumps({**known, **named}, indent=1, sort_keys=True))
+
+
+def _episode_path(out: Path, family: str, k: int, planner: str) -> Path:
+    safe = "".join(c if c.isalnum() or c in "-_@." else "_" for c in planner)
+    return out / "episodes" / f"{family}-{k:03d}-{safe}.json"
+
+
+def run_eval_closed(cfg: EvalClosedConfig, out: Path, workers: int = 1,
+                    progress: bool = True, backend: str = "local",
+                    address: str | None = None, sealed: bool = False,
+                    reference_progress: dict[tuple[str, int], float] | None = None) -> dict:
+    """Run every planner on every scene (resumable), aggregate, write the report;
+    ``backend`` / ``address``: where the scenes run (experiments.closedloop.tasks). The sealed test
+    root is refused unless ``sealed`` (``fump protocol``); the result records its split.
+    ``reference_progress``: PDM-Closed's progress on scenes (family, k) from an earlier run
+    of the same scenes and closed loop (the protocol's references unit); where one is given
+    and PDM-Closed is not among the planners, it is not driven again."""
+    from tqdm import tqdm
+
+    split = scene_split(cfg.seed)
+    if split == "test" and not sealed:
+        raise ValueError(f"EvalClosedConfig.seed {cfg.seed} is the sealed test split "
+                         f"(experiments/configs/protocol.toml): only fump protocol runs it")
+    out = Path(out)
+    (out / "episodes").mkdir(parents=True, exist_ok=True)
+    cfg_json = json.dumps(to_dict(cfg), sort_keys=True, default=str)
+    stored = out / "config.json"
+
+    # What decides an episode is all but the planner list: planners may be added.
+    check_resume(json.loads(stored.read_text()) if stored.exists() else None,
+                 json.loads(cfg_json), f"the closed-loop run {out}",
+                 ignore=("planners", "animate"), fix="use a new --out (only planners may be "
+                                                     "added to a run)",
+                 defaults=default_dict(EvalClosedConfig))
+    write_atomic(stored, cfg_json)
+    save_toml(out / "config.toml", cfg)
+    # Names are resolved once here (checkpoints are read to know their variants).
+    _init_worker(cfg)
+    for p in _WORKER["planners"]:  # before any episode: a checkpoint of the other route
+        check_route(p, cfg.closed_loop)
+    names = [p.name for p in _WORKER["planners"]]
+    for spec in cfg.animate:  # before any episode: a name no planner has fails at once
+        if spec.split(":")[0] not in names:
+            raise ValueError(f"animate {spec!r}: no planner of this run is called "
+                             f"{spec.split(':')[0]!r}; the run's planners: {names}")
+    tasks = [(f, k) for f in cfg.families for k in range(cfg.episodes)]
+    given = reference_progress if REFERENCE not in cfg.planners and reference_progress else {}
+
+    def wanted(f: str, k: int, n: str) -> bool:  # PDM-Closed is not driven where given
+        return not (n == REFERENCE and (f, k) in given)
+
+    todo = []  # per scene the planners without a stored episode (a planner added to a run
+    for f, k in tasks:  # runs on the scenes alone; the others are kept)
+        missing = tuple(n for n in names if wanted(f, k, n)
+                        and not _episode_path(out, f, k, n).exists())
+        if missing:
+            ref = _episode_path(out, f, k, REFERENCE)
+            ref_progress = (given[(f, k)] if (f, k) in given else
+                            json.loads(ref.read_text())["scores"]["progress"]
+                            if REFERENCE not in missing else None)
+            todo.append((f, k, missing, ref_progress))
+    # Before any episode, after every check of the arguments (a refused command leaves
+    # nothing behind).
+    check_names(out, dict(zip(names, _WORKER["specs"], strict=True)))
+    t0 = time.perf_counter()
+    bar = tqdm(total=len(tasks), initial=len(tasks) - len(todo), desc="closed loop",
+               unit="scene", disable=not progress)
+
+    def save(recs: list[dict]) -> None:
+        for r in recs:
+            write_json(_episode_path(out, r["family"], r["k"], r["planner"]), r)
+        bar.update(1)
+
+    from experiments.closedloop.tasks import run_tasks
+
+    tail = None
+    if cfg.tail_data and "long_tail" in cfg.splits and todo:
+        tail = tails.fit_on_data(cfg.tail_data, cfg.tail)
+        _init_worker(cfg, tail)
+        write_json(out / "tail.json", tail.info())
+    for recs in run_tasks(_run_scene, todo, workers, init=_init_worker, initargs=(cfg, tail),
+                          backend=backend, address=address,
+                          describe=lambda t: f"scene {t[0]} #{t[1]} (seed "
+                                             f"{scene_seed(cfg.seed, t[0], t[1])})"):
+        save(recs)
+    bar.close()
+    wall = time.perf_counter() - t0
+    records = [json.loads(_episode_path(out, f, k, n).read_text())
+               for f, k in tasks for n in names if wanted(f, k, n)]
+    shown = [n for n, s in zip(names, _WORKER["specs"], strict=True) if s in cfg.planners]
+    res = aggregate([r for r in records if r["planner"] in shown], cfg)
+    res["wall_s"] = wall
+    res["workers"] = workers
+    res["scenes"] = len(tasks)
+    if (out / "tail.json").exists() and "long_tail" in res:
+        res["long_tail"]["clusters"] = json.loads((out / "tail.json").read_text())
+    res["split"] = split
+    res["root_seed"] = cfg.seed
+    res["route"] = cfg.closed_loop.route
+    write_json(out / "eval_closed.json", res)
+    write_atomic(out / "eval_closed.md", markdown(res))
+    plot(res, out / "eval_closed.png")
+    for spec in cfg.animate:
+        planner, family, *k = spec.split(":")
+        k = int(k[0]) if k else 0
+        path = _episode_path(out, family, k, planner)
+        if not path.exists():
+            raise ValueError(f"animate {spec!r}: no episode {path.name} in this run")
+        from experiments.closedloop.animate import animate_episode
+
+        animate_episode(json.loads(path.read_text()), cfg.closed_loop,
+                        out / f"{family}-{k}-{planner}.gif")
+    return res
