@@ -23,6 +23,7 @@ from sim.geometry import (
 from sim.perception import route_polyline
 from sim.roads import LaneGraph
 from sim.routes import current_lane, road_route, roadblocks
+from sim.scores import EpisodeScores
 
 # --- comfort (docs/metrics.md bounds) -------------------------------------------------------
 
@@ -443,18 +444,17 @@ def score_rollout(graph: LaneGraph, r: Rollout, reference_progress: float | None
                   goal_s: float | None = None, timeout: bool = False,
                   route_lanes: list[int] | None = None, check: str = "",
                   targets: tuple[int, ...] = (), plan_comforts: list[float] | None = None
-                  ) -> dict:
-    """Every closed-loop metric of one rollout. ``reference_progress`` [m] is the EP
-    reference (the PDM-Closed planner's progress on the same scene; the ego's own when
-    None); ``goal_s`` [m] the arclength along the route polyline where the route ends for
-    RC (its last point when None); ``timeout`` marks a route not finished in its time;
-    ``route_lanes`` the lanes that count as on the route (the route's own when None);
-    ``check`` the scene family's required-manoeuvre check (:data:`CHECKS`) on the
-    vehicles ``targets``: its result is the sub-score ``manoeuvre`` (absent without a
-    check), and success needs it. ``plan_comforts``: each plan's comfort
-    (:func:`plan_comfort`); C, in PDMS, is their mean, and the whole run's comfort is the
-    sub-score ``c_run``; without plans (a planner that answers with commands) C is the
-    whole run's."""
+                  ) -> EpisodeScores:
+    """Every closed-loop metric of one rollout. ``reference_progress`` [m] is the EP reference
+    (the PDM-Closed planner's progress on the same scene; the ego's own when None); ``goal_s``
+    [m] the arclength along the route polyline where the route ends for RC (its last point when
+    None); ``timeout`` marks a route not finished in its time; ``route_lanes`` the lanes that
+    count as on the route (the route's own when None); ``check`` the scene family's
+    required-manoeuvre check (:data:`CHECKS`) on the vehicles ``targets``: its result is the
+    sub-score ``manoeuvre`` (None without a check), and success needs it. Returns the typed
+    record (sim.scores). ``plan_comforts``: each plan's comfort (:func:`plan_comfort`); C, in
+    PDMS, is their mean, and the whole run's comfort is the sub-score ``c_run``; without plans
+    (a planner that answers with commands) C is the whole run's."""
     events = collisions(graph, r)
     nc = no_collision(events)
     dac = float(drivable_frames(graph, r).all())
@@ -479,11 +479,13 @@ def score_rollout(graph: LaneGraph, r: Rollout, reference_progress: float | None
     ds = driving_score(rc, infractions, float(1.0 - on_route.mean()))
     if check not in CHECKS:
         raise ValueError(f"score_rollout: unknown check {check!r}; known: {CHECKS}")
-    manoeuvre = ({"manoeuvre": passed(line, r, targets)} if check == "pass" else
-                 {"manoeuvre": reached_next_roadblock(graph, r)} if check == "lane" else {})
-    ok = rc >= SUCCESS_RC and not infractions and manoeuvre.get("manoeuvre", 1.0) == 1.0
-    return {"pdms": pdms(nc, dac, ttc, ep, c), "nc": nc, "dac": dac, "ttc": ttc, "ep": ep,
-            "c": c, "c_run": c_run, "lk": lane_keeping(graph, r),
-            "ddc": driving_direction(graph, r),
-            "progress": progress, "rc": rc, "ds": ds, "infractions": infractions,
-            **manoeuvre, "success": bool(ok), "collisions": events}
+    manoeuvre = (passed(line, r, targets) if check == "pass" else
+                 reached_next_roadblock(graph, r) if check == "lane" else None)
+    ok = rc >= SUCCESS_RC and not infractions and manoeuvre in (None, 1.0)
+    return EpisodeScores(
+        pdms=pdms(nc, dac, ttc, ep, c), no_collision=nc, drivable_area=dac,
+        time_to_collision=ttc, ego_progress=ep, comfort=c, comfort_run=c_run,
+        lane_keeping=lane_keeping(graph, r), driving_direction=driving_direction(graph, r),
+        progress=progress, route_completion=rc, driving_score=ds,
+        infractions=tuple(infractions), manoeuvre=manoeuvre, success=bool(ok),
+        collisions=tuple(events))

@@ -32,9 +32,9 @@ def test_expert_through_the_pipeline_passes_the_gate():
     cfg = ClosedLoopConfig()
     res = [run_closed_loop(sample_scenario(cfg.scenario, 11, fam, ), ExpertPlanner(), cfg)
            for fam in SPLITS["held_out"]]
-    pdms = np.mean([r.scores["pdms"] for r in res])
-    success = np.mean([r.scores["success"] for r in res])
-    detail = {r.family: (round(r.scores["pdms"], 2), r.scores["infractions"]) for r in res}
+    pdms = np.mean([r.scores.pdms for r in res])
+    success = np.mean([r.scores.success for r in res])
+    detail = {r.family: (round(r.scores.pdms, 2), r.scores.infractions) for r in res}
     assert pdms >= 0.9 and success >= 0.9, detail
     assert all(not r.planner_failures and r.tracker_fallbacks == 0 for r in res), detail
 
@@ -88,7 +88,7 @@ def test_planner_failure_falls_back_to_a_safe_stop():
     scn = sample_scenario(SHORT.scenario, 6, "cruise")
     r = run_closed_loop(scn, Broken(), SHORT)
     reasons = [why for _, why in r.planner_failures]
-    assert len(reasons) == 10 and r.scores["planner_failures"] == 10
+    assert len(reasons) == 10 and r.scores.planner_failures == 10
     assert any("non-finite" in w for w in reasons) and any("too short" in w for w in reasons)
     speed = r.states[:, 0, 5]
     assert speed[-1] < 0.3 < speed[r.start_frame]  # braked to a stop, comfortably
@@ -167,7 +167,7 @@ def test_route_goal_comes_from_the_reference_run():
     line = route_polyline(graph_for(scn.map), scn.routes[0])
     s = route_arclength(line, ref.states[:, 0, :2], ref.states[:, 0, 2])
     assert r.goal_s == pytest.approx(s[60])
-    assert r.scores["rc"] == pytest.approx(100.0) and r.scores["success"]
+    assert r.scores.route_completion == pytest.approx(100.0) and r.scores.success
 
 
 def _tiny_checkpoint(path, variant="fump", fmt=1, nan=False):
@@ -309,7 +309,7 @@ def test_a_learned_planner_trained_here_keeps_its_lane_on_a_straight_road(tmp_pa
     xy, yaw = res.states[f0:, 0, :2], res.states[f0:, 0, 2]
     graph = graph_for(scn.map)
     lane, _, d = graph.project(xy, yaw, lanes=list(scn.routes[0]))
-    assert res.scores["dac"] == 1.0 and not res.planner_failures
+    assert res.scores.drivable_area == 1.0 and not res.planner_failures
     margin = np.array([graph.lanes[k].width for k in lane]) / 2 - res.size[0, 1] / 2
     assert (np.abs(d) <= margin).all(), (np.abs(d).max(), margin.min())
     assert res.states[f0:, 0, 5].mean() > 3.0  # it drives, not parks
@@ -321,7 +321,7 @@ def test_perfect_tracker_puts_the_ego_on_the_plan():
     scn = sample_scenario(SHORT.scenario, 4, "cruise")
     cfg = dataclasses.replace(SHORT, tracker="perfect")
     res = run_closed_loop(scn, ExpertPlanner(), cfg)
-    assert not res.planner_failures and res.scores["dac"] == 1.0
+    assert not res.planner_failures and res.scores.drivable_area == 1.0
     t_plan, poses = res.plans[2]
     f = int(round(t_plan * 10)) + 5  # half a second into that plan: its first pose
     assert np.linalg.norm(res.states[f, 0, :2] - poses[1, :2]) < 0.15
@@ -427,7 +427,7 @@ def test_the_closed_loop_writes_the_datasets_log_type():
     log = res.log
     assert isinstance(log, EpisodeLog) and log.states is res.states
     assert log.offroad.shape == log.valid.shape == log.lanes.shape == log.states.shape[:2]
-    assert res.scores["dac"] < 1.0 and log.offroad[res.start_frame:, 0].any()
+    assert res.scores.drivable_area < 1.0 and log.offroad[res.start_frame:, 0].any()
     assert not log.offroad[: res.start_frame, 0].any()  # the ego too, before hand-over
 
 

@@ -86,12 +86,12 @@ def test_lateral_hit_is_at_fault_only_while_straddling(road):
 def test_corner_off_the_drivable_area(road):
     F = 30
     ok = score_rollout(road, rollout([cruise(20.0, 8.0, F, y=-5.25)]))
-    assert ok["dac"] == 1.0
+    assert ok.drivable_area == 1.0
     # Centre 1.2 m inside the edge: a 0.95 m half width leaves the corners 0.25 m inside...
-    assert score_rollout(road, rollout([cruise(20.0, 8.0, F, y=-5.8)]))["dac"] == 1.0
+    assert score_rollout(road, rollout([cruise(20.0, 8.0, F, y=-5.8)])).drivable_area == 1.0
     # ... at 6.3 m they stick out 0.25 m beyond it.
     off = score_rollout(road, rollout([cruise(20.0, 8.0, F, y=-6.3)]))
-    assert off["dac"] == 0.0 and off["pdms"] == 0.0
+    assert off.drivable_area == 0.0 and off.pdms == 0.0
 
 
 def test_comfort_violation(road):
@@ -159,18 +159,19 @@ def test_clean_drive_scores_full_marks(road):
     F = 200
     r = rollout([cruise(5.0, 9.5, F), cruise(60.0, 9.5, F, y=-5.25)])
     s = score_rollout(road, r, goal_s=194.0)  # the route ends at x = 194 m
-    assert s["pdms"] == 1.0 and s["nc"] == s["dac"] == s["ttc"] == s["c"] == 1.0
-    assert s["lk"] == 1.0 and s["ddc"] == 1.0
-    assert s["progress"] == pytest.approx(9.5 * 19.9, abs=0.1)
-    assert s["rc"] == 100.0 and s["success"] and s["ds"] == pytest.approx(100.0)
+    assert s.pdms == 1.0 and s.comfort == 1.0
+    assert s.no_collision == s.drivable_area == s.time_to_collision == 1.0
+    assert s.lane_keeping == 1.0 and s.driving_direction == 1.0
+    assert s.progress == pytest.approx(9.5 * 19.9, abs=0.1)
+    assert s.route_completion == 100.0 and s.success and s.driving_score == pytest.approx(100.0)
     # Driving past the end of the road: a corner leaves the drivable area.
     past = score_rollout(road, rollout([cruise(12.0, 9.5, F)]))
-    assert past["dac"] == 0.0 and past["pdms"] == 0.0
+    assert past.drivable_area == 0.0 and past.pdms == 0.0
     # A reference planner that got twice as far halves EP.
-    half = score_rollout(road, r, reference_progress=2 * s["progress"], goal_s=194.0)
-    assert half["rc"] == s["rc"]
-    assert half["ep"] == pytest.approx(0.5)
-    assert half["pdms"] == pytest.approx((5 + 2.5 + 2) / 12)
+    half = score_rollout(road, r, reference_progress=2 * s.progress, goal_s=194.0)
+    assert half.route_completion == s.route_completion
+    assert half.ego_progress == pytest.approx(0.5)
+    assert half.pdms == pytest.approx((5 + 2.5 + 2) / 12)
 
 
 def test_bad_rollout_shapes_are_named():
@@ -184,7 +185,7 @@ def test_route_completion_with_nothing_to_drive(road):
     """A goal within a metre of the start: the route is complete whatever the ego does."""
     F = 30
     stay = score_rollout(road, rollout([cruise(20.0, 0.0, F)]), goal_s=20.5)
-    assert stay["rc"] == 100.0 and stay["success"]
+    assert stay.route_completion == 100.0 and stay.success
 
 
 def test_plan_collision_rate_at_each_horizon_on_a_hand_built_plan():
@@ -244,8 +245,9 @@ def test_comfort_is_judged_per_plan_and_the_whole_run_apart(road):
     xs = 20.0 + np.cumsum(v) * 0.1
     r = rollout([(xs, -1.75, 0.0, v)])
     s = score_rollout(road, r, plan_comforts=[1.0] * 30)
-    assert s["c_run"] == 0.0 and s["c"] == 1.0
-    assert s["pdms"] == pytest.approx(pdms(s["nc"], s["dac"], s["ttc"], s["ep"], 1.0))
+    assert s.comfort_run == 0.0 and s.comfort == 1.0
+    assert s.pdms == pytest.approx(pdms(s.no_collision, s.drivable_area, s.time_to_collision,
+                                        s.ego_progress, 1.0))
     half = score_rollout(road, r, plan_comforts=[1.0, 0.0, 1.0, 0.0])
-    assert half["c"] == 0.5 and half["c_run"] == 0.0
-    assert score_rollout(road, r)["c"] == 0.0  # no plans (commands): the whole run's
+    assert half.comfort == 0.5 and half.comfort_run == 0.0
+    assert score_rollout(road, r).comfort == 0.0  # no plans (commands): the whole run's

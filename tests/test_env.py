@@ -61,7 +61,7 @@ def test_plan_actions_are_tracked_and_progress_is_rewarded():
         obs, r, term, trunc, info = env.step(keep_lane)
     # Straight ahead at its own speed on this cruise scene reaches the goal cleanly.
     assert info["end"] == "goal" and term and not trunc
-    assert info["scores"]["success"] and info["scores"]["pdms"] > 0.9
+    assert info["scores"].success and info["scores"].pdms > 0.9
 
 
 def test_bad_actions_are_refused_and_leave_the_episode_running():

@@ -88,15 +88,15 @@ def test_success_needs_the_check_and_the_sub_score_is_named(road):
     stay = _rollout(x_stay, np.full(F, -1.75), [(100.0, -1.75)], [CAR, TRUCK])
     # The goal at x = 80 is reached without passing: complete, no infraction...
     plain = score_rollout(road, stay, goal_s=80.0)
-    assert plain["success"] and "manoeuvre" not in plain
+    assert plain.success and plain.manoeuvre is None
     # ... and still no success once the family requires the pass.
     checked = score_rollout(road, stay, goal_s=80.0, check="pass", targets=(1,))
-    assert checked["rc"] == 100.0 and not checked["infractions"]
-    assert checked["manoeuvre"] == 0.0 and not checked["success"]
+    assert checked.route_completion == 100.0 and not checked.infractions
+    assert checked.manoeuvre == 0.0 and not checked.success
     x, y = _lane_change_past(100.0)
     done = score_rollout(road, _rollout(x, y, [(100.0, -1.75)], [CAR, TRUCK]), goal_s=140.0,
                          check="pass", targets=(1,), route_lanes=[0, 2])
-    assert done["manoeuvre"] == 1.0 and done["success"], done["infractions"]
+    assert done.manoeuvre == 1.0 and done.success, done.infractions
     with pytest.raises(ValueError, match="check"):
         score_rollout(road, stay, check="wheelie", targets=(1,))
 
@@ -165,8 +165,8 @@ def test_a_dev_scene_is_solved_by_the_expert_and_failed_by_lane_following(family
         assert moved.max() < 0.3
     expert = run_closed_loop(scn, make_planner("expert"), cfg, reference=ref)
     idm = run_closed_loop(scn, make_planner("idm"), cfg, reference=ref)
-    assert expert.scores["manoeuvre"] == 1.0 and expert.scores["success"], expert.scores
-    assert idm.scores["manoeuvre"] == 0.0 and not idm.scores["success"]
+    assert expert.scores.manoeuvre == 1.0 and expert.scores.success, expert.scores
+    assert idm.scores.manoeuvre == 0.0 and not idm.scores.success
     # The data's pass counter agrees with the check on both logs.
     kind = {"blocked_lane": "pass_stalled", "overtake": "pass_slow",
             "parked_nudge": "pass_parked", "oncoming_overtake": "pass_oncoming"}.get(family)
@@ -280,7 +280,7 @@ def test_lane_check_needs_the_route_s_next_roadblock():
     stopped = along([right_lane], start=150.0)
     assert reached_next_roadblock(g, stopped) == 0.0
     s = score_rollout(g, straight, check="lane")
-    assert s["manoeuvre"] == 0.0 and not s["success"]
+    assert s.manoeuvre == 0.0 and not s.success
 
 
 def test_the_other_vehicles_make_route_lane_changes_at_two_lane_junctions():
@@ -353,7 +353,7 @@ def test_lane_check_on_a_lane_drop_needs_the_lane_beside_it():
                    valid=np.ones((F, 1), bool), size=np.array([CAR]), route=route)
     assert reached_next_roadblock(g, stay) == 0.0
     s = score_rollout(g, stay, check="lane")
-    assert s["manoeuvre"] == 0.0 and not s["success"]
+    assert s.manoeuvre == 0.0 and not s.success
     x = 100.0 + np.arange(F) * 1.0
     y = -5.25 + 3.5 * np.clip((x - 140.0) / 30.0, 0.0, 1.0)
     moved = Rollout(time=np.arange(F) * 0.1, xy=np.stack([x, y], -1)[:, None],

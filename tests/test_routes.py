@@ -237,7 +237,7 @@ def test_pdm_closed_merges_with_the_road_route_where_its_lane_ends():
     g = graph_for(scn.map)
     road = road_route(g, scn.routes[0])
     res = run_closed_loop(scn, PDMClosedAllLanes(), cfg)
-    assert res.scores["success"], res.scores["infractions"]
+    assert res.scores.success, res.scores.infractions
     st = res.log.states
     lanes = {current_lane(g, road.lanes, st[f, 0, :2], float(st[f, 0, COL["yaw"]]))
              for f in range(20, len(st))}

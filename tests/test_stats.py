@@ -80,3 +80,22 @@ def test_welch_comparison_reports_what_it_could_detect():
     assert c["detectable"] == pytest.approx((1.959964 + 0.841621) * se, rel=1e-5)
     assert not c["significant"] and "detects a difference of 2.287" in _sig(c)
     assert compare([1.0], [2.0, 3.0], True)["detectable"] is None  # no test, no power
+
+
+def test_welch_p_is_scipys_and_nearly_equal_values_raise_no_warning():
+    """compare's p is Welch's (scipy.stats.ttest_ind with equal_var=False); values equal up to
+    their last bit (the means of equal scores) count as no spread, without scipy's
+    'catastrophic cancellation' warning, which `make run` printed before."""
+    import warnings
+
+    from scipy import stats
+
+    from experiments.kit.stats import compare
+
+    a, b = [0.61, 0.72, 0.55, 0.8], [0.7, 0.91, 0.66]
+    assert compare(a, b, True)["p"] == pytest.approx(
+        stats.ttest_ind(b, a, equal_var=False).pvalue, rel=1e-9)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        c = compare([0.75, 0.75 + 1e-16, 0.75], [0.75, 0.75, 0.75 - 1e-16], True)
+    assert c["p"] is None and c["reason"] == "no spread on either side"

@@ -21,6 +21,7 @@ import numpy as np
 import torch
 
 from experiments.kit.tables import header
+from sim.scores import scores_of
 
 SCENES = (("cruise", 101), ("merge", 102), ("cut_in", 103))
 
@@ -95,7 +96,7 @@ def sensitivity(eps: float = 5e-6) -> list[dict]:
         b = run_closed_loop(scn, Nudged(planner, eps), cfg).summary()
         la, lb = np.asarray(a["log"]["xy"]), np.asarray(b["log"]["xy"])
         n = min(len(la), len(lb))
-        rows.append({"family": fam, "seed": seed, "same_scores": a["scores"] == b["scores"],
+        rows.append({"family": fam, "seed": seed, "same_scores": scores_of(a) == scores_of(b),
                      "max_log_diff_m": float(np.abs(la[:n] - lb[:n]).max()),
                      "numbers_differing": int((la[:n] != lb[:n]).sum()), "numbers": int(la.size)})
     return rows

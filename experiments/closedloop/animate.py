@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
+from sim.scores import scores_of
 from sim.topdown import draw_map, draw_vehicles, figure_for, plt
 
 
@@ -36,7 +37,7 @@ def animate_episode(record: dict, cfg, path: Path, every: int = 2, fps: int = 5,
     fig.set_size_inches(7.0, 7.0)
     fig.set_dpi(100)
     colors = ["tab:red"] + ["tab:blue"] * (len(size) - 1)
-    s = record["scores"]
+    s = scores_of(record)
 
     def latest(items, now):
         cand = [x for tt, x in items if tt <= now + 1e-9]
@@ -74,7 +75,7 @@ def animate_episode(record: dict, cfg, path: Path, every: int = 2, fps: int = 5,
         ax.set_xlim(cx - view, cx + view)
         ax.set_ylim(cy - view, cy + view)
         ax.set_title(f"{record['planner']} on {record['family']} (seed {record['seed']})  "
-                     f"t = {t[f]:.1f} s   PDMS {s['pdms']:.2f}  RC {s['rc']:.0f} %",
+                     f"t = {t[f]:.1f} s   PDMS {s.pdms:.2f}  RC {s.route_completion:.0f} %",
                      fontsize=8)
         fig.canvas.draw()
         rgb = np.asarray(fig.canvas.buffer_rgba())[..., :3]

@@ -203,8 +203,8 @@ class DriveEnv(gym.Env if gym is not None else object):
         alive = ep.advance(answer)
         if not alive:  # goal reached (stop_at_goal) or the time limit
             r = ep.result
-            goal = r.scores["rc"] >= 99.0
-            reward = float(r.scores["pdms"])
+            goal = r.scores.route_completion >= 99.0
+            reward = float(r.scores.pdms)
             obs = to_observation(ep.request.sample)
             return obs, reward, goal, not goal, {"scores": r.scores, "end": "goal" if goal
                                                  else "time limit"}

@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -62,6 +62,7 @@ from sim.roads import candidate_lanes
 from sim.routes import check_mode, planner_route, road_route
 from sim.scenarios import CATALOGUE, Scenario, ScenarioConfig, graph_for
 from sim.schema import COL
+from sim.scores import EpisodeScores
 from sim.vehicle import CLASS_IDS, VEHICLE_CLASSES, ActuatorFault, VehiclePerturbation
 from sim.world import World
 
@@ -153,7 +154,7 @@ class EpisodeResult:
     family: str
     seed: int
     planner: str
-    scores: dict
+    scores: EpisodeScores
     planner_failures: list[tuple[float, str]]
     tracker_fallbacks: int
     timings: dict[str, float]
@@ -193,10 +194,9 @@ class EpisodeResult:
 
     def summary(self) -> dict:
         """The JSON-able record of the episode (what ``eval-closed`` writes per episode)."""
-        s = {k: v for k, v in self.scores.items() if k != "collisions"}
         return {
             "family": self.family, "seed": self.seed, "planner": self.planner,
-            "scores": s, "collisions": self.scores["collisions"],
+            "scores": self.scores.to_json(), "collisions": list(self.scores.collisions),
             "planner_failures": [{"time": t, "reason": r} for t, r in self.planner_failures],
             "tracker_fallbacks": self.tracker_fallbacks,
             "timings": {k: round(v, 4) for k, v in self.timings.items()},
@@ -563,7 +563,7 @@ class Episode:
         timings["scoring"] += time.perf_counter() - t0
         timings["simulated"] = float(times[-1])
         n_fallback = sum(not s.ok for _, s in self.tracker.log)
-        scores["planner_failures"] = len(self.failures)
+        scores = replace(scores, planner_failures=len(self.failures))
         events = [{"vehicle": e.vehicle, "kind": e.kind, "time": e.time,
                    "fired": None if math.isnan(e.fired_at) else round(float(e.fired_at), 3)}
                   for e in self.experts.events if e.vehicle != 0]

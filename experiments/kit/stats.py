@@ -158,12 +158,16 @@ def compare(base, treat, higher_is_better: bool) -> dict:
     if a.size >= 2 and b.size >= 2:
         va, vb = a.var(ddof=1) / a.size, b.var(ddof=1) / b.size
         se = math.sqrt(va + vb)
-        # Equal values on both sides (their float variance may still be ~1e-33): no spread.
-        if se > 0 and (np.ptp(a) > 0 or np.ptp(b) > 0):
+        # Values equal on both sides up to rounding (a mean of equal scores can differ in
+        # its last bit): no spread. Welch's p from its own t and df, which is
+        # scipy.stats.ttest_ind(equal_var=False) without its precision-loss warning on
+        # nearly equal values.
+        tiny = 1e-12 * max(1.0, abs(out["base_mean"]), abs(out["treat_mean"]))
+        if se > tiny and (np.ptp(a) > tiny or np.ptp(b) > tiny):
             df = (va + vb) ** 2 / (va ** 2 / (a.size - 1) + vb ** 2 / (b.size - 1))
             half = float(stats.t.ppf(0.975, df) * se)
             out["ci95"] = [out["diff"] - half, out["diff"] + half]
-            out["p"] = float(stats.ttest_ind(b, a, equal_var=False).pvalue)
+            out["p"] = float(2.0 * stats.t.sf(abs(out["diff"]) / se, df))
             out["significant"] = out["p"] < 0.05
             # The smallest true difference this many values a side detect at 80 % power
             # (two-sided 0.05, normal approximation with these spreads).

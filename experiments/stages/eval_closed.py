@@ -70,6 +70,7 @@ from sim.scenarios import (
     sample_scenario,
 )
 from sim.schema import COL
+from sim.scores import DECIMALS, ENDPOINT_KEYS, LABEL, TABLE_KEYS, mean_row, scores_of
 
 REFERENCE = "pdm_closed"
 
@@ -180,7 +181,7 @@ def _run_scene(task: tuple[str, int, tuple[str, ...], float | None]) -> list[dic
         r: EpisodeResult = run_closed_loop(scn, p, cl, reference=ref,
                                            reference_progress=ref_progress)
         if p.name == REFERENCE and ref_progress is None:  # its own EP is 1 by definition
-            ref_progress = r.scores["progress"]
+            ref_progress = r.scores.progress
         rec = r.summary()
         recipe, recipe_fields = recipe_identity(getattr(p, "train_config", None))
         if r.start_frame != f0:
@@ -202,9 +203,6 @@ def _run_scene(task: tuple[str, int, tuple[str, ...], float | None]) -> list[dic
 # --- aggregation -------------------------------------------------------------------------------
 
 
-SCORE_KEYS = ("pdms", "nc", "dac", "ttc", "ep", "c", "lk", "ddc", "rc", "ds")
-
-
 def aggregate(records: list[dict], cfg: EvalClosedConfig) -> dict:
     """Per planner and split: mean sub-scores, success and collision rates, failures; per
     planner: abilities and their mean."""
@@ -220,7 +218,7 @@ def aggregate(records: list[dict], cfg: EvalClosedConfig) -> dict:
         for name, fams in ABILITIES.items():
             rs = [r for r in records if r["planner"] == p and r["family"] in fams]
             if rs:
-                ab[name] = float(np.mean([r["scores"]["success"] for r in rs]))
+                ab[name] = float(np.mean([scores_of(r).success for r in rs]))
         ab["mean"] = float(np.mean(list(ab.values()))) if ab else float("nan")
         out["abilities"][p] = ab
     out["must_act_families"] = must_act_families(records)
@@ -284,18 +282,11 @@ def rows_of(records: list[dict], keep: Callable[[dict], bool]) -> dict:
                     key=lambda r: (r["family"], r["k"]))
         if not rs:
             continue
-        row = {k: float(np.mean([r["scores"][k] for r in rs])) for k in SCORE_KEYS}
-        if all("c_run" in r["scores"] for r in rs):  # episodes since per-plan comfort
-            row["c_run"] = float(np.mean([r["scores"]["c_run"] for r in rs]))
-        # Per scene, in (family, k) order: what single-seed comparisons test over.
-        row["values"] = {k: [float(r["scores"][k]) for r in rs]
-                         for k in ("pdms", "success", "dac")}
-        checked = [r["scores"]["manoeuvre"] for r in rs if "manoeuvre" in r["scores"]]
+        sc = [scores_of(r) for r in rs]  # in (family, k) order: the row's values
+        row = mean_row(sc)
         row.update(
-            manoeuvre=float(np.mean(checked)) if checked else None,
-            manoeuvre_episodes=len(checked),
             episodes=len(rs),
-            success=float(np.mean([r["scores"]["success"] for r in rs])),
+            success=float(np.mean([s.success for s in sc])),
             collision_rate=float(np.mean([bool(r["collisions"]) for r in rs])),
             at_fault_rate=float(np.mean([any(c["at_fault"] for c in r["collisions"])
                                          for r in rs])),
@@ -314,7 +305,7 @@ def rows_of(records: list[dict], keep: Callable[[dict], bool]) -> dict:
     return table
 
 
-SEED_KEYS = ("pdms", "success", "dac")
+SEED_KEYS = ENDPOINT_KEYS
 
 
 def seed_grouping(records: list[dict]) -> Callable[[dict], str]:
@@ -508,7 +499,7 @@ def over_seeds(records: list[dict], cfg: EvalClosedConfig) -> dict:
             row: dict = {"seeds": seeds, "episodes_per_seed": len(rs) // len(seeds),
                          "members": sorted({r["planner"] for r in rs})}
             for key in SEED_KEYS:
-                vals = np.array([np.mean([float(r["scores"][key]) for r in rs
+                vals = np.array([np.mean([scores_of(r).value(key) for r in rs
                                           if r["train_seed"] == sd]) for sd in seeds])
                 mean, half = t_interval(vals)
                 row[key] = {"mean": mean, "ci95": half, "values": vals.tolist()}
@@ -605,15 +596,11 @@ def markdown(res: dict) -> str:
              "none); success includes it.", ""]
     for split, table in res["splits"].items():
         lines += [f"## {split} ({split_note(res, split)})", "",
-                  *header("planner", "n", "PDMS", "NC", "DAC", "TTC", "EP", "C", "C run", "LK",
-                          "DDC", "RC [%]", "DS", "man.", "success", "collisions", "at fault",
-                          "planner failures")]
+                  *header("planner", "n", *(LABEL[k] for k in TABLE_KEYS), "collisions",
+                          "at fault", "planner failures")]
         for p, r in table.items():
-            vals = " | ".join(cell(r.get(k), nd) for k, nd in (
-                ("pdms", 3), ("nc", 2), ("dac", 2), ("ttc", 2), ("ep", 2), ("c", 2),
-                ("c_run", 2), ("lk", 2),
-                ("ddc", 2), ("rc", 1), ("ds", 1), ("manoeuvre", 2), ("success", 2),
-                ("collision_rate", 2), ("at_fault_rate", 2)))
+            vals = " | ".join([*(cell(r.get(k), DECIMALS.get(k, 2)) for k in TABLE_KEYS),
+                               cell(r["collision_rate"], 2), cell(r["at_fault_rate"], 2)])
             lines.append(f"| {labelled(p, res)} | {r['episodes']} | {vals} | "
                          f"{r['planner_failures']} ({r['planner_failure_episodes']} ep.) |")
         lines.append("")
@@ -788,7 +775,7 @@ def run_eval_closed(cfg: EvalClosedConfig, out: Path, workers: int = 1,
         if missing:
             ref = _episode_path(out, f, k, REFERENCE)
             ref_progress = (given[(f, k)] if (f, k) in given else
-                            json.loads(ref.read_text())["scores"]["progress"]
+                            scores_of(json.loads(ref.read_text())).progress
                             if REFERENCE not in missing else None)
             todo.append((f, k, missing, ref_progress))
     # Before any episode, after every check of the arguments (a refused command leaves

@@ -75,6 +75,6 @@ class ClosedLoopSelector:
             ref, progress = self._reference(scn)
             r = run_closed_loop(scn, planner, self.cl, reference=ref,
                                 reference_progress=progress)
-            rows.append([float(r.scores[k]) for k in SELECT_KEYS])
+            rows.append([r.scores.value(k) for k in SELECT_KEYS])
         model.train(was_training)
         return dict(zip(SELECT_KEYS, np.mean(rows, axis=0).tolist(), strict=True))

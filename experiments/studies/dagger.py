@@ -70,6 +70,7 @@ from sim.metrics import route_arclength
 from sim.perception import route_polyline
 from sim.scenarios import FAMILY_NAMES, MANOEUVRES, graph_for, sample_scenario
 from sim.schema import COL
+from sim.scores import scores_of
 
 SCORE_KEYS = ("pdms", "nc", "dac", "ttc", "ep", "rc", "success")
 
@@ -183,7 +184,7 @@ def collect_scene(scn, policy: Planner, cl: ClosedLoopConfig, index: int, beta: 
     log_dt = 1.0 / sc.log_hz
     labels = {int(round(t / log_dt)): poses for t, poses in planner.labels.items()}
     record = {"scene": index, "family": scn.family, "seed": int(scn.seed),
-              "scores": {k: float(res.scores[k]) for k in SCORE_KEYS},
+              "scores": res.scores.to_json(), "collisions": list(res.scores.collisions),
               "planner_failures": len(res.planner_failures),
               "tracker_fallbacks": int(res.tracker_fallbacks),
               "expert_steps": planner.expert_steps, "policy_steps": len(labels)
@@ -309,8 +310,9 @@ def collect(cfg: DaggerConfig, r: int, policy: str, out: Path, workers: int = 1,
 
 def summarise(episodes: list[dict]) -> dict:
     """Mean closed-loop scores of a round's collection episodes."""
-    out = {k: float(np.mean([e["scores"][k] for e in episodes])) for k in SCORE_KEYS}
-    out["collision_rate"] = float(np.mean([e["scores"]["nc"] < 1 for e in episodes]))
+    scores = [scores_of(e) for e in episodes]
+    out = {k: float(np.mean([s.value(k) for s in scores])) for k in SCORE_KEYS}
+    out["collision_rate"] = float(np.mean([s.no_collision < 1 for s in scores]))
     out["planner_failures"] = int(sum(e["planner_failures"] for e in episodes))
     out["episodes"] = len(episodes)
     out["samples"] = int(sum(e["samples"] for e in episodes))

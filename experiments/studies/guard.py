@@ -28,6 +28,7 @@ from experiments.kit.stats import components, detectable, paired_bootstrap, seed
 from experiments.kit.tables import header
 from experiments.stages.open_metrics import t_interval
 from sim.files import write_atomic
+from sim.scores import scores_of
 
 KEYS = ("pdms", "success", "dac")
 TARGET_EFFECT = {"pdms": 0.027, "success": 0.05}
@@ -69,7 +70,8 @@ def per_seed_scene(records: list[dict]) -> dict[str, dict[int, dict[tuple, dict]
             raise ValueError(f"{v}: two recipes in one run ({groups[v]!r}, {g!r}); give each "
                              f"recipe its own eval-closed run")
         cell = out.setdefault(v, {}).setdefault(int(r["train_seed"]), {})
-        cell[(r["family"], int(r["k"]))] = {k: float(r["scores"][k]) for k in KEYS}
+        sc = scores_of(r)
+        cell[(r["family"], int(r["k"]))] = {k: sc.value(k) for k in KEYS}
     return out
 
 

@@ -48,6 +48,7 @@ from sim.files import write_atomic
 from sim.routes import lane_changes, road_route
 from sim.scenarios import ScenarioConfig, graph_for, sample_scenario
 from sim.schema import COL
+from sim.scores import scores_of
 
 DECISION_FAMILIES = ("lane_change", "overtake", "merge", "blind_spot")
 """The families where the lane is the decision (a lane change, a pass, a merge, a yield to
@@ -109,7 +110,7 @@ def _matrix(recs: list[dict], variant: str, fams: tuple[str, ...], key: str
     m = np.full((len(seeds), len(scenes)), np.nan)
     for r in rs:
         s = r.get("train_seed") if r.get("train_seed") is not None else -1
-        m[seeds.index(s), scenes.index((r["family"], r["k"]))] = float(r["scores"][key])
+        m[seeds.index(s), scenes.index((r["family"], r["k"]))] = scores_of(r).value(key)
     return m, scenes
 
 

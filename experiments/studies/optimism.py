@@ -29,6 +29,7 @@ from experiments.kit.tables import header
 from experiments.stages.open_metrics import t_interval
 from planners.registry import variant_of
 from sim.files import write_atomic
+from sim.scores import scores_of
 
 KEYS = ("success", "pdms")
 SUBSETS = ("test", "dev-chosen", "dev-other")
@@ -68,7 +69,7 @@ def _per_seed(recs: list[dict], key: str) -> dict[str, dict]:
     acc: dict[str, dict] = {}
     for r in recs:
         acc.setdefault(variant_of(r["planner"]), {}).setdefault(
-            r.get("train_seed"), []).append(float(r["scores"][key]))
+            r.get("train_seed"), []).append(scores_of(r).value(key))
     return {v: {s: float(np.mean(x)) for s, x in seeds.items()} for v, seeds in acc.items()}
 
 

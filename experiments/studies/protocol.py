@@ -41,6 +41,7 @@ from experiments.kit.stats import ALPHA, expected_by_chance, holm
 from experiments.stages.eval_closed import REFERENCE
 from sim.files import write_atomic
 from sim.routes import check_mode
+from sim.scores import scores_of
 
 RESULTS_DIR = Path(__file__).resolve().parents[2] / "results"
 KEYS = ("pdms", "success", "dac", "ds")
@@ -409,7 +410,7 @@ def run_protocol(cfg: ProtocolConfig, out: Path, progress: bool = True,
         ec = EvalClosedConfig(planners=planners, splits=cfg.splits, episodes=cfg.episodes,
                               seed=seed, closed_loop=cl)
         refs = done.get(REFERENCES_UNIT, {}).get("conditions", {}).get(name, [])
-        known = {(r["family"], r["k"]): r["scores"]["progress"] for r in refs
+        known = {(r["family"], r["k"]): scores_of(r).progress for r in refs
                  if r["planner"] == REFERENCE}  # PDM-Closed's EP reference, kept
         drive = out / name / sitting
         run_eval_closed(ec, drive, workers=cfg.workers, progress=progress, sealed=True,

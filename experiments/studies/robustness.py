@@ -34,6 +34,7 @@ from experiments.stages.open_metrics import bounded_yerr, t_interval
 from planners.registry import make_planners, variant_of
 from sim.files import write_atomic
 from sim.perception import NoiseConfig
+from sim.scores import scores_of
 from sim.vehicle import VehiclePerturbation
 
 NOISES: dict[str, tuple[str, tuple[float, ...], str]] = {
@@ -146,8 +147,8 @@ def _closed(cfg: RobustnessConfig, out: Path, workers: int, progress: bool) -> d
             for name in names:
                 rs = sorted((r for r in records if r["planner"] == name
                              and in_split(r, split)), key=lambda r: (r["family"], r["k"]))
-                vals = {"pdms": [r["scores"]["pdms"] for r in rs],
-                        "success": [float(r["scores"]["success"]) for r in rs],
+                vals = {"pdms": [scores_of(r).pdms for r in rs],
+                        "success": [float(scores_of(r).success) for r in rs],
                         "collision_rate": [float(bool(r["collisions"])) for r in rs]}
                 table[name] = {k: list(t_interval(v)) for k, v in vals.items()}
                 table[name]["n"] = len(rs)

@@ -32,6 +32,7 @@ from experiments.kit.config import apply_overrides, from_dict, save_toml, to_dic
 from experiments.kit.tables import header
 from experiments.stages.train import TrainConfig
 from sim.files import write_atomic
+from sim.scores import scores_of
 
 
 def parse_grid(items: tuple[str, ...]) -> list[tuple[str, list]]:
@@ -157,11 +158,11 @@ def run_sweep(cfg: SweepConfig, out: Path, workers: int = 1, progress: bool = Tr
             row["per"] = {}
             for key in ("pdms", "success", "dac"):
                 if len(group) >= 2:
-                    vals = [float(np.mean([float(r["scores"][key]) for r in rs]))
+                    vals = [float(np.mean([scores_of(r).value(key) for r in rs]))
                             for rs in per_seed.values() if rs]
                     row[key] = list(t_interval(vals)) + ["seeds"]
                 else:
-                    vals = [float(r["scores"][key]) for rs in per_seed.values()
+                    vals = [scores_of(r).value(key) for rs in per_seed.values()
                             for r in sorted(rs, key=lambda r: (r["family"], r["k"]))]
                     row[key] = (list(t_interval(vals)) if vals else [math.nan, math.nan]) + [
                         "scenes"]
