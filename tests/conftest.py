@@ -7,6 +7,25 @@ import pytest
 from sim.roads import MapConfig, build_map
 
 
+@pytest.fixture(scope="session", autouse=True)
+def reference_store(tmp_path_factory):
+    """The reference-run store (experiments.closedloop.cache) in a folder of this test
+    session, not the working directory's runs/: the closed-loop tests read and write it as
+    the commands do."""
+    import os
+
+    from experiments.closedloop.cache import ENV
+
+    path = tmp_path_factory.mktemp("reference-store")
+    old = os.environ.get(ENV)
+    os.environ[ENV] = str(path)
+    yield path
+    if old is None:
+        os.environ.pop(ENV, None)
+    else:
+        os.environ[ENV] = old
+
+
 @pytest.fixture(scope="session")
 def long_straight():
     """A long straight road for single-vehicle physics tests."""

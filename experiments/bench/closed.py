@@ -3,19 +3,24 @@
 Simulated seconds per wall second of whole episodes (reference run, observation building,
 FUMP at 2 Hz, the RTI MPC at 20 Hz, expert traffic, physics, scoring) with one worker and
 with two, the share of time in each part, and -- measured in the same run on the same
-scenes -- bare ``mj_step`` physics as the reference ratio. FUMP is the default-size model
-(the checkpoint given, else untrained weights: the cost is the same).
+scenes -- bare ``mj_step`` physics as the reference ratio. Once more with one worker and the
+reference runs read from the store (experiments.closedloop.cache, filled beforehand in a
+temporary folder), as every command after the first that drives a scene reads them. FUMP is
+the default-size model (the checkpoint given, else untrained weights: the cost is the same).
 """
 
 from __future__ import annotations
 
 import os
+import tempfile
 import time
 from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
 
 import mujoco
 import numpy as np
 
+from experiments.closedloop.cache import ReferenceCache
 from experiments.closedloop.loop import ClosedLoopConfig, run_closed_loop
 from experiments.kit.tables import header
 from sim.scenarios import graph_for, sample_scenario
@@ -37,16 +42,23 @@ def _planner(checkpoint: str | None):
     return LearnedPlanner(build(ModelConfig(variant="fump")))
 
 
-def _episodes(args: tuple[list[tuple[str, int]], str | None]) -> tuple[float, dict, float]:
-    scenes, checkpoint = args
+def _episodes(args: tuple[list[tuple[str, int]], str | None, str | None]
+              ) -> tuple[float, dict, float]:
+    """Drive the scenes: (simulated s, time per part, wall s). ``store``: where the
+    reference runs are read from (None: each is run, timed as ``reference``)."""
+    scenes, checkpoint, store = args
     cfg = ClosedLoopConfig()
     planner = _planner(checkpoint)
-    timings: dict[str, float] = {}
+    refs = ReferenceCache(None if store is None else Path(store))
+    timings: dict[str, float] = {"reference": 0.0}
     sim = 0.0
     t0 = time.perf_counter()
     for fam, seed in scenes:
         scn = sample_scenario(cfg.scenario, seed, fam)
-        r = run_closed_loop(scn, planner, cfg)
+        t1 = time.perf_counter()
+        ref = refs.reference(scn, cfg.scenario)
+        timings["reference"] += time.perf_counter() - t1
+        r = run_closed_loop(scn, planner, cfg, reference=ref)
         for k, v in r.timings.items():
             timings[k] = timings.get(k, 0.0) + v
         sim += cfg.scenario.duration
@@ -74,17 +86,24 @@ def bench_closed(per_worker: int = 2, checkpoint: str | None = None) -> dict:
     cfg = ClosedLoopConfig()
     raw = bare_physics_rtf([sample_scenario(cfg.scenario, seed, fam)
                             for fam, seed in scenes[:per_worker]], cfg.scenario)
-    sim, timings, wall = _episodes((scenes[:per_worker], checkpoint))
+    sim, timings, wall = _episodes((scenes[:per_worker], checkpoint, None))
     sim_s = timings.pop("simulated")
     inside = sum(timings.values())
     with ProcessPoolExecutor(2) as pool:
         t0 = time.perf_counter()
-        parts = list(pool.map(_episodes, [(scenes[:per_worker], checkpoint),
-                                          (scenes[per_worker:], checkpoint)]))
+        parts = list(pool.map(_episodes, [(scenes[:per_worker], checkpoint, None),
+                                          (scenes[per_worker:], checkpoint, None)]))
         wall2 = time.perf_counter() - t0
     sim2 = sum(p[0] for p in parts)
+    with tempfile.TemporaryDirectory() as store:
+        fill = ReferenceCache(Path(store))
+        for fam, seed in scenes[:per_worker]:
+            fill.reference(sample_scenario(cfg.scenario, seed, fam), cfg.scenario)
+        sim_c, timings_c, wall_c = _episodes((scenes[:per_worker], checkpoint, store))
     out = {"scenes_per_worker": per_worker, "rtf_1": sim / wall, "rtf_2": sim2 / wall2,
            "rtf_per_worker_2": sim2 / wall2 / 2, "bare_physics_rtf": raw,
+           "rtf_1_stored_references": sim_c / wall_c,
+           "reference_share_stored": timings_c["reference"] / wall_c,
            "shares": {k: v / wall for k, v in timings.items()},
            "other_share": 1 - inside / wall, "simulated_s": sim_s}
     which = f"checkpoint {checkpoint}" if checkpoint else "untrained"
@@ -96,11 +115,15 @@ def bench_closed(per_worker: int = 2, checkpoint: str | None = None) -> dict:
     print(f"| bare physics (mj_step only, same scenes) | {raw:.1f} | - |")
     print(f"| closed loop, 1 worker | {out['rtf_1']:.1f} | {out['rtf_1']:.1f} |")
     print(f"| closed loop, 2 workers | {out['rtf_2']:.1f} | {out['rtf_per_worker_2']:.1f} |")
+    print(f"| closed loop, 1 worker, reference runs from the store | "
+          f"{out['rtf_1_stored_references']:.1f} | {out['rtf_1_stored_references']:.1f} |")
     print("time shares (1 worker): " + ", ".join(
         f"{k} {100 * v:.0f} %" for k, v in out["shares"].items())
-        + f", other (reference run, set-up) {100 * out['other_share']:.0f} %")
-    print(f"closed loop / bare physics: {out['rtf_1'] / raw:.3f}; target: >= 5x real time "
-          f"per worker")
+        + f", other (set-up) {100 * out['other_share']:.0f} %; reference runs from the store: "
+        f"{100 * out['reference_share_stored']:.1f} %")
+    print(f"closed loop / bare physics: {out['rtf_1'] / raw:.3f} "
+          f"({out['rtf_1_stored_references'] / raw:.3f} with the reference runs stored); "
+          f"target: >= 5x real time per worker")
     return out
 
 

@@ -32,6 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
+from experiments.closedloop.cache import ReferenceCache
 from experiments.closedloop.loop import (
     ClosedLoopConfig,
     EpisodeResult,
@@ -153,19 +154,23 @@ def _init_worker(cfg: EvalClosedConfig, tail: tails.TailModel | None = None) -> 
     torch.set_num_threads(1)
     specs = list(dict.fromkeys([REFERENCE, *cfg.planners]))
     planners = make_planners(specs, cfg.use_command, cfg.device)
-    _WORKER.update(cfg=cfg, planners=planners, specs=specs)
+    _WORKER.update(cfg=cfg, planners=planners, specs=specs, cache=ReferenceCache.from_env())
 
 
-def _run_scene(task: tuple[str, int, tuple[str, ...], float | None]) -> list[dict]:
-    """The planners named in the task on one scene: [episode summary]. PDM-Closed first (the
-    EP reference) unless its progress on the scene is given (from its stored episode)."""
-    from sim.episode import run_episode
-
+def _run_scene(task: tuple[str, int, tuple[str, ...], float | None]) -> dict:
+    """The planners named in the task on one scene: {"records": [episode summary], "cache":
+    where the reference run came from (hit, computed, refused)}. PDM-Closed first (the EP
+    reference) unless its progress on the scene is given (from its stored episode)."""
     family, k, todo, ref_progress = task
     cfg: EvalClosedConfig = _WORKER["cfg"]
     cl = cfg.closed_loop
     scn = sample_scenario(cl.scenario, scene_seed(cfg.seed, family, k), family)
-    ref = run_episode(scn, cl.scenario)
+    cache: ReferenceCache = _WORKER["cache"]
+    before = cache.counts()
+    ref = cache.reference(scn, cl.scenario)
+    after = cache.counts()
+    came = ("hit" if after["hits"] > before["hits"] else
+            "refused" if after["refused"] > before["refused"] else "computed")
     graph = graph_for(scn.map)
     road = road_route(graph, scn.ego_route)
     f0 = int(round(cl.warmup * cl.scenario.log_hz))  # the hand-over frame (EpisodeResult)
@@ -197,7 +202,7 @@ def _run_scene(task: tuple[str, int, tuple[str, ...], float | None]) -> list[dic
         if tail is not None:
             rec["long_tail"] = tail.in_tail(windows)
         out.append(rec)
-    return out
+    return {"records": out, "cache": came}
 
 
 # --- aggregation -------------------------------------------------------------------------------
@@ -797,18 +802,28 @@ def run_eval_closed(cfg: EvalClosedConfig, out: Path, workers: int = 1,
         tail = tails.fit_on_data(cfg.tail_data, cfg.tail)
         _init_worker(cfg, tail)
         write_json(out / "tail.json", tail.info())
-    for recs in run_tasks(_run_scene, todo, workers, init=_init_worker, initargs=(cfg, tail),
+    came = Counter()
+    for done in run_tasks(_run_scene, todo, workers, init=_init_worker, initargs=(cfg, tail),
                           backend=backend, address=address,
                           describe=lambda t: f"scene {t[0]} #{t[1]} (seed "
                                              f"{scene_seed(cfg.seed, t[0], t[1])})"):
-        save(recs)
+        save(done["records"])
+        came[done["cache"]] += 1
     bar.close()
+    store = ReferenceCache.from_env().root
+    if progress and todo:
+        print(f"reference runs: {came['hit']} of {len(todo)} from the store "
+              f"({store if store is not None else 'off'}), {came['computed']} computed"
+              + (f", {came['refused']} refused entries computed again" if came["refused"]
+                 else ""), flush=True)
     wall = time.perf_counter() - t0
     records = [json.loads(_episode_path(out, f, k, n).read_text())
                for f, k in tasks for n in names if wanted(f, k, n)]
     shown = [n for n, s in zip(names, _WORKER["specs"], strict=True) if s in cfg.planners]
     res = aggregate([r for r in records if r["planner"] in shown], cfg)
     res["wall_s"] = wall
+    res["reference_cache"] = {"hit": came["hit"], "computed": came["computed"],
+                              "refused": came["refused"]}
     res["workers"] = workers
     res["scenes"] = len(tasks)
     if (out / "tail.json").exists() and "long_tail" in res:

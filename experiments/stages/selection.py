@@ -17,10 +17,10 @@ from pathlib import Path
 
 import numpy as np
 
+from experiments.closedloop.cache import ReferenceCache
 from experiments.closedloop.loop import ClosedLoopConfig, run_closed_loop
 from experiments.kit.config import from_dict
 from experiments.stages.generate import GenerateConfig
-from sim.episode import run_episode
 from sim.metrics import route_arclength
 from sim.perception import route_polyline
 from sim.scenarios import ADVERSARIAL, graph_for, sample_scenario, scene_seed
@@ -57,7 +57,7 @@ class ClosedLoopSelector:
 
     def _reference(self, scn):
         if scn.seed not in self._refs:
-            ref = run_episode(scn, self.cl.scenario)
+            ref = ReferenceCache.from_env().reference(scn, self.cl.scenario)
             line = route_polyline(graph_for(scn.map), list(scn.routes[0]))
             s = route_arclength(line, ref.states[:, 0, :2], ref.states[:, 0, COL["yaw"]])
             f0 = int(round(self.cl.warmup * self.cl.scenario.log_hz))
