@@ -234,7 +234,7 @@ COMMANDS = (
                 ("--episodes", "episodes"), ("--seed", "seed"),
                 ("--tracker", "closed_loop.tracker"), ("--mode", "closed_loop.mode"),
                 ("--animate", "animate"), ("--device", "device"),
-                ("--tail-data", "tail_data")),
+                ("--tail-data", "tail_data"), ("--batch-scenes", "batch_scenes")),
         out="runs/eval-closed-seed{cfg.seed}-n{cfg.episodes}",
         options=("config", "workers", "quiet", "backend"),
         text="experiments.stages.eval_closed:markdown",

@@ -326,6 +326,79 @@ def run_closed_loop(scn: Scenario, planner: Planner, cfg: ClosedLoopConfig = Clo
         return done.value
 
 
+@dataclass(frozen=True)
+class PlannedIn:
+    """An answer to a plan request with the seconds its planning took: what a driver that
+    plans several episodes in one call (:func:`run_closed_loop_batch`) sends, so that an
+    episode's planner time is its share of the call, not the time it waited for the
+    others."""
+
+    answer: object
+    seconds: float
+
+
+def batchable(planner: Planner) -> bool:
+    """Whether a planner can plan several episodes in one call: one that reads no
+    per-episode context (a learned planner) and plans by ``plan_batch``."""
+    return not planner.needs_context and type(planner).plan is Planner.plan
+
+
+def run_closed_loop_batch(scns: list[Scenario], planner: Planner,
+                          cfg: ClosedLoopConfig = ClosedLoopConfig(),
+                          references: list[EpisodeLog | None] | None = None,
+                          reference_progress: list[float | None] | None = None,
+                          params: BicycleParams | None = None) -> list[EpisodeResult]:
+    """Run ``planner`` on the scenes in lock-step, their plan requests answered by one
+    ``plan_batch`` call per replanning step (the scenes that are still driving). Each
+    episode is the loop of :func:`run_closed_loop` but for the planner's numerics: torch's
+    CPU kernels are not batch-invariant, so an episode depends on the scenes beside it
+    (the same scenes in the same order give the same episodes). A planner that is not
+    :func:`batchable` drives the scenes one at a time."""
+    n = len(scns)
+    references = references or [None] * n
+    reference_progress = reference_progress or [None] * n
+    if not batchable(planner) or n == 1:
+        return [run_closed_loop(s, planner, cfg, r, p, params)
+                for s, r, p in zip(scns, references, reference_progress, strict=True)]
+    check_route(planner, cfg)
+    steps = [episode_steps(s, cfg, r, p, params, planner.name)
+             for s, r, p in zip(scns, references, reference_progress, strict=True)]
+    for g in steps:
+        next(g)
+    planner.reset()
+    results: dict[int, EpisodeResult] = {}
+    asks: dict[int, PlanRequest] = {}
+
+    def send(i: int, answer) -> None:
+        try:
+            asks[i] = steps[i].send(answer)
+        except StopIteration as done:
+            results[i] = done.value
+            asks.pop(i, None)
+
+    for i in range(n):
+        send(i, None)
+    while asks:
+        live = sorted(asks)
+        first = asks[live[0]].sample
+        samples = {k: np.stack([np.asarray(asks[i].sample[k]) for i in live]) for k in first}
+        t0 = time.perf_counter()
+        try:
+            poses = planner.plan_batch(samples)
+        except Exception as e:  # a bug in the planner must not read as bad driving
+            raise PlannerError(f"planner {planner.name} raised {type(e).__name__} on scenes "
+                               f"{[f'{scns[i].family} (seed {scns[i].seed})' for i in live]}"
+                               f" at t = {asks[live[0]].context.time:.1f} s: {e}") from e
+        share = (time.perf_counter() - t0) / len(live)
+        for j, i in enumerate(live):
+            try:
+                answer = Trajectory(poses[j], planner.dt)
+            except PlanningFailure as e:  # declared: the episode records it and goes on
+                answer = e
+            send(i, PlannedIn(answer, share))
+    return [results[i] for i in range(n)]
+
+
 def _agent_controls(answer: dict, agents: tuple[int, ...]) -> dict[int, Command]:
     """The other agents' Controls of a dict answer (vehicle -> Command; the ego is key 0);
     a vehicle left out is driven by its expert this step."""
@@ -478,6 +551,9 @@ class Episode:
                                                           self.scn.routes[j], routes[j]))
                       for j in self.agents}
         answer = yield PlanRequest(sample, ctx, st, self.world.size, others_obs)
+        planned_in = None
+        if isinstance(answer, PlannedIn):  # a batched driver: its share of the forward
+            planned_in, answer = answer.seconds, answer.answer
         self.agent_controls = {}
         if isinstance(answer, dict):  # the ego's answer and the other agents' controls
             self.agent_controls = _agent_controls(answer, self.agents)
@@ -506,7 +582,7 @@ class Episode:
             self.failures.append((t, f"{type(e).__name__}: {e}"))
             self.reference_traj, self.control = None, None
         self.timings["observation"] += t1 - t0
-        self.timings["planner"] += clock() - t1
+        self.timings["planner"] += clock() - t1 if planned_in is None else planned_in
 
     def ego_command(self, i: int, st, cmds: np.ndarray) -> np.ndarray:
         """Every vehicle's expert has run, the ego's too: its state (route progress,

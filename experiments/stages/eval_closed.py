@@ -35,9 +35,9 @@ import numpy as np
 from experiments.closedloop.cache import ReferenceCache
 from experiments.closedloop.loop import (
     ClosedLoopConfig,
-    EpisodeResult,
+    batchable,
     check_route,
-    run_closed_loop,
+    run_closed_loop_batch,
 )
 from experiments.closedloop.splits import SPLITS, in_split, scene_seed, scene_split
 from experiments.kit.config import (
@@ -104,6 +104,12 @@ class EvalClosedConfig:
     """How the long-tail clusters are found (with tail_data)."""
     animate: tuple[str, ...] = ()
     """Episodes drawn as GIFs, as "planner:family[:k]" (k = 0 when left out)."""
+    batch_scenes: int = 1
+    """Scenes a worker drives in lock-step, a learned planner's plans for all of them in one
+    forward (1: one scene at a time). An episode then depends on the scenes beside it
+    (torch's CPU kernels are not batch-invariant): the scenes are grouped in fixed order, so
+    a rerun, or a resumed run, at the same value gives the same episodes; another value
+    gives equivalent ones (docs/results.md, the batching check), not the same."""
 
     def __post_init__(self) -> None:
         if not self.planners:
@@ -120,6 +126,9 @@ class EvalClosedConfig:
         if self.device not in DEVICES:
             raise ValueError(f"EvalClosedConfig.device must be one of {DEVICES}, got "
                              f"{self.device!r}")
+        if not 1 <= self.batch_scenes <= 256:
+            raise ValueError(f"EvalClosedConfig.batch_scenes must be in [1, 256], got "
+                             f"{self.batch_scenes}")
         if not 1 <= self.episodes <= 10_000:
             raise ValueError(f"EvalClosedConfig.episodes must be >= 1, got {self.episodes}")
         for a in self.animate:
@@ -157,52 +166,98 @@ def _init_worker(cfg: EvalClosedConfig, tail: tails.TailModel | None = None) -> 
     _WORKER.update(cfg=cfg, planners=planners, specs=specs, cache=ReferenceCache.from_env())
 
 
+def _lockstep_groups(tasks: list[tuple[str, int]], todo: list[tuple], size: int,
+                     names: list[str], planners: list, progress_of: Callable) -> list[list]:
+    """The work of a run: groups of ``size`` consecutive scenes of ``tasks`` (the whole
+    scene list, so that a resumed run groups a scene with the same others), those with a
+    scene in ``todo`` (family, k, missing planners, PDM-Closed's progress or None). In a
+    group of more than one scene a learned (batchable) planner missing on any of its scenes
+    drives on all of them, as the batch it first drove in; a one-at-a-time planner only
+    where it is missing. ``progress_of(f, k)``: PDM-Closed's stored progress on a scene
+    whose episodes are all kept."""
+    rows = {(t[0], t[1]): t for t in todo}
+    lockstep = {p.name for p in planners if batchable(p)}
+    work = []
+    for g in range(0, len(tasks), size):
+        group = tasks[g:g + size]
+        if not any(fk in rows for fk in group):
+            continue
+        if size == 1:
+            work.append([rows[group[0]]])
+            continue
+        batch = {n for fk in group if fk in rows for n in rows[fk][2] if n in lockstep}
+        out = []
+        for f, k in group:
+            missing, prog = ((rows[(f, k)][2], rows[(f, k)][3]) if (f, k) in rows else
+                             ((), progress_of(f, k)))
+            drive = set(missing) | batch
+            out.append((f, k, tuple(n for n in names if n in drive), prog))
+        work.append(out)
+    return work
+
+
 def _run_scene(task: tuple[str, int, tuple[str, ...], float | None]) -> dict:
-    """The planners named in the task on one scene: {"records": [episode summary], "cache":
-    where the reference run came from (hit, computed, refused)}. PDM-Closed first (the EP
-    reference) unless its progress on the scene is given (from its stored episode)."""
-    family, k, todo, ref_progress = task
+    """The planners named in the task on one scene (:func:`_run_scenes` of one)."""
+    return _run_scenes([task])
+
+
+def _run_scenes(tasks: list[tuple[str, int, tuple[str, ...], float | None]]) -> dict:
+    """The planners named in each task on its scene: {"records": [episode summary], "cache":
+    {where the reference runs came from: hit, computed, refused}}. PDM-Closed first on each
+    scene (the EP reference) unless its progress there is given (from its stored episode);
+    then every planner on the scenes that want it, a learned one on all of them in one
+    lock-step batch (:func:`run_closed_loop_batch`; one scene: the one-at-a-time loop)."""
     cfg: EvalClosedConfig = _WORKER["cfg"]
     cl = cfg.closed_loop
-    scn = sample_scenario(cl.scenario, scene_seed(cfg.seed, family, k), family)
     cache: ReferenceCache = _WORKER["cache"]
-    before = cache.counts()
-    ref = cache.reference(scn, cl.scenario)
-    after = cache.counts()
-    came = ("hit" if after["hits"] > before["hits"] else
-            "refused" if after["refused"] > before["refused"] else "computed")
-    graph = graph_for(scn.map)
-    road = road_route(graph, scn.ego_route)
-    f0 = int(round(cl.warmup * cl.scenario.log_hz))  # the hand-over frame (EpisodeResult)
-    ref_changes = lane_changes(graph, road, ref.states[f0:, 0, :2],
-                               ref.states[f0:, 0, COL["yaw"]])
-    every = int(round(cl.sample.step * cl.scenario.log_hz))
-    windows = tails.ego_windows(ref.states, f0, every, cl.sample.future)
+    came: Counter = Counter()
+    scenes = []
+    for family, k, todo, ref_progress in tasks:
+        scn = sample_scenario(cl.scenario, scene_seed(cfg.seed, family, k), family)
+        before = cache.counts()
+        ref = cache.reference(scn, cl.scenario)
+        after = cache.counts()
+        came["hit" if after["hits"] > before["hits"] else
+             "refused" if after["refused"] > before["refused"] else "computed"] += 1
+        graph = graph_for(scn.map)
+        road = road_route(graph, scn.ego_route)
+        f0 = int(round(cl.warmup * cl.scenario.log_hz))  # the hand-over frame (EpisodeResult)
+        every = int(round(cl.sample.step * cl.scenario.log_hz))
+        scenes.append({
+            "family": family, "k": k, "todo": todo, "ref_progress": ref_progress, "scn": scn,
+            "ref": ref, "graph": graph, "road": road, "f0": f0,
+            "ref_changes": lane_changes(graph, road, ref.states[f0:, 0, :2],
+                                        ref.states[f0:, 0, COL["yaw"]]),
+            "windows": tails.ego_windows(ref.states, f0, every, cl.sample.future)})
     tail = _WORKER.get("tail")
-    out = []
-    for p, spec in zip(_WORKER["planners"], _WORKER["specs"], strict=True):
-        if p.name not in todo:
+    out: dict[tuple[int, int], dict] = {}
+    for pi, (p, spec) in enumerate(zip(_WORKER["planners"], _WORKER["specs"], strict=True)):
+        mine = [c for c in scenes if p.name in c["todo"]]
+        if not mine:
             continue
-        r: EpisodeResult = run_closed_loop(scn, p, cl, reference=ref,
-                                           reference_progress=ref_progress)
-        if p.name == REFERENCE and ref_progress is None:  # its own EP is 1 by definition
-            ref_progress = r.scores.progress
-        rec = r.summary()
+        results = run_closed_loop_batch([c["scn"] for c in mine], p, cl,
+                                        [c["ref"] for c in mine],
+                                        [c["ref_progress"] for c in mine])
         recipe, recipe_fields = recipe_identity(getattr(p, "train_config", None))
-        if r.start_frame != f0:
-            raise RuntimeError(f"hand-over at frame {r.start_frame}, expected {f0}")
-        rec.update(lane_changes=lane_changes(graph, road, r.log.states[f0:, 0, :2],
-                                             r.log.states[f0:, 0, COL["yaw"]]),
-                   reference_lane_changes=ref_changes)  # from the hand-over on, both
-        rec.update(k=k, reference_progress=ref_progress, train_seed=p.seed,
-                   recipe=recipe, recipe_fields=recipe_fields, spec=spec,
-                   predictions=[{"time": t, "xy": np.round(x, 2).tolist()}
-                                for t, x in r.predictions[::5]],
-                   reference_windows=np.round(windows, 2).tolist())
-        if tail is not None:
-            rec["long_tail"] = tail.in_tail(windows)
-        out.append(rec)
-    return {"records": out, "cache": came}
+        for c, r in zip(mine, results, strict=True):
+            if p.name == REFERENCE and c["ref_progress"] is None:  # its own EP is 1
+                c["ref_progress"] = r.scores.progress
+            f0, graph, road = c["f0"], c["graph"], c["road"]
+            rec = r.summary()
+            if r.start_frame != f0:
+                raise RuntimeError(f"hand-over at frame {r.start_frame}, expected {f0}")
+            rec.update(lane_changes=lane_changes(graph, road, r.log.states[f0:, 0, :2],
+                                                 r.log.states[f0:, 0, COL["yaw"]]),
+                       reference_lane_changes=c["ref_changes"])  # from the hand-over on
+            rec.update(k=c["k"], reference_progress=c["ref_progress"], train_seed=p.seed,
+                       recipe=recipe, recipe_fields=recipe_fields, spec=spec,
+                       predictions=[{"time": t, "xy": np.round(x, 2).tolist()}
+                                    for t, x in r.predictions[::5]],
+                       reference_windows=np.round(c["windows"], 2).tolist())
+            if tail is not None:
+                rec["long_tail"] = tail.in_tail(c["windows"])
+            out[(scenes.index(c), pi)] = rec
+    return {"records": [out[key] for key in sorted(out)], "cache": dict(came)}
 
 
 # --- aggregation -------------------------------------------------------------------------------
@@ -783,6 +838,11 @@ def run_eval_closed(cfg: EvalClosedConfig, out: Path, workers: int = 1,
                             scores_of(json.loads(ref.read_text())).progress
                             if REFERENCE not in missing else None)
             todo.append((f, k, missing, ref_progress))
+    work = _lockstep_groups(tasks, todo, cfg.batch_scenes, names, _WORKER["planners"],
+                            lambda f, k: (given[(f, k)] if (f, k) in given else scores_of(
+                                json.loads(_episode_path(out, f, k, REFERENCE).read_text())
+                            ).progress))
+    need = {(f, k): set(m) for f, k, m, _ in todo}
     # Before any episode, after every check of the arguments (a refused command leaves
     # nothing behind).
     check_names(out, dict(zip(names, _WORKER["specs"], strict=True)))
@@ -793,7 +853,7 @@ def run_eval_closed(cfg: EvalClosedConfig, out: Path, workers: int = 1,
     def save(recs: list[dict]) -> None:
         for r in recs:
             write_json(_episode_path(out, r["family"], r["k"], r["planner"]), r)
-        bar.update(1)
+        bar.update(len({(r["family"], r["k"]) for r in recs}))
 
     from experiments.closedloop.tasks import run_tasks
 
@@ -803,12 +863,13 @@ def run_eval_closed(cfg: EvalClosedConfig, out: Path, workers: int = 1,
         _init_worker(cfg, tail)
         write_json(out / "tail.json", tail.info())
     came = Counter()
-    for done in run_tasks(_run_scene, todo, workers, init=_init_worker, initargs=(cfg, tail),
+    for done in run_tasks(_run_scenes, work, workers, init=_init_worker, initargs=(cfg, tail),
                           backend=backend, address=address,
-                          describe=lambda t: f"scene {t[0]} #{t[1]} (seed "
-                                             f"{scene_seed(cfg.seed, t[0], t[1])})"):
-        save(done["records"])
-        came[done["cache"]] += 1
+                          describe=lambda c: ", ".join(
+                              f"scene {t[0]} #{t[1]} (seed {scene_seed(cfg.seed, t[0], t[1])})"
+                              for t in c)):
+        save([r for r in done["records"] if r["planner"] in need.get((r["family"], r["k"]), ())])
+        came.update(done["cache"])
     bar.close()
     store = ReferenceCache.from_env().root
     if progress and todo:
