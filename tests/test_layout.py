@@ -139,7 +139,7 @@ def test_the_protocol_code_hash_covers_every_module_that_can_change_a_score():
     """Every module the protocol reaches (its imports, transitively: the closed loop, the
     scorer, training, the planners, the physics) is a file that code_hash reads, so a change
     to any of them keeps the units before it apart from the ones after it."""
-    from experiments.studies.protocol import hashed_files
+    from experiments.kit.code import hashed_files
 
     graph = import_graph()
     seen, todo = set(), ["experiments.studies.protocol"]

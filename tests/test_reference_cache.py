@@ -64,6 +64,15 @@ def test_a_changed_config_scene_or_code_misses(tmp_path, monkeypatch):
     assert reference_key(scn, CFG) != key
     monkeypatch.undo()
     assert reference_key(scn, CFG) == key  # and the key is stable
+    # PDM-Closed's EP-reference episode: keyed on the whole closed-loop config and all code.
+    from experiments.closedloop.cache import ep_reference_key
+    from experiments.closedloop.loop import ClosedLoopConfig
+
+    cl = ClosedLoopConfig(scenario=CFG, goal_time=4.0)
+    ep = ep_reference_key(scn, cl)
+    assert ep_reference_key(scn, dataclasses.replace(cl, tracker="pure_pursuit")) != ep
+    monkeypatch.setattr(store, "code_hash_once", lambda: "other code")
+    assert ep_reference_key(scn, cl) != ep
 
 
 def test_a_corrupt_entry_is_refused_and_computed_again(tmp_path):
@@ -130,9 +139,21 @@ def test_eval_closed_drives_the_same_episodes_from_the_store(tmp_path, monkeypat
     first = run_eval_closed(cfg, tmp_path / "a", progress=False)
     second = run_eval_closed(cfg, tmp_path / "b", progress=True)
     scenes = len(cfg.families)
-    assert first["reference_cache"] == {"hit": 0, "computed": scenes, "refused": 0}
-    assert second["reference_cache"] == {"hit": scenes, "computed": 0, "refused": 0}
-    assert f"reference runs: {scenes} of {scenes} from the store" in capsys.readouterr().out
+    assert first["reference_cache"] == {"hit": 0, "computed": scenes, "refused": 0,
+                                        "pdm_closed_stored": 0, "pdm_closed_driven": scenes}
+    assert second["reference_cache"] == {"hit": scenes, "computed": 0, "refused": 0,
+                                         "pdm_closed_stored": scenes, "pdm_closed_driven": 0}
+    out = capsys.readouterr().out
+    assert f"reference runs: {scenes} of {scenes} from the store" in out
+    assert f"PDM-Closed's EP-reference episodes: {scenes} from the store, 0 driven" in out
+    # PDM-Closed's stored episodes are the files of the first run, byte for byte.
+    for f in (tmp_path / "a" / "episodes").glob("*pdm_closed.json"):
+        assert (tmp_path / "b" / "episodes" / f.name).read_bytes() == f.read_bytes()
+    # A corrupt stored episode is refused and driven again.
+    (entry,) = list((tmp_path / "store" / "episodes").rglob("*.json"))[:1]
+    entry.write_text(entry.read_text()[:-40])
+    third = run_eval_closed(cfg, tmp_path / "d", progress=False)
+    assert third["reference_cache"]["pdm_closed_driven"] == 1
     monkeypatch.setenv(store.ENV, "off")
     run_eval_closed(cfg, tmp_path / "c", progress=False)
     names = sorted(p.name for p in (tmp_path / "a" / "episodes").iterdir())

@@ -14,6 +14,11 @@ the config changes the key, so an entry of older code is never read. Writers wri
 temporary file and rename it into place, so two workers that compute one key at once leave
 one valid entry.
 
+The store keeps PDM-Closed's episode on a scene too, where eval-closed drives it as the EP
+reference (:func:`ep_reference_key`: the scene, the whole closed-loop config and the source
+of every package, experiments.kit.code), as the JSON record eval-closed writes, with its
+key and digest.
+
 Where: ``$FUMP_REFERENCE_CACHE`` (``off`` turns the store off), by default
 ``runs/cache/references`` below the working directory.
 """
@@ -33,6 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
+from experiments.kit.code import code_hash_once
 from experiments.kit.config import to_dict
 from sim.episode import EpisodeLog, run_episode
 from sim.scenarios import Scenario, ScenarioConfig
@@ -69,6 +75,14 @@ def reference_key(scn: Scenario, cfg: ScenarioConfig) -> str:
     return hashlib.sha256(blob.encode()).hexdigest()
 
 
+def ep_reference_key(scn: Scenario, cl) -> str:
+    """The entry name of PDM-Closed's episode on a scene under a closed-loop config
+    (experiments.closedloop.loop.ClosedLoopConfig): any change to the code changes it."""
+    blob = json.dumps({"scene": scn.to_dict(), "closed_loop": to_dict(cl),
+                       "code": code_hash_once()}, sort_keys=True, default=str)
+    return hashlib.sha256(blob.encode()).hexdigest()
+
+
 def _digest(arrays: dict[str, np.ndarray], meta: bytes) -> str:
     h = hashlib.sha256(meta)
     for k in sorted(arrays):
@@ -102,6 +116,10 @@ def save_log(path: Path, key: str, log: EpisodeLog) -> None:
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def _json_digest(record: dict) -> str:
+    return hashlib.sha256(json.dumps(record, sort_keys=True).encode()).hexdigest()
 
 
 class RefusedEntry(Exception):
@@ -175,6 +193,46 @@ class ReferenceCache:
         log = run_episode(scn, cfg)
         save_log(path, key, log)
         return log
+
+    def episode_path(self, key: str) -> Path:
+        assert self.root is not None
+        return self.root / "episodes" / key[:2] / f"{key}.json"
+
+    def episode(self, key: str) -> dict | None:
+        """A stored episode record (PDM-Closed's, :func:`ep_reference_key`), or None: off,
+        not there, or refused (unreadable, another key's, or not what was written)."""
+        if self.root is None:
+            return None
+        path = self.episode_path(key)
+        if not path.exists():
+            return None
+        try:
+            entry = json.loads(path.read_text())
+            rec = entry["record"]
+            ok = entry["key"] == key and entry["digest"] == _json_digest(rec)
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            self.refused.append(f"{path.name}: unreadable ({type(e).__name__}: {e})")
+            return None
+        if not ok:
+            self.refused.append(f"{path.name}: not the entry {key[:12]}… as written")
+            return None
+        return rec
+
+    def keep_episode(self, key: str, record: dict) -> None:
+        """Store an episode record atomically (off: nothing)."""
+        if self.root is None:
+            return
+        path = self.episode_path(key)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        text = json.dumps({"key": key, "digest": _json_digest(record), "record": record})
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".tmp")
+        try:
+            with os.fdopen(fd, "w") as f:
+                f.write(text)
+            os.replace(tmp, path)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
 
     def counts(self) -> dict:
         return {"hits": self.hits, "computed": self.misses, "refused": len(self.refused),

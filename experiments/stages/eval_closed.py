@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments.closedloop.cache import ReferenceCache
+from experiments.closedloop.cache import ReferenceCache, ep_reference_key
 from experiments.closedloop.loop import (
     ClosedLoopConfig,
     batchable,
@@ -41,6 +41,7 @@ from experiments.closedloop.loop import (
 )
 from experiments.closedloop.splits import SPLITS, in_split, scene_seed, scene_split
 from experiments.kit.config import (
+    _json_default,
     check_resume,
     default_dict,
     save_toml,
@@ -235,6 +236,22 @@ def _run_scenes(tasks: list[tuple[str, int, tuple[str, ...], float | None]]) -> 
         mine = [c for c in scenes if p.name in c["todo"]]
         if not mine:
             continue
+        stored: dict[int, dict] = {}
+        if p.name == REFERENCE:  # the EP reference's episode may be in the store
+            for n, c in enumerate(mine):
+                c["ep_key"] = ep_reference_key(c["scn"], cl)
+                rec = cache.episode(c["ep_key"])
+                if rec is not None:
+                    stored[n] = rec
+            came["pdm_closed_stored"] += len(stored)
+            came["pdm_closed_driven"] += len(mine) - len(stored)
+        for n, rec in stored.items():
+            c = mine[n]
+            c["ref_progress"] = scores_of(rec).progress
+            if tail is not None:
+                rec["long_tail"] = tail.in_tail(c["windows"])
+            out[(scenes.index(c), pi)] = rec
+        mine = [c for n, c in enumerate(mine) if n not in stored]
         results = run_closed_loop_batch([c["scn"] for c in mine], p, cl,
                                         [c["ref"] for c in mine],
                                         [c["ref_progress"] for c in mine])
@@ -254,6 +271,8 @@ def _run_scenes(tasks: list[tuple[str, int, tuple[str, ...], float | None]]) -> 
                        predictions=[{"time": t, "xy": np.round(x, 2).tolist()}
                                     for t, x in r.predictions[::5]],
                        reference_windows=np.round(c["windows"], 2).tolist())
+            if p.name == REFERENCE:
+                cache.keep_episode(c["ep_key"], json.loads(json.dumps(rec, default=_json_default)))
             if tail is not None:
                 rec["long_tail"] = tail.in_tail(c["windows"])
             out[(scenes.index(c), pi)] = rec
@@ -873,10 +892,13 @@ def run_eval_closed(cfg: EvalClosedConfig, out: Path, workers: int = 1,
     bar.close()
     store = ReferenceCache.from_env().root
     if progress and todo:
-        print(f"reference runs: {came['hit']} of {len(todo)} from the store "
-              f"({store if store is not None else 'off'}), {came['computed']} computed"
-              + (f", {came['refused']} refused entries computed again" if came["refused"]
-                 else ""), flush=True)
+        print(f"reference runs: {came['hit']} of {came['hit'] + came['computed'] + came['refused']}"
+              f" from the store ({store if store is not None else 'off'}), "
+              f"{came['computed'] + came['refused']} simulated"
+              + (f" ({came['refused']} refused entries)" if came["refused"] else "")
+              + (f"; PDM-Closed's EP-reference episodes: {came['pdm_closed_stored']} from the "
+                 f"store, {came['pdm_closed_driven']} driven"
+                 if came["pdm_closed_stored"] + came["pdm_closed_driven"] else ""), flush=True)
     wall = time.perf_counter() - t0
     records = [json.loads(_episode_path(out, f, k, n).read_text())
                for f, k in tasks for n in names if wanted(f, k, n)]
@@ -884,7 +906,9 @@ def run_eval_closed(cfg: EvalClosedConfig, out: Path, workers: int = 1,
     res = aggregate([r for r in records if r["planner"] in shown], cfg)
     res["wall_s"] = wall
     res["reference_cache"] = {"hit": came["hit"], "computed": came["computed"],
-                              "refused": came["refused"]}
+                              "refused": came["refused"],
+                              "pdm_closed_stored": came["pdm_closed_stored"],
+                              "pdm_closed_driven": came["pdm_closed_driven"]}
     res["workers"] = workers
     res["scenes"] = len(tasks)
     if (out / "tail.json").exists() and "long_tail" in res:

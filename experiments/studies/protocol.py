@@ -36,6 +36,7 @@ import numpy as np
 
 from experiments.closedloop.loop import ClosedLoopConfig
 from experiments.closedloop.splits import DEV_SEEDS
+from experiments.kit.code import code_hash
 from experiments.kit.config import CONFIG_DIR, load_config, save_toml, write_json
 from experiments.kit.stats import ALPHA, expected_by_chance, holm
 from experiments.stages.eval_closed import REFERENCE
@@ -282,28 +283,6 @@ def protocol_hash(cfg: ProtocolConfig) -> str:
                           .encode()).hexdigest()
 
 
-CODE_PARTS = ("sim", "models", "planners", "mpc", "experiments")
-"""The packages whose source decides a unit's numbers (every file of them is hashed, so a
-change anywhere in them keeps the units before it apart from the ones after it)."""
-
-
-CODE_ROOT = Path(__file__).resolve().parents[2]
-"""The repository: the folder that holds :data:`CODE_PARTS`."""
-
-
-def hashed_files() -> list[Path]:
-    """The source files (``*.py``, ``*.toml``, ``*.json``) of :data:`CODE_PARTS`, by path."""
-    return [f for part in CODE_PARTS for f in sorted((CODE_ROOT / part).rglob("*"))
-            if f.suffix in (".py", ".toml", ".json") and "__pycache__" not in f.parts]
-
-
-def code_hash() -> str:
-    """sha256 of :func:`hashed_files`, each with its path: the units of one protocol run must
-    come from the same code."""
-    h = hashlib.sha256()
-    for f in hashed_files():
-        h.update(f.relative_to(CODE_ROOT).as_posix().encode() + b"\0" + f.read_bytes())
-    return h.hexdigest()
 
 
 def _unit_of(record: dict, checkpoints: dict[str, str]) -> str:
