@@ -331,7 +331,7 @@ def test_perfect_tracker_puts_the_ego_on_the_plan():
 
 def test_over_seeds_gives_mean_and_t_interval_of_per_seed_means():
     """Hand-made records: two training seeds of one variant on two held-out scenes each."""
-    from experiments.stages.eval_closed import over_seeds
+    from experiments.stages.closed_scores import over_seeds
 
     def rec(name, seed, fam, pdms, success):
         return {"planner": name, "train_seed": seed, "family": fam,
@@ -354,7 +354,7 @@ def test_over_seeds_gives_mean_and_t_interval_of_per_seed_means():
 def test_over_seeds_keeps_recipes_and_checkpoint_files_apart():
     """Seeds group only within one training recipe and one checkpoint file: another
     dataset's model of the same variant, or last.pt beside best.pt, is its own row."""
-    from experiments.stages.eval_closed import over_seeds
+    from experiments.stages.closed_scores import over_seeds
 
     def rec(seed, recipe, spec, pdms):
         return {"planner": "ego_only@x", "train_seed": seed, "recipe": recipe, "spec": spec,

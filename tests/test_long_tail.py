@@ -7,7 +7,8 @@ import pytest
 
 from experiments.closedloop.splits import SPLITS, in_split
 from experiments.stages import long_tail as lt
-from experiments.stages.eval_closed import EvalClosedConfig, split_note, split_tables, tail_summary
+from experiments.stages.closed_scores import split_tables, tail_summary
+from experiments.stages.eval_closed import EvalClosedConfig, split_note
 from sim.dataset import episode_samples
 from sim.episode import run_episode
 from sim.scenarios import ScenarioConfig, sample_scenario

@@ -8,7 +8,8 @@ import pytest
 
 from experiments.closedloop.loop import ClosedLoopConfig, run_closed_loop
 from experiments.closedloop.splits import SPLITS, scene_seed
-from experiments.stages.eval_closed import family_rows, must_act_markdown
+from experiments.stages.closed_scores import family_rows
+from experiments.stages.eval_closed import must_act_markdown
 from planners.registry import make_planner
 from sim.episode import run_episode
 from sim.experts import Event

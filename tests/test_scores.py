@@ -91,3 +91,26 @@ def test_the_keyed_read_check_finds_one(tmp_path):
     f = tmp_path / "x.py"
     f.write_text('a = r["scores"]["pdms"]\nb = res.scores["rc"]\nc = row["lk"]\nd = r["k"]\n')
     assert _keyed_reads(f, tmp_path) == ["x.py:1", "x.py:2", "x.py:3"]
+
+
+def test_an_episode_record_reads_a_full_record_and_a_units_subset():
+    from experiments.stages.closed_scores import EpisodeRecord, rows_of
+
+    s = _scores(collisions=({"time": 2.0, "at_fault": True},))
+    full = {"family": "overtake", "seed": 9, "planner": "fump", "scores": s.to_json(),
+            "collisions": list(s.collisions), "planner_failures": [{"time": 3.0,
+                                                                    "reason": "nan"}],
+            "tracker_fallbacks": 2, "k": 4, "train_seed": 1, "lane_changes": 1,
+            "reference_lane_changes": 1, "plans": []}
+    e = EpisodeRecord.from_json(full)
+    assert e.scores == s and e.k == 4 and e.train_seed == 1 and e.extra == {"seed": 9,
+                                                                            "plans": []}
+    unit = {"family": "overtake", "k": 4, "planner": "fump", "scores": {"pdms": 0.5,
+                                                                        "success": False}}
+    u = EpisodeRecord.from_json(unit)
+    assert u.scores.pdms == 0.5 and u.planner_failures == () and u.lane_changes is None
+    row = rows_of([full, {**full, "k": 5, "collisions": [], "planner_failures": []}],
+                  lambda r: True)["fump"]
+    assert row["episodes"] == 2 and row["collision_rate"] == 0.5 and row["at_fault_rate"] == 0.5
+    assert row["planner_failures"] == 1 and row["tracker_fallbacks"] == 4
+    assert row["changed_when_needed"] == 2

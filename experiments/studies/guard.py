@@ -55,7 +55,7 @@ def per_seed_scene(records: list[dict]) -> dict[str, dict[int, dict[tuple, dict]
     variant of the planner's name; rule-based planners and records without a seed are left
     out). A variant with two recipes in one run is refused: the guard compares one recipe
     per run."""
-    from experiments.stages.eval_closed import seed_grouping
+    from experiments.stages.closed_scores import seed_grouping
     from planners.registry import variant_of
 
     group = seed_grouping(records)
@@ -128,7 +128,7 @@ def per_seed_scene_of_results(res: dict, cfg: dict) -> dict[str, dict[int, dict[
     """:func:`per_seed_scene` of a committed result folder (``eval_closed.json`` without its
     episodes, results/README.md): each split's per-scene values, in (family, k) order, of
     the learned planners pooled in its ``over_seeds`` rows, their seeds from there."""
-    from experiments.stages.eval_closed import run_split_families
+    from experiments.stages.closed_scores import run_split_families
     from planners.registry import variant_of
 
     out: dict[str, dict[int, dict[tuple, dict]]] = {}

@@ -328,12 +328,8 @@ def run_protocol(cfg: ProtocolConfig, out: Path, progress: bool = True,
     file or other code (:func:`code_hash`) are refused. The statistics are computed from
     the unit files once every unit is there; until then the result says which units are
     missing."""
-    from experiments.stages.eval_closed import (
-        EvalClosedConfig,
-        over_seeds,
-        run_eval_closed,
-        split_tables,
-    )
+    from experiments.stages.closed_scores import over_seeds, split_tables
+    from experiments.stages.eval_closed import EvalClosedConfig, run_eval_closed
     from experiments.stages.generate import GenerateConfig, check_splits, generate
     from experiments.stages.train import TrainConfig, train_job
     from sim.files import sha256_file

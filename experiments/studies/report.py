@@ -103,7 +103,7 @@ available offline here, so the report gives the direction, not a number."""
 def _closed_group(table: dict, variant: str) -> str | None:
     """The over-seeds group of a variant in an eval-closed table (its name, possibly with the
     checkpoint file, e.g. "fump (last)"): the one with the most seeds."""
-    from experiments.stages.eval_closed import group_of_variant
+    from experiments.stages.closed_scores import group_of_variant
 
     return group_of_variant({g: len(r.get("seeds", [])) for g, r in table.items()}, variant)
 

@@ -279,7 +279,7 @@ def over_seeds(rce: dict, planners: dict | None = None, baseline: str = "ego_onl
     unless best.pt, the training recipe where one name has several) from ``planners``
     (planner_info); a name it lacks (results written before it was kept) is grouped by its
     variant alone. Empty where no group has two checkpoints."""
-    from experiments.stages.eval_closed import group_of_variant, seed_grouping
+    from experiments.stages.closed_scores import group_of_variant, seed_grouping
 
     planners = planners or {}
 
