@@ -5,8 +5,10 @@ FUMP at 2 Hz, the RTI MPC at 20 Hz, expert traffic, physics, scoring) with one w
 with two, the share of time in each part, and -- measured in the same run on the same
 scenes -- bare ``mj_step`` physics as the reference ratio. Once more with one worker and the
 reference runs read from the store (experiments.closedloop.cache, filled beforehand in a
-temporary folder), as every command after the first that drives a scene reads them. FUMP is
-the default-size model (the checkpoint given, else untrained weights: the cost is the same).
+temporary folder), as every command after the first that drives a scene reads them, and once
+with those scenes driven in one lock-step batch besides (``eval-closed --batch-scenes``).
+FUMP is the default-size model (the checkpoint given, else untrained weights: the cost is
+the same).
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ import mujoco
 import numpy as np
 
 from experiments.closedloop.cache import ReferenceCache
-from experiments.closedloop.loop import ClosedLoopConfig, run_closed_loop
+from experiments.closedloop.loop import ClosedLoopConfig, run_closed_loop, run_closed_loop_batch
 from experiments.kit.tables import header
 from sim.scenarios import graph_for, sample_scenario
 from sim.world import World
@@ -84,8 +86,8 @@ def bare_physics_rtf(scenes: list, cfg) -> float:
 def bench_closed(per_worker: int = 2, checkpoint: str | None = None) -> dict:
     scenes = [(FAMILIES[i % len(FAMILIES)], 100 + i) for i in range(2 * per_worker)]
     cfg = ClosedLoopConfig()
-    raw = bare_physics_rtf([sample_scenario(cfg.scenario, seed, fam)
-                            for fam, seed in scenes[:per_worker]], cfg.scenario)
+    bare = [sample_scenario(cfg.scenario, seed, fam) for fam, seed in scenes[:per_worker]]
+    raw_first = bare_physics_rtf(bare, cfg.scenario)
     sim, timings, wall = _episodes((scenes[:per_worker], checkpoint, None))
     sim_s = timings.pop("simulated")
     inside = sum(timings.values())
@@ -100,9 +102,21 @@ def bench_closed(per_worker: int = 2, checkpoint: str | None = None) -> dict:
         for fam, seed in scenes[:per_worker]:
             fill.reference(sample_scenario(cfg.scenario, seed, fam), cfg.scenario)
         sim_c, timings_c, wall_c = _episodes((scenes[:per_worker], checkpoint, store))
+        mine = [sample_scenario(cfg.scenario, seed, fam) for fam, seed in scenes[:per_worker]]
+        planner = _planner(checkpoint)
+        t0 = time.perf_counter()
+        refs = [fill.reference(scn, cfg.scenario) for scn in mine]
+        run_closed_loop_batch(mine, planner, cfg, refs)
+        wall_b = time.perf_counter() - t0
+    # Bare physics timed again at the end: the faster of the two is the machine's pace
+    # (a slow first timing, before the caches are warm, would flatter every ratio).
+    raw_last = bare_physics_rtf(bare, cfg.scenario)
+    raw = max(raw_first, raw_last)
     out = {"scenes_per_worker": per_worker, "rtf_1": sim / wall, "rtf_2": sim2 / wall2,
            "rtf_per_worker_2": sim2 / wall2 / 2, "bare_physics_rtf": raw,
+           "bare_physics_rtf_first_last": [raw_first, raw_last],
            "rtf_1_stored_references": sim_c / wall_c,
+           "rtf_1_stored_batched": sim_c / wall_b,
            "reference_share_stored": timings_c["reference"] / wall_c,
            "shares": {k: v / wall for k, v in timings.items()},
            "other_share": 1 - inside / wall, "simulated_s": sim_s}
@@ -112,17 +126,22 @@ def bench_closed(per_worker: int = 2, checkpoint: str | None = None) -> dict:
           f"({', '.join(f for f, _ in scenes[:per_worker])}), {os.cpu_count()} cores, one "
           f"thread per worker")
     print(*header("run", "simulated s per wall s", "per worker"), sep="\n")
-    print(f"| bare physics (mj_step only, same scenes) | {raw:.1f} | - |")
+    print(f"| bare physics (mj_step only, same scenes; the faster of {raw_first:.1f} first and "
+          f"{raw_last:.1f} last) | {raw:.1f} | - |")
     print(f"| closed loop, 1 worker | {out['rtf_1']:.1f} | {out['rtf_1']:.1f} |")
     print(f"| closed loop, 2 workers | {out['rtf_2']:.1f} | {out['rtf_per_worker_2']:.1f} |")
     print(f"| closed loop, 1 worker, reference runs from the store | "
           f"{out['rtf_1_stored_references']:.1f} | {out['rtf_1_stored_references']:.1f} |")
+    print(f"| closed loop, 1 worker, reference runs from the store, its {per_worker} scenes in "
+          f"one lock-step batch | {out['rtf_1_stored_batched']:.1f} | "
+          f"{out['rtf_1_stored_batched']:.1f} |")
     print("time shares (1 worker): " + ", ".join(
         f"{k} {100 * v:.0f} %" for k, v in out["shares"].items())
         + f", other (set-up) {100 * out['other_share']:.0f} %; reference runs from the store: "
         f"{100 * out['reference_share_stored']:.1f} %")
     print(f"closed loop / bare physics: {out['rtf_1'] / raw:.3f} "
-          f"({out['rtf_1_stored_references'] / raw:.3f} with the reference runs stored); "
+          f"({out['rtf_1_stored_references'] / raw:.3f} with the reference runs stored, "
+          f"{out['rtf_1_stored_batched'] / raw:.3f} batched too); "
           f"target: >= 5x real time per worker")
     return out
 
