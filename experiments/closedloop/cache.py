@@ -27,11 +27,11 @@ from __future__ import annotations
 
 import functools
 import hashlib
+import io
 import json
 import math
 import os
 import platform
-import tempfile
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -41,6 +41,7 @@ import numpy as np
 from experiments.kit.code import code_hash_once
 from experiments.kit.config import to_dict
 from sim.episode import EpisodeLog, run_episode
+from sim.files import write_atomic
 from sim.scenarios import Scenario, ScenarioConfig
 
 ENV = "FUMP_REFERENCE_CACHE"
@@ -106,16 +107,10 @@ def save_log(path: Path, key: str, log: EpisodeLog) -> None:
         arrays["disturbed"] = log.disturbed
     meta = _meta(log)
     head = json.dumps({"key": key, "digest": _digest(arrays, meta)}).encode()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, **arrays, _meta=np.frombuffer(meta, np.uint8),
-                     _head=np.frombuffer(head, np.uint8))
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    buf = io.BytesIO()
+    np.savez(buf, **arrays, _meta=np.frombuffer(meta, np.uint8),
+             _head=np.frombuffer(head, np.uint8))
+    write_atomic(path, buf.getvalue())
 
 
 def _json_digest(record: dict) -> str:
@@ -164,6 +159,8 @@ class ReferenceCache:
     hits: int = 0
     misses: int = 0
     refused: list[str] = field(default_factory=list)
+    last: str = ""
+    """Where the last :meth:`reference` came from: hit, computed or refused."""
 
     @classmethod
     def from_env(cls) -> ReferenceCache:
@@ -176,7 +173,8 @@ class ReferenceCache:
 
     def reference(self, scn: Scenario, cfg: ScenarioConfig) -> EpisodeLog:
         """The scene's reference run: from the store where a valid entry is there, else run
-        (and stored)."""
+        (and stored). :attr:`last` says which: hit, computed, or refused (and computed)."""
+        self.last = "computed"
         if self.root is None:
             self.misses += 1
             return run_episode(scn, cfg)
@@ -186,9 +184,11 @@ class ReferenceCache:
             try:
                 log = load_log(path, key, scn)
                 self.hits += 1
+                self.last = "hit"
                 return log
             except RefusedEntry as e:
                 self.refused.append(str(e))
+                self.last = "refused"
         self.misses += 1
         log = run_episode(scn, cfg)
         save_log(path, key, log)
@@ -222,17 +222,8 @@ class ReferenceCache:
         """Store an episode record atomically (off: nothing)."""
         if self.root is None:
             return
-        path = self.episode_path(key)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        text = json.dumps({"key": key, "digest": _json_digest(record), "record": record})
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".tmp")
-        try:
-            with os.fdopen(fd, "w") as f:
-                f.write(text)
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+        write_atomic(self.episode_path(key), json.dumps(
+            {"key": key, "digest": _json_digest(record), "record": record}))
 
     def counts(self) -> dict:
         return {"hits": self.hits, "computed": self.misses, "refused": len(self.refused),

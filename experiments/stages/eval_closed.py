@@ -194,11 +194,6 @@ def _lockstep_groups(tasks: list[tuple[str, int]], todo: list[tuple], size: int,
     return work
 
 
-def _run_scene(task: tuple[str, int, tuple[str, ...], float | None]) -> dict:
-    """The planners named in the task on one scene (:func:`_run_scenes` of one)."""
-    return _run_scenes([task])
-
-
 def _run_scenes(tasks: list[tuple[str, int, tuple[str, ...], float | None]]) -> dict:
     """The planners named in each task on its scene: {"records": [episode summary], "cache":
     {where the reference runs came from: hit, computed, refused}}. PDM-Closed first on each
@@ -212,17 +207,14 @@ def _run_scenes(tasks: list[tuple[str, int, tuple[str, ...], float | None]]) -> 
     scenes = []
     for family, k, todo, ref_progress in tasks:
         scn = sample_scenario(cl.scenario, scene_seed(cfg.seed, family, k), family)
-        before = cache.counts()
         ref = cache.reference(scn, cl.scenario)
-        after = cache.counts()
-        came["hit" if after["hits"] > before["hits"] else
-             "refused" if after["refused"] > before["refused"] else "computed"] += 1
+        came[cache.last] += 1
         graph = graph_for(scn.map)
         road = road_route(graph, scn.ego_route)
         f0 = int(round(cl.warmup * cl.scenario.log_hz))  # the hand-over frame (EpisodeResult)
         every = int(round(cl.sample.step * cl.scenario.log_hz))
         scenes.append({
-            "family": family, "k": k, "todo": todo, "ref_progress": ref_progress, "scn": scn,
+            "at": len(scenes), "family": family, "k": k, "todo": todo, "ref_progress": ref_progress, "scn": scn,
             "ref": ref, "graph": graph, "road": road, "f0": f0,
             "ref_changes": lane_changes(graph, road, ref.states[f0:, 0, :2],
                                         ref.states[f0:, 0, COL["yaw"]]),
@@ -247,7 +239,7 @@ def _run_scenes(tasks: list[tuple[str, int, tuple[str, ...], float | None]]) -> 
             c["ref_progress"] = scores_of(rec).progress
             if tail is not None:
                 rec["long_tail"] = tail.in_tail(c["windows"])
-            out[(scenes.index(c), pi)] = rec
+            out[(c["at"], pi)] = rec
         mine = [c for n, c in enumerate(mine) if n not in stored]
         results = run_closed_loop_batch([c["scn"] for c in mine], p, cl,
                                         [c["ref"] for c in mine],
@@ -272,7 +264,7 @@ def _run_scenes(tasks: list[tuple[str, int, tuple[str, ...], float | None]]) -> 
                 cache.keep_episode(c["ep_key"], json.loads(json.dumps(rec, default=_json_default)))
             if tail is not None:
                 rec["long_tail"] = tail.in_tail(c["windows"])
-            out[(scenes.index(c), pi)] = rec
+            out[(c["at"], pi)] = rec
     return {"records": [out[key] for key in sorted(out)], "cache": dict(came)}
 
 

@@ -54,10 +54,11 @@ class ClosedLoopSelector:
                     seen.add(scn.family)
                     self.scenes.append(scn)
         self._refs = {}
+        self._store = ReferenceCache.from_env()
 
     def _reference(self, scn):
         if scn.seed not in self._refs:
-            ref = ReferenceCache.from_env().reference(scn, self.cl.scenario)
+            ref = self._store.reference(scn, self.cl.scenario)
             line = route_polyline(graph_for(scn.map), list(scn.routes[0]))
             s = route_arclength(line, ref.states[:, 0, :2], ref.states[:, 0, COL["yaw"]])
             f0 = int(round(self.cl.warmup * self.cl.scenario.log_hz))
