@@ -123,8 +123,21 @@ SUB_SCORES: tuple[tuple[str, str, str], ...] = (
 episode's JSON holds them."""
 FIELD = {key: name for key, name, _ in SUB_SCORES}
 """JSON key -> field."""
+KEY = {name: key for key, name, _ in SUB_SCORES}
+"""Field -> JSON key: code outside this module names a sub-score by its field
+(``KEY["drivable_area"]``, or :func:`keys`), never by the short key."""
 LABEL = {key: label for key, _, label in SUB_SCORES}
 """JSON key -> the label tables print."""
+
+
+def keys(*fields: str) -> tuple[str, ...]:
+    """The JSON keys of :class:`EpisodeScores` fields, in the given order
+    (``keys("pdms", "drivable_area")`` is ``("pdms", "dac")``); an unknown field is an error
+    that names it."""
+    unknown = [f for f in fields if f not in KEY]
+    if unknown:
+        raise KeyError(f"EpisodeScores has no fields {unknown}; known: {sorted(KEY)}")
+    return tuple(KEY[f] for f in fields)
 MEAN_KEYS = ("pdms", "nc", "dac", "ttc", "ep", "c", "lk", "ddc", "rc", "ds")
 """The sub-scores a table row averages over its episodes (C run where every episode has
 it; the manoeuvre over the checked ones; success beside them)."""

@@ -68,7 +68,7 @@ def test_batched_runs_are_deterministic_resumable_and_drive_the_same_scenes(tmp_
         (tmp_path / "b4" / "episodes" / n).unlink()
     res = run_eval_closed(cfg, tmp_path / "b4", progress=False)
     assert _episodes(tmp_path / "b4") == again
-    assert res["reference_cache"]["hit"] + res["reference_cache"]["computed"] == 4
+    assert res.run["reference_cache"]["hit"] + res.run["reference_cache"]["computed"] == 4
 
 
 def test_a_batch_of_one_and_a_context_planner_are_the_one_at_a_time_loop(tmp_path):

@@ -190,10 +190,10 @@ def test_eval_closed_is_worker_count_independent(tmp_path):
                            episodes=1, closed_loop=SHORT, animate=("idm:cut_in",))
     one = run_eval_closed(cfg, tmp_path / "w1", workers=1, progress=False)
     two = run_eval_closed(cfg, tmp_path / "w2", workers=2, progress=False)
-    assert one["splits"] == two["splits"] and one["abilities"] == two["abilities"]
-    assert one["split"] == "dev" and one["root_seed"] == 7000  # every result says its split
+    assert one.splits == two.splits and one.abilities == two.abilities
+    assert one.split == "dev" and one.run["root_seed"] == 7000  # every result says its split
     assert "the **dev** split" in (tmp_path / "w1" / "eval_closed.md").read_text()
-    assert one["adversarial_collisions"] == two["adversarial_collisions"]
+    assert one.adversarial_collisions == two.adversarial_collisions
     files = sorted(p.name for p in (tmp_path / "w1" / "episodes").iterdir())
     assert len(files) == 4 * 4  # 4 scenes x (idm, constant_velocity, fump, pdm_closed)
     for name in files:
@@ -201,7 +201,7 @@ def test_eval_closed_is_worker_count_independent(tmp_path):
         b = json.loads((tmp_path / "w2" / "episodes" / name).read_text())
         a.pop("timings"), b.pop("timings")
         assert a == b, name
-    assert set(one["splits"]["adversarial"]) == {"idm", "constant_velocity", "fump"}
+    assert set(one.splits["adversarial"]) == {"idm", "constant_velocity", "fump"}
     assert (tmp_path / "w1" / "cut_in-0-idm.gif").stat().st_size > 10_000
     mp4 = (tmp_path / "w1" / "cut_in-0-idm.mp4").read_bytes()
     assert len(mp4) > 5_000 and mp4[4:8] == b"ftyp"  # an MP4 container beside the GIF
@@ -211,7 +211,7 @@ def test_eval_closed_is_worker_count_independent(tmp_path):
     # per planner over the four families.
     rec = json.loads((tmp_path / "w1" / "episodes" / files[0]).read_text())
     assert rec["events"] and rec["events"][0]["vehicle"] != 0 and rec["plan_dt"] > 0
-    adv = one["adversarial_collisions"]
+    adv = one.adversarial_collisions
     assert adv["families"] == ["cut_in", "hard_brake", "blind_spot", "lane_weave"]
     assert set(adv["table"]) == {"idm", "constant_velocity", "fump"}
     assert "Adversarial collisions" in md
@@ -223,7 +223,7 @@ def test_eval_closed_is_worker_count_independent(tmp_path):
     assert "# written at commit" in (tmp_path / "w1" / "config.toml").read_text()
     # Resume: a rerun finds every episode done; another config is refused.
     again = run_eval_closed(cfg, tmp_path / "w1", workers=1, progress=False)
-    assert again["splits"] == one["splits"]
+    assert again.splits == one.splits
     with pytest.raises(ValueError, match="another config"):
         run_eval_closed(dataclasses.replace(cfg, episodes=2), tmp_path / "w1", progress=False)
     # A planner added to the run is run alone: the stored episodes stay as they were.
@@ -231,7 +231,7 @@ def test_eval_closed_is_worker_count_independent(tmp_path):
     more = run_eval_closed(dataclasses.replace(cfg, planners=cfg.planners + ("expert",)),
                            tmp_path / "w1", workers=2, progress=False)
     assert {n: (tmp_path / "w1" / "episodes" / n).read_text() for n in files} == before
-    assert more["splits"]["adversarial"]["idm"] == one["splits"]["adversarial"]["idm"]
+    assert more.splits["adversarial"]["idm"] == one.splits["adversarial"]["idm"]
     assert len(list((tmp_path / "w1" / "episodes").iterdir())) == 4 * 5
 
 
@@ -242,9 +242,9 @@ def test_eval_closed_counts_planner_failures(tmp_path):
     cfg = EvalClosedConfig(planners=(ck,), splits=("adversarial",), episodes=1,
                            closed_loop=SHORT)
     res = run_eval_closed(cfg, tmp_path / "nan", progress=False)
-    row = res["splits"]["adversarial"]["ego_only"]
-    assert row["episodes"] == 4 and row["planner_failure_episodes"] == 4  # one per family
-    assert row["planner_failures"] == 4 * 12  # every replan of 6 s at 2 Hz
+    row = res.splits["adversarial"]["ego_only"]
+    assert row.episodes == 4 and row.planner_failure_episodes == 4  # one per family
+    assert row.planner_failures == 4 * 12  # every replan of 6 s at 2 Hz
     assert "48 (4 ep.)" in (tmp_path / "nan" / "eval_closed.md").read_text()
 
 
@@ -343,12 +343,12 @@ def test_over_seeds_gives_mean_and_t_interval_of_per_seed_means():
                rec("fump@runs/b", 1, "merge", 1.0, True),
                rec("expert", None, "cruise", 1.0, True)]
     res = over_seeds(records, EvalClosedConfig(splits=("held_out",)))["held_out"]
-    assert set(res) == {"fump"} and res["fump"]["seeds"] == [0, 1]
-    pd = res["fump"]["pdms"]
-    assert pd["values"] == pytest.approx([0.7, 1.0]) and pd["mean"] == pytest.approx(0.85)
+    assert set(res) == {"fump"} and res["fump"].seeds == (0, 1)
+    pd = res["fump"].stat("pdms")
+    assert pd.values == pytest.approx([0.7, 1.0]) and pd.mean == pytest.approx(0.85)
     # t(0.975, 1) = 12.706; std of (0.7, 1.0) with ddof 1 = 0.2121; / sqrt(2)
-    assert pd["ci95"] == pytest.approx(12.706 * 0.21213 / 2 ** 0.5, rel=1e-3)
-    assert res["fump"]["success"]["mean"] == pytest.approx(0.75)
+    assert pd.ci95 == pytest.approx(12.706 * 0.21213 / 2 ** 0.5, rel=1e-3)
+    assert res["fump"].stat("success").mean == pytest.approx(0.75)
 
 
 def test_over_seeds_keeps_recipes_and_checkpoint_files_apart():
@@ -365,7 +365,7 @@ def test_over_seeds_keeps_recipes_and_checkpoint_files_apart():
                rec(0, "aaa", "r/a0/last.pt", 0.2), rec(1, "aaa", "r/a1/last.pt", 0.4)]
     res = over_seeds(records, EvalClosedConfig(splits=("held_out",)))["held_out"]
     assert len(res) == 3
-    means = sorted(round(row["pdms"]["mean"], 3) for row in res.values())
+    means = sorted(round(row.stat("pdms").mean, 3) for row in res.values())
     assert means == [0.3, 0.6, 0.95]
     assert "ego_only (last)" in res
     assert "ego_only [recipe 1 of 2: aaa]" in res  # records without the recipes' fields

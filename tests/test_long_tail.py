@@ -7,7 +7,7 @@ import pytest
 
 from experiments.closedloop.splits import SPLITS, in_split
 from experiments.stages import long_tail as lt
-from experiments.stages.closed_scores import split_tables, tail_summary
+from experiments.stages.closed_scores import ClosedResult, split_tables, tail_summary
 from experiments.stages.eval_closed import EvalClosedConfig, split_note
 from sim.dataset import episode_samples
 from sim.episode import run_episode
@@ -80,14 +80,15 @@ def test_the_long_tail_split_reads_the_flags_and_old_records_their_families():
                _rec("cruise", 1, "idm", False, tail=True)]
     assert [in_split(r, "long_tail") for r in flagged] == [False, True, True]
     tab = split_tables(flagged, ("long_tail", "held_out"))
-    assert tab["long_tail"]["idm"]["episodes"] == 2 and tab["long_tail"]["idm"]["success"] == 0
-    assert tab["held_out"]["idm"]["episodes"] == 3
+    assert tab["long_tail"]["idm"].episodes == 2 and tab["long_tail"]["idm"].success == 0
+    assert tab["held_out"]["idm"].episodes == 3
     cfg = EvalClosedConfig(splits=("long_tail",), tail_data="data")
     assert set(SPLITS["held_out"]) <= set(cfg.families)  # the tail is found among them
     summary = tail_summary(flagged, cfg)
     assert summary["scenes"] == 2 and summary["held_out_scenes"] == 3
     assert summary["families"] == {"uturn": 1, "cruise": 1}
-    assert split_note({"long_tail": summary}, "long_tail").startswith(
+    assert split_note(ClosedResult(splits={}, abilities={}, long_tail=summary),
+                      "long_tail").startswith(
         "OPTICS tail: 2 of 3 held-out scenes, 67 %")
     # A record without the flag (a run before the OPTICS split) is read by its family.
     old = [_rec("uturn", 0, "idm", True), _rec("cruise", 0, "idm", True)]

@@ -8,7 +8,7 @@ import pytest
 
 from experiments.closedloop.loop import ClosedLoopConfig, run_closed_loop
 from experiments.closedloop.splits import SPLITS, scene_seed
-from experiments.stages.closed_scores import family_rows
+from experiments.stages.closed_scores import ClosedResult, family_rows
 from experiments.stages.eval_closed import must_act_markdown
 from planners.registry import make_planner
 from sim.episode import run_episode
@@ -183,8 +183,9 @@ def test_a_dev_scene_is_solved_by_the_expert_and_failed_by_lane_following(family
     # The family table reads the check from the episode records.
     recs = [dict(r.summary(), k=0) for r in (expert, idm)]
     rows = family_rows(recs, (family,))
-    assert rows["expert"]["manoeuvre"] == 1.0 and rows["idm"]["manoeuvre"] == 0.0
-    text = "\n".join(must_act_markdown({"must_act_families": {family: rows}}))
+    assert rows["expert"].manoeuvre == 1.0 and rows["idm"].manoeuvre == 0.0
+    text = "\n".join(must_act_markdown(ClosedResult(splits={}, abilities={},
+                                                    must_act_families={family: rows})))
     assert f"| {family} | idm | 1 | 0.00 | 0.00 |" in text
 
 

@@ -139,9 +139,9 @@ def test_eval_closed_drives_the_same_episodes_from_the_store(tmp_path, monkeypat
     first = run_eval_closed(cfg, tmp_path / "a", progress=False)
     second = run_eval_closed(cfg, tmp_path / "b", progress=True)
     scenes = len(cfg.families)
-    assert first["reference_cache"] == {"hit": 0, "computed": scenes, "refused": 0,
+    assert first.run["reference_cache"] == {"hit": 0, "computed": scenes, "refused": 0,
                                         "pdm_closed_stored": 0, "pdm_closed_driven": scenes}
-    assert second["reference_cache"] == {"hit": scenes, "computed": 0, "refused": 0,
+    assert second.run["reference_cache"] == {"hit": scenes, "computed": 0, "refused": 0,
                                          "pdm_closed_stored": scenes, "pdm_closed_driven": 0}
     out = capsys.readouterr().out
     assert f"reference runs: {scenes} of {scenes} from the store" in out
@@ -153,7 +153,7 @@ def test_eval_closed_drives_the_same_episodes_from_the_store(tmp_path, monkeypat
     (entry,) = list((tmp_path / "store" / "episodes").rglob("*.json"))[:1]
     entry.write_text(entry.read_text()[:-40])
     third = run_eval_closed(cfg, tmp_path / "d", progress=False)
-    assert third["reference_cache"]["pdm_closed_driven"] == 1
+    assert third.run["reference_cache"]["pdm_closed_driven"] == 1
     monkeypatch.setenv(store.ENV, "off")
     run_eval_closed(cfg, tmp_path / "c", progress=False)
     names = sorted(p.name for p in (tmp_path / "a" / "episodes").iterdir())

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from experiments.kit.stats import compare
+from experiments.stages.closed_scores import ClosedResult
 from experiments.studies.report import GLOSSARY, build_report, findings, findings_markdown
 
 
@@ -57,16 +58,16 @@ def test_per_seed_values_against_per_scene_values_are_not_tested():
     del ec["over_seeds"]["held_out"]["fump (last)"]
     ec["splits"] = {"held_out": {"fump": {"values": {"pdms": [0.9, 0.95, 0.85, 0.92] * 5,
                                                      "success": [1.0, 1.0, 0.0, 1.0] * 5}}}}
-    by = {c["key"]: c for c in findings(None, ec)["claims"]}
+    by = {c["key"]: c for c in findings(None, ClosedResult.from_json(ec))["claims"]}
     assert by["pdms"]["treatment"] == "fump (per scene)" and by["pdms"]["p"] is None
     assert "per-seed values against per-scene values" in by["pdms"]["reason"]
-    md = "\n".join(findings_markdown(findings(None, ec)))
+    md = "\n".join(findings_markdown(findings(None, ClosedResult.from_json(ec))))
     assert "no test (per-seed values against per-scene values" in md
 
 
 def test_findings_say_what_is_and_is_not_significant_and_render_without_nan(tmp_path):
     ec = _ec([0.78, 0.80, 0.79], [0.88, 0.90, 0.89], [0.10, 0.12, 0.11], [0.09, 0.13, 0.10])
-    f = findings(None, ec)
+    f = findings(None, ClosedResult.from_json(ec))
     by = {c["key"]: c for c in f["claims"]}
     assert by["pdms"]["significant"] and by["pdms"]["better"]
     assert not by["adv_cr"]["significant"]

@@ -127,12 +127,13 @@ def test_the_protocol_dev_scenes_reproduce_the_committed_dev_runs():
     """The protocol trains recipe v5 on the same demonstrations (the same manifest sha256
     as data/road-n400) with the same seeds as results/dev-2026-12-21-v5: on the 30 held-out
     dev scenes both drove, its dev condition gives those runs' per-scene scores exactly."""
+    from experiments.stages.closed_scores import ClosedResult
     from experiments.studies.guard import per_seed_scene_of_results
     from experiments.studies.protocol import load_protocol
 
     cfg = load_protocol()
     dev = ROOT / "results" / "dev-2026-12-21-v5"
-    old = per_seed_scene_of_results(json.loads((dev / "eval_closed.json").read_text()),
+    old = per_seed_scene_of_results(ClosedResult.read(dev / "eval_closed.json"),
                                     json.loads((dev / "config.json").read_text()))
     checked, units = 0, 0
     for path in sorted((ROOT / "results" / cfg.name / "units").glob("*-s*.json")):

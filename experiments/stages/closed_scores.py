@@ -1,15 +1,18 @@
 """Closed-loop scores aggregated: one home for the tables eval-closed, the studies and the
 protocol read (docs/metrics.md). Episode records (the JSON eval-closed writes per episode, or
 a protocol unit's subset of it) are read through :class:`EpisodeRecord` and their scores
-through sim.scores; a table row is :func:`sim.scores.mean_row` of its episodes with the
-episode counts, collision rates and failures beside it."""
+through sim.scores; a table row is a :class:`ClosedRow` (the mean sub-scores of its episodes
+with the episode counts, collision rates and failures beside them), a row over training seeds
+a :class:`SeedRow`, and a run's whole result (its ``eval_closed.json``) a
+:class:`ClosedResult`: built here, written by their ``to_json`` under the documented keys and
+read back everywhere through their ``from_json``."""
 
 from __future__ import annotations
 
 import json
 from collections import Counter
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -19,7 +22,7 @@ from experiments.closedloop.splits import SPLITS, in_split
 from planners.registry import variant_of
 from sim.metrics import event_onset
 from sim.scenarios import ABILITIES, ADVERSARIAL, CATALOGUE, MUST_ACT
-from sim.scores import ENDPOINT_KEYS, EpisodeScores, mean_row, scores_of
+from sim.scores import ENDPOINT_KEYS, FIELD, KEY, MEAN_KEYS, EpisodeScores, mean_row, scores_of
 
 
 @dataclass(frozen=True)
@@ -65,94 +68,95 @@ class EpisodeRecord:
                    extra={k: v for k, v in r.items() if k not in named})
 
 
-class RunConfig(Protocol):
-    """What aggregation reads of a run's config (experiments.stages.eval_closed's
-    EvalClosedConfig): the splits driven and the long-tail data."""
-
-    splits: tuple[str, ...]
-    tail_data: str
+LANE_KEYS = ("lane_change_rate", "needed_rate", "changed_when_needed", "needed",
+             "changed_unneeded")
+"""The lane-change counts of a row (episodes since road routes record them)."""
 
 
-def aggregate(records: list[dict], cfg: RunConfig) -> dict:
-    """Per planner and split: mean sub-scores, success and collision rates, failures; per
-    planner: abilities and their mean."""
-    planners = list(dict.fromkeys(r["planner"] for r in records))
-    out: dict = {"splits": split_tables(records, cfg.splits), "abilities": {},
-                 "split_families": {s: list(SPLITS[s]) for s in cfg.splits},
-                 "split_scenes": {s: sorted({(r["family"], r["k"]) for r in records
-                                             if in_split(r, s)}) for s in cfg.splits}}
-    if "long_tail" in cfg.splits:
-        out["long_tail"] = tail_summary(records, cfg)
-    for p in planners:
-        ab = {}
-        for name, fams in ABILITIES.items():
-            rs = [r for r in records if r["planner"] == p and r["family"] in fams]
-            if rs:
-                ab[name] = float(np.mean([scores_of(r).success for r in rs]))
-        ab["mean"] = float(np.mean(list(ab.values()))) if ab else float("nan")
-        out["abilities"][p] = ab
-    out["must_act_families"] = must_act_families(records)
-    out["over_seeds"] = over_seeds(records, cfg)
-    out["adversarial_collisions"] = adversarial_collisions(records)
-    out["timing"] = {}
-    for p in planners:
-        rs = [r for r in records if r["planner"] == p]
-        tot = {k: sum(r["timings"][k] for r in rs) for k in rs[0]["timings"]}
-        sim_s = tot.pop("simulated")
-        wall = sum(tot.values())
-        out["timing"][p] = {"real_time_factor": sim_s / max(wall, 1e-9),
-                            "shares": {k: v / max(wall, 1e-9) for k, v in tot.items()}}
-    return out
+@dataclass(frozen=True)
+class LaneChanges:
+    """How often a planner changed lanes over a row's episodes, and where the scene's
+    expert did (sim.routes.lane_changes, from the hand-over on)."""
+
+    lane_change_rate: float
+    """Share of the episodes in which the ego changed lanes."""
+    needed_rate: float
+    """Share in which the reference run's expert changed lanes."""
+    changed_when_needed: int
+    """Episodes in which both did."""
+    needed: int
+    """Episodes in which the expert did."""
+    changed_unneeded: int
+    """Episodes in which the ego did and the expert did not."""
 
 
-def tail_summary(records: list[dict], cfg: RunConfig) -> dict:
-    """The long_tail split's definition, size (scenes, and their share of the held-out
-    scenes driven) and family mix."""
-    held = {(r["family"], r["k"]) for r in records if r["family"] in SPLITS["held_out"]}
-    tail = {(r["family"], r["k"]) for r in records if in_split(r, "long_tail")}
-    mix = Counter(f for f, _ in sorted(tail))
-    return {"definition": "optics" if cfg.tail_data else "families",
-            "data": cfg.tail_data or None, "scenes": len(tail), "held_out_scenes": len(held),
-            "share": len(tail) / len(held) if held else None,
-            "families": dict(mix.most_common())}
+@dataclass(frozen=True)
+class ClosedRow:
+    """One planner's row of a closed-loop table: the means of its episodes' sub-scores
+    (the fields of sim.scores.EpisodeScores, as means over the episodes, same units), the
+    per-episode endpoints, counts and rates. JSON: the sub-scores under their short keys
+    (sim.scores.SUB_SCORES), the per-episode endpoints under ``values``, the rest by field
+    name. A key an older result lacks reads as None."""
 
+    episodes: int
+    """Episodes in the row."""
+    pdms: float
+    no_collision: float
+    drivable_area: float
+    time_to_collision: float
+    ego_progress: float
+    comfort: float
+    lane_keeping: float | None
+    driving_direction: float | None
+    route_completion: float
+    """RC [%], 0-100."""
+    driving_score: float
+    """DS, 0-100."""
+    success: float
+    """Share of successful episodes."""
+    comfort_run: float | None = None
+    """The whole run's comfort (None unless every episode has it)."""
+    manoeuvre: float | None = None
+    """The manoeuvre check's mean over the checked episodes (None without any)."""
+    manoeuvre_episodes: int | None = None
+    """How many episodes had a manoeuvre check."""
+    per_episode: dict[str, tuple[float, ...]] = field(default_factory=dict)
+    """Per episode, in (family, k) order, of sim.scores.ENDPOINT_KEYS: what single-seed
+    comparisons test over (empty in a summary without them)."""
+    collision_rate: float | None = None
+    """Share of the episodes with any collision."""
+    at_fault_rate: float | None = None
+    """Share with an at-fault collision."""
+    planner_failure_episodes: int | None = None
+    """Episodes with at least one failed plan."""
+    planner_failures: int | None = None
+    """Failed plans in all."""
+    tracker_fallbacks: int | None = None
+    """Control steps at which the tracker fell back."""
+    lane_changes: LaneChanges | None = None
+    """Lane changes (None where an episode predates them)."""
 
-def run_split_families(res: dict, cfg: dict, split: str) -> tuple[str, ...]:
-    """The families of ``split`` in a finished run (its ``eval_closed.json`` and
-    ``config.json``): as the run recorded them (``split_families``), or, for a run from
-    before that record, the split's families that its catalogue had: those of its ego mix
-    and the test-only ones (weight 0), so a family added since is not read into it."""
-    if split in res.get("split_families", {}):
-        return tuple(res["split_families"][split])
-    mix = cfg.get("closed_loop", {}).get("scenario", {}).get("ego_mix")
-    if mix is None:
-        return SPLITS[split]
-    return tuple(f for f in SPLITS[split] if f in mix or CATALOGUE[f].weight == 0)
+    def value(self, key: str) -> float:
+        """A mean sub-score by its JSON key (``pdms``, ``dac``, ``success``, ...)."""
+        name = FIELD.get(key)
+        if name is None or not hasattr(self, name):
+            raise KeyError(f"ClosedRow: no sub-score {key!r}; known: {sorted(ROW_SCORES)}")
+        v = getattr(self, name)
+        if v is None:
+            raise KeyError(f"ClosedRow: the sub-score {key!r} is not in this row")
+        return float(v)
 
+    def values(self, key: str) -> list[float]:
+        """The per-episode values of an endpoint (sim.scores.ENDPOINT_KEYS)."""
+        if key not in self.per_episode:
+            raise KeyError(f"ClosedRow: no per-episode {key!r}; the row has "
+                           f"{sorted(self.per_episode)}")
+        return list(self.per_episode[key])
 
-def split_tables(records: list[dict], splits: tuple[str, ...]) -> dict:
-    """{split: {planner: row}}: per planner the mean sub-scores, success and collision rates,
-    failures and lane changes over the split's episodes (the records need their scores,
-    collisions, planner_failures and tracker_fallbacks)."""
-    return {split: rows_of(records, lambda r, s=split: in_split(r, s)) for split in splits}
-
-
-def family_rows(records: list[dict], families: tuple[str, ...]) -> dict:
-    """{planner: row} over the episodes of ``families`` (split_tables' rows)."""
-    fams = set(families)
-    return rows_of(records, lambda r: r["family"] in fams)
-
-
-def rows_of(records: list[dict], keep: Callable[[dict], bool]) -> dict:
-    """{planner: row} over the episodes that ``keep`` selects (split_tables' rows)."""
-    planners = list(dict.fromkeys(r["planner"] for r in records))
-    table = {}
-    for p in planners:
-        eps = sorted((EpisodeRecord.from_json(r) for r in records
-                      if r["planner"] == p and keep(r)), key=lambda e: (e.family, e.k))
-        if not eps:
-            continue
-        row = mean_row([e.scores for e in eps])  # in (family, k) order: the row's values
+    @classmethod
+    def of(cls, eps: list[EpisodeRecord]) -> ClosedRow:
+        """The row of ``eps`` (in the given order: the per-episode values')."""
+        row = mean_row([e.scores for e in eps])
         row.update(
             episodes=len(eps),
             success=float(np.mean([e.scores.success for e in eps])),
@@ -170,7 +174,271 @@ def rows_of(records: list[dict], keep: Callable[[dict], bool]) -> dict:
                        changed_when_needed=int((changed & needed).sum()),
                        needed=int(needed.sum()),
                        changed_unneeded=int((changed & ~needed).sum()))
-        table[p] = row
+        return cls.from_json(row)
+
+    def to_json(self) -> dict:
+        """The row as eval_closed.json holds it (the keys :meth:`of` has always written)."""
+        out: dict = {k: getattr(self, FIELD[k]) for k in MEAN_KEYS}
+        if self.comfort_run is not None:
+            out[KEY["comfort_run"]] = self.comfort_run
+        out["values"] = {k: list(v) for k, v in self.per_episode.items()}
+        out.update(manoeuvre=self.manoeuvre, manoeuvre_episodes=self.manoeuvre_episodes,
+                   episodes=self.episodes, success=self.success,
+                   collision_rate=self.collision_rate, at_fault_rate=self.at_fault_rate,
+                   planner_failure_episodes=self.planner_failure_episodes,
+                   planner_failures=self.planner_failures,
+                   tracker_fallbacks=self.tracker_fallbacks)
+        if self.lane_changes is not None:
+            out.update({k: getattr(self.lane_changes, k) for k in LANE_KEYS})
+        return out
+
+    @classmethod
+    def from_json(cls, row: dict) -> ClosedRow:
+        """A row of eval_closed.json (or of a findings summary, which keeps a few of its
+        sub-scores) read back; an unknown key is an error that names it."""
+        unknown = sorted(set(row) - set(ROW_KEYS))
+        if unknown:
+            raise ValueError(f"closed-loop row: unknown keys {unknown}; known: "
+                             f"{sorted(ROW_KEYS)}")
+        kw = {FIELD[k]: row.get(k) for k in ROW_SCORES}
+        kw.update({k: row.get(k) for k in ("episodes", "success", "manoeuvre",
+                                           "manoeuvre_episodes", "collision_rate",
+                                           "at_fault_rate", "planner_failure_episodes",
+                                           "planner_failures", "tracker_fallbacks")})
+        kw["per_episode"] = {k: tuple(v) for k, v in row.get("values", {}).items()}
+        if all(k in row for k in LANE_KEYS):
+            kw["lane_changes"] = LaneChanges(**{k: row[k] for k in LANE_KEYS})
+        return cls(**kw)
+
+
+ROW_SCORES = (*MEAN_KEYS, KEY["comfort_run"])
+"""The sub-scores a row holds, by JSON key (success beside them)."""
+ROW_KEYS = (*ROW_SCORES, "values", "manoeuvre", "manoeuvre_episodes", "episodes", "success",
+            "collision_rate", "at_fault_rate", "planner_failure_episodes", "planner_failures",
+            "tracker_fallbacks", *LANE_KEYS)
+"""Every key a row's JSON may hold."""
+
+
+@dataclass(frozen=True)
+class SeedStat:
+    """An endpoint over training seeds: the per-seed means, their mean and the 95 %
+    t-interval's half-width (docs/metrics.md, Statistics)."""
+
+    mean: float
+    ci95: float
+    values: tuple[float, ...]
+
+    def to_json(self) -> dict:
+        return {"mean": self.mean, "ci95": self.ci95, "values": list(self.values)}
+
+
+@dataclass(frozen=True)
+class SeedRow:
+    """One learned planner over its training seeds (:func:`over_seeds`). JSON: ``seeds``,
+    ``episodes_per_seed``, ``members`` and one ``{mean, ci95, values}`` per endpoint under
+    its JSON key."""
+
+    seeds: tuple[int, ...]
+    """The training seeds."""
+    episodes_per_seed: int
+    members: tuple[str, ...]
+    """The planner names (one per seed) pooled in the row."""
+    endpoints: dict[str, SeedStat]
+    """Per endpoint (sim.scores.ENDPOINT_KEYS, by JSON key)."""
+
+    def stat(self, key: str) -> SeedStat:
+        if key not in self.endpoints:
+            raise KeyError(f"SeedRow: no endpoint {key!r}; the row has "
+                           f"{sorted(self.endpoints)}")
+        return self.endpoints[key]
+
+    def to_json(self) -> dict:
+        return {"seeds": list(self.seeds), "episodes_per_seed": self.episodes_per_seed,
+                "members": list(self.members),
+                **{k: v.to_json() for k, v in self.endpoints.items()}}
+
+    @classmethod
+    def from_json(cls, row: dict) -> SeedRow:
+        named = ("seeds", "episodes_per_seed", "members")
+        return cls(seeds=tuple(row["seeds"]), episodes_per_seed=int(row["episodes_per_seed"]),
+                   members=tuple(row.get("members", ())),
+                   endpoints={k: SeedStat(float(v["mean"]), float(v["ci95"]),
+                                          tuple(v["values"]))
+                              for k, v in row.items() if k not in named})
+
+
+def _tables(t: dict, read: Callable) -> dict:
+    return {a: {b: read(r) for b, r in rows.items()} for a, rows in t.items()}
+
+
+@dataclass(frozen=True)
+class ClosedResult:
+    """A closed-loop run's result, as eval-closed writes it to ``eval_closed.json``. Tables
+    are nested by name: ``splits[split][planner]`` and ``must_act_families[family][planner]``
+    are rows, ``over_seeds[split][group]`` rows over training seeds. A key an older result
+    lacks reads as empty or None."""
+
+    splits: dict[str, dict[str, ClosedRow]]
+    """Per split and planner."""
+    abilities: dict[str, dict[str, float]]
+    """Per planner, the success rate per ability (sim.scenarios.ABILITIES) and their mean."""
+    split_families: dict[str, list[str]] = field(default_factory=dict)
+    """The families each split held in this run."""
+    split_scenes: dict[str, list[list]] = field(default_factory=dict)
+    """The scenes (family, k) of each split, sorted: the order of the rows' values."""
+    must_act_families: dict[str, dict[str, ClosedRow]] = field(default_factory=dict)
+    over_seeds: dict[str, dict[str, SeedRow]] = field(default_factory=dict)
+    adversarial_collisions: dict = field(default_factory=dict)
+    """The adversarial plan-collision table (:func:`adversarial_collisions`)."""
+    timing: dict = field(default_factory=dict)
+    """Per planner: real_time_factor and the shares of wall time."""
+    long_tail: dict | None = None
+    """The long_tail split's definition and size (:func:`tail_summary`), its clusters."""
+    run: dict = field(default_factory=dict)
+    """How the run went: wall_s, reference_cache, workers, scenes, split, root_seed,
+    route (written at the top level of the JSON)."""
+
+    RUN_KEYS = ("wall_s", "reference_cache", "workers", "scenes", "split", "root_seed",
+                "route")
+
+    @property
+    def split(self) -> str | None:
+        """The scenes' split (dev, test): every result records it."""
+        return self.run.get("split")
+
+    @property
+    def route(self) -> str | None:
+        return self.run.get("route")
+
+    def to_json(self) -> dict:
+        out: dict = {"splits": _tables(self.splits, ClosedRow.to_json),
+                     "abilities": self.abilities, "split_families": self.split_families,
+                     "split_scenes": self.split_scenes}
+        if self.long_tail is not None:
+            out["long_tail"] = self.long_tail
+        out.update(must_act_families=_tables(self.must_act_families, ClosedRow.to_json),
+                   over_seeds=_tables(self.over_seeds, SeedRow.to_json),
+                   adversarial_collisions=self.adversarial_collisions, timing=self.timing,
+                   **self.run)
+        return out
+
+    @classmethod
+    def from_json(cls, res: dict) -> ClosedResult:
+        known = {"splits", "abilities", "split_families", "split_scenes", "long_tail",
+                 "must_act_families", "over_seeds", "adversarial_collisions", "timing",
+                 *cls.RUN_KEYS}
+        unknown = sorted(set(res) - known)
+        if unknown:
+            raise ValueError(f"eval_closed.json: unknown keys {unknown}; known: "
+                             f"{sorted(known)}")
+        return cls(splits=_tables(res.get("splits", {}), ClosedRow.from_json),
+                   abilities=res.get("abilities", {}),
+                   split_families=res.get("split_families", {}),
+                   split_scenes=res.get("split_scenes", {}),
+                   must_act_families=_tables(res.get("must_act_families", {}),
+                                             ClosedRow.from_json),
+                   over_seeds=_tables(res.get("over_seeds", {}), SeedRow.from_json),
+                   adversarial_collisions=res.get("adversarial_collisions", {}),
+                   timing=res.get("timing", {}), long_tail=res.get("long_tail"),
+                   run={k: res[k] for k in cls.RUN_KEYS if k in res})
+
+    @classmethod
+    def read(cls, path: Path) -> ClosedResult:
+        """A run's ``eval_closed.json``; a file that is not one is an error naming it."""
+        try:
+            return cls.from_json(json.loads(Path(path).read_text()))
+        except (ValueError, KeyError, TypeError) as e:
+            raise ValueError(f"{path}: not a closed-loop result ({e})") from e
+
+
+class RunConfig(Protocol):
+    """What aggregation reads of a run's config (experiments.stages.eval_closed's
+    EvalClosedConfig): the splits driven and the long-tail data."""
+
+    splits: tuple[str, ...]
+    tail_data: str
+
+
+def aggregate(records: list[dict], cfg: RunConfig, **run: Any) -> ClosedResult:
+    """Per planner and split: mean sub-scores, success and collision rates, failures; per
+    planner: abilities and their mean. ``run``: how the run went (ClosedResult.RUN_KEYS)."""
+    planners = list(dict.fromkeys(r["planner"] for r in records))
+    abilities = {}
+    for p in planners:
+        ab = {}
+        for name, fams in ABILITIES.items():
+            rs = [r for r in records if r["planner"] == p and r["family"] in fams]
+            if rs:
+                ab[name] = float(np.mean([scores_of(r).success for r in rs]))
+        ab["mean"] = float(np.mean(list(ab.values()))) if ab else float("nan")
+        abilities[p] = ab
+    timing = {}
+    for p in planners:
+        rs = [r for r in records if r["planner"] == p]
+        tot = {k: sum(r["timings"][k] for r in rs) for k in rs[0]["timings"]}
+        sim_s = tot.pop("simulated")
+        wall = sum(tot.values())
+        timing[p] = {"real_time_factor": sim_s / max(wall, 1e-9),
+                     "shares": {k: v / max(wall, 1e-9) for k, v in tot.items()}}
+    return ClosedResult(
+        splits=split_tables(records, cfg.splits), abilities=abilities,
+        split_families={s: list(SPLITS[s]) for s in cfg.splits},
+        split_scenes={s: sorted({(r["family"], r["k"]) for r in records if in_split(r, s)})
+                      for s in cfg.splits},
+        long_tail=tail_summary(records, cfg) if "long_tail" in cfg.splits else None,
+        must_act_families=must_act_families(records), over_seeds=over_seeds(records, cfg),
+        adversarial_collisions=adversarial_collisions(records), timing=timing, run=run)
+
+
+def tail_summary(records: list[dict], cfg: RunConfig) -> dict:
+    """The long_tail split's definition, size (scenes, and their share of the held-out
+    scenes driven) and family mix."""
+    held = {(r["family"], r["k"]) for r in records if r["family"] in SPLITS["held_out"]}
+    tail = {(r["family"], r["k"]) for r in records if in_split(r, "long_tail")}
+    mix = Counter(f for f, _ in sorted(tail))
+    return {"definition": "optics" if cfg.tail_data else "families",
+            "data": cfg.tail_data or None, "scenes": len(tail), "held_out_scenes": len(held),
+            "share": len(tail) / len(held) if held else None,
+            "families": dict(mix.most_common())}
+
+
+def run_split_families(res: ClosedResult, cfg: dict, split: str) -> tuple[str, ...]:
+    """The families of ``split`` in a finished run (its ``eval_closed.json`` and
+    ``config.json``): as the run recorded them (``split_families``), or, for a run from
+    before that record, the split's families that its catalogue had: those of its ego mix
+    and the test-only ones (weight 0), so a family added since is not read into it."""
+    if split in res.split_families:
+        return tuple(res.split_families[split])
+    mix = cfg.get("closed_loop", {}).get("scenario", {}).get("ego_mix")
+    if mix is None:
+        return SPLITS[split]
+    return tuple(f for f in SPLITS[split] if f in mix or CATALOGUE[f].weight == 0)
+
+
+def split_tables(records: list[dict], splits: tuple[str, ...]
+                 ) -> dict[str, dict[str, ClosedRow]]:
+    """{split: {planner: row}}: per planner the mean sub-scores, success and collision rates,
+    failures and lane changes over the split's episodes (the records need their scores,
+    collisions, planner_failures and tracker_fallbacks)."""
+    return {split: rows_of(records, lambda r, s=split: in_split(r, s)) for split in splits}
+
+
+def family_rows(records: list[dict], families: tuple[str, ...]) -> dict[str, ClosedRow]:
+    """{planner: row} over the episodes of ``families`` (split_tables' rows)."""
+    fams = set(families)
+    return rows_of(records, lambda r: r["family"] in fams)
+
+
+def rows_of(records: list[dict], keep: Callable[[dict], bool]) -> dict[str, ClosedRow]:
+    """{planner: row} over the episodes that ``keep`` selects (split_tables' rows), each
+    row's episodes in (family, k) order."""
+    planners = list(dict.fromkeys(r["planner"] for r in records))
+    table = {}
+    for p in planners:
+        eps = sorted((EpisodeRecord.from_json(r) for r in records
+                      if r["planner"] == p and keep(r)), key=lambda e: (e.family, e.k))
+        if eps:
+            table[p] = ClosedRow.of(eps)
     return table
 
 
@@ -311,7 +579,7 @@ def adversarial_collisions(records: list[dict]) -> dict:
             "reduction": reduction}
 
 
-def over_seeds(records: list[dict], cfg: RunConfig) -> dict:
+def over_seeds(records: list[dict], cfg: RunConfig) -> dict[str, dict[str, SeedRow]]:
     """Per split, for every learned planner evaluated with >= 2 training seeds (its name up to
     ``@``, ``+pdm`` kept apart, the checkpoint file unless best.pt, and its training recipe:
     the training config without the seed): the per-seed means, their mean and 95 %
@@ -329,20 +597,21 @@ def over_seeds(records: list[dict], cfg: RunConfig) -> dict:
             seeds = sorted({r["train_seed"] for r in rs})
             if len(seeds) < 2:
                 continue
-            row: dict = {"seeds": seeds, "episodes_per_seed": len(rs) // len(seeds),
-                         "members": sorted({r["planner"] for r in rs})}
+            stats = {}
             for key in SEED_KEYS:
                 vals = np.array([np.mean([scores_of(r).value(key) for r in rs
                                           if r["train_seed"] == sd]) for sd in seeds])
                 mean, half = t_interval(vals)
-                row[key] = {"mean": mean, "ci95": half, "values": vals.tolist()}
+                stats[key] = SeedStat(mean, half, tuple(vals.tolist()))
+            row = SeedRow(seeds=tuple(seeds), episodes_per_seed=len(rs) // len(seeds),
+                          members=tuple(sorted({r["planner"] for r in rs})), endpoints=stats)
             table[g] = row
         if table:
             out[split] = table
     return out
 
 
-def must_act_families(records: list[dict]) -> dict:
+def must_act_families(records: list[dict]) -> dict[str, dict[str, ClosedRow]]:
     """{family: {planner: row}} over the must-act families' episodes (split_tables' rows)."""
     return {fam: family_rows(records, (fam,)) for fam in MUST_ACT
             if any(r["family"] == fam for r in records)}

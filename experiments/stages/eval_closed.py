@@ -22,6 +22,7 @@ with the same config skips the scenes already done.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import time
@@ -50,7 +51,7 @@ from experiments.kit.config import (
 )
 from experiments.kit.tables import cell, header
 from experiments.stages import long_tail as tails
-from experiments.stages.closed_scores import SEED_KEYS, aggregate
+from experiments.stages.closed_scores import SEED_KEYS, ClosedResult, aggregate
 from experiments.stages.recipes import recipe_identity
 from models.device import DEVICES
 from planners.registry import (
@@ -69,7 +70,7 @@ from sim.scenarios import (
     sample_scenario,
 )
 from sim.schema import COL
-from sim.scores import DECIMALS, LABEL, TABLE_KEYS, scores_of
+from sim.scores import DECIMALS, FIELD, LABEL, TABLE_KEYS, scores_of
 
 REFERENCE = "pdm_closed"
 
@@ -214,7 +215,8 @@ def _run_scenes(tasks: list[tuple[str, int, tuple[str, ...], float | None]]) -> 
         f0 = int(round(cl.warmup * cl.scenario.log_hz))  # the hand-over frame (EpisodeResult)
         every = int(round(cl.sample.step * cl.scenario.log_hz))
         scenes.append({
-            "at": len(scenes), "family": family, "k": k, "todo": todo, "ref_progress": ref_progress, "scn": scn,
+            "at": len(scenes), "family": family, "k": k, "todo": todo,
+            "ref_progress": ref_progress, "scn": scn,
             "ref": ref, "graph": graph, "road": road, "f0": f0,
             "ref_changes": lane_changes(graph, road, ref.states[f0:, 0, :2],
                                         ref.states[f0:, 0, COL["yaw"]]),
@@ -316,38 +318,37 @@ ROUTE_NOTES = {
 """What each closed_loop.route tells the planners, as the reports say it."""
 
 
-def labelled(planner: str, res: dict) -> str:
+def labelled(planner: str, res: ClosedResult) -> str:
     """A table's planner cell: with the expert-lane route every contestant is an oracle
     row (the expert is the reference either way)."""
-    oracle = res.get("route") == "expert_lane" and variant_of(planner) != "expert"
+    oracle = res.route == "expert_lane" and variant_of(planner) != "expert"
     return f"{planner} (expert-lane oracle)" if oracle else planner
 
 
-def lane_change_markdown(res: dict) -> list[str]:
+def lane_change_markdown(res: ClosedResult) -> list[str]:
     """How often each planner changed lanes (sim.routes.lane_changes, from the hand-over
     on), and how often the reference run's expert did: where a change was needed."""
     lines = []
-    for split, table in res["splits"].items():
-        rows = {p: r for p, r in table.items() if "lane_change_rate" in r}
+    for split, table in res.splits.items():
+        rows = {p: r.lane_changes for p, r in table.items() if r.lane_changes is not None}
         if not rows:
             continue
         lines += [f"## {split}: lane changes (episodes)", "",
                   *header("planner", "changed lanes", "the reference's expert did", "both",
                           "changed where the expert did not")]
-        for p, r in rows.items():
-            n = r["episodes"]
-            lines.append(f"| {labelled(p, res)} | {round(r['lane_change_rate'] * n)} of {n} | "
-                         f"{r['needed']} | {r['changed_when_needed']} | "
-                         f"{r['changed_unneeded']} |")
+        for p, c in rows.items():
+            n = table[p].episodes
+            lines.append(f"| {labelled(p, res)} | {round(c.lane_change_rate * n)} of {n} | "
+                         f"{c.needed} | {c.changed_when_needed} | {c.changed_unneeded} |")
         lines.append("")
     return lines
 
 
-def must_act_markdown(res: dict) -> list[str]:
+def must_act_markdown(res: ClosedResult) -> list[str]:
     """Per must-act family and planner: success, the required-manoeuvre check, PDMS (the
     family table that a benchmark check reads: the expert must solve the family, the
     trivial baselines must fail what they cannot do)."""
-    fams = res.get("must_act_families", {})
+    fams = res.must_act_families
     if not fams:
         return []
     lines = ["## Must-act families (success needs the manoeuvre)", "",
@@ -355,17 +356,17 @@ def must_act_markdown(res: dict) -> list[str]:
                      "collisions")]
     for fam, table in fams.items():
         for p, r in table.items():
-            lines.append(f"| {fam} | {labelled(p, res)} | {r['episodes']} | "
-                         f"{cell(r['success'], 2)} | {cell(r['manoeuvre'], 2)} | "
-                         f"{cell(r['pdms'], 3)} | {cell(r['rc'], 1)} | "
-                         f"{cell(r['collision_rate'], 2)} |")
+            lines.append(f"| {fam} | {labelled(p, res)} | {r.episodes} | "
+                         f"{cell(r.success, 2)} | {cell(r.manoeuvre, 2)} | "
+                         f"{cell(r.pdms, 3)} | {cell(r.route_completion, 1)} | "
+                         f"{cell(r.collision_rate, 2)} |")
     return lines + [""]
 
 
-def split_note(res: dict, split: str) -> str:
+def split_note(res: ClosedResult, split: str) -> str:
     """What a split's heading says it holds: its families, or for the OPTICS long tail its
     size, share and family mix."""
-    lt = res.get("long_tail", {})
+    lt = res.long_tail or {}
     if split != "long_tail" or lt.get("definition") != "optics":
         return ", ".join(SPLITS[split])
     share = f"{100 * lt['share']:.0f} %" if lt["share"] is not None else "–"
@@ -374,49 +375,51 @@ def split_note(res: dict, split: str) -> str:
             f"{share}; {mix}")
 
 
-def markdown(res: dict) -> str:
+def markdown(res: ClosedResult) -> str:
     lines = ["# Closed-loop evaluation", ""]
-    if "split" in res:
-        lines += [f"Scenes: the **{res['split']}** split (root seed {res['root_seed']}).", ""]
-    if "route" in res:
-        lines += [f"Route: `{res['route']}`, {ROUTE_NOTES[res['route']]}.", ""]
+    if res.split is not None:
+        lines += [f"Scenes: the **{res.split}** split (root seed {res.run['root_seed']}).", ""]
+    if res.route is not None:
+        lines += [f"Route: `{res.route}`, {ROUTE_NOTES[res.route]}.", ""]
     lines += ["Scores (PDMS and its sub-scores NC, DAC, TTC, EP, C, LK, DDC; C run, the whole "
              "run's comfort, beside C, the mean of each plan's own comfort; the required "
              "manoeuvre's check, man.; success and the collision rates as shares of the "
              "episodes) are in [0, 1]; RC in % and DS in 0-100; n: episodes. man. is the "
              "mean over the episodes of must-act families (– where the split has "
              "none); success includes it.", ""]
-    for split, table in res["splits"].items():
+    for split, table in res.splits.items():
         lines += [f"## {split} ({split_note(res, split)})", "",
                   *header("planner", "n", *(LABEL[k] for k in TABLE_KEYS), "collisions",
                           "at fault", "planner failures")]
         for p, r in table.items():
-            vals = " | ".join([*(cell(r.get(k), DECIMALS.get(k, 2)) for k in TABLE_KEYS),
-                               cell(r["collision_rate"], 2), cell(r["at_fault_rate"], 2)])
-            lines.append(f"| {labelled(p, res)} | {r['episodes']} | {vals} | "
-                         f"{r['planner_failures']} ({r['planner_failure_episodes']} ep.) |")
+            vals = " | ".join([*(cell(getattr(r, FIELD[k]), DECIMALS.get(k, 2))
+                                 for k in TABLE_KEYS),
+                               cell(r.collision_rate, 2), cell(r.at_fault_rate, 2)])
+            lines.append(f"| {labelled(p, res)} | {r.episodes} | {vals} | "
+                         f"{r.planner_failures} ({r.planner_failure_episodes} ep.) |")
         lines.append("")
-    for split, table in res.get("over_seeds", {}).items():
+    for split, table in res.over_seeds.items():
         lines += [f"## {split}: learned planners over training seeds (mean ± 95 % t-interval "
                   f"of the per-seed means)", "",
                   *header("planner", "seeds", "scenes per seed", "PDMS", "success", "DAC")]
         for g, r in table.items():
-            cells = " | ".join(f"{r[k]['mean']:.3f} ± {r[k]['ci95']:.3f}" for k in SEED_KEYS)
-            lines.append(f"| {labelled(g, res)} | {', '.join(map(str, r['seeds']))} | "
-                         f"{r['episodes_per_seed']} | {cells} |")
+            cells = " | ".join(f"{r.stat(k).mean:.3f} ± {r.stat(k).ci95:.3f}"
+                               for k in SEED_KEYS)
+            lines.append(f"| {labelled(g, res)} | {', '.join(map(str, r.seeds))} | "
+                         f"{r.episodes_per_seed} | {cells} |")
         lines.append("")
     lines += must_act_markdown(res)
     lines += lane_change_markdown(res)
-    lines += adversarial_markdown(res.get("adversarial_collisions", {}))
+    lines += adversarial_markdown(res.adversarial_collisions)
     names = list(ABILITIES) + ["mean"]
     lines += ["## Abilities (success rate)", "", *header("planner", *names)]
-    for p, ab in res["abilities"].items():
+    for p, ab in res.abilities.items():
         lines.append(f"| {labelled(p, res)} | "
                      + " | ".join(cell(ab.get(n), 2) for n in names) + " |")
     lines += ["", "## Throughput (simulated s per wall s, one worker) and time shares", "",
               *header("planner", "× real time", "physics", "traffic", "observation", "planner",
                       "tracker", "scoring")]
-    for p, t in res["timing"].items():
+    for p, t in res.timing.items():
         sh = t["shares"]
         lines.append(f"| {p} | {t['real_time_factor']:.1f} | " + " | ".join(
             f"{100 * sh[k]:.0f} %" for k in ("physics", "traffic", "observation", "planner",
@@ -424,7 +427,7 @@ def markdown(res: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def plot(res: dict, path: Path) -> None:
+def plot(res: ClosedResult, path: Path) -> None:
     """PDMS and success per split: one bar per planner, learned planners with two or more
     training seeds pooled into one bar (mean of the per-seed means, 95 % t-interval over the
     seeds), the others with a 95 % t-interval over the scenes; a zero bar is labelled "0",
@@ -436,26 +439,26 @@ def plot(res: dict, path: Path) -> None:
 
     from experiments.stages.open_metrics import bounded_yerr, t_interval
 
-    splits = list(res["splits"])
-    seeded = {s: res.get("over_seeds", {}).get(s, {}) for s in splits}
-    members = {m for s in splits for r in seeded[s].values() for m in r.get("members", [])}
+    splits = list(res.splits)
+    seeded = {s: res.over_seeds.get(s, {}) for s in splits}
+    members = {m for s in splits for r in seeded[s].values() for m in r.members}
     bars: list[tuple[str, dict]] = []  # (label, {split: {key: (mean, half)}})
     for g in dict.fromkeys(g for s in splits for g in seeded[s]):
-        k_seeds = max(len(seeded[s][g]["seeds"]) for s in splits if g in seeded[s])
+        k_seeds = max(len(seeded[s][g].seeds) for s in splits if g in seeded[s])
         bars.append((f"{g} ({k_seeds} seeds)",
-                     {s: {k: (seeded[s][g][k]["mean"], seeded[s][g][k]["ci95"])
+                     {s: {k: (seeded[s][g].stat(k).mean, seeded[s][g].stat(k).ci95)
                           for k in ("pdms", "success")} for s in splits if g in seeded[s]}))
-    for p in dict.fromkeys(p for s in splits for p in res["splits"][s]):
+    for p in dict.fromkeys(p for s in splits for p in res.splits[s]):
         if p in members:
             continue  # drawn pooled over its seeds
         cells = {}
         for s in splits:
-            row = res["splits"][s].get(p)
+            row = res.splits[s].get(p)
             if row:
-                cells[s] = {k: (row[k], t_interval(row["values"][k])[1] if "values" in row
-                                else math.nan) for k in ("pdms", "success")}
+                cells[s] = {k: (row.value(k), t_interval(row.values(k))[1]
+                                if row.per_episode else math.nan) for k in ("pdms", "success")}
         bars.append((p, cells))
-    n = {s: max((r["episodes"] for r in res["splits"][s].values()), default=0) for s in splits}
+    n = {s: max((r.episodes for r in res.splits[s].values()), default=0) for s in splits}
     fig, axes = plt.subplots(1, 2, figsize=(13, 4.2))
     w = 0.8 / max(len(bars), 1)
     clipped = False
@@ -483,7 +486,7 @@ def plot(res: dict, path: Path) -> None:
     axes[1].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0))
     route = {"road": "road route (the planners choose their lanes)",
              "expert_lane": "expert-lane route (an oracle: MOBIL's lane on the true state)",
-             "initial_lane": "the initial lane route"}.get(res.get("route", ""), "")
+             "initial_lane": "the initial lane route"}.get(res.route or "", "")
     fig.suptitle("Closed loop through the MPC in MuJoCo" + (f", {route}" if route else "")
                  + "; error bars: 95 % t-interval over the training seeds (pooled bars) or "
                  "the scenes" + (", cut at the metric's range (0-1)" if clipped else ""),
@@ -519,7 +522,8 @@ def _episode_path(out: Path, family: str, k: int, planner: str) -> Path:
 def run_eval_closed(cfg: EvalClosedConfig, out: Path, workers: int = 1,
                     progress: bool = True, backend: str = "local",
                     address: str | None = None, sealed: bool = False,
-                    reference_progress: dict[tuple[str, int], float] | None = None) -> dict:
+                    reference_progress: dict[tuple[str, int], float] | None = None
+                    ) -> ClosedResult:
     """Run every planner on every scene (resumable), aggregate, write the report;
     ``backend`` / ``address``: where the scenes run (experiments.closedloop.tasks). The sealed test
     root is refused unless ``sealed`` (``fump protocol``); the result records its split.
@@ -616,20 +620,15 @@ def run_eval_closed(cfg: EvalClosedConfig, out: Path, workers: int = 1,
     records = [json.loads(_episode_path(out, f, k, n).read_text())
                for f, k in tasks for n in names if wanted(f, k, n)]
     shown = [n for n, s in zip(names, _WORKER["specs"], strict=True) if s in cfg.planners]
-    res = aggregate([r for r in records if r["planner"] in shown], cfg)
-    res["wall_s"] = wall
-    res["reference_cache"] = {"hit": came["hit"], "computed": came["computed"],
-                              "refused": came["refused"],
-                              "pdm_closed_stored": came["pdm_closed_stored"],
-                              "pdm_closed_driven": came["pdm_closed_driven"]}
-    res["workers"] = workers
-    res["scenes"] = len(tasks)
-    if (out / "tail.json").exists() and "long_tail" in res:
-        res["long_tail"]["clusters"] = json.loads((out / "tail.json").read_text())
-    res["split"] = split
-    res["root_seed"] = cfg.seed
-    res["route"] = cfg.closed_loop.route
-    write_json(out / "eval_closed.json", res)
+    res = aggregate([r for r in records if r["planner"] in shown], cfg,
+                    wall_s=wall, reference_cache={k: came[k] for k in (
+                        "hit", "computed", "refused", "pdm_closed_stored", "pdm_closed_driven")},
+                    workers=workers, scenes=len(tasks), split=split, root_seed=cfg.seed,
+                    route=cfg.closed_loop.route)
+    if (out / "tail.json").exists() and res.long_tail is not None:
+        res = dataclasses.replace(res, long_tail={
+            **res.long_tail, "clusters": json.loads((out / "tail.json").read_text())})
+    write_json(out / "eval_closed.json", res.to_json())
     write_atomic(out / "eval_closed.md", markdown(res))
     plot(res, out / "eval_closed.png")
     for spec in cfg.animate:

@@ -25,8 +25,9 @@ from sim.metrics import route_arclength
 from sim.perception import route_polyline
 from sim.scenarios import ADVERSARIAL, graph_for, sample_scenario, scene_seed
 from sim.schema import COL
+from sim.scores import keys
 
-SELECT_KEYS = ("pdms", "dac", "success")
+SELECT_KEYS = keys("pdms", "drivable_area", "success")
 """What a selection round logs (``select/pdms`` ...); best.pt follows the mean PDMS."""
 
 

@@ -41,12 +41,13 @@ from models.device import DEVICES, autocast, device_name, resolve_device, to_dev
 from models.fump import FUMP, ModelConfig, best_plan
 from models.parallel import BatchGenerator, mean_over_processes, world
 from sim.dataset import SAMPLE_KEYS, DatasetReader
+from sim.scores import keys
 
 TRAIN_KEYS = ("loss", "loss_plan", "loss_cls", "loss_motion", "loss_refine", "loss_dist",
               "loss_state", "loss_drivable")
 VAL_KEYS = ("l2_1s", "l2_2s", "l2_3s", "l2_avg", "l2_at_3s", "min_ade", "min_fde",
             "miss_rate", "state_mae_speed")
-SELECT_KEYS = ("pdms", "dac", "success")
+SELECT_KEYS = keys("pdms", "drivable_area", "success")
 """Closed-loop selection columns (``select/pdms`` ...; experiments.stages.selection)."""
 
 

@@ -70,9 +70,13 @@ from sim.metrics import route_arclength
 from sim.perception import route_polyline
 from sim.scenarios import FAMILY_NAMES, MANOEUVRES, graph_for, sample_scenario
 from sim.schema import COL
-from sim.scores import scores_of
+from sim.scores import KEY, LABEL, keys, scores_of
 
-SCORE_KEYS = ("pdms", "nc", "dac", "ttc", "ep", "rc", "success")
+SCORE_KEYS = keys("pdms", "no_collision", "drivable_area", "time_to_collision", "ego_progress",
+                  "route_completion", "success")
+"""The mean scores of a round's collection episodes (by JSON key)."""
+SCORE_FORMATS = (".3f", ".2f", ".2f", ".2f", ".2f", ".1f", ".2f")
+"""How the round table prints each of SCORE_KEYS."""
 
 
 @dataclass(frozen=True)
@@ -381,14 +385,15 @@ def run_dagger(cfg: DaggerConfig, out: Path, workers: int = 1, progress: bool = 
 
 
 def markdown(res: dict) -> str:
-    lines = header("round", "policy", "episodes", "PDMS", "NC", "DAC", "TTC", "EP", "RC [%]",
-                   "success", "collision rate", "planner failures", "closed-loop samples",
+    lines = header("round", "policy", "episodes", *(LABEL[k] for k in SCORE_KEYS),
+                   "collision rate", "planner failures", "closed-loop samples",
                    "train samples", "val L2 avg [m]")
     for r in res["rounds"]:
         c = r["collection"]
-        lines.append(f"| {r['round']} | `{r['policy']}` | {c['episodes']} | {c['pdms']:.3f} | "
-                     f"{c['nc']:.2f} | {c['dac']:.2f} | {c['ttc']:.2f} | {c['ep']:.2f} | "
-                     f"{c['rc']:.1f} | {c['success']:.2f} | {c['collision_rate']:.2f} | "
+        scores = " | ".join(f"{c[k]:{f}}" for k, f in zip(SCORE_KEYS, SCORE_FORMATS,
+                                                           strict=True))
+        lines.append(f"| {r['round']} | `{r['policy']}` | {c['episodes']} | {scores} | "
+                     f"{c['collision_rate']:.2f} | "
                      f"{c['planner_failures']} | {c['samples']} | {r['train_samples']} | "
                      f"{r['val_l2_avg']:.3f} |")
     lines.append("")
@@ -407,8 +412,10 @@ def plot(res: dict, path: Path) -> None:
 
     rounds = [r["round"] for r in res["rounds"]]
     fig, ax = plt.subplots(figsize=(6.5, 3.5))
-    for key, label, scale in (("pdms", "PDMS", 1), ("dac", "DAC", 1), ("success", "success", 1),
-                              ("rc", "route completion", 0.01)):
+    for field, label, scale in (("pdms", "PDMS", 1), ("drivable_area", "DAC", 1),
+                                ("success", "success", 1),
+                                ("route_completion", "route completion", 0.01)):
+        key = KEY[field]
         ax.plot(rounds, [scale * r["collection"][key] for r in res["rounds"]], "o-",
                 label=label)
     ax.set_xlabel("DAgger round (policy before fine-tuning)")

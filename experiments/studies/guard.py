@@ -26,11 +26,12 @@ import numpy as np
 from experiments.kit.config import write_json
 from experiments.kit.stats import components, detectable, paired_bootstrap, seeds_needed
 from experiments.kit.tables import header
+from experiments.stages.closed_scores import ClosedResult
 from experiments.stages.open_metrics import t_interval
 from sim.files import write_atomic
-from sim.scores import scores_of
+from sim.scores import keys, scores_of
 
-KEYS = ("pdms", "success", "dac")
+KEYS = keys("pdms", "success", "drivable_area")
 TARGET_EFFECT = {"pdms": 0.027, "success": 0.05}
 """Differences the power line asks about: the paper's +2.7 PDMS points, +5 points of
 success."""
@@ -124,7 +125,8 @@ def compare(reference: dict[int, dict[tuple, dict]], candidate: dict[int, dict[t
     return out
 
 
-def per_seed_scene_of_results(res: dict, cfg: dict) -> dict[str, dict[int, dict[tuple, dict]]]:
+def per_seed_scene_of_results(res: ClosedResult, cfg: dict
+                              ) -> dict[str, dict[int, dict[tuple, dict]]]:
     """:func:`per_seed_scene` of a committed result folder (``eval_closed.json`` without its
     episodes, results/README.md): each split's per-scene values, in (family, k) order, of
     the learned planners pooled in its ``over_seeds`` rows, their seeds from there."""
@@ -133,17 +135,17 @@ def per_seed_scene_of_results(res: dict, cfg: dict) -> dict[str, dict[int, dict[
 
     out: dict[str, dict[int, dict[tuple, dict]]] = {}
     groups: dict[str, str] = {}
-    for split, rows in res.get("over_seeds", {}).items():
-        scenes = ([tuple(sc) for sc in res["split_scenes"][split]]
-                  if split in res.get("split_scenes", {}) else
+    for split, rows in res.over_seeds.items():
+        scenes = ([tuple(sc) for sc in res.split_scenes[split]]
+                  if split in res.split_scenes else
                   sorted((f, k) for f in run_split_families(res, cfg, split)
                          for k in range(int(cfg["episodes"]))))
         for g, row in rows.items():
-            v = variant_of(row["members"][0])
+            v = variant_of(row.members[0])
             if groups.setdefault(v, g) != g:
                 raise ValueError(f"{v}: two recipes in one run ({groups[v]!r}, {g!r})")
-            for seed, member in zip(row["seeds"], row["members"], strict=True):
-                values = res["splits"][split][member]["values"]
+            for seed, member in zip(row.seeds, row.members, strict=True):
+                values = {k: res.splits[split][member].values(k) for k in KEYS}
                 if any(len(values[k]) != len(scenes) for k in KEYS):
                     raise ValueError(f"{member}: {len(values['pdms'])} scenes in {split}, "
                                      f"expected {len(scenes)}")
@@ -164,8 +166,7 @@ def _sides(run: Path) -> tuple[dict, dict[str, dict[int, dict[tuple, dict]]]]:
     if eps:
         return cfg, per_seed_scene([json.loads(p.read_text()) for p in eps])
     if (run / "eval_closed.json").is_file():
-        return cfg, per_seed_scene_of_results(json.loads((run / "eval_closed.json").read_text()),
-                                              cfg)
+        return cfg, per_seed_scene_of_results(ClosedResult.read(run / "eval_closed.json"), cfg)
     raise ValueError(f"{run}: no episodes and no eval_closed.json")
 
 

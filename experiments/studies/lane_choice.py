@@ -48,14 +48,14 @@ from sim.files import write_atomic
 from sim.routes import lane_changes, road_route
 from sim.scenarios import ScenarioConfig, graph_for, sample_scenario
 from sim.schema import COL
-from sim.scores import scores_of
+from sim.scores import keys, scores_of
 
 DECISION_FAMILIES = ("lane_change", "overtake", "merge", "blind_spot")
 """The families where the lane is the decision (a lane change, a pass, a merge, a yield to
 a vehicle coming into the lane)."""
 GROUPS = {**{f: (f,) for f in DECISION_FAMILIES}, "decision (all four)": DECISION_FAMILIES,
           "held_out": SPLITS["held_out"]}
-KEYS = ("success", "pdms", "dac")
+KEYS = keys("success", "pdms", "drivable_area")
 VARIANTS = ("ego_only", "fump")
 
 

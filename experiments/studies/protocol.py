@@ -42,13 +42,11 @@ from experiments.kit.stats import ALPHA, expected_by_chance, holm
 from experiments.stages.eval_closed import REFERENCE
 from sim.files import write_atomic
 from sim.routes import check_mode
-from sim.scores import scores_of
+from sim.scores import ENDPOINT_KEYS, keys, scores_of
 
 RESULTS_DIR = Path(__file__).resolve().parents[2] / "results"
-KEYS = ("pdms", "success", "dac", "ds")
-"""The scores the per-planner summaries keep."""
-ENDPOINT_KEYS = ("pdms", "success", "dac")
-"""The per-episode scores an endpoint can test (what guard.per_seed_scene reads)."""
+KEYS = keys("pdms", "success", "drivable_area", "driving_score")
+"""The scores the per-planner summaries keep (by JSON key)."""
 
 
 @dataclass(frozen=True)
@@ -192,20 +190,21 @@ def planner_rows(condition: dict, split: str) -> dict[str, dict]:
     """{planner: row} of one condition's split in a findings file: a rule reference's row as
     driven (``seeds`` None); a learned variant's mean over its training seeds (the summary's
     ``variant@unit`` rows, one per seed) with the 95 % t half-width over the seeds (``ci``)."""
+    from experiments.stages.closed_scores import ClosedRow
     from experiments.stages.open_metrics import t_interval
 
-    table = condition["summary"][split]
+    table = {n: ClosedRow.from_json(r) for n, r in condition["summary"][split].items()}
     rows: dict[str, dict] = {}
-    seeded: dict[str, list[dict]] = {}
+    seeded: dict[str, list[ClosedRow]] = {}
     for name, row in table.items():
         if "@" in name:
             seeded.setdefault(name.split("@", 1)[0], []).append(row)
         else:
-            rows[name] = {"seeds": None, **{k: float(row[k]) for k in KEYS}, "ci": {}}
+            rows[name] = {"seeds": None, **{k: row.value(k) for k in KEYS}, "ci": {}}
     for variant, per_seed in seeded.items():
         row: dict = {"seeds": len(per_seed), "ci": {}}
         for k in KEYS:
-            row[k], row["ci"][k] = t_interval([r[k] for r in per_seed])
+            row[k], row["ci"][k] = t_interval([r.value(k) for r in per_seed])
         rows[variant] = row
     return rows
 
@@ -234,7 +233,7 @@ def results_tables(found: dict) -> str:
     out = header(*head)
     for p, r in test.items():
         cells = [p, str(r["seeds"] or "—"), cell(r, "success"), cell(r, "pdms"),
-                 cell(r, "dac", False), cell(r, "ds", False),
+                 *(cell(r, k, False) for k in keys("drivable_area", "driving_score")),
                  *(cell(extra[s][p], k) for s in more for k in ("success", "pdms"))]
         out.append("| " + " | ".join(cells) + " |")
     others = {c: planner_rows(conds[c], main) for c in ("test-dense", "dev") if c in conds}
@@ -441,9 +440,10 @@ def run_protocol(cfg: ProtocolConfig, out: Path, progress: bool = True,
             "split": split, "root_seed": seed, "scenario": scenario,
             "scenes": len({(r["family"], r["k"]) for r in records}), "primary": prim,
             "exploratory": name != "test",
-            "summary": {s: {p: {k: row.get(k) for k in KEYS} for p, row in t.items()}
+            "summary": {s: {p: {k: row.value(k) for k in KEYS} for p, row in t.items()}
                         for s, t in split_tables(shown, cfg.splits).items()},
-            "over_seeds": over_seeds(shown, EvalClosedConfig(splits=cfg.splits))}
+            "over_seeds": {s: {g: row.to_json() for g, row in t.items()} for s, t in
+                           over_seeds(shown, EvalClosedConfig(splits=cfg.splits)).items()}}
     found["findings"] = findings_paragraph(found["conditions"]["test"]["primary"])
     write_json(dest / "findings.json", found)
     write_atomic(dest / "findings.md", "# Findings\n\n" + found["findings"] + "\n\n"

@@ -24,6 +24,7 @@ import numpy as np
 
 from experiments.kit.stats import ALPHA, chance_line, compare, correct_family
 from experiments.kit.tables import cell, header, row_value
+from experiments.stages.closed_scores import ClosedResult, SeedRow, SeedStat
 
 GLOSSARY = {
     "ADE / minADE": "average displacement error [m]: the mean distance between a predicted "
@@ -100,36 +101,37 @@ PAPER = {
 available offline here, so the report gives the direction, not a number."""
 
 
-def _closed_group(table: dict, variant: str) -> str | None:
+def _closed_group(table: dict[str, SeedRow], variant: str) -> str | None:
     """The over-seeds group of a variant in an eval-closed table (its name, possibly with the
     checkpoint file, e.g. "fump (last)"): the one with the most seeds."""
     from experiments.stages.closed_scores import group_of_variant
 
-    return group_of_variant({g: len(r.get("seeds", [])) for g, r in table.items()}, variant)
+    return group_of_variant({g: len(r.seeds) for g, r in table.items()}, variant)
 
 
-def _closed_values(ec: dict, split: str, variant: str, key: str) -> tuple[list, str | None]:
+def _closed_values(ec: ClosedResult, split: str, variant: str, key: str
+                   ) -> tuple[list, str | None]:
     """Per-seed values of a variant (over_seeds), or -- a single training seed -- its
     per-scene values, the group name then marked "(per scene)"."""
     from planners.registry import variant_of
 
-    table = ec.get("over_seeds", {}).get(split, {})
+    table = ec.over_seeds.get(split, {})
     g = _closed_group(table, variant)
     if g:
-        return table[g][key]["values"], g
-    rows = {p: r for p, r in ec.get("splits", {}).get(split, {}).items()
-            if variant_of(p) == variant and "values" in r}
+        return list(table[g].stat(key).values), g
+    rows = {p: r for p, r in ec.splits.get(split, {}).items()
+            if variant_of(p) == variant and r.per_episode}
     if len(rows) == 1:
         p, r = next(iter(rows.items()))
-        return r["values"][key], f"{p} (per scene)"
+        return r.values(key), f"{p} (per scene)"
     return [], None
 
 
-def _adv_values(ec: dict, variant: str, key: str = "per_seed", single: str = "avg"
+def _adv_values(ec: ClosedResult, variant: str, key: str = "per_seed", single: str = "avg"
                 ) -> tuple[list, str | None]:
     from planners.registry import variant_of
 
-    table = ec.get("adversarial_collisions", {}).get("table", {})
+    table = ec.adversarial_collisions.get("table", {})
     cands = {g: r for g, r in table.items() if variant_of(g).split(" ")[0] == variant
              and "all" in r}
     if not cands:
@@ -167,7 +169,7 @@ CLAIMS = (
 )
 
 
-def findings(eo: dict | None, ec: dict | None, baseline: str = "ego_only",
+def findings(eo: dict | None, ec: ClosedResult | None, baseline: str = "ego_only",
              treatment: str = "fump", ablation: tuple[str, ...] = ("ump", "ump_ecsa", "fump")
              ) -> dict:
     """Every claim's comparison (treatment vs baseline over training seeds) and the ablation
@@ -443,12 +445,14 @@ def load(path: str | Path | None) -> dict | None:
     return json.loads(p.read_text())
 
 
-def ablation_markdown(eo: dict | None, ec: dict | None,
+def ablation_markdown(eo: dict | None, ec: ClosedResult | None,
                       variants: tuple[str, ...] = ("ad_mlp", "ego_only", "ump", "ump_ecsa",
                                                    "fump")) -> list[str]:
     """One row per variant: open-loop L2 (all, LT split) and CEGR, closed-loop PDMS and
     success per split, each mean ± 95 % t-interval over its training seeds."""
-    def pm(st: dict | None, nd: int = 3, scale: float = 1.0) -> str:
+    def pm(st: dict | SeedStat | None, nd: int = 3, scale: float = 1.0) -> str:
+        if isinstance(st, SeedStat):
+            st = st.to_json()
         if not st or not math.isfinite(st.get("mean", math.nan)):
             return "–"
         h = st.get("ci95", math.nan)
@@ -456,7 +460,7 @@ def ablation_markdown(eo: dict | None, ec: dict | None,
         return f"{scale * st['mean']:.{nd}f}{h}"
 
     splits = [s for s in ("held_out", "long_tail", "adversarial", "must_act")
-              if ec and s in ec.get("over_seeds", {})]
+              if ec and s in ec.over_seeds]
     head = ["variant", "seeds", "L2 avg [m]", "L2 avg, LT [m]", "CEGR, L2 [%]"]
     head += [f"{s}: PDMS (0-1)" for s in splits] + [f"{s}: success (0-1)" for s in splits]
     lines = ["## Ablation over training seeds", "",
@@ -466,17 +470,17 @@ def ablation_markdown(eo: dict | None, ec: dict | None,
     any_row = False
     for v in variants:
         st = (eo or {}).get("seeds", {}).get(v, {})
-        closed = {s: ec["over_seeds"][s].get(_closed_group(ec["over_seeds"][s], v) or "", {})
+        closed = {s: ec.over_seeds[s].get(_closed_group(ec.over_seeds[s], v) or "")
                   for s in splits} if ec else {}
         if not st and not any(closed.values()):
             continue
         any_row = True
-        seeds = st.get("n_seeds") or max((len(c.get("seeds", [])) for c in closed.values()),
+        seeds = st.get("n_seeds") or max((len(c.seeds) for c in closed.values() if c),
                                          default=0)
         cells = [v, str(seeds), pm(st.get("l2_avg")), pm(st.get("lt/l2_avg")),
                  pm(st.get("cegr/all/l2_avg"), 1)]
-        cells += [pm(closed[s].get("pdms")) for s in splits]
-        cells += [pm(closed[s].get("success"), 2) for s in splits]
+        cells += [pm(closed[s] and closed[s].stat("pdms")) for s in splits]
+        cells += [pm(closed[s] and closed[s].stat("success"), 2) for s in splits]
         lines.append("| " + " | ".join(cells) + " |")
     return lines + [""] if any_row else []
 
@@ -496,7 +500,8 @@ def build_report(out: Path, eval_open: str | Path | None = None,
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    eo, ec = load(eval_open), load(eval_closed)
+    eo = load(eval_open)
+    ec = ClosedResult.from_json(load(eval_closed)) if eval_closed else None
     f = findings(eo, ec, baseline, treatment)
     from experiments.studies.sweep import load_result, merge
 

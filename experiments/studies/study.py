@@ -284,7 +284,8 @@ def run_study(cfg: StudyConfig, out: Path, progress: bool = True) -> dict:
     ]
     write_atomic(out / "report.md", render("FUMP study", intro, f, sections))
     report = {"config": dataclasses.asdict(cfg), "counts": man["counts"],
-              "train": train_summaries, "eval_open": eo, "eval_closed": ec, "findings": f,
+              "train": train_summaries, "eval_open": eo, "eval_closed": ec.to_json(),
+              "findings": f,
               "stage_seconds": times}
     write_atomic(out / "report.json", json.dumps(report, indent=1, default=str))
     report["stage_runs"] = runs

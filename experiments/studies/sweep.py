@@ -32,7 +32,7 @@ from experiments.kit.config import apply_overrides, from_dict, save_toml, to_dic
 from experiments.kit.tables import header
 from experiments.stages.train import TrainConfig
 from sim.files import write_atomic
-from sim.scores import scores_of
+from sim.scores import ENDPOINT_KEYS, KEY, scores_of
 
 
 def parse_grid(items: tuple[str, ...]) -> list[tuple[str, list]]:
@@ -156,7 +156,7 @@ def run_sweep(cfg: SweepConfig, out: Path, workers: int = 1, progress: bool = Tr
                 per_seed[c["name"]] = by_spec.get(spec, [])
             row["episodes"] = sum(len(v) for v in per_seed.values())
             row["per"] = {}
-            for key in ("pdms", "success", "dac"):
+            for key in ENDPOINT_KEYS:
                 if len(group) >= 2:
                     vals = [float(np.mean([scores_of(r).value(key) for r in rs]))
                             for rs in per_seed.values() if rs]
@@ -300,7 +300,8 @@ def markdown(res: dict) -> str:
         state = "true (oracle)" if r["oracle"] else "model's"
         lines.append(f"| {vals} | {state} | {r['seeds']} | {r.get('train_scenes') or '–'} | "
                      f"{_pm(r['val_l2_avg'])} | "
-                     f"{_pm(r['pdms'])} | {_pm(r['success'], 2)} | {_pm(r['dac'], 2)} | "
+                     f"{_pm(r['pdms'])} | {_pm(r['success'], 2)} | "
+                     f"{_pm(r[KEY['drivable_area']], 2)} | "
                      f"{r['pdms'][2]} | {r['episodes']} |")
     return "\n".join(lines) + "\n"
 
