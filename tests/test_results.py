@@ -7,6 +7,7 @@ import re
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -198,3 +199,45 @@ def test_the_protocol_findings_are_recomputed_from_its_units():
     assert sorted(found["units"]) == sorted(every)
     assert (folder / "findings.md").read_text() == (
         "# Findings\n\n" + found["findings"] + "\n\n" + results_tables(found))
+
+
+def test_the_v2_statistics_on_final_v1s_units():
+    """ProtocolConfig.statistics = "v2" on the committed units of final-v1 (a reading, not
+    its findings, which stay v1's): held-out success's detectable difference on the t line
+    is 15 % above the normal line (0.122 against 0.106: the seed term dominates, about 7.5
+    degrees of freedom), PDMS's barely moves (the scene term dominates); +0.027 PDMS is
+    said to be out of reach by seeds at 100 scenes, with what would reach it, where v1
+    printed None; IQM and the probability of improvement stand beside the mean."""
+    import dataclasses
+
+    from experiments.studies.protocol import (
+        findings_paragraph,
+        load_protocol,
+        primary_endpoints,
+        protocol_units,
+    )
+
+    cfg = load_protocol()
+    folder = ROOT / "results" / cfg.name
+    every = protocol_units(cfg)
+    records = [r for u in every
+               for r in json.loads((folder / "units" / f"{u}.json").read_text())
+               ["conditions"]["test"]]
+    v1 = {r["endpoint"]: r for r in primary_endpoints(records, cfg, n_boot=500)["endpoints"]}
+    prim = primary_endpoints(records, dataclasses.replace(cfg, statistics="v2"), n_boot=500)
+    v2 = {r["endpoint"]: r for r in prim["endpoints"]}
+    assert v2["held_out/success"]["detectable"] == pytest.approx(0.1225, abs=5e-4)
+    assert v1["held_out/success"]["detectable"] == pytest.approx(0.1064, abs=5e-4)
+    assert v2["held_out/pdms"]["detectable"] == pytest.approx(
+        v1["held_out/pdms"]["detectable"], rel=0.02)
+    pdms = v2["held_out/pdms"]["reach"]
+    assert pdms["seeds_needed"] is None and pdms["combination"] is not None
+    assert pdms["text"].startswith("not reachable by seeds at 100 scenes")
+    assert pdms["seed_term_detects"] > 0.027 and pdms["scene_term_detects"] > 0.027
+    text = findings_paragraph(prim)
+    assert "None" not in text and "P(improvement)" in text and "IQM" in text
+    for r in v2.values():
+        poi = r["stratified"]["probability_of_improvement"]
+        assert 0.0 <= poi["ci95"][0] <= poi["point"] <= poi["ci95"][1] <= 1.0
+    with pytest.raises(ValueError, match="ProtocolConfig.statistics: 'v3'"):
+        dataclasses.replace(cfg, statistics="v3")

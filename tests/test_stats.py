@@ -99,3 +99,80 @@ def test_welch_p_is_scipys_and_nearly_equal_values_raise_no_warning():
         warnings.simplefilter("error")
         c = compare([0.75, 0.75 + 1e-16, 0.75], [0.75, 0.75, 0.75 - 1e-16], True)
     assert c["p"] is None and c["reason"] == "no spread on either side"
+
+
+def test_t_quantiles_at_the_designs_degrees_of_freedom():
+    """Seed terms only, equal on both sides: Welch-Satterthwaite gives 2 (S − 1) degrees of
+    freedom, and the t line is (t_0.975 + t_0.8 at those df) times the same deviation: at 5
+    seeds 15 % above the normal line."""
+    from scipy.stats import t
+
+    from experiments.kit.stats import design_df
+
+    comp = {"seed": [0.01, 0.01], "residual": [0.0, 0.0], "scene": [0.0, 0.0],
+            "scene_x_variant": 0.0}
+    assert design_df(comp, 5, 100) == pytest.approx(8.0)
+    sd = math.sqrt(0.02 / 5)
+    assert detectable(comp, 5, 100, quantiles="t") == pytest.approx(
+        (t.ppf(0.975, 8) + t.ppf(0.8, 8)) * sd)
+    assert detectable(comp, 5, 100, quantiles="t") / detectable(comp, 5, 100) == pytest.approx(
+        1.15, abs=0.01)
+    # The scene term dominating: the df approach scenes − 1 and t meets z.
+    scene = {**comp, "seed": [0.0, 0.0], "scene_x_variant": 0.01}
+    assert design_df(scene, 5, 100) == pytest.approx(99.0)
+    with pytest.raises(ValueError, match="quantiles 'w'"):
+        detectable(comp, 5, 100, quantiles="w")
+
+
+def test_reach_says_when_seeds_alone_cannot_and_what_would():
+    from experiments.kit.stats import reach
+
+    # The scene x variant term alone: 2.8 x sqrt(0.01 / 100) = 0.028 > 0.02 at 100 scenes.
+    comp = {"seed": [0.001, 0.001], "residual": [0.0, 0.0], "scene": [0.0, 0.0],
+            "scene_x_variant": 0.01}
+    r = reach(comp, 0.02, seeds=5, scenes=100, quantiles="z")
+    assert r["seeds_needed"] is None
+    assert r["scene_term_detects"] == pytest.approx(2.80158 * 0.01, rel=1e-4)
+    assert r["text"].startswith("not reachable by seeds at 100 scenes (the scene × variant "
+                                "term alone detects 0.028)")
+    # 200 scenes: 100 seeds still detect 2.8 x sqrt(0.002 / 100 + 0.01 / 200) = 0.023; 400:
+    # 0.002 / S + 0.01 / 400 <= (0.02 / 2.80158)^2 from S = 78 on.
+    assert r["combination"] == [78, 400]
+    assert "78 seeds on 400 scenes would reach it" in r["text"]
+    assert "at 5 seeds the seed term alone detects 0.056" in r["text"]  # 2.8 x 0.02
+    ok = reach({**comp, "scene_x_variant": 0.0}, 0.05, seeds=5, scenes=100, quantiles="z")
+    assert ok["seeds_needed"] == seeds_needed({**comp, "scene_x_variant": 0.0}, 0.05, 100)
+    assert ok["text"].startswith(f"{ok['seeds_needed']} seeds per variant at 100 scenes")
+
+
+def test_iqm_and_probability_of_improvement_on_hand_made_tables():
+    from experiments.kit.stats import iqm, probability_of_improvement
+
+    assert iqm([1, 2, 3, 4, 5, 6, 7, 100]) == pytest.approx(4.5)  # the middle four
+    assert math.isnan(iqm([]))
+    ref = np.array([[0.0, 0.5], [1.0, 0.5]])
+    assert probability_of_improvement(ref, ref + 2) == 1.0
+    assert probability_of_improvement(ref, ref) == 0.5
+    # Scene 0: candidate 1 against reference 0 and 1 -> (1 + 0.5) / 2; scene 1: 0 against
+    # 0.5 twice -> 0.
+    assert probability_of_improvement(ref, np.array([[1.0, 0.0]])) == pytest.approx(0.375)
+    with pytest.raises(ValueError, match="2 vs 3 scenes"):
+        probability_of_improvement(ref, np.zeros((2, 3)))
+
+
+def test_the_stratified_bootstrap_is_seeded_and_degenerate_without_spread():
+    from experiments.kit.stats import stratified_bootstrap
+
+    a, b = np.full((3, 4), 0.5), np.full((2, 4), 0.75)
+    r = stratified_bootstrap(a, b, n_boot=200)
+    assert r["mean"]["reference"] == {"point": 0.5, "ci95": [0.5, 0.5]}
+    assert r["iqm"]["candidate"] == {"point": 0.75, "ci95": [0.75, 0.75]}
+    assert r["probability_of_improvement"] == {"point": 1.0, "ci95": [1.0, 1.0]}
+    rng = np.random.default_rng(1)
+    x, y = rng.random((5, 30)), rng.random((5, 30)) + 0.1
+    one, two = stratified_bootstrap(x, y, n_boot=300), stratified_bootstrap(x, y, n_boot=300)
+    assert one == two
+    lo, hi = one["mean"]["candidate"]["ci95"]
+    assert lo < y.mean() < hi
+    lo, hi = one["probability_of_improvement"]["ci95"]
+    assert lo < one["probability_of_improvement"]["point"] < hi

@@ -14,8 +14,12 @@ the comparison is paired by scene). The helpers here:
   tests and the "expected by chance" line under it;
 - :func:`components` and :func:`detectable`: variance components of the paired difference
   (seed, seed × scene, scene × variant) from the outcomes at hand, and the smallest
-  difference a design of S seeds per variant and N scenes detects at a given power, or the
-  seeds it needs for a given difference.
+  difference a design of S seeds per variant and N scenes detects at a given power (normal
+  or t quantiles, :func:`design_df`), or the seeds it needs for a given difference, and
+  :func:`reach`, what it would take where seeds alone cannot;
+- :func:`iqm`, :func:`probability_of_improvement` and :func:`stratified_bootstrap`: the
+  interquartile mean, P(candidate > reference) and their intervals over seeds within
+  scenes (rliable's practice), beside the mean.
 """
 
 from __future__ import annotations
@@ -115,25 +119,138 @@ def diff_variance(comp: dict, seeds: int, scenes: int) -> float:
             + comp["scene_x_variant"] / scenes)
 
 
-def detectable(comp: dict, seeds: int, scenes: int, alpha: float = 0.05,
-               power: float = 0.8) -> float:
-    """The smallest true difference a two-sided test at ``alpha`` detects with probability
-    ``power`` (normal approximation) at this many seeds per variant and scenes."""
-    from scipy.stats import norm
+def design_df(comp: dict, seeds: int, scenes: int) -> float:
+    """Degrees of freedom of the paired difference of the grand means at ``seeds`` per
+    variant and ``scenes`` scenes (Welch-Satterthwaite over its terms: each side's seed term
+    with seeds − 1, each side's residual with (seeds − 1)(scenes − 1), the scene × variant
+    term with scenes − 1); inf where the variance is 0."""
+    terms = [(comp["seed"][0] / seeds, seeds - 1), (comp["seed"][1] / seeds, seeds - 1),
+             (comp["residual"][0] / (seeds * scenes), (seeds - 1) * (scenes - 1)),
+             (comp["residual"][1] / (seeds * scenes), (seeds - 1) * (scenes - 1)),
+             (comp["scene_x_variant"] / scenes, scenes - 1)]
+    den = sum(v * v / df for v, df in terms if v > 0 and df > 0)
+    total = sum(v for v, _ in terms)
+    return math.inf if den == 0 else total * total / den
 
-    z = norm.ppf(1 - alpha / 2) + norm.ppf(power)
-    return float(z * math.sqrt(diff_variance(comp, seeds, scenes)))
+
+def detectable(comp: dict, seeds: int, scenes: int, alpha: float = 0.05,
+               power: float = 0.8, quantiles: str = "z") -> float:
+    """The smallest true difference a two-sided test at ``alpha`` detects with probability
+    ``power`` at this many seeds per variant and scenes: (q_(1 − alpha/2) + q_power) times
+    the difference's standard deviation, with q the normal quantiles (``quantiles="z"``,
+    the protocol final-v1's line) or Student's t at :func:`design_df` degrees of freedom
+    (``"t"``: at 5 seeds per variant, where the seed term dominates, about 14 % larger)."""
+    from scipy.stats import norm, t
+
+    if quantiles == "z":
+        q = norm.ppf(1 - alpha / 2) + norm.ppf(power)
+    elif quantiles == "t":
+        df = design_df(comp, seeds, scenes)
+        q = (t.ppf(1 - alpha / 2, df) + t.ppf(power, df) if math.isfinite(df)
+             else norm.ppf(1 - alpha / 2) + norm.ppf(power))
+    else:
+        raise ValueError(f"detectable: quantiles {quantiles!r}; known: 'z', 't'")
+    return float(q * math.sqrt(diff_variance(comp, seeds, scenes)))
 
 
 def seeds_needed(comp: dict, delta: float, scenes: int, alpha: float = 0.05,
-                 power: float = 0.8, most: int = 1000) -> int | None:
+                 power: float = 0.8, most: int = 1000, quantiles: str = "z") -> int | None:
     """The fewest seeds per variant at which :func:`detectable` is at most ``delta`` on
     ``scenes`` scenes; None if more than ``most`` (or never, when the scene terms alone
     exceed it)."""
     for s in range(2, most + 1):
-        if detectable(comp, s, scenes, alpha, power) <= delta:
+        if detectable(comp, s, scenes, alpha, power, quantiles) <= delta:
             return s
     return None
+
+
+def reach(comp: dict, delta: float, seeds: int, scenes: int, quantiles: str = "t",
+          most_seeds: int = 100, scene_factors: tuple[int, ...] = (1, 2, 4, 8, 16)) -> dict:
+    """What a design needs to detect ``delta``: the seeds at its ``scenes``
+    (:func:`seeds_needed`, up to ``most_seeds``), what each term alone would detect at the
+    design's seeds and scenes (the seed terms, the scene × variant term), and the first of
+    ``scene_factors`` × scenes with the seeds it then needs; ``text`` says it in words
+    ("not reachable by seeds at 100 scenes ..." where seeds alone cannot)."""
+    from scipy.stats import norm
+
+    z = norm.ppf(0.975) + norm.ppf(0.8)
+    need = seeds_needed(comp, delta, scenes, most=most_seeds, quantiles=quantiles)
+    seed_alone = float(z * math.sqrt((comp["seed"][0] + comp["seed"][1]) / seeds))
+    scene_alone = float(z * math.sqrt(comp["scene_x_variant"] / scenes))
+    combo = None
+    for f in scene_factors:
+        s = seeds_needed(comp, delta, f * scenes, most=most_seeds, quantiles=quantiles)
+        if s is not None:
+            combo = [s, f * scenes]
+            break
+    if need is not None:
+        text = f"{need} seeds per variant at {scenes} scenes"
+    else:
+        text = (f"not reachable by seeds at {scenes} scenes (the scene × variant term alone "
+                f"detects {scene_alone:.3f})")
+        text += (f"; {combo[0]} seeds on {combo[1]} scenes would reach it" if combo else
+                 f"; not within {most_seeds} seeds and {scene_factors[-1]} × the scenes")
+    if seed_alone > delta:
+        text += f" (at {seeds} seeds the seed term alone detects {seed_alone:.3f})"
+    return {"delta": delta, "seeds_needed": need, "seed_term_detects": seed_alone,
+            "scene_term_detects": scene_alone, "combination": combo, "text": text}
+
+
+def iqm(values) -> float:
+    """The interquartile mean: the mean of the middle 50 % of the values (the 25 % trimmed
+    mean, as rliable reports it beside the mean); nan for no values."""
+    from scipy.stats import trim_mean
+
+    a = np.asarray(values, float).ravel()
+    return float(trim_mean(a, 0.25)) if a.size else math.nan
+
+
+def probability_of_improvement(reference, candidate) -> float:
+    """P(candidate > reference) on one scene, averaged over the scenes: per scene the
+    Mann-Whitney statistic over every (candidate seed, reference seed) pair, ties counting
+    half (rliable's probability of improvement, scenes as its tasks); reference (S_r, N),
+    candidate (S_c, N)."""
+    a, b = _as_matrix(reference, "reference"), _as_matrix(candidate, "candidate")
+    if a.shape[1] != b.shape[1]:
+        raise ValueError(f"probability_of_improvement: {a.shape[1]} vs {b.shape[1]} scenes")
+    gt = (b[:, None, :] > a[None, :, :]).mean((0, 1))
+    eq = (b[:, None, :] == a[None, :, :]).mean((0, 1))
+    return float((gt + 0.5 * eq).mean())
+
+
+def stratified_bootstrap(reference, candidate, n_boot: int = 2_000, seed: int = 0) -> dict:
+    """95 % percentile intervals of each side's mean and IQM and of the probability of
+    improvement, over seeds and scenes: per bootstrap draw the scenes are resampled with
+    replacement (the same draw for both sides: the comparison stays paired), then within
+    each drawn scene each side's seeds (rliable's stratified bootstrap, its tasks being the
+    scenes, with the scenes themselves resampled as :func:`paired_bootstrap` does).
+    reference (S_r, N), candidate (S_c, N). Returns ``mean`` and ``iqm`` per side
+    (``reference``, ``candidate``: point and ci95) and ``probability_of_improvement``."""
+    a, b = _as_matrix(reference, "reference"), _as_matrix(candidate, "candidate")
+    if a.shape[1] != b.shape[1]:
+        raise ValueError(f"stratified_bootstrap: {a.shape[1]} vs {b.shape[1]} scenes")
+    rng = np.random.default_rng(seed)
+    n = a.shape[1]
+    scenes = rng.integers(0, n, size=(n_boot, 1, n))
+
+    def draw(x: np.ndarray) -> np.ndarray:  # (n_boot, S, N): drawn scenes, seeds per scene
+        idx = rng.integers(0, x.shape[0], size=(n_boot, x.shape[0], n))
+        cols = np.broadcast_to(scenes, idx.shape)
+        return x[idx, cols]
+
+    da, db = draw(a), draw(b)
+    out: dict = {"n_boot": n_boot, "seeds": [int(a.shape[0]), int(b.shape[0])], "scenes": n}
+
+    def interval(v) -> list[float]:
+        return [float(q) for q in np.percentile(v, [2.5, 97.5])]
+
+    for name, fn in (("mean", lambda x: float(x.mean())), ("iqm", iqm)):
+        out[name] = {side: {"point": fn(x), "ci95": interval([fn(d) for d in ds])}
+                     for side, x, ds in (("reference", a, da), ("candidate", b, db))}
+    poi = [probability_of_improvement(x, y) for x, y in zip(da, db, strict=True)]
+    out["probability_of_improvement"] = {"point": probability_of_improvement(a, b),
+                                         "ci95": interval(poi)}
+    return out
 
 
 def compare(base, treat, higher_is_better: bool) -> dict:

@@ -45,6 +45,8 @@ from sim.routes import check_mode
 from sim.scores import ENDPOINT_KEYS, keys, scores_of
 
 RESULTS_DIR = Path(__file__).resolve().parents[2] / "results"
+STATISTICS = ("v1", "v2")
+"""The versions of the findings' statistics (ProtocolConfig.statistics)."""
 KEYS = keys("pdms", "success", "drivable_area", "driving_score")
 """The scores the per-planner summaries keep (by JSON key)."""
 
@@ -81,6 +83,12 @@ class ProtocolConfig:
     """Training seeds per variant."""
     splits: tuple[str, ...] = ("held_out", "long_tail", "adversarial")
     workers: int = 2
+    statistics: str = "v1"
+    """How the findings state power and effect: ``v1`` (final-v1's, frozen: the normal
+    line, "seeds needed" or None) or ``v2`` (the t line at the design's degrees of freedom,
+    what would reach each target where seeds alone cannot, and beside the mean the IQM and
+    the probability of improvement with stratified-bootstrap intervals over seeds and
+    scenes: experiments.kit.stats)."""
     closed_loop: ClosedLoopConfig = field(default_factory=ClosedLoopConfig)
     """The closed loop of every condition (the dense one raises its vehicle count)."""
 
@@ -109,6 +117,9 @@ class ProtocolConfig:
                 raise ValueError(f"ProtocolConfig.endpoints: {e!r} is not split/metric with a "
                                  f"split of {self.splits} and a metric of {ENDPOINT_KEYS}")
         check_mode(self.route, "ProtocolConfig.route")
+        if self.statistics not in STATISTICS:
+            raise ValueError(f"ProtocolConfig.statistics: {self.statistics!r}; known: "
+                             f"{STATISTICS}")
 
 
 def load_protocol(path: str | Path | None = None, overrides: list[str] | None = None
@@ -142,7 +153,14 @@ def primary_endpoints(records: list[dict], cfg: ProtocolConfig, n_boot: int = 10
                       ) -> dict:
     """The treatment against the baseline on every endpoint: the two-level bootstrap, Holm
     over the endpoints, the detectable difference and the seeds each target needs."""
-    from experiments.kit.stats import components, detectable, paired_bootstrap, seeds_needed
+    from experiments.kit.stats import (
+        components,
+        detectable,
+        paired_bootstrap,
+        reach,
+        seeds_needed,
+        stratified_bootstrap,
+    )
 
     rows = []
     for e, target in zip(cfg.endpoints, cfg.targets, strict=True):
@@ -155,12 +173,18 @@ def primary_endpoints(records: list[dict], cfg: ProtocolConfig, n_boot: int = 10
         boot = paired_bootstrap(ref, cand, n_boot=n_boot)
         comp = components(ref, cand)
         seeds = min(len(ref), len(cand))
-        rows.append({"endpoint": e, "baseline_mean": float(ref.mean()),
-                     "treatment_mean": float(cand.mean()), **boot,
-                     "baseline_per_seed": ref.mean(1).tolist(),
-                     "treatment_per_seed": cand.mean(1).tolist(),
-                     "detectable": detectable(comp, seeds, len(scenes)), "target": target,
-                     "seeds_needed": seeds_needed(comp, target, len(scenes))})
+        q = "t" if cfg.statistics == "v2" else "z"
+        row = {"endpoint": e, "baseline_mean": float(ref.mean()),
+               "treatment_mean": float(cand.mean()), **boot,
+               "baseline_per_seed": ref.mean(1).tolist(),
+               "treatment_per_seed": cand.mean(1).tolist(),
+               "detectable": detectable(comp, seeds, len(scenes), quantiles=q),
+               "target": target,
+               "seeds_needed": seeds_needed(comp, target, len(scenes), quantiles=q)}
+        if cfg.statistics == "v2":
+            row.update(quantiles=q, reach=reach(comp, target, seeds, len(scenes)),
+                       stratified=stratified_bootstrap(ref, cand))
+        rows.append(row)
     for r, q in zip(rows, holm([r["p"] for r in rows]), strict=True):
         r["p_holm"] = q
         r["significant"] = bool(q < ALPHA)
@@ -174,11 +198,21 @@ def findings_paragraph(prim: dict, split: str = "test") -> str:
     parts = []
     for r in prim["endpoints"]:
         verdict = ("significant" if r["significant"] else "no difference detected")
-        parts.append(f"{r['endpoint']}: {prim['treatment']} {r['treatment_mean']:.3f} vs "
-                     f"{prim['baseline']} {r['baseline_mean']:.3f}, Δ {r['diff']:+.3f} "
-                     f"[{r['ci95'][0]:+.3f}, {r['ci95'][1]:+.3f}], Holm p = "
-                     f"{r['p_holm']:.3f} ({verdict}; detectable {r['detectable']:.3f}, "
-                     f"seeds needed for {r['target']:+.3f}: {r['seeds_needed']})")
+        head = (f"{r['endpoint']}: {prim['treatment']} {r['treatment_mean']:.3f} vs "
+                f"{prim['baseline']} {r['baseline_mean']:.3f}, Δ {r['diff']:+.3f} "
+                f"[{r['ci95'][0]:+.3f}, {r['ci95'][1]:+.3f}], Holm p = {r['p_holm']:.3f} "
+                f"({verdict}; detectable {r['detectable']:.3f}")
+        if "reach" not in r:  # the statistics of final-v1, as it printed them
+            parts.append(head + f", seeds needed for {r['target']:+.3f}: {r['seeds_needed']})")
+            continue
+        st = r["stratified"]
+        iq = {s: st["iqm"][s] for s in ("candidate", "reference")}
+        poi = st["probability_of_improvement"]
+        parts.append(head + f" (t); for {r['target']:+.3f}: {r['reach']['text']}; IQM "
+                     + " vs ".join(f"{iq[s]['point']:.3f} [{iq[s]['ci95'][0]:.3f}, "
+                                   f"{iq[s]['ci95'][1]:.3f}]" for s in iq)
+                     + f", P(improvement) {poi['point']:.2f} [{poi['ci95'][0]:.2f}, "
+                       f"{poi['ci95'][1]:.2f}])")
     n_sig = prim["significant"]
     head = (f"On the {split} scenes, {n_sig} of {prim['tests']} primary endpoints differ after "
             f"Holm's correction ({prim['expected_by_chance']:.2f} would be below 0.05 by "
