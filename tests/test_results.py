@@ -241,3 +241,14 @@ def test_the_v2_statistics_on_final_v1s_units():
         assert 0.0 <= poi["ci95"][0] <= poi["point"] <= poi["ci95"][1] <= 1.0
     with pytest.raises(ValueError, match="ProtocolConfig.statistics: 'v3'"):
         dataclasses.replace(cfg, statistics="v3")
+
+
+def test_the_restatement_prints_one_row_per_primary_endpoint():
+    from experiments.studies.restate import table
+
+    lines = table(n_boot=200)
+    assert lines[0].startswith("| endpoint | detectable, z (v1) | detectable, t (v2) | df")
+    rows = lines[2:]
+    assert [r.split(" | ")[0] for r in rows] == ["| held_out/success", "| held_out/pdms",
+                                                  "| long_tail/success", "| long_tail/pdms"]
+    assert "not reachable by seeds at 100 scenes" in rows[1]
