@@ -171,12 +171,11 @@ def reach(comp: dict, delta: float, seeds: int, scenes: int, quantiles: str = "t
     design's seeds and scenes (the seed terms, the scene × variant term), and the first of
     ``scene_factors`` × scenes with the seeds it then needs; ``text`` says it in words
     ("not reachable by seeds at 100 scenes ..." where seeds alone cannot)."""
-    from scipy.stats import norm
-
-    z = norm.ppf(0.975) + norm.ppf(0.8)
     need = seeds_needed(comp, delta, scenes, most=most_seeds, quantiles=quantiles)
-    seed_alone = float(z * math.sqrt((comp["seed"][0] + comp["seed"][1]) / seeds))
-    scene_alone = float(z * math.sqrt(comp["scene_x_variant"] / scenes))
+    none = {"seed": [0.0, 0.0], "residual": [0.0, 0.0], "scene_x_variant": 0.0}
+    seed_alone = detectable({**none, "seed": comp["seed"]}, seeds, scenes)
+    scene_alone = detectable({**none, "scene_x_variant": comp["scene_x_variant"]}, seeds,
+                             scenes)
     combo = None
     for f in scene_factors:
         s = seeds_needed(comp, delta, f * scenes, most=most_seeds, quantiles=quantiles)

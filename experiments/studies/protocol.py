@@ -155,6 +155,7 @@ def primary_endpoints(records: list[dict], cfg: ProtocolConfig, n_boot: int = 10
     over the endpoints, the detectable difference and the seeds each target needs."""
     from experiments.kit.stats import (
         components,
+        design_df,
         detectable,
         paired_bootstrap,
         reach,
@@ -182,7 +183,8 @@ def primary_endpoints(records: list[dict], cfg: ProtocolConfig, n_boot: int = 10
                "target": target,
                "seeds_needed": seeds_needed(comp, target, len(scenes), quantiles=q)}
         if cfg.statistics == "v2":
-            row.update(quantiles=q, reach=reach(comp, target, seeds, len(scenes)),
+            row.update(quantiles=q, df=design_df(comp, seeds, len(scenes)),
+                       reach=reach(comp, target, seeds, len(scenes)),
                        stratified=stratified_bootstrap(ref, cand))
         rows.append(row)
     for r, q in zip(rows, holm([r["p"] for r in rows]), strict=True):

@@ -14,11 +14,9 @@ import dataclasses
 import json
 
 import sim  # noqa: F401  (MuJoCo before numpy)
-from experiments.kit.stats import components, design_df
 from experiments.kit.tables import header
 from experiments.studies.protocol import (
     RESULTS_DIR,
-    endpoint_table,
     load_protocol,
     primary_endpoints,
     protocol_units,
@@ -41,13 +39,9 @@ def table(n_boot: int = 10_000) -> list[str]:
         return f"{c['point']:.3f} [{c['ci95'][0]:.3f}, {c['ci95'][1]:.3f}]"
 
     for r in v2["endpoints"]:
-        split, _, key = r["endpoint"].partition("/")
-        _, scenes, a = endpoint_table(recs, split, key, cfg.baseline)
-        _, _, b = endpoint_table(recs, split, key, cfg.treatment)
-        df = design_df(components(a, b), min(len(a), len(b)), len(scenes))
         iq = r["stratified"]["iqm"]
         lines.append(f"| {r['endpoint']} | {v1[r['endpoint']]['detectable']:.3f} | "
-                     f"{r['detectable']:.3f} | {df:.1f} | {r['target']:+.3f} | "
+                     f"{r['detectable']:.3f} | {r['df']:.1f} | {r['target']:+.3f} | "
                      f"{r['reach']['text']} | {ci(iq['candidate'])} / {ci(iq['reference'])} | "
                      f"{ci(r['stratified']['probability_of_improvement'])} |")
     return lines
