@@ -448,7 +448,7 @@ class FUMP(nn.Module):
                                               batch["map_mask"].bool(), pos[:, 0], cs[:, 0],
                                               radius)
             ends = to_local(out["plan1"][:, :, -1, :2], pos[:, :1], cs[:, :1])
-            parts["loss_dist"] = distribution_loss(ends, cand, cmask, radius)
+            parts["loss_dist"] = distribution_loss(ends, cand, cmask, radius, ego_w)
             total = total + cfg.w_dist * parts["loss_dist"]
         if cfg.w_drivable > 0:
             parts["loss_drivable"] = drivable_loss(  # on the plan that is driven (best_plan)

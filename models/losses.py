@@ -89,15 +89,18 @@ def candidate_endpoints(points: torch.Tensor, types: torch.Tensor, mask: torch.T
 
 
 def distribution_loss(endpoints: torch.Tensor, cand: torch.Tensor, cmask: torch.Tensor,
-                      radius: torch.Tensor) -> torch.Tensor:
+                      radius: torch.Tensor, weight: torch.Tensor | None = None) -> torch.Tensor:
     """FUMP's distribution loss: every candidate endpoint should be near one of the K plan
     endpoints (B, K, 2) -- the plan modes spread over the lanes the ego can reach.
-    Distances are divided by the radius, so slow and fast scenes weigh alike."""
+    Distances are divided by the radius, so slow and fast scenes weigh alike. ``weight``
+    (B,): each sample's weight (the ego's: 0 where its targets are masked)."""
     d = torch.sqrt(((cand[:, :, None] - endpoints[:, None]) ** 2).sum(-1) + 1e-6)  # (B, C, K)
     dmin = d.amin(-1) / radius[:, None].clamp(min=1.0)
     w = cmask.to(d.dtype)
     per = (dmin * w).sum(-1) / w.sum(-1).clamp(min=1.0)
     has = cmask.any(-1).to(d.dtype)
+    if weight is not None:
+        has = has * weight
     return (per * has).sum() / global_count(has.sum())
 
 

@@ -34,14 +34,17 @@ SELECT_KEYS = keys("pdms", "drivable_area", "success")
 class ClosedLoopSelector:
     """Scores models on ``n`` training scenes of dataset ``root`` (mean over scenes)."""
 
-    def __init__(self, root: str | Path, n: int = 6, warmup: float = 2.0) -> None:
+    def __init__(self, root: str | Path, n: int = 6, warmup: float = 2.0,
+                 skip: frozenset[int] = frozenset()) -> None:
+        """``skip``: training scenes (by index) never selected on (those whose ego
+        demonstrations the run masks, experiments.stages.train.mask_ego)."""
         man = json.loads((Path(root) / "manifest.json").read_text())
         gen = from_dict(GenerateConfig, man["generator"], f"{root} generator config")
         goal = min(ClosedLoopConfig.goal_time, 0.75 * gen.scenario.duration)  # short scenes
         self.cl = ClosedLoopConfig(scenario=gen.scenario, sample=gen.sample, warmup=warmup,
                                    goal_time=goal, route=gen.route)
         train = [sample_scenario(gen.scenario, scene_seed(gen.seed, i))
-                 for i in sorted(int(i) for i in man["splits"]["train"])]
+                 for i in sorted(int(i) for i in man["splits"]["train"]) if i not in skip]
         if not train:
             raise ValueError(f"{root}: no training scene to select on")
         # One scene per family, in the order of the training scenes, non-adversarial first

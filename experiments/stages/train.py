@@ -41,6 +41,7 @@ from models.device import DEVICES, autocast, device_name, resolve_device, to_dev
 from models.fump import FUMP, ModelConfig, best_plan
 from models.parallel import BatchGenerator, mean_over_processes, world
 from sim.dataset import SAMPLE_KEYS, DatasetReader
+from sim.scenarios import FAMILY_NAMES
 from sim.scores import keys
 
 TRAIN_KEYS = ("loss", "loss_plan", "loss_cls", "loss_motion", "loss_refine", "loss_dist",
@@ -63,6 +64,14 @@ class TrainConfig:
     train_scenes: int = 0
     """Use only the first this many scenes (by scene index) of ``data``'s train split; 0:
     all (the data-efficiency study)."""
+    ego_keep: float = 1.0
+    """Share of the training scenes whose ego demonstrations are kept (the other vehicles'
+    always are); in the rest the ego's targets are masked (:func:`mask_ego`), so no loss
+    reads the ego's future there. 1: every scene's (the scarce-data curve of protocol
+    final-v2 sets less)."""
+    ego_keep_family: dict[str, float] = field(default_factory=dict)
+    """Per ego family, the share of its training scenes whose ego demonstrations are kept
+    (the shot curve: ``{uturn = 0.1}``); a family left out keeps ``ego_keep``'s scenes."""
     init: str = ""
     """A checkpoint whose weights start the run (fine-tuning); its model config must be
     this run's. Empty: random initialisation from ``seed``."""
@@ -129,6 +138,15 @@ class TrainConfig:
         if self.select_scenes < 1:
             raise ValueError(f"TrainConfig.select_scenes must be >= 1, got "
                              f"{self.select_scenes}")
+        if not 0.0 <= self.ego_keep <= 1.0:
+            raise ValueError(f"TrainConfig.ego_keep must be in [0, 1], got {self.ego_keep}")
+        for k, v in self.ego_keep_family.items():
+            if k not in FAMILY_NAMES:
+                raise ValueError(f"TrainConfig.ego_keep_family: unknown family {k!r}; known: "
+                                 f"{', '.join(FAMILY_NAMES)}")
+            if not (isinstance(v, int | float) and 0.0 <= v <= 1.0):
+                raise ValueError(f"TrainConfig.ego_keep_family.{k} must be a share in [0, 1], "
+                                 f"got {v!r}")
         if not 0.0 <= self.perturb <= 1.0:
             raise ValueError(f"TrainConfig.perturb must be in [0, 1], got {self.perturb}")
         if self.perturb_offset < 0 or self.perturb_yaw < 0 or not self.perturb_recover > 0:
@@ -157,15 +175,81 @@ def step_generator(seed: int, step: int) -> torch.Generator:
     return torch.Generator().manual_seed(seed * 1_000_003 + step)
 
 
+EGO_KEEP_SALT = 4_206_931
+"""Seeds the order in which scenes keep their ego demonstrations (:func:`kept_scenes`)."""
+
+
+def kept_scenes(scenes: np.ndarray, families: np.ndarray, keep: float = 1.0,
+                keep_family: dict[str, float] | None = None) -> np.ndarray:
+    """The scenes (of ``scenes``, one family index each in ``families``) whose ego
+    demonstrations are kept, sorted.
+
+    Each rule orders its scenes by one fixed permutation (seeded by EGO_KEEP_SALT and, per
+    family, the family's index, never by the training seed: every variant and seed of a
+    cell masks the same scenes) and keeps the first ``floor(share * n + 0.5)``: all scenes
+    for ``keep``, a family's scenes for ``keep_family[family]``. A scene is kept where every
+    rule keeps it. A smaller share keeps a subset of a larger one's scenes (a prefix of
+    the same order), so the points of a shot curve are nested."""
+    scenes = np.asarray(scenes)
+    families = np.asarray(families)
+    if scenes.shape != families.shape or scenes.ndim != 1:
+        raise ValueError("kept_scenes: one family per scene (two 1-d arrays)")
+    order = np.argsort(scenes, kind="stable")
+    scenes, families = scenes[order], families[order]
+    if np.any(scenes[1:] == scenes[:-1]):
+        raise ValueError("kept_scenes: a scene is listed twice")
+
+    def first(ids: np.ndarray, share: float, stream: list[int]) -> np.ndarray:
+        perm = np.random.default_rng(np.random.SeedSequence(stream)).permutation(len(ids))
+        return ids[perm[:int(np.floor(share * len(ids) + 0.5))]]
+
+    keep_mask = np.isin(scenes, first(scenes, keep, [EGO_KEEP_SALT]))
+    for name, share in (keep_family or {}).items():
+        fam = FAMILY_NAMES.index(name)
+        ids = scenes[families == fam]
+        keep_mask &= ~np.isin(scenes, ids) | np.isin(scenes, first(ids, share,
+                                                                   [EGO_KEEP_SALT, fam]))
+    return scenes[keep_mask]
+
+
+def mask_ego(arrays: dict[str, np.ndarray], keep: float = 1.0,
+             keep_family: dict[str, float] | None = None) -> dict:
+    """Mask the ego's targets in the samples of the scenes :func:`kept_scenes` drops, in
+    place: ``agent_fut_valid[:, 0]`` False and ``agent_fut[:, 0]`` zero. Every ego loss
+    (the plan, the refinement, the drivable area, FUMP's distribution loss: models.fump)
+    is weighted by the ego's valid steps, so such a sample teaches the plan nothing; the
+    other vehicles' futures in it are kept, and so are the inputs that carry the ego (its
+    current state, its route and pose, its history where the recipe feeds it). Returns
+    what was masked: scenes and samples in all and per family (by name)."""
+    scene, family = arrays["scene"], arrays["family"]
+    ids, first = np.unique(scene, return_index=True)
+    kept = kept_scenes(ids, family[first], keep, keep_family)
+    masked = ~np.isin(scene, kept)
+    arrays["agent_fut_valid"][masked, 0] = False
+    arrays["agent_fut"][masked, 0] = 0.0
+    by_family = {}
+    for f in np.unique(family[first]):
+        in_f = family[first] == f
+        by_family[FAMILY_NAMES[int(f)]] = {
+            "scenes": int(in_f.sum()), "kept": int(np.isin(ids[in_f], kept).sum())}
+    return {"scenes": len(ids), "scenes_masked": len(ids) - len(kept),
+            "samples_masked": int(masked.sum()), "by_family": by_family,
+            "masked": sorted(int(i) for i in np.setdiff1d(ids, kept))}
+
+
 class Split:
     """One dataset split held in memory as tensors."""
 
     def __init__(self, root: str | Path, split: str, extra: tuple[str, ...] = (),
-                 scenes: int = 0, device: torch.device | str = "cpu"):
+                 scenes: int = 0, device: torch.device | str = "cpu", ego_keep: float = 1.0,
+                 ego_keep_family: dict[str, float] | None = None):
         """``scenes`` > 0: only the samples of the first that many scenes (by scene index)
-        of ``root``'s split (the extra folders are kept whole). The tensors are held on
-        ``device`` (a GPU holds the whole split: no copy per step)."""
+        of ``root``'s split (the extra folders are kept whole). ``ego_keep`` < 1 or
+        ``ego_keep_family``: the ego's targets masked in the scenes of ``root``'s split
+        that :func:`mask_ego` drops (``self.ego_masked`` says which). The tensors are held
+        on ``device`` (a GPU holds the whole split: no copy per step)."""
         parts = []
+        self.ego_masked: dict | None = None
         self.route = ""
         """What the samples were told of the route (GenerateConfig.route), the same in
         every folder."""
@@ -186,6 +270,8 @@ class Split:
                                      f"has only {len(ids)} scenes")
                 keep = np.isin(a["scene"], ids[:scenes])
                 a = {k: v[keep] for k, v in a.items()}
+            if r == root and (ego_keep < 1.0 or ego_keep_family):
+                self.ego_masked = mask_ego(a, ego_keep, ego_keep_family)
             self.scenes = getattr(self, "scenes", 0) + len(np.unique(a.pop("scene")))
             parts.append(a)
         arrays = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
@@ -407,7 +493,8 @@ def _train(cfg: TrainConfig, out: Path, progress: bool, stop_after: int | None, 
     # Deterministic kernels, but without the NaN fill of every new tensor that comes with
     # them (a debugging aid): it changes no result (weights bit-identical) and costs time.
     torch.utils.deterministic.fill_uninitialized_memory = False
-    train_split = Split(cfg.data, "train", cfg.extra_data, cfg.train_scenes, device)
+    train_split = Split(cfg.data, "train", cfg.extra_data, cfg.train_scenes, device,
+                        cfg.ego_keep, cfg.ego_keep_family)
     val_split = Split(cfg.data, "val", device=device)
     torch.manual_seed(cfg.seed)
     model = FUMP(cfg.model)  # initialised on the CPU: the same weights on every device
@@ -420,7 +507,10 @@ def _train(cfg: TrainConfig, out: Path, progress: bool, stop_after: int | None, 
     if cfg.select_every and selector is None and lead:
         from experiments.stages.selection import ClosedLoopSelector
 
-        selector = ClosedLoopSelector(cfg.data, cfg.select_scenes)
+        # The selection drives no scene whose ego demonstrations are masked: a family the
+        # ego never showed is not chosen for either.
+        selector = ClosedLoopSelector(cfg.data, cfg.select_scenes, skip=frozenset(
+            (train_split.ego_masked or {}).get("masked", ())))
     last = out / "last.pt"
     if last.exists():
         ck = read_checkpoint(last)
@@ -538,6 +628,8 @@ def _train(cfg: TrainConfig, out: Path, progress: bool, stop_after: int | None, 
                "parameters": n_params, "best_val_l2_avg": best,
                "samples_per_s_this_call": done * cfg.batch_size / max(wall, 1e-9),
                "train_samples": train_split.n, "train_scenes": train_split.scenes,
+               "ego_masked": ({k: v for k, v in train_split.ego_masked.items() if k != "masked"}
+                              if train_split.ego_masked else None),
                "val_samples": val_split.n,
                "final": {k: v for k, v in (rows[-1] if rows else {}).items()},
                "best_select_pdms": best_cl if cfg.select_every else None,
