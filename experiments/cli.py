@@ -323,9 +323,9 @@ COMMANDS = (
         load="experiments.studies.protocol:load_protocol",
         config_help="protocol file (default experiments/configs/protocol.toml)",
         args=(("--unit", {"dest": "units", "metavar": "UNIT", "action": "append",
-                          "default": [], "help": "run only this unit (repeat): references "
-                          "or <variant>-s<seed>; default: every unit not yet in "
-                          "results/<name>/units"}),),
+                          "default": [], "help": "run only this unit (repeat): references, "
+                          "<variant>-s<seed> or a cell's <variant>-<cell>-s<seed>; "
+                          "default: every unit not yet in results/<name>/units"}),),
         out="runs/protocol-{cfg.name}", text="experiments.studies.protocol:summary_text",
         example="fump protocol --config experiments/configs/protocol.toml --out runs/protocol"),
     Command(

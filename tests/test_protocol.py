@@ -219,10 +219,16 @@ def test_a_miniature_protocol_runs_end_to_end(tmp_path):
 
 def test_only_the_protocol_runs_the_sealed_test_scenes(tmp_path, capsys, monkeypatch):
     from experiments.cli import main
-    from experiments.closedloop.splits import scene_split, sealed_test_seed
+    from experiments.closedloop.splits import scene_split, sealed_test_seeds
+    from experiments.kit.config import CONFIG_DIR
 
-    seed = sealed_test_seed()
-    assert seed == load_protocol().test_seed
+    roots = sealed_test_seeds()
+    files = sorted(CONFIG_DIR.glob("protocol*.toml"))
+    assert len(roots) == len(files) >= 2 and len(set(roots)) == len(roots)  # v1, v2, ...
+    assert load_protocol().test_seed in roots
+    assert load_protocol(CONFIG_DIR / "protocol-v2.toml").test_seed in roots
+    assert all(scene_split(r) == "test" for r in roots)
+    seed = roots[-1]
     assert (scene_split(7000), scene_split(seed), scene_split(123)) == ("dev", "test", "other")
     monkeypatch.chdir(tmp_path)
     assert main(["eval-closed", "--planner", "idm", "--seed", str(seed), "--out",
@@ -243,3 +249,128 @@ def test_a_run_folder_refuses_a_name_that_meant_another_planner(tmp_path):
         check_names(tmp_path, {"fump": "b/last.pt"})
     assert json.loads((tmp_path / "planners.json").read_text()) == {
         "fump": "a/last.pt", "idm": "idm", "pdm_closed": "pdm_closed"}
+
+
+def _cell(**kw):
+    from experiments.studies.protocol import Cell
+
+    return Cell(**{"name": "cut0", "curve": "cut_in", "share": 0.0,
+                   "seeds": {"ego_only": 2, "fump": 2}, **kw})
+
+
+@pytest.mark.parametrize("bad, match", [
+    ({"cells": (_cell(name="fump"),)}, r"cells\['fump'\]: a name"),
+    ({"cells": (_cell(curve="roundabuot"),)}, "neither 'all' nor a family"),
+    ({"cells": (_cell(curve="uturn"),)}, "no family of the splits"),
+    ({"cells": (_cell(share=1.0),)}, "share 1 is the main"),
+    ({"cells": (_cell(seeds={}),)}, r"\.seeds"),
+    ({"cells": (_cell(episodes=11),)}, r"\.episodes"),
+    ({"endpoints": ("cut_in/success@nope",), "targets": (0.1,)}, "not group/metric"),
+    ({"endpoints": ("hard_brake/success@cut0",), "targets": (0.1,)}, "not group/metric"),
+    ({"exploratory": ("adversarial/pdms",)}, "exploratory_targets"),
+    ({"conditions": ("dev", "test")}, "test first"),
+    ({"family_episodes": {"uturn": 2}}, r"family_episodes\.uturn"),
+])
+def test_bad_cells_and_endpoints_are_refused_naming_the_field(bad, match):
+    base = {"splits": ("adversarial",), "endpoints": ("adversarial/success",),
+            "targets": (0.05,), "cells": (_cell(),)}
+    with pytest.raises(ValueError, match=match):
+        ProtocolConfig(**{**base, **bad})
+
+
+def test_a_miniature_protocol_with_a_data_curve_runs_end_to_end(tmp_path):
+    """A cell (the ego's cut-in demonstrations masked in every training scene) beside the
+    main units: its units train with the mask and drive only the cut-in test scenes; its
+    endpoint joins the primary family, the exploratory family has its own Holm line, and
+    the data curve has the share-0 point from the cell and share 1 from the main units on
+    the same scenes."""
+    from experiments.closedloop.loop import ClosedLoopConfig
+    from experiments.studies.protocol import estimate
+    from sim.scenarios import ScenarioConfig
+
+    cfg = ProtocolConfig(name="mini2", episodes=1, data_scenes=4, workers=1,
+                         seeds={"ego_only": 2, "fump": 2}, references=("constant_velocity",),
+                         splits=("adversarial",), family_episodes={"cut_in": 2},
+                         conditions=("test",), statistics="v2",
+                         endpoints=("cut_in/success@cut0", "adversarial/pdms"),
+                         targets=(0.1, 0.05), exploratory=("cut_in+hard_brake/pdms",),
+                         exploratory_targets=(0.05,), cells=(_cell(),),
+                         closed_loop=ClosedLoopConfig(scenario=ScenarioConfig(duration=8.0),
+                                                      goal_time=6.0))
+    assert protocol_units(cfg)[-4:] == ["ego_only-cut0-s0", "ego_only-cut0-s1",
+                                        "fump-cut0-s0", "fump-cut0-s1"]
+    cost = estimate(cfg)
+    assert set(cost["parts"]) == {"references", "main", "cut0"}
+    assert cost["core_hours"] == pytest.approx(sum(cost["parts"].values()))
+    results = tmp_path / "results"
+    tiny = {"progress": False, "results": results,
+            "data_overrides": ("split=[0.5, 0.5, 0.0]", "scenes_per_shard=2",
+                               "scenario.duration=7.0"),
+            "train_overrides": ("steps=2", "batch_size=4", "val_every=2", "log_every=1",
+                                "warmup=1", "select_every=0", "model.d_model=16",
+                                "model.heads=2")}
+    res = run_protocol(cfg, tmp_path / "s", **tiny)
+    summary = json.loads((tmp_path / "s" / "train" / "fump-cut0-s0" / "summary.json")
+                         .read_text())
+    masked = summary["ego_masked"]
+    assert masked["by_family"].get("cut_in", {"kept": 0})["kept"] == 0
+    assert json.loads((tmp_path / "s" / "train" / "fump-s0" / "summary.json").read_text()
+                      )["ego_masked"] is None
+    cell_unit = json.loads((results / "units" / "fump-cut0-s1.json").read_text())
+    recs = cell_unit["conditions"]["test"]
+    assert sorted((r["family"], r["k"]) for r in recs) == [("cut_in", 0), ("cut_in", 1)]
+    assert recs[0]["planner"] == "fump@fump-cut0-s1" and "+cut0@" in recs[0]["recipe"]
+    main_unit = json.loads((results / "units" / "fump-s0.json").read_text())
+    assert len(main_unit["conditions"]["test"]) == 5  # 4 families, cut-in twice
+    test = res["conditions"]["test"]
+    prim, expl = test["primary"], test["exploratory_endpoints"]
+    assert [r["endpoint"] for r in prim["endpoints"]] == list(cfg.endpoints)
+    assert prim["endpoints"][0]["scenes"] == 2 and prim["endpoints"][1]["scenes"] == 5
+    assert expl["tests"] == 1 and expl["endpoints"][0]["scenes"] == 3
+    curve = test["curves"]["cut_in"]
+    assert sorted(curve["points"]) == ["0", "1"]
+    for point in curve["points"].values():
+        assert {"fump", "ego_only"} <= set(point)
+        assert all(p["scenes"] == 2 and len(p["per_seed"]) == 2 for p in point.values())
+    md = (results / "findings.md").read_text()
+    assert "## Primary endpoints" in md and "## Exploratory endpoints" in md
+    assert "expected by chance" in md and "## Data curve: cut_in" in md
+    assert (results / "curves.png").stat().st_size > 0
+
+
+def test_the_committed_v2_protocol_states_its_design_and_cost():
+    """protocol-v2.toml (final-v2): a new sealed root, the v2 statistics, the primary
+    family of six endpoints (the rare families, the must-act families, the shot curve's
+    three points), and the core-hours its units cost by the measured rates."""
+    from experiments.kit.config import CONFIG_DIR
+    from experiments.studies.protocol import estimate, learned_units
+
+    v1 = load_protocol()
+    cfg = load_protocol(CONFIG_DIR / "protocol-v2.toml")
+    assert cfg.name == "final-v2" and cfg.statistics == "v2" and cfg.recipe == "train-v5"
+    assert cfg.test_seed not in (v1.test_seed, *cfg.dev_seeds) and cfg.dev_seeds == (7000,)
+    assert len(cfg.endpoints) == 6 and "must_act/success" in cfg.endpoints
+    shot = sorted(c.share for c in cfg.cells if c.curve == "uturn")
+    assert shot == [0.0, 0.1, 0.25]
+    assert all(f"uturn/success@{c.name}" in cfg.endpoints for c in cfg.cells
+               if c.curve == "uturn")
+    assert cfg.episodes_of("uturn") >= 20  # the shot curve's scenes
+    units = learned_units(cfg)
+    assert sum(u.cell is None for u in units.values()) == sum(cfg.seeds.values())
+    assert cfg.estimated_core_hours == round(estimate(cfg)["core_hours"], 1)
+
+
+def test_eval_closed_drives_per_family_counts_and_only_the_families_asked():
+    from experiments.stages.eval_closed import EvalClosedConfig
+
+    ec = EvalClosedConfig(splits=("held_out",), episodes=2, family_episodes={"uturn": 3},
+                          only_families=("uturn", "merge"))
+    assert ec.scenes == [("merge", 0), ("merge", 1), ("uturn", 0), ("uturn", 1), ("uturn", 2)]
+    every = EvalClosedConfig(splits=("held_out",), episodes=2, family_episodes={"uturn": 3})
+    assert set(ec.scenes) < set(every.scenes)  # the k-th scene is one scene, whatever the count
+    with pytest.raises(ValueError, match="family_episodes: 'cut_in' is no family"):
+        EvalClosedConfig(splits=("held_out",), family_episodes={"cut_in": 2})
+    with pytest.raises(ValueError, match=r"family_episodes\.uturn must be a count"):
+        EvalClosedConfig(splits=("held_out",), family_episodes={"uturn": 0})
+    with pytest.raises(ValueError, match="only_families: 'nope'"):
+        EvalClosedConfig(splits=("held_out",), only_families=("nope",))

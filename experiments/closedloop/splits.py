@@ -38,15 +38,16 @@ DEV_SEEDS = (7000,)
 """Root seeds of the closed-loop scenes that chose checkpoints, recipes and sweeps."""
 
 
-def sealed_test_seed() -> int:
-    """The protocol's test root (experiments/configs/protocol.toml): its scenes are run by
-    ``fump protocol`` alone."""
-    return int(tomllib.loads((CONFIG_DIR / "protocol.toml").read_text())["test_seed"])
+def sealed_test_seeds() -> tuple[int, ...]:
+    """The test roots of every protocol file (experiments/configs/protocol*.toml: final-v1's
+    protocol.toml, protocol-v2.toml, ...): their scenes are run by ``fump protocol`` alone."""
+    return tuple(sorted(int(tomllib.loads(p.read_text())["test_seed"])
+                        for p in CONFIG_DIR.glob("protocol*.toml")))
 
 
 def scene_split(seed: int) -> str:
-    """The split a root seed's scenes belong to: dev, test (the sealed protocol root) or
-    other (scenes no choice was made on, outside the protocol)."""
+    """The split a root seed's scenes belong to: dev, test (a sealed protocol root) or
+    other (scenes no choice was made on, outside the protocols)."""
     if seed in DEV_SEEDS:
         return "dev"
-    return "test" if seed == sealed_test_seed() else "other"
+    return "test" if seed in sealed_test_seeds() else "other"

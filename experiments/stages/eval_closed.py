@@ -28,7 +28,7 @@ import math
 import time
 from collections import Counter
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -87,6 +87,12 @@ class EvalClosedConfig:
     """Scenario splits driven: held_out, long_tail, adversarial, must_act (SPLITS)."""
     episodes: int = 2
     """Scenes per family."""
+    family_episodes: dict[str, int] = field(default_factory=dict)
+    """Scenes of a family where it is not ``episodes`` (``{uturn = 20}``): the k-th scene of
+    a family is the same scene whatever the count."""
+    only_families: tuple[str, ...] = ()
+    """Drive only these families of the splits (empty: every family of them): a unit of
+    the protocol that needs one family's scenes."""
     seed: int = 7_000
     """Root seed of the test scenes."""
     use_command: bool = True
@@ -130,6 +136,18 @@ class EvalClosedConfig:
                              f"{self.batch_scenes}")
         if not 1 <= self.episodes <= 10_000:
             raise ValueError(f"EvalClosedConfig.episodes must be >= 1, got {self.episodes}")
+        driven = set(self._split_families())
+        for f, n in self.family_episodes.items():
+            if f not in driven:
+                raise ValueError(f"EvalClosedConfig.family_episodes: {f!r} is no family of the "
+                                 f"splits {list(self.splits)}")
+            if isinstance(n, bool) or not isinstance(n, int) or not 1 <= n <= 10_000:
+                raise ValueError(f"EvalClosedConfig.family_episodes.{f} must be a count >= 1, "
+                                 f"got {n!r}")
+        for f in self.only_families:
+            if f not in driven:
+                raise ValueError(f"EvalClosedConfig.only_families: {f!r} is no family of the "
+                                 f"splits {list(self.splits)}")
         for a in self.animate:
             parts = a.split(":")
             if len(parts) not in (2, 3) or parts[1] not in FAMILIES:
@@ -137,16 +155,31 @@ class EvalClosedConfig:
             if parts[1] not in self.families:
                 raise ValueError(f"EvalClosedConfig.animate: {a!r}: family {parts[1]!r} is in "
                                  f"none of the splits {list(self.splits)}")
-            if len(parts) == 3 and not (parts[2].isdigit() and int(parts[2]) < self.episodes):
+            if len(parts) == 3 and not (parts[2].isdigit()
+                                        and int(parts[2]) < self.episodes_of(parts[1])):
                 raise ValueError(f"EvalClosedConfig.animate: {a!r}: k must be an episode "
-                                 f"index below episodes = {self.episodes}")
+                                 f"index below {self.episodes_of(parts[1])}")
 
-    @property
-    def families(self) -> list[str]:
-        """The families driven: every split's, the held-out ones for the OPTICS tail."""
+    def _split_families(self) -> list[str]:
         optics = self.tail_data and "long_tail" in self.splits
         return sorted({f for s in self.splits for f in SPLITS[s]}
                       | (set(SPLITS["held_out"]) if optics else set()))
+
+    @property
+    def families(self) -> list[str]:
+        """The families driven: every split's, the held-out ones for the OPTICS tail (those
+        of ``only_families`` where it is set)."""
+        every = self._split_families()
+        return [f for f in every if f in self.only_families] if self.only_families else every
+
+    def episodes_of(self, family: str) -> int:
+        """Scenes of ``family`` (``family_episodes``, else ``episodes``)."""
+        return int(self.family_episodes.get(family, self.episodes))
+
+    @property
+    def scenes(self) -> list[tuple[str, int]]:
+        """(family, k) of every scene driven, in order."""
+        return [(f, k) for f in self.families for k in range(self.episodes_of(f))]
 
 
 _WORKER: dict = {}
@@ -558,7 +591,7 @@ def run_eval_closed(cfg: EvalClosedConfig, out: Path, workers: int = 1,
         if spec.split(":")[0] not in names:
             raise ValueError(f"animate {spec!r}: no planner of this run is called "
                              f"{spec.split(':')[0]!r}; the run's planners: {names}")
-    tasks = [(f, k) for f in cfg.families for k in range(cfg.episodes)]
+    tasks = cfg.scenes
     given = reference_progress if REFERENCE not in cfg.planners and reference_progress else {}
 
     def wanted(f: str, k: int, n: str) -> bool:  # PDM-Closed is not driven where given

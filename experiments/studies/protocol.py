@@ -23,19 +23,27 @@ in ``results/<name>/units/`` as soon as it is done, so a protocol longer than on
 on this machine is run over several (``--unit`` chooses what runs now); the statistics
 come from the committed unit files once all of them are there.
 
+A protocol may add **cells** (:class:`Cell`, final-v2's ``protocol-v2.toml``): points of
+a data curve, the recipe with the ego's demonstrations kept in a share of one family's
+training scenes or of all of them; a cell's units drive the test condition on that
+family's (or the held-out) scenes alone, and its endpoints (``...@cell``) join the primary
+or the exploratory family of tests; the findings add each curve (success against the
+share, share 1 from the main units on the same scenes) and ``curves.png``.
+
 A test root that is a dev seed is refused, and every result records its split.
 """
 from __future__ import annotations
 
 import hashlib
 import json
+import re
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
 from experiments.closedloop.loop import ClosedLoopConfig
-from experiments.closedloop.splits import DEV_SEEDS
+from experiments.closedloop.splits import DEV_SEEDS, SPLITS
 from experiments.kit.code import code_hash
 from experiments.kit.config import CONFIG_DIR, load_config, save_toml, write_json
 from experiments.kit.stats import ALPHA, expected_by_chance, holm
@@ -49,6 +57,45 @@ STATISTICS = ("v1", "v2")
 """The versions of the findings' statistics (ProtocolConfig.statistics)."""
 KEYS = keys("pdms", "success", "drivable_area", "driving_score")
 """The scores the per-planner summaries keep (by JSON key)."""
+
+
+CELL_NAME = re.compile(r"^[a-z][a-z0-9_]*$")
+ALL = "all"
+"""A cell's curve over every family: the ego's demonstrations of all training scenes."""
+
+
+@dataclass(frozen=True)
+class Cell:
+    """A point of a data curve beside the protocol's main units: the recipe with the ego's
+    demonstrations kept in ``share`` of its training scenes (experiments.stages.train
+    .mask_ego; the other vehicles' always kept), trained for ``seeds`` per variant and
+    driven on the test scenes of the curve alone. The main units are every curve's point at
+    share 1."""
+
+    name: str
+    """Its units are ``<variant>-<name>-s<seed>``; an endpoint names it as ``...@<name>``."""
+    curve: str
+    """A scenario family (the ego's demonstrations of that family masked:
+    TrainConfig.ego_keep_family; the family's test scenes driven) or ``all`` (of every
+    family: TrainConfig.ego_keep; the held-out test scenes driven)."""
+    share: float
+    """Share of the curve's training scenes whose ego demonstrations are kept."""
+    seeds: dict[str, int] = field(default_factory=dict)
+    """Training seeds per variant."""
+    episodes: int = 0
+    """Test scenes per family of the curve (0: the protocol's count for the family)."""
+
+    @property
+    def train(self) -> tuple[str, ...]:
+        """The recipe's overrides that make this cell."""
+        if self.curve == ALL:
+            return (f"ego_keep={self.share!r}",)
+        return (f"ego_keep_family.{self.curve}={self.share!r}",)
+
+    @property
+    def group(self) -> str:
+        """The endpoint group of its scenes: the family, or held_out."""
+        return "held_out" if self.curve == ALL else self.curve
 
 
 @dataclass(frozen=True)
@@ -82,6 +129,21 @@ class ProtocolConfig:
         "ego_only": 5, "fump": 5, "ad_mlp": 3, "ump": 3, "ump_ecsa": 3})
     """Training seeds per variant."""
     splits: tuple[str, ...] = ("held_out", "long_tail", "adversarial")
+    family_episodes: dict[str, int] = field(default_factory=dict)
+    """Test scenes of a family where it is not ``episodes`` (``{uturn = 20}``)."""
+    conditions: tuple[str, ...] = ("test", "test-dense", "dev")
+    """The closed loops of the main units and the references (:data:`CONDITIONS`; test
+    first). A cell's units drive the test condition alone."""
+    exploratory: tuple[str, ...] = ()
+    """Endpoints of a second family of tests (Holm within it), as ``endpoints``; the
+    endpoints' names: ``group/metric[@cell]``, group a split or families joined by ``+``
+    (``uturn+roundabout``), ``@cell`` the units of a cell instead of the main ones."""
+    exploratory_targets: tuple[float, ...] = ()
+    cells: tuple[Cell, ...] = ()
+    """The data curves' points (:class:`Cell`)."""
+    estimated_core_hours: float = 0.0
+    """What the whole protocol costs on the machine of its record, stated before it starts
+    (:func:`estimate`; 0: not stated, as final-v1 did not)."""
     workers: int = 2
     statistics: str = "v1"
     """How the findings state power and effect: ``v1`` (final-v1's, frozen: the normal
@@ -93,7 +155,6 @@ class ProtocolConfig:
     """The closed loop of every condition (the dense one raises its vehicle count)."""
 
     def __post_init__(self) -> None:
-        from experiments.closedloop.splits import SPLITS
         from models.fump import VARIANTS
 
         if self.test_seed in self.dev_seeds or self.test_seed in DEV_SEEDS:
@@ -111,15 +172,102 @@ class ProtocolConfig:
                                  f"seeds")
         if len(self.targets) != len(self.endpoints):
             raise ValueError("ProtocolConfig.targets: one per endpoint")
-        for e in self.endpoints:
-            split, _, key = e.partition("/")
-            if split not in SPLITS or key not in ENDPOINT_KEYS or split not in self.splits:
-                raise ValueError(f"ProtocolConfig.endpoints: {e!r} is not split/metric with a "
-                                 f"split of {self.splits} and a metric of {ENDPOINT_KEYS}")
+        if len(self.exploratory_targets) != len(self.exploratory):
+            raise ValueError("ProtocolConfig.exploratory_targets: one per exploratory endpoint")
+        if not self.conditions or self.conditions[0] != "test" or any(
+                c not in CONDITIONS for c in self.conditions):
+            raise ValueError(f"ProtocolConfig.conditions: {list(self.conditions)}; test first, "
+                             f"then any of {CONDITIONS}")
+        from sim.scenarios import FAMILY_NAMES
+
+        driven = {f for sp in self.splits for f in SPLITS[sp]}
+        for f, n in self.family_episodes.items():
+            if f not in driven or isinstance(n, bool) or not isinstance(n, int) or n < 1:
+                raise ValueError(f"ProtocolConfig.family_episodes.{f}: {n!r} (a family of the "
+                                 f"splits {list(self.splits)}, >= 1 scene)")
+        names = set()
+        for c in self.cells:
+            where = f"ProtocolConfig.cells[{c.name!r}]"
+            if not CELL_NAME.match(c.name) or c.name in VARIANTS or c.name in names:
+                raise ValueError(f"{where}: a name of lowercase letters, digits and _, no "
+                                 f"variant's and no other cell's")
+            names.add(c.name)
+            if c.curve != ALL and c.curve not in FAMILY_NAMES:
+                raise ValueError(f"{where}.curve: {c.curve!r} is neither {ALL!r} nor a family")
+            if not set(self.cell_families(c)) <= driven:
+                raise ValueError(f"{where}.curve: {c.curve} is no family of the splits "
+                                 f"{list(self.splits)} (the main units drive its share 1; "
+                                 f"{ALL!r} needs held_out)")
+            if not 0.0 <= c.share < 1.0:
+                raise ValueError(f"{where}.share: {c.share} (in [0, 1): share 1 is the main "
+                                 f"units')")
+            if not c.seeds or any(v not in VARIANTS or n < 1 for v, n in c.seeds.items()):
+                raise ValueError(f"{where}.seeds: {c.seeds} (variants of {VARIANTS}, >= 1 "
+                                 f"seed each)")
+            over = [f for f in self.cell_families(c) if c.episodes > self.episodes_of(f)]
+            if c.episodes < 0 or over:
+                raise ValueError(f"{where}.episodes: {c.episodes} (0 or at most the main "
+                                 f"units' scenes of each family, so share 1 is on the same "
+                                 f"scenes: {over})")
+        for e in (*self.endpoints, *self.exploratory):
+            group, key, cell = parse_endpoint(e)
+            fams = group_families(group)
+            scope = (driven if cell is None else
+                     set(self.cell_families(self.cell(cell))) if cell in names else None)
+            if (scope is None or key not in ENDPOINT_KEYS or not fams or not set(fams) <= scope
+                    or (group in SPLITS and cell is None and group not in self.splits)):
+                raise ValueError(f"ProtocolConfig.endpoints: {e!r} is not group/metric[@cell] "
+                                 f"with a metric of {ENDPOINT_KEYS}, a cell of {sorted(names)} "
+                                 f"and a group (a split of {self.splits} or families joined "
+                                 f"by +) of the scenes its units drive")
         check_mode(self.route, "ProtocolConfig.route")
         if self.statistics not in STATISTICS:
             raise ValueError(f"ProtocolConfig.statistics: {self.statistics!r}; known: "
                              f"{STATISTICS}")
+
+
+    def episodes_of(self, family: str) -> int:
+        """The main units' test scenes of ``family``."""
+        return int(self.family_episodes.get(family, self.episodes))
+
+    def cell(self, name: str) -> Cell:
+        for c in self.cells:
+            if c.name == name:
+                return c
+        raise ValueError(f"protocol {self.name}: no cell {name!r}; its cells: "
+                         f"{[c.name for c in self.cells]}")
+
+    def cell_families(self, c: Cell) -> tuple[str, ...]:
+        """The families whose test scenes a cell's units drive."""
+        return SPLITS["held_out"] if c.curve == ALL else (c.curve,)
+
+
+CONDITIONS = ("test", "test-dense", "dev")
+
+
+def parse_endpoint(e: str) -> tuple[str, str, str | None]:
+    """(group, metric, cell or None) of ``group/metric[@cell]``."""
+    head, _, cell = e.partition("@")
+    group, _, key = head.partition("/")
+    return group, key, cell or None
+
+
+def group_families(group: str) -> tuple[str, ...]:
+    """The families of an endpoint group: a split's, or the ``+``-joined names (() where
+    one is no family)."""
+    from sim.scenarios import FAMILY_NAMES
+
+    if group in SPLITS:
+        return tuple(SPLITS[group])
+    names = tuple(group.split("+"))
+    return names if all(n in FAMILY_NAMES for n in names) else ()
+
+
+def in_group(r: dict, group: str) -> bool:
+    """Whether an episode record is of an endpoint group (a split: in_split)."""
+    from experiments.closedloop.splits import in_split
+
+    return in_split(r, group) if group in SPLITS else r["family"] in group.split("+")
 
 
 def load_protocol(path: str | Path | None = None, overrides: list[str] | None = None
@@ -130,17 +278,17 @@ def load_protocol(path: str | Path | None = None, overrides: list[str] | None = 
 # --- statistics ----------------------------------------------------------------------------------
 
 
-def endpoint_table(records: list[dict], split: str, key: str,
+def endpoint_table(records: list[dict], group: str, key: str,
                    variant: str) -> tuple[list[int], list[tuple], np.ndarray]:
-    """(seeds, scenes, outcomes (seeds, scenes)) of a variant on one split's scenes
-    (eval_closed.in_split: the OPTICS tail by the records' flags where they have them)."""
-    from experiments.closedloop.splits import in_split
+    """(seeds, scenes, outcomes (seeds, scenes)) of a variant on one endpoint group's scenes
+    (:func:`in_group`; a split's long tail by the records' OPTICS flags where they have
+    them)."""
     from experiments.studies.guard import per_seed_scene
 
-    rows = [r for r in records if in_split(r, split)]
+    rows = [r for r in records if in_group(r, group)]
     table = per_seed_scene(rows).get(variant, {})
     if not table:
-        raise ValueError(f"protocol: no episodes of {variant} on the {split} split")
+        raise ValueError(f"protocol: no episodes of {variant} on the {group} scenes")
     seeds = sorted(table)
     scenes = sorted(next(iter(table.values())))
     for s in seeds:
@@ -149,10 +297,22 @@ def endpoint_table(records: list[dict], split: str, key: str,
     return seeds, scenes, np.array([[table[s][sc][key] for sc in scenes] for s in seeds])
 
 
-def primary_endpoints(records: list[dict], cfg: ProtocolConfig, n_boot: int = 10_000
-                      ) -> dict:
-    """The treatment against the baseline on every endpoint: the two-level bootstrap, Holm
-    over the endpoints, the detectable difference and the seeds each target needs."""
+def primary_endpoints(records: list[dict], cfg: ProtocolConfig, n_boot: int = 10_000,
+                      by_cell: dict[str | None, list[dict]] | None = None) -> dict:
+    """The treatment against the baseline on every primary endpoint: the two-level
+    bootstrap, Holm over the endpoints, the detectable difference and the seeds each
+    target needs. ``records``: the main units' episodes; ``by_cell``: each cell's (an
+    endpoint of a cell without them, as in the dense and dev conditions, is left out)."""
+    return endpoint_family({None: records, **(by_cell or {})}, cfg.endpoints, cfg.targets,
+                           cfg, n_boot)
+
+
+def endpoint_family(by_cell: dict[str | None, list[dict]], endpoints: tuple[str, ...],
+                    targets: tuple[float, ...], cfg: ProtocolConfig, n_boot: int = 10_000
+                    ) -> dict:
+    """One family of tests (module docstring, step 4) over ``endpoints``
+    (``group/metric[@cell]``), each on its units' episodes (``by_cell``, the main units
+    under None)."""
     from experiments.kit.stats import (
         components,
         design_df,
@@ -164,13 +324,16 @@ def primary_endpoints(records: list[dict], cfg: ProtocolConfig, n_boot: int = 10
     )
 
     rows = []
-    for e, target in zip(cfg.endpoints, cfg.targets, strict=True):
-        split, _, key = e.partition("/")
-        _, scenes, ref = endpoint_table(records, split, key, cfg.baseline)
-        _, scenes_t, cand = endpoint_table(records, split, key, cfg.treatment)
+    for e, target in zip(endpoints, targets, strict=True):
+        group, key, cell = parse_endpoint(e)
+        if cell not in by_cell:
+            continue
+        records = by_cell[cell]
+        _, scenes, ref = endpoint_table(records, group, key, cfg.baseline)
+        _, scenes_t, cand = endpoint_table(records, group, key, cfg.treatment)
         if scenes != scenes_t:
             raise ValueError(f"protocol: {cfg.treatment} and {cfg.baseline} drove other "
-                             f"scenes of {split}")
+                             f"scenes of {group}")
         boot = paired_bootstrap(ref, cand, n_boot=n_boot)
         comp = components(ref, cand)
         seeds = min(len(ref), len(cand))
@@ -185,7 +348,7 @@ def primary_endpoints(records: list[dict], cfg: ProtocolConfig, n_boot: int = 10
         if cfg.statistics == "v2":
             row.update(quantiles=q, df=design_df(comp, seeds, len(scenes)),
                        reach=reach(comp, target, seeds, len(scenes)),
-                       stratified=stratified_bootstrap(ref, cand))
+                       stratified=stratified_bootstrap(ref, cand), scenes=len(scenes))
         rows.append(row)
     for r, q in zip(rows, holm([r["p"] for r in rows]), strict=True):
         r["p_holm"] = q
@@ -193,6 +356,108 @@ def primary_endpoints(records: list[dict], cfg: ProtocolConfig, n_boot: int = 10
     return {"baseline": cfg.baseline, "treatment": cfg.treatment, "endpoints": rows,
             "tests": len(rows), "expected_by_chance": expected_by_chance(len(rows), ALPHA),
             "significant": sum(r["significant"] for r in rows)}
+
+
+CURVE_KEY = "success"
+"""The endpoint a data curve plots."""
+
+
+def curves(by_cell: dict[str | None, list[dict]], cfg: ProtocolConfig) -> dict[str, dict]:
+    """{curve: {group, points: {share: {variant: per-seed means, mean, 95 % t half-width over
+    the seeds}}, matched}} of the cells' success on their scenes, share 1 from the main
+    units on the same scenes; ``matched``: the smallest share at which the treatment's
+    mean reaches the baseline's at share 1 (None: at no share)."""
+    from experiments.stages.open_metrics import t_interval
+
+    out: dict[str, dict] = {}
+    for c in cfg.cells:
+        curve = out.setdefault(c.curve, {"group": c.group, "points": {}})
+        if not by_cell.get(c.name):
+            continue
+        scenes = None
+        for share, records in ((c.share, by_cell[c.name]), (1.0, by_cell[None])):
+            point = curve["points"].setdefault(f"{share:g}", {})
+            for v in (cfg.baseline, cfg.treatment):
+                if v not in (c.seeds if share < 1 else cfg.seeds) or v in point:
+                    continue
+                rows = [r for r in records if in_group(r, c.group)
+                        and (scenes is None or (r["family"], r["k"]) in scenes)]
+                _, sc, table = endpoint_table(rows, c.group, CURVE_KEY, v)
+                scenes = scenes if scenes is not None else set(sc)
+                per_seed = table.mean(1)
+                mean, half = t_interval(per_seed.tolist())
+                point[v] = {"per_seed": per_seed.tolist(), "mean": mean, "ci": half,
+                            "scenes": len(sc)}
+    for curve in out.values():
+        full = curve["points"].get("1", {}).get(cfg.baseline)
+        reached = [float(sh) for sh, p in curve["points"].items() if full and cfg.treatment in p
+                   and p[cfg.treatment]["mean"] >= full["mean"]]
+        curve["matched"] = min(reached) if reached else None
+    return out
+
+
+def v2_tables(test: dict, cfg: ProtocolConfig) -> list[str]:
+    """The endpoints of both families (primary, exploratory) with their Holm p and the
+    expected-by-chance line, and the data curves, as markdown lines."""
+    from experiments.kit.tables import header
+
+    out: list[str] = []
+    fams = [("Primary endpoints (one family of tests)", test["primary"])]
+    if "exploratory_endpoints" in test:
+        fams.append(("Exploratory endpoints (a second family)", test["exploratory_endpoints"]))
+    for title, fam in fams:
+        out += [f"## {title}", "", *header(
+            "endpoint", cfg.treatment, cfg.baseline, "Δ [95 % CI]", "Holm p", "detectable",
+            "scenes")]
+        for r in fam["endpoints"]:
+            out.append(f"| {r['endpoint']} | {r['treatment_mean']:.3f} | "
+                       f"{r['baseline_mean']:.3f} | {r['diff']:+.3f} [{r['ci95'][0]:+.3f}, "
+                       f"{r['ci95'][1]:+.3f}] | {r['p_holm']:.3f} | {r['detectable']:.3f} | "
+                       f"{r.get('scenes', '—')} |")
+        out += ["", f"{fam['significant']} of {fam['tests']} significant after Holm; "
+                f"{fam['expected_by_chance']:.2f} expected by chance at α = {ALPHA}.", ""]
+    for name, curve in test.get("curves", {}).items():
+        out += [f"## Data curve: {name} ({curve['group']} test scenes, {CURVE_KEY})", "",
+                *header("ego's share kept", *(f"{v} (mean ± 95 % t over seeds)"
+                                               for v in (cfg.treatment, cfg.baseline)))]
+        for share in sorted(curve["points"], key=float):
+            p = curve["points"][share]
+            out.append(f"| {share} | " + " | ".join(
+                f"{p[v]['mean']:.3f} ± {p[v]['ci']:.3f} ({len(p[v]['per_seed'])} seeds)"
+                if v in p else "—" for v in (cfg.treatment, cfg.baseline)) + " |")
+        m = curve["matched"]
+        out += ["", f"{cfg.treatment} reaches {cfg.baseline}'s success at share 1 "
+                + (f"from share {m:g}." if m is not None else "at none of the shares."), ""]
+    return out
+
+
+def plot_curves(found: dict[str, dict], cfg: ProtocolConfig, path: Path) -> None:
+    """The data curves (success against the ego's share kept, treatment and baseline,
+    95 % t intervals over seeds), one panel per curve."""
+    if not found:
+        return
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(found), figsize=(4.2 * len(found), 3.4), squeeze=False)
+    for ax, (name, curve) in zip(axes[0], found.items(), strict=True):
+        for v, colour in ((cfg.treatment, "tab:blue"), (cfg.baseline, "tab:orange")):
+            pts = sorted((float(sh), p[v]) for sh, p in curve["points"].items() if v in p)
+            if not pts:
+                continue
+            x = [sh for sh, _ in pts]
+            y = [p["mean"] for _, p in pts]
+            e = [0.0 if np.isnan(p["ci"]) else p["ci"] for _, p in pts]
+            ax.errorbar(x, y, yerr=e, marker="o", capsize=3, color=colour, label=v)
+        ax.set(title=f"{name} ({curve['group']})", xlabel="ego's demonstrations kept (share)",
+               ylabel=CURVE_KEY, ylim=(-0.05, 1.05))
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 def findings_paragraph(prim: dict, split: str = "test") -> str:
@@ -290,10 +555,13 @@ def results_tables(found: dict) -> str:
 
 
 def conditions(cfg: ProtocolConfig) -> list[tuple[str, str, int, dict]]:
-    """(name, split label, root seed, closed-loop scenario overrides) of every closed loop."""
-    return [("test", "test", cfg.test_seed, {}),
-            ("test-dense", "test", cfg.test_seed, {"vehicles": list(cfg.dense_vehicles)}),
-            ("dev", "dev", cfg.dev_seeds[0], {})]
+    """(name, split label, root seed, closed-loop scenario overrides) of every closed loop
+    of the main units (``cfg.conditions``)."""
+    every = {"test": ("test", "test", cfg.test_seed, {}),
+             "test-dense": ("test-dense", "test", cfg.test_seed,
+                            {"vehicles": list(cfg.dense_vehicles)}),
+             "dev": ("dev", "dev", cfg.dev_seeds[0], {})}
+    return [every[c] for c in cfg.conditions]
 
 
 REFERENCES_UNIT = "references"
@@ -305,9 +573,72 @@ UNIT_KEYS = ("family", "k", "seed", "planner", "spec", "scores", "collisions",
 read (no logs, plans or predictions)."""
 
 
+@dataclass(frozen=True)
+class Unit:
+    """One unit of the protocol: a variant's training seed, of the main units (``cell``
+    None) or of a cell."""
+
+    variant: str
+    seed: int
+    cell: str | None = None
+
+    @property
+    def name(self) -> str:
+        return "-".join((self.variant, *((self.cell,) if self.cell else ()), f"s{self.seed}"))
+
+
+def learned_units(cfg: ProtocolConfig) -> dict[str, Unit]:
+    """{name: unit} of every trained unit, in order: the main units, then each cell's."""
+    units = [Unit(v, s) for v, n in cfg.seeds.items() for s in range(n)]
+    units += [Unit(v, s, c.name) for c in cfg.cells for v, n in c.seeds.items()
+              for s in range(n)]
+    return {u.name: u for u in units}
+
+
 def protocol_units(cfg: ProtocolConfig) -> list[str]:
-    """Every unit of the protocol, in order: the references, then each variant's seeds."""
-    return [REFERENCES_UNIT] + [f"{v}-s{s}" for v, n in cfg.seeds.items() for s in range(n)]
+    """Every unit of the protocol, in order: the references, then each variant's seeds
+    (the main units, then each cell's)."""
+    return [REFERENCES_UNIT, *learned_units(cfg)]
+
+
+def scene_set(cfg: ProtocolConfig, cell: Cell | None = None) -> dict:
+    """The EvalClosedConfig fields that choose the test scenes of the main units (None) or
+    of a cell's: the cell's families, each at the cell's count or the main units'."""
+    if cell is None:
+        return {"splits": cfg.splits, "episodes": cfg.episodes,
+                "family_episodes": dict(cfg.family_episodes)}
+    fams = cfg.cell_families(cell)
+    counts = {f: cell.episodes or cfg.episodes_of(f) for f in fams}
+    return {"splits": cfg.splits, "episodes": cfg.episodes, "only_families": fams,
+            "family_episodes": {f: n for f, n in counts.items() if n != cfg.episodes}}
+
+
+TRAIN_CORE_MINUTES = {"fump": 23.0, "ego_only": 14.0, "ump": 20.0, "ump_ecsa": 22.0,
+                      "ad_mlp": 8.0}
+"""One training run of recipe v5 on one core [min], as measured here (final-v1's sittings and
+docs/results/2026-12-24-evening.md: fump 18.5-28, ego_only 11.9-16)."""
+EPISODE_CORE_SECONDS = {"learned": 3.0, "rule": 1.5}
+"""One closed-loop episode on one core [s], the reference runs from the store (measured:
+docs/results.md, the protocol's cost)."""
+
+
+def estimate(cfg: ProtocolConfig) -> dict:
+    """Core-hours of the whole protocol by part (the main units, each cell, the references),
+    from TRAIN_CORE_MINUTES and EPISODE_CORE_SECONDS: what ``estimated_core_hours`` states."""
+    from experiments.stages.eval_closed import EvalClosedConfig
+
+    def scenes(cell: Cell | None) -> int:
+        return len(EvalClosedConfig(**scene_set(cfg, cell)).scenes)
+
+    parts = {}
+    main = scenes(None) * len(cfg.conditions)
+    parts["references"] = main * len(cfg.references) * EPISODE_CORE_SECONDS["rule"] / 3600
+    parts["main"] = sum(n * (TRAIN_CORE_MINUTES[v] / 60 + main * EPISODE_CORE_SECONDS[
+        "learned"] / 3600) for v, n in cfg.seeds.items())
+    for c in cfg.cells:
+        parts[c.name] = sum(n * (TRAIN_CORE_MINUTES[v] / 60 + scenes(c) * EPISODE_CORE_SECONDS[
+            "learned"] / 3600) for v, n in c.seeds.items())
+    return {"parts": parts, "core_hours": sum(parts.values())}
 
 
 def protocol_hash(cfg: ProtocolConfig) -> str:
@@ -390,12 +721,14 @@ def run_protocol(cfg: ProtocolConfig, out: Path, progress: bool = True,
         generate(gen, data, workers=cfg.workers, progress=progress)
         data_sha = sha256_file(data / "manifest.json")
     recipe = CONFIG_DIR / f"{cfg.recipe}.toml"
+    spec = learned_units(cfg)
     jobs = []
     for u in learned:
-        v, _, s = u.rpartition("-s")
+        unit = spec[u]
+        cell = cfg.cell(unit.cell).train if unit.cell else ()
         tc = load_config(TrainConfig, recipe, [f"data={json.dumps(str(data))}",
-                                               f'model.variant="{v}"', f"seed={s}",
-                                               *train_overrides])
+                                               f'model.variant="{unit.variant}"',
+                                               f"seed={unit.seed}", *cell, *train_overrides])
         jobs.append((u, tc, str(out / "train" / u)))
     if cfg.workers > 1 and len(jobs) > 1:
         import multiprocessing as mp
@@ -406,42 +739,57 @@ def run_protocol(cfg: ProtocolConfig, out: Path, progress: bool = True,
         for job in jobs:
             train_job(job)
     checkpoints = {str(Path(run) / "last.pt"): u for u, _, run in jobs}
-    planners = (*(cfg.references if REFERENCES_UNIT in todo else ()), *checkpoints)
     base_cl = replace(cfg.closed_loop, route=cfg.route)
     new: dict[str, dict] = {u: {} for u in todo}
-    # One folder per planner set: a sitting's checkpoints are named by their variant, so a
-    # later sitting's would find the earlier one's episodes under the same names.
-    sitting = hashlib.sha256("\n".join(planners).encode()).hexdigest()[:12]
-    for name, _, seed, scenario in conditions(cfg):
-        if (only and name not in only) or not planners:
+    # The main units (with the references) drive every condition on the protocol's scenes;
+    # each cell's units drive the test condition on the cell's scenes.
+    groups: dict[str | None, tuple[str, ...]] = {None: (
+        *(cfg.references if REFERENCES_UNIT in todo else ()),
+        *(ck for ck, u in checkpoints.items() if spec[u].cell is None))}
+    for c in cfg.cells:
+        groups[c.name] = tuple(ck for ck, u in checkpoints.items() if spec[u].cell == c.name)
+    for group, planners in groups.items():
+        if not planners:
             continue
-        cl = replace(base_cl, scenario=replace(base_cl.scenario, **{
-            k: tuple(v) if isinstance(v, list) else v for k, v in scenario.items()}))
-        ec = EvalClosedConfig(planners=planners, splits=cfg.splits, episodes=cfg.episodes,
-                              seed=seed, closed_loop=cl)
-        refs = done.get(REFERENCES_UNIT, {}).get("conditions", {}).get(name, [])
-        known = {(r["family"], r["k"]): scores_of(r).progress for r in refs
-                 if r["planner"] == REFERENCE}  # PDM-Closed's EP reference, kept
-        drive = out / name / sitting
-        run_eval_closed(ec, drive, workers=cfg.workers, progress=progress, sealed=True,
-                        reference_progress=known)
-        for path in sorted((drive / "episodes").glob("*.json")):
-            r = json.loads(path.read_text())
-            unit = _unit_of(r, checkpoints)
-            if unit in new and (r.get("spec") in planners or (unit == REFERENCES_UNIT and
-                                                              r["planner"] == REFERENCE)):
-                kept = {k: r[k] for k in UNIT_KEYS if k in r}
-                if unit != REFERENCES_UNIT:  # one recipe and one name in every session (the
-                    # run folder, its data path and the planners beside it are its own)
-                    kept.update(recipe=f"{cfg.recipe}@{data_sha[:12]}", spec=f"{unit}/last.pt",
-                                planner=f"{unit.rpartition('-s')[0]}@{unit}",
-                                recipe_fields={"recipe": cfg.recipe, "data_sha256": data_sha})
-                new[unit].setdefault(name, []).append(kept)
-        for u in todo:  # never a unit without its episodes
-            if len(new[u].get(name, [])) < len(ec.families) * cfg.episodes:
-                raise RuntimeError(f"protocol: unit {u} has {len(new[u].get(name, []))} "
-                                   f"episodes in {drive}, expected "
-                                   f"{len(ec.families) * cfg.episodes} or more")
+        cell = cfg.cell(group) if group else None
+        members = [u for u in todo if (u == REFERENCES_UNIT and group is None)
+                   or (u in spec and spec[u].cell == group)]
+        # One folder per planner set: a sitting's checkpoints are named by their variant, so
+        # a later sitting's would find the earlier one's episodes under the same names.
+        sitting = hashlib.sha256("\n".join(planners).encode()).hexdigest()[:12]
+        for name, _, seed, scenario in (conditions(cfg) if cell is None
+                                        else conditions(cfg)[:1]):
+            if only and name not in only:
+                continue
+            cl = replace(base_cl, scenario=replace(base_cl.scenario, **{
+                k: tuple(v) if isinstance(v, list) else v for k, v in scenario.items()}))
+            ec = EvalClosedConfig(planners=planners, seed=seed, closed_loop=cl,
+                                  **scene_set(cfg, cell))
+            refs = done.get(REFERENCES_UNIT, {}).get("conditions", {}).get(name, [])
+            known = {(r["family"], r["k"]): scores_of(r).progress for r in refs
+                     if r["planner"] == REFERENCE}  # PDM-Closed's EP reference, kept
+            drive = out / name / sitting
+            run_eval_closed(ec, drive, workers=cfg.workers, progress=progress, sealed=True,
+                            reference_progress=known)
+            for path in sorted((drive / "episodes").glob("*.json")):
+                r = json.loads(path.read_text())
+                unit = _unit_of(r, checkpoints)
+                if unit in members and (r.get("spec") in planners or (
+                        unit == REFERENCES_UNIT and r["planner"] == REFERENCE)):
+                    kept = {k: r[k] for k in UNIT_KEYS if k in r}
+                    if unit != REFERENCES_UNIT:  # one recipe and one name in every session
+                        # (the run folder, its data path and the planners beside it are its
+                        # own)
+                        made = f"{cfg.recipe}+{group}" if group else cfg.recipe
+                        kept.update(recipe=f"{made}@{data_sha[:12]}", spec=f"{unit}/last.pt",
+                                    planner=f"{spec[unit].variant}@{unit}",
+                                    recipe_fields={"recipe": made, "data_sha256": data_sha})
+                    new[unit].setdefault(name, []).append(kept)
+            for u in members:  # never a unit without its episodes
+                if len(new[u].get(name, [])) < len(ec.scenes):
+                    raise RuntimeError(f"protocol: unit {u} has {len(new[u].get(name, []))} "
+                                       f"episodes in {drive}, expected {len(ec.scenes)} or "
+                                       f"more")
     from experiments.kit.config import provenance
 
     unit_dir.mkdir(parents=True, exist_ok=True)
@@ -463,11 +811,17 @@ def run_protocol(cfg: ProtocolConfig, out: Path, progress: bool = True,
                             f"when every unit is there)"}
     found: dict = {"protocol": cfg.name, "route": cfg.route, "conditions": {},
                    "units": {u: {"provenance": done[u]["provenance"]} for u in every}}
+    main = [u for u in every if u not in spec or spec[u].cell is None]
     for name, split, seed, scenario in conditions(cfg):
-        records = [r for u in every for r in done[u]["conditions"].get(name, [])]
+        records = [r for u in main for r in done[u]["conditions"].get(name, [])]
         if not records:
             continue
-        prim = primary_endpoints(records, cfg)
+        by_cell: dict[str | None, list[dict]] = {None: records}
+        if name == "test":
+            for c in cfg.cells:
+                by_cell[c.name] = [r for u in every if u in spec and spec[u].cell == c.name
+                                   for r in done[u]["conditions"].get(name, [])]
+        prim = primary_endpoints(records, cfg, by_cell=by_cell)
         # The references unit keeps PDM-Closed (every planner's EP reference) even where it
         # is not one of cfg.references; the tables show the protocol's planners.
         shown = [r for r in records
@@ -476,14 +830,22 @@ def run_protocol(cfg: ProtocolConfig, out: Path, progress: bool = True,
             "split": split, "root_seed": seed, "scenario": scenario,
             "scenes": len({(r["family"], r["k"]) for r in records}), "primary": prim,
             "exploratory": name != "test",
+            **({"exploratory_endpoints": endpoint_family(by_cell, cfg.exploratory,
+                                                         cfg.exploratory_targets, cfg)}
+               if cfg.exploratory else {}),
+            **({"curves": curves(by_cell, cfg)} if cfg.cells and name == "test" else {}),
             "summary": {s: {p: {k: row.value(k) for k in KEYS} for p, row in t.items()}
                         for s, t in split_tables(shown, cfg.splits).items()},
             "over_seeds": {s: {g: row.to_json() for g, row in t.items()} for s, t in
                            over_seeds(shown, EvalClosedConfig(splits=cfg.splits)).items()}}
     found["findings"] = findings_paragraph(found["conditions"]["test"]["primary"])
     write_json(dest / "findings.json", found)
+    extra = ""
+    if cfg.cells or cfg.exploratory:
+        extra = "\n" + "\n".join(v2_tables(found["conditions"]["test"], cfg)) + "\n"
+        plot_curves(found["conditions"]["test"].get("curves", {}), cfg, dest / "curves.png")
     write_atomic(dest / "findings.md", "# Findings\n\n" + found["findings"] + "\n\n"
-                 + results_tables(found))
+                 + results_tables(found) + extra)
     return found
 
 
@@ -491,8 +853,9 @@ def summary_text(res: dict, cfg: ProtocolConfig, out: Path) -> str:
     """What ``fump protocol`` prints: the findings (or the units still missing), and where
     the result files are."""
     where = f"results/{cfg.name}/"
+    folders = ", ".join(("data", "train", *cfg.conditions))
     if "units_missing" in res:
-        return (f"{res['findings']}\nwrote {out}/ (data, train, test, test-dense, dev) and "
+        return (f"{res['findings']}\nwrote {out}/ ({folders}) and "
                 f"{where}units/ (one file per finished unit: commit them)")
-    return (f"{res['findings']}\nwrote {out}/ (data, train, test, test-dense, dev) and "
+    return (f"{res['findings']}\nwrote {out}/ ({folders}) and "
             f"{where} (units/, findings.json, findings.md, protocol.toml: commit these)")
