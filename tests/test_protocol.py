@@ -291,7 +291,7 @@ def test_a_miniature_protocol_with_a_data_curve_runs_end_to_end(tmp_path):
     cfg = ProtocolConfig(name="mini2", episodes=1, data_scenes=4, workers=1,
                          seeds={"ego_only": 2, "fump": 2}, references=("constant_velocity",),
                          splits=("adversarial",), family_episodes={"cut_in": 2},
-                         conditions=("test",), statistics="v2",
+                         conditions=("test",), statistics="v2", batch_scenes=2,
                          endpoints=("cut_in/success@cut0", "adversarial/pdms"),
                          targets=(0.1, 0.05), exploratory=("cut_in+hard_brake/pdms",),
                          exploratory_targets=(0.05,), cells=(_cell(),),
@@ -317,6 +317,7 @@ def test_a_miniature_protocol_with_a_data_curve_runs_end_to_end(tmp_path):
     assert json.loads((tmp_path / "s" / "train" / "fump-s0" / "summary.json").read_text()
                       )["ego_masked"] is None
     cell_unit = json.loads((results / "units" / "fump-cut0-s1.json").read_text())
+    assert cell_unit["batch_scenes"] == 2  # recorded in every unit
     recs = cell_unit["conditions"]["test"]
     assert sorted((r["family"], r["k"]) for r in recs) == [("cut_in", 0), ("cut_in", 1)]
     assert recs[0]["planner"] == "fump@fump-cut0-s1" and "+cut0@" in recs[0]["recipe"]

@@ -145,6 +145,11 @@ class ProtocolConfig:
     """What the whole protocol costs on the machine of its record, stated before it starts
     (:func:`estimate`; 0: not stated, as final-v1 did not)."""
     workers: int = 2
+    batch_scenes: int = 1
+    """Scenes a worker drives in lock-step, their learned plans in one forward
+    (EvalClosedConfig.batch_scenes; 1: one at a time, as final-v1). Episodes at B > 1 are
+    equivalent to one-at-a-time ones, not identical (docs/results/2026-12-24-night.md): every
+    unit records its B."""
     statistics: str = "v1"
     """How the findings state power and effect: ``v1`` (final-v1's, frozen: the normal
     line, "seeds needed" or None) or ``v2`` (the t line at the design's degrees of freedom,
@@ -162,6 +167,9 @@ class ProtocolConfig:
                              f"test scenes must be ones no choice was made on")
         if self.episodes < 1 or self.workers < 1 or self.data_scenes < 1:
             raise ValueError("ProtocolConfig: episodes, workers and data_scenes must be >= 1")
+        if not 1 <= self.batch_scenes <= 256:
+            raise ValueError(f"ProtocolConfig.batch_scenes must be in [1, 256], got "
+                             f"{self.batch_scenes}")
         for v, n in self.seeds.items():
             if v not in VARIANTS or n < 1:
                 raise ValueError(f"ProtocolConfig.seeds: {v} = {n} (a variant of {VARIANTS}, "
@@ -764,7 +772,7 @@ def run_protocol(cfg: ProtocolConfig, out: Path, progress: bool = True,
             cl = replace(base_cl, scenario=replace(base_cl.scenario, **{
                 k: tuple(v) if isinstance(v, list) else v for k, v in scenario.items()}))
             ec = EvalClosedConfig(planners=planners, seed=seed, closed_loop=cl,
-                                  **scene_set(cfg, cell))
+                                  batch_scenes=cfg.batch_scenes, **scene_set(cfg, cell))
             refs = done.get(REFERENCES_UNIT, {}).get("conditions", {}).get(name, [])
             known = {(r["family"], r["k"]): scores_of(r).progress for r in refs
                      if r["planner"] == REFERENCE}  # PDM-Closed's EP reference, kept
@@ -797,6 +805,7 @@ def run_protocol(cfg: ProtocolConfig, out: Path, progress: bool = True,
         rec = {"unit": u, "protocol": cfg.name, "protocol_sha256": protocol_hash(cfg),
                "code_sha256": code_hash(),
                "data_sha256": data_sha if u != REFERENCES_UNIT else None,
+               "batch_scenes": cfg.batch_scenes,
                "provenance": provenance(), "conditions": conds}
         write_json(unit_dir / f"{u}.json", rec)
         done[u] = rec
