@@ -375,3 +375,19 @@ def test_eval_closed_drives_per_family_counts_and_only_the_families_asked():
         EvalClosedConfig(splits=("held_out",), family_episodes={"uturn": 0})
     with pytest.raises(ValueError, match="only_families: 'nope'"):
         EvalClosedConfig(splits=("held_out",), only_families=("nope",))
+
+
+def test_a_units_training_config_is_the_recipe_with_its_mask():
+    from experiments.kit.config import CONFIG_DIR
+    from experiments.studies.protocol import Unit, unit_train_config
+
+    v1 = unit_train_config(load_protocol(), Unit("fump", 3), "d")
+    assert (v1.seed, v1.model.variant, v1.select_every, v1.ego_keep_family) == (3, "fump", 500,
+                                                                              {})
+    cfg = load_protocol(CONFIG_DIR / "protocol-v2.toml")
+    assert not cfg.selection  # best.pt is never read: the rounds are skipped, last.pt the same
+    shot = unit_train_config(cfg, Unit("ego_only", 1, "uturn10"), "d")
+    assert shot.ego_keep_family == {"uturn": 0.1} and shot.select_every == 0
+    assert unit_train_config(cfg, Unit("fump", 0, "all25"), "d").ego_keep == 0.25
+    plain = unit_train_config(cfg, Unit("fump", 0), "d")
+    assert plain.ego_keep == 1.0 and plain.ego_keep_family == {} and plain.steps == 3000

@@ -145,6 +145,11 @@ class ProtocolConfig:
     """What the whole protocol costs on the machine of its record, stated before it starts
     (:func:`estimate`; 0: not stated, as final-v1 did not)."""
     workers: int = 2
+    selection: bool = True
+    """Whether the recipe's closed-loop selection rounds run (TrainConfig.select_every).
+    They write best.pt, which the protocol never reads, and leave last.pt unchanged
+    (tests/test_guard.py); False skips them (an exact saving), True keeps the recipe as
+    written (final-v1)."""
     batch_scenes: int = 1
     """Scenes a worker drives in lock-step, their learned plans in one forward
     (EvalClosedConfig.batch_scenes; 1: one at a time, as final-v1). Episodes at B > 1 are
@@ -609,6 +614,20 @@ def protocol_units(cfg: ProtocolConfig) -> list[str]:
     return [REFERENCES_UNIT, *learned_units(cfg)]
 
 
+def unit_train_config(cfg: ProtocolConfig, unit: Unit, data: str | Path,
+                      overrides: tuple[str, ...] = ()):
+    """The TrainConfig of a unit: the recipe on the protocol's data, the unit's variant and
+    seed, its cell's mask, no selection rounds where ``cfg.selection`` is off, then
+    ``overrides`` (tests)."""
+    from experiments.stages.train import TrainConfig
+
+    cell = cfg.cell(unit.cell).train if unit.cell else ()
+    lean = () if cfg.selection else ("select_every=0",)
+    return load_config(TrainConfig, CONFIG_DIR / f"{cfg.recipe}.toml",
+                       [f"data={json.dumps(str(data))}", f'model.variant="{unit.variant}"',
+                        f"seed={unit.seed}", *cell, *lean, *overrides])
+
+
 def scene_set(cfg: ProtocolConfig, cell: Cell | None = None) -> dict:
     """The EvalClosedConfig fields that choose the test scenes of the main units (None) or
     of a cell's: the cell's families, each at the cell's count or the main units'."""
@@ -625,6 +644,10 @@ TRAIN_CORE_MINUTES = {"fump": 23.0, "ego_only": 14.0, "ump": 20.0, "ump_ecsa": 2
                       "ad_mlp": 8.0}
 """One training run of recipe v5 on one core [min], as measured here (final-v1's sittings and
 docs/results/2026-12-24-evening.md: fump 18.5-28, ego_only 11.9-16)."""
+SELECTION_CORE_MINUTES = 2.0
+"""v5's six closed-loop selection rounds on 10 training scenes with their set-up, part of
+TRAIN_CORE_MINUTES: about 18 s a round and 10 s of set-up here (2026-12-24, ego_only and
+fump checkpoints of v5)."""
 EPISODE_CORE_SECONDS = {"learned": 3.0, "rule": 1.5}
 """One closed-loop episode on one core [s], the reference runs from the store (measured:
 docs/results.md, the protocol's cost)."""
@@ -638,14 +661,17 @@ def estimate(cfg: ProtocolConfig) -> dict:
     def scenes(cell: Cell | None) -> int:
         return len(EvalClosedConfig(**scene_set(cfg, cell)).scenes)
 
+    def train(v: str) -> float:  # core-hours of one training run
+        return (TRAIN_CORE_MINUTES[v] - (0.0 if cfg.selection else SELECTION_CORE_MINUTES)) / 60
+
     parts = {}
     main = scenes(None) * len(cfg.conditions)
     parts["references"] = main * len(cfg.references) * EPISODE_CORE_SECONDS["rule"] / 3600
-    parts["main"] = sum(n * (TRAIN_CORE_MINUTES[v] / 60 + main * EPISODE_CORE_SECONDS[
-        "learned"] / 3600) for v, n in cfg.seeds.items())
+    parts["main"] = sum(n * (train(v) + main * EPISODE_CORE_SECONDS["learned"] / 3600)
+                        for v, n in cfg.seeds.items())
     for c in cfg.cells:
-        parts[c.name] = sum(n * (TRAIN_CORE_MINUTES[v] / 60 + scenes(c) * EPISODE_CORE_SECONDS[
-            "learned"] / 3600) for v, n in c.seeds.items())
+        parts[c.name] = sum(n * (train(v) + scenes(c) * EPISODE_CORE_SECONDS["learned"] / 3600)
+                            for v, n in c.seeds.items())
     return {"parts": parts, "core_hours": sum(parts.values())}
 
 
@@ -705,7 +731,7 @@ def run_protocol(cfg: ProtocolConfig, out: Path, progress: bool = True,
     from experiments.stages.closed_scores import over_seeds, split_tables
     from experiments.stages.eval_closed import EvalClosedConfig, run_eval_closed
     from experiments.stages.generate import GenerateConfig, check_splits, generate
-    from experiments.stages.train import TrainConfig, train_job
+    from experiments.stages.train import train_job
     from sim.files import sha256_file
 
     every = protocol_units(cfg)
@@ -728,16 +754,9 @@ def run_protocol(cfg: ProtocolConfig, out: Path, progress: bool = True,
         check_splits(gen)
         generate(gen, data, workers=cfg.workers, progress=progress)
         data_sha = sha256_file(data / "manifest.json")
-    recipe = CONFIG_DIR / f"{cfg.recipe}.toml"
     spec = learned_units(cfg)
-    jobs = []
-    for u in learned:
-        unit = spec[u]
-        cell = cfg.cell(unit.cell).train if unit.cell else ()
-        tc = load_config(TrainConfig, recipe, [f"data={json.dumps(str(data))}",
-                                               f'model.variant="{unit.variant}"',
-                                               f"seed={unit.seed}", *cell, *train_overrides])
-        jobs.append((u, tc, str(out / "train" / u)))
+    jobs = [(u, unit_train_config(cfg, spec[u], data, train_overrides), str(out / "train" / u))
+            for u in learned]
     if cfg.workers > 1 and len(jobs) > 1:
         import multiprocessing as mp
 
