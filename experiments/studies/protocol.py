@@ -456,15 +456,18 @@ def plot_curves(found: dict[str, dict], cfg: ProtocolConfig, path: Path) -> None
 
     fig, axes = plt.subplots(1, len(found), figsize=(4.2 * len(found), 3.4), squeeze=False)
     for ax, (name, curve) in zip(axes[0], found.items(), strict=True):
-        for v, colour in ((cfg.treatment, "tab:blue"), (cfg.baseline, "tab:orange")):
+        for v, colour, dodge in ((cfg.treatment, "tab:blue", -0.01),
+                                 (cfg.baseline, "tab:orange", 0.01)):
             pts = sorted((float(sh), p[v]) for sh, p in curve["points"].items() if v in p)
             if not pts:
                 continue
-            x = [sh for sh, _ in pts]
+            x = [sh + dodge for sh, _ in pts]  # the two intervals side by side
             y = [p["mean"] for _, p in pts]
             e = [0.0 if np.isnan(p["ci"]) else p["ci"] for _, p in pts]
             ax.errorbar(x, y, yerr=e, marker="o", capsize=3, color=colour, label=v)
-        ax.set(title=f"{name} ({curve['group']})", xlabel="ego's demonstrations kept (share)",
+        title = (f"{name}: shot curve" if name == curve["group"]
+                 else f"{name} families ({curve['group']} scenes)")
+        ax.set(title=title, xlabel="ego's demonstrations kept (share)",
                ylabel=CURVE_KEY, ylim=(-0.05, 1.05))
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
