@@ -150,8 +150,8 @@ def test_a_miniature_protocol_runs_end_to_end(tmp_path):
                          splits=("adversarial",),
                          endpoints=("adversarial/success", "adversarial/pdms"),
                          targets=(0.05, 0.027),
-                         closed_loop=ClosedLoopConfig(scenario=ScenarioConfig(duration=8.0),
-                                                      goal_time=6.0))
+                         closed_loop=ClosedLoopConfig(scenario=ScenarioConfig(duration=6.0),
+                                                      goal_time=4.0))
     results = tmp_path / "results"
     tiny = {"progress": False, "results": results, "only": ("test",),
             "data_overrides": ("split=[0.5, 0.5, 0.0]", "scenes_per_shard=2",
@@ -295,8 +295,8 @@ def test_a_miniature_protocol_with_a_data_curve_runs_end_to_end(tmp_path):
                          endpoints=("cut_in/success@cut0", "adversarial/pdms"),
                          targets=(0.1, 0.05), exploratory=("cut_in+hard_brake/pdms",),
                          exploratory_targets=(0.05,), cells=(_cell(),),
-                         closed_loop=ClosedLoopConfig(scenario=ScenarioConfig(duration=8.0),
-                                                      goal_time=6.0))
+                         closed_loop=ClosedLoopConfig(scenario=ScenarioConfig(duration=6.0),
+                                                      goal_time=4.0))
     assert protocol_units(cfg)[-4:] == ["ego_only-cut0-s0", "ego_only-cut0-s1",
                                         "fump-cut0-s0", "fump-cut0-s1"]
     cost = estimate(cfg)
