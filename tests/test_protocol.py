@@ -391,3 +391,23 @@ def test_a_units_training_config_is_the_recipe_with_its_mask():
     assert unit_train_config(cfg, Unit("fump", 0, "all25"), "d").ego_keep == 0.25
     plain = unit_train_config(cfg, Unit("fump", 0), "d")
     assert plain.ego_keep == 1.0 and plain.ego_keep_family == {} and plain.steps == 3000
+
+
+def test_a_protocol_with_cells_is_saved_as_toml_that_loads_back(tmp_path):
+    """The protocol's copy (results/<name>/protocol.toml) holds the cells as tables: it loads
+    back to the same config and hashes as the units' protocol_sha256 (at c30d64b, where
+    final-v2's first units ran, a list of tables was written as strings)."""
+    import hashlib
+    import tomllib
+
+    from experiments.kit.config import CONFIG_DIR, save_toml
+    from experiments.studies.protocol import protocol_hash
+
+    cfg = load_protocol(CONFIG_DIR / "protocol-v2.toml")
+    save_toml(tmp_path / "protocol.toml", cfg)
+    assert load_protocol(tmp_path / "protocol.toml") == cfg
+    written = tomllib.loads((tmp_path / "protocol.toml").read_text())
+    assert written["cells"][0] == {"name": "uturn0", "curve": "uturn", "share": 0.0,
+                                   "seeds": {"ego_only": 5, "fump": 5}, "episodes": 0}
+    digest = hashlib.sha256(json.dumps(written, sort_keys=True, default=str).encode())
+    assert digest.hexdigest() == protocol_hash(cfg)

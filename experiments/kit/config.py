@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
+import re
 import tomllib
 import typing
 from pathlib import Path
@@ -228,7 +229,15 @@ def write_provenance(folder: str | Path) -> None:
     write_json(Path(folder) / "provenance.json", provenance())
 
 
+_BARE_KEY = re.compile(r"^[A-Za-z0-9_-]+$")
+
+
 def dumps_toml(data: dict) -> str:
+    """TOML of a config dict: its sub-dicts as tables, a dict inside a list (a list of
+    tables, e.g. a protocol's cells) as an inline table."""
+    def key(k: str) -> str:
+        return k if _BARE_KEY.match(k) else json.dumps(k)
+
     def val(v: Any) -> str:
         if isinstance(v, bool):
             return "true" if v else "false"
@@ -236,6 +245,8 @@ def dumps_toml(data: dict) -> str:
             return repr(v)
         if isinstance(v, (list, tuple)):
             return "[" + ", ".join(val(x) for x in v) + "]"
+        if isinstance(v, dict):
+            return "{ " + ", ".join(f"{key(k)} = {val(x)}" for k, x in v.items()) + " }"
         return json.dumps(str(v))
 
     lines, tables = [], []
