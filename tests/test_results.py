@@ -252,3 +252,53 @@ def test_the_restatement_prints_one_row_per_primary_endpoint():
     assert [r.split(" | ")[0] for r in rows] == ["| held_out/success", "| held_out/pdms",
                                                   "| long_tail/success", "| long_tail/pdms"]
     assert "not reachable by seeds at 100 scenes" in rows[1]
+
+
+def test_the_final_v2_units_are_one_run_of_protocol_v2():
+    """results/final-v2/units (results/README.md): every committed unit is of
+    protocol-v2.toml as it resolves (its copy results/final-v2/protocol.toml, written at
+    c30d64b, holds the cells as strings: a save_toml bug fixed since), from one commit,
+    one code and one set of demonstrations, planned in the protocol's lock-step batches;
+    every planner of a unit drove every scene its unit drives (the main units and the
+    references: every condition on the protocol's scenes; a cell's: the test condition on
+    its own family's scenes), and results/README.md names the commit."""
+    import tomllib
+
+    from experiments.kit.config import CONFIG_DIR
+    from experiments.stages.eval_closed import EvalClosedConfig
+    from experiments.studies.protocol import (
+        REFERENCES_UNIT,
+        learned_units,
+        load_protocol,
+        protocol_hash,
+        protocol_units,
+        scene_set,
+    )
+
+    cfg = load_protocol(CONFIG_DIR / "protocol-v2.toml")
+    folder = ROOT / "results" / cfg.name / "units"
+    units = {p.stem: json.loads(p.read_text()) for p in sorted(folder.glob("*.json"))}
+    assert units and set(units) <= set(protocol_units(cfg))
+    # A field added to ProtocolConfig since changes this hash: then hash the file as it
+    # resolved at the units' commit instead.
+    assert {u["protocol_sha256"] for u in units.values()} == {protocol_hash(cfg)}
+    written = tomllib.loads((folder.parent / "protocol.toml").read_text())
+    assert written["test_seed"] == cfg.test_seed and written["name"] == cfg.name
+    assert len({u["code_sha256"] for u in units.values()}) == 1
+    assert len({u["provenance"]["commit"] for u in units.values()}) == 1
+    assert not any(u["provenance"]["dirty"] for u in units.values())
+    assert len({u["data_sha256"] for u in units.values() if u["unit"] != REFERENCES_UNIT}) <= 1
+    assert {u["batch_scenes"] for u in units.values()} == {cfg.batch_scenes}
+    spec = learned_units(cfg)
+    for name, u in units.items():
+        cell = cfg.cell(spec[name].cell) if name in spec and spec[name].cell else None
+        conds = ["test"] if cell else list(cfg.conditions)
+        scenes = set(EvalClosedConfig(**scene_set(cfg, cell)).scenes)
+        assert u["unit"] == name and sorted(u["conditions"]) == sorted(conds), name
+        for cond, records in u["conditions"].items():
+            per_planner: dict[str, set] = {}
+            for r in records:
+                per_planner.setdefault(r["planner"], set()).add((r["family"], r["k"]))
+            assert per_planner and all(s == scenes for s in per_planner.values()), (name, cond)
+    commit = next(iter(units.values()))["provenance"]["commit"]
+    assert f"add --detach <worktree> {commit[:7]}" in (ROOT / "results" / "README.md").read_text()
