@@ -75,27 +75,15 @@ def test_a_masked_sample_contributes_zero_plan_gradient(variant):
     assert torch.equal(masked["agent_fut_valid"][:, 1:], batch["agent_fut_valid"][:, 1:])
     assert torch.equal(masked["agent_fut_valid"][[1, 3]], batch["agent_fut_valid"][[1, 3]])
     out = model(masked)
-    loss, parts = model.loss(masked, out, update_memory=False)
-    grads = torch.autograd.grad(loss, _plan_outputs(out), allow_unused=True)
-    for g in grads:
+    loss, _ = model.loss(masked, out, update_memory=False)
+    grads = torch.autograd.grad(loss, [*_plan_outputs(out), out["motion_full"]],
+                                allow_unused=True)
+    for g in grads[:-1]:
         assert g is not None
         assert torch.count_nonzero(g[[0, 2]]) == 0
         assert torch.count_nonzero(g[[1, 3]]) > 0
     if variant == "fump":  # the others' futures of the masked samples still teach motion
-        g = torch.autograd.grad(parts_loss_motion(model, masked, out), out["motion_full"])[0]
-        assert torch.count_nonzero(g[[0, 2], 1:]) > 0
-
-
-def parts_loss_motion(model, batch, out):
-    """The motion loss alone, as a tensor (FUMP.loss returns floats of its parts)."""
-    from models.losses import wta_loss
-
-    valid = batch["agent_fut_valid"].bool() & batch["agent_mask"].bool()[..., None]
-    others = batch["agent_mask"].bool().clone()
-    others[:, 0] = False
-    m = wta_loss(out["motion_full"], out["motion_scores"], batch["agent_fut"], valid,
-                 others.to(batch["agent_fut"].dtype))
-    return m["reg"] + model.cfg.w_cls * m["cls"]
+        assert torch.count_nonzero(grads[-1][[0, 2], 1:]) > 0
 
 
 def test_no_mask_is_byte_for_byte_the_unmasked_loss():

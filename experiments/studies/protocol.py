@@ -97,6 +97,11 @@ class Cell:
         """The endpoint group of its scenes: the family, or held_out."""
         return "held_out" if self.curve == ALL else self.curve
 
+    @property
+    def families(self) -> tuple[str, ...]:
+        """The families whose test scenes its units drive."""
+        return tuple(SPLITS[self.group]) if self.curve == ALL else (self.curve,)
+
 
 @dataclass(frozen=True)
 class ProtocolConfig:
@@ -207,7 +212,7 @@ class ProtocolConfig:
             names.add(c.name)
             if c.curve != ALL and c.curve not in FAMILY_NAMES:
                 raise ValueError(f"{where}.curve: {c.curve!r} is neither {ALL!r} nor a family")
-            if not set(self.cell_families(c)) <= driven:
+            if not set(c.families) <= driven:
                 raise ValueError(f"{where}.curve: {c.curve} is no family of the splits "
                                  f"{list(self.splits)} (the main units drive its share 1; "
                                  f"{ALL!r} needs held_out)")
@@ -217,7 +222,7 @@ class ProtocolConfig:
             if not c.seeds or any(v not in VARIANTS or n < 1 for v, n in c.seeds.items()):
                 raise ValueError(f"{where}.seeds: {c.seeds} (variants of {VARIANTS}, >= 1 "
                                  f"seed each)")
-            over = [f for f in self.cell_families(c) if c.episodes > self.episodes_of(f)]
+            over = [f for f in c.families if c.episodes > self.episodes_of(f)]
             if c.episodes < 0 or over:
                 raise ValueError(f"{where}.episodes: {c.episodes} (0 or at most the main "
                                  f"units' scenes of each family, so share 1 is on the same "
@@ -226,7 +231,7 @@ class ProtocolConfig:
             group, key, cell = parse_endpoint(e)
             fams = group_families(group)
             scope = (driven if cell is None else
-                     set(self.cell_families(self.cell(cell))) if cell in names else None)
+                     set(self.cell(cell).families) if cell in names else None)
             if (scope is None or key not in ENDPOINT_KEYS or not fams or not set(fams) <= scope
                     or (group in SPLITS and cell is None and group not in self.splits)):
                 raise ValueError(f"ProtocolConfig.endpoints: {e!r} is not group/metric[@cell] "
@@ -250,9 +255,6 @@ class ProtocolConfig:
         raise ValueError(f"protocol {self.name}: no cell {name!r}; its cells: "
                          f"{[c.name for c in self.cells]}")
 
-    def cell_families(self, c: Cell) -> tuple[str, ...]:
-        """The families whose test scenes a cell's units drive."""
-        return SPLITS["held_out"] if c.curve == ALL else (c.curve,)
 
 
 CONDITIONS = ("test", "test-dense", "dev")
@@ -393,8 +395,8 @@ def curves(by_cell: dict[str | None, list[dict]], cfg: ProtocolConfig) -> dict[s
             for v in (cfg.baseline, cfg.treatment):
                 if v not in (c.seeds if share < 1 else cfg.seeds) or v in point:
                     continue
-                rows = [r for r in records if in_group(r, c.group)
-                        and (scenes is None or (r["family"], r["k"]) in scenes)]
+                rows = [r for r in records  # share 1 on the cell's scenes
+                        if scenes is None or (r["family"], r["k"]) in scenes]
                 _, sc, table = endpoint_table(rows, c.group, CURVE_KEY, v)
                 scenes = scenes if scenes is not None else set(sc)
                 per_seed = table.mean(1)
@@ -637,7 +639,7 @@ def scene_set(cfg: ProtocolConfig, cell: Cell | None = None) -> dict:
     if cell is None:
         return {"splits": cfg.splits, "episodes": cfg.episodes,
                 "family_episodes": dict(cfg.family_episodes)}
-    fams = cfg.cell_families(cell)
+    fams = cell.families
     counts = {f: cell.episodes or cfg.episodes_of(f) for f in fams}
     return {"splits": cfg.splits, "episodes": cfg.episodes, "only_families": fams,
             "family_episodes": {f: n for f, n in counts.items() if n != cfg.episodes}}
